@@ -1,0 +1,34 @@
+"""Typed errors. Every message names the file, table, row or field at fault.
+
+The CLI prints `TiwmError` messages on one line and exits non-zero; any other exception is a bug.
+"""
+
+from __future__ import annotations
+
+
+class TiwmError(Exception):
+    """Base class of every error a user can cause with bad input."""
+
+
+class ConfigError(TiwmError, ValueError):
+    """An option or config field has an invalid value."""
+
+
+class ScenarioError(TiwmError, ValueError):
+    """An in-memory scenario violates the data model (shapes, ranges, ordering)."""
+
+
+class SchemaError(TiwmError):
+    """A table does not match its schema, or a dataset has an incompatible schema version."""
+
+
+class DatasetError(TiwmError):
+    """A dataset directory is missing, incomplete, corrupted or not ours."""
+
+
+class OutputDirError(TiwmError):
+    """The output directory cannot be written, or holds something we must not overwrite."""
+
+
+class SourceError(TiwmError):
+    """A source file (nuPlan log, map) cannot be read."""

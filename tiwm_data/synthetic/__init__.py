@@ -1,0 +1,1 @@
+"""Seeded procedural city: road network, signals, traffic simulation, scenario mining."""
