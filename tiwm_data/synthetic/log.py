@@ -1,0 +1,305 @@
+"""One synthetic log: build a city, simulate it, mine ego windows, and emit them as Scenarios.
+
+Seeding: `SeedSequence(seed, spawn_key=(log_index,))` spawns independent streams for the map, the
+traffic, the window mining and the world placement, so a log depends only on (seed, preset,
+log_index), never on the dataset size or the worker that builds it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+import shapely
+
+from tiwm_data.constants import FRAME_INTERVAL_US, PACIFICA
+from tiwm_data.scenario import AgentTracks, EgoTrack, MapFeature, Scenario, ScenarioMeta, TrafficLights
+from tiwm_data.synthetic.config import SyntheticConfig
+from tiwm_data.synthetic.geometry import wrap_angle
+from tiwm_data.synthetic.network import Network, build_network
+from tiwm_data.synthetic.signals import STATUS_NAMES
+from tiwm_data.synthetic.sim import DT_S, Recording, Simulation
+from tiwm_data.synthetic.tagging import EgoSignals, decision_events, scenario_type_and_tags, tag_frames
+
+WARMUP_S = 12.0
+RECORD_S = 26.0  # two 12 s windows per ego that stays in the city
+AGENT_RADIUS_M = 80.0  # agents farther than this from the ego are not "detected"
+MAP_MARGIN_M = 80.0  # map features within this distance of the ego's path go into the scenario
+LOG_EPOCH_US = 1_625_097_600_000_000  # 2021-07-01T00:00:00Z, when nuPlan's logs were recorded
+
+
+def dataset_prefix(config: SyntheticConfig) -> str:
+    """8 hex digits naming (seed, preset); scenario ids are prefix + global index, so they sort."""
+    return hashlib.sha256(f"tiwm-synthetic:{config.seed}:{config.preset}".encode()).hexdigest()[:8]
+
+
+def _streams(config: SyntheticConfig, log_index: int) -> list[np.random.Generator]:
+    ss = np.random.SeedSequence(config.seed, spawn_key=(log_index,))
+    return [np.random.Generator(np.random.PCG64(s)) for s in ss.spawn(4)]
+
+
+def generate_log(config: SyntheticConfig, log_index: int) -> list[Scenario]:
+    """The scenarios of one log, in scenario_id order (may be fewer than scenarios_per_log only
+    for the dataset's last log, which is cut to reach num_scenarios exactly)."""
+    rng_map, rng_traffic, rng_mining, rng_place = _streams(config, log_index)
+    network = build_network(rng_map)
+    per_log = config.scenarios_per_log
+    sim = Simulation(network, config.behaviour, rng_traffic, num_egos=per_log // 2 + 3)
+    warmup = round(WARMUP_S / DT_S)
+    window = config.frames_per_scenario
+    record = max(round(RECORD_S / DT_S), window + 1)
+    rec = sim.run(warmup + record, warmup)
+    table = _Table.from_recording(rec, network)
+    windows = _choose_windows(table, rec, network, per_log, window, config.behaviour.window_anchor, rng_mining)
+    if len(windows) < per_log:
+        raise RuntimeError(f"synthetic log {log_index} (seed {config.seed}): only {len(windows)} of "
+                           f"{per_log} ego windows; the traffic model lost its egos")
+    place = _Placement(rng_place)
+    features = _map_features(network, sim, place)
+    scenarios = []
+    first_index = log_index * per_log
+    for k, (vid, f0) in enumerate(windows[: config.scenarios_in_log(log_index)]):
+        scenarios.append(_scenario(config, log_index, first_index + k, vid, f0, window, table, rec,
+                                   network, features, place, warmup))
+    return scenarios
+
+
+class _Placement:
+    """Local city frame -> world frame: a random rotation and a large UTM-like offset, so that no
+    model can learn anything from absolute coordinates or absolute headings."""
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self.theta = float(rng.uniform(-np.pi, np.pi))
+        self.offset = np.array([rng.uniform(3.0e5, 7.0e5), rng.uniform(3.9e6, 4.6e6)])
+        c, s = np.cos(self.theta), np.sin(self.theta)
+        self.rot = np.array([[c, -s], [s, c]])
+
+    def xy(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        p = np.stack([x, y], -1) @ self.rot.T + self.offset
+        # round to 1e-6 m so the shards do not depend on the last bits of trigonometry
+        return np.round(p[..., 0], 6), np.round(p[..., 1], 6)
+
+    def heading(self, h: np.ndarray) -> np.ndarray:
+        return np.asarray(wrap_angle(np.asarray(h) + self.theta))
+
+    def coords(self, xy: np.ndarray) -> np.ndarray:
+        x, y = self.xy(xy[:, 0], xy[:, 1])
+        return np.column_stack([x, y])
+
+
+class _Table:
+    """The recording as long arrays, one row per (step, vehicle)."""
+
+    def __init__(self, **cols: np.ndarray) -> None:
+        self.__dict__.update(cols)
+
+    @classmethod
+    def from_recording(cls, rec: Recording, network: Network) -> "_Table":
+        frames = rec.frames
+        step = np.concatenate([np.full(len(f.vid), i, np.int64) for i, f in enumerate(frames)])
+        cols = {name: np.concatenate([getattr(f, name) for f in frames])
+                for name in ("vid", "x_m", "y_m", "heading_rad", "speed_mps", "accel_mps2", "length_m",
+                             "width_m", "rear_m", "seg", "is_ego")}
+        peds = [np.column_stack([np.full(len(f.peds), i), f.peds]) for i, f in enumerate(frames) if len(f.peds)]
+        ped = np.concatenate(peds) if peds else np.zeros((0, 7))
+        return cls(step=step, ped=ped, **cols)
+
+    def rows(self, lo: int, hi: int) -> np.ndarray:
+        return np.flatnonzero((self.step >= lo) & (self.step < hi))
+
+
+def _ego_rows(table: _Table, vid: int) -> np.ndarray:
+    return np.flatnonzero(table.vid == vid)
+
+
+def _choose_windows(table: _Table, rec: Recording, network: Network, count: int, window: int, anchor: str,
+                    rng: np.random.Generator) -> list[tuple[int, int]]:
+    """(ego vid, first recorded step) of `count` windows, round-robin over egos."""
+    per_ego: list[list[int]] = []
+    for vid in rec.ego_vids:
+        steps = table.step[_ego_rows(table, vid)]
+        if steps.size < window:
+            continue
+        lo, hi = int(steps[0]), int(steps[-1]) - window + 1  # window start range (inclusive)
+        primary: list[int] = []  # non-overlapping windows
+        if anchor == "event":
+            sig = _signals(table, rec, network, vid, int(steps[0]), int(steps[-1]) + 1)
+            for e in rng.permutation(decision_events(sig) + int(steps[0])):
+                start = int(e) - int(rng.integers(60, 181))  # the event falls 3-9 s into the window
+                if lo <= start <= hi and all(abs(start - s) >= window for s in primary):
+                    primary.append(start)
+        else:
+            start = lo + int(rng.integers(0, (hi - lo) % window + 1))
+            while start <= hi:
+                primary.append(start)
+                start += window
+        # windows overlapping by up to 9 s, used only when the egos did not yield enough
+        extra = [s for s in range(lo, hi + 1, 60) if all(abs(s - p) >= 60 for p in primary)]
+        per_ego.append([vid, *primary, *extra])
+    chosen: list[tuple[int, int]] = []
+    depth = 1
+    while len(chosen) < count and any(len(e) > depth for e in per_ego):
+        for e in per_ego:
+            if len(e) > depth and len(chosen) < count:
+                chosen.append((e[0], e[depth]))
+        depth += 1
+    return chosen
+
+
+def _signals(table: _Table, rec: Recording, network: Network, vid: int, lo: int, hi: int) -> EgoSignals:
+    """Tagger inputs for ego `vid` over recorded steps [lo, hi)."""
+    rows = _ego_rows(table, vid)
+    rows = rows[(table.step[rows] >= lo) & (table.step[rows] < hi)]
+    n = len(rows)
+    v = table.speed_mps[rows]
+    h = np.unwrap(table.heading_rad[rows])
+    yaw_rate = np.gradient(h, DT_S) if n > 1 else np.zeros(n)
+    segs = [network.segments[s] for s in table.seg[rows]]
+    on_conn = np.array([s.kind == "connector" for s in segs])
+    conn_start = np.zeros(n, bool)
+    conn_start[1:] = on_conn[1:] & (table.seg[rows][1:] != table.seg[rows][:-1])
+    turn = np.array([s.turn_type if s.kind == "connector" else "" for s in segs])
+    control = np.array([network.segments[s.entry_lane].control if s.kind == "connector" else s.control for s in segs])
+    infos = [rec.ego[table.step[r]].get(vid) for r in rows]
+    lead_gap = np.array([i.lead_gap_m if i and i.lead_vid >= 0 else np.inf for i in infos])
+    obstacle = np.array([i.obstacle if i else 0 for i in infos])
+    lc_start = np.array([bool(i and i.lc_started) for i in infos])
+    lead_speed, lead_len = np.zeros(n), np.zeros(n)
+    near, near_moving, ped_near = np.zeros(n, int), np.zeros(n, int), np.zeros(n, bool)
+    for t, r in enumerate(rows):
+        step = table.step[r]
+        frame = rec.frames[step]
+        if infos[t] and infos[t].lead_vid >= 0:
+            hit = np.flatnonzero(frame.vid == infos[t].lead_vid)
+            if hit.size:
+                lead_speed[t], lead_len[t] = frame.speed_mps[hit[0]], frame.length_m[hit[0]]
+        d = np.hypot(frame.x_m - table.x_m[r], frame.y_m - table.y_m[r])
+        close = (d < 8.0) & (frame.vid != vid)
+        near[t] = int(close.sum())
+        near_moving[t] = int((close & (frame.speed_mps > 0.5)).sum())
+        if len(frame.peds):
+            ped_near[t] = bool(np.any(np.hypot(frame.peds[:, 1] - table.x_m[r], frame.peds[:, 2] - table.y_m[r]) < 8.0))
+    return EgoSignals(v, table.accel_mps2[rows], v * yaw_rate, yaw_rate, on_conn, conn_start, turn, control,
+                      lead_gap, lead_speed, lead_len, obstacle, lc_start, near, near_moving, ped_near)
+
+
+def _map_features(network: Network, sim: Simulation, place: _Placement) -> list[tuple[shapely.Geometry, MapFeature]]:
+    """Every map feature of the city in the world frame, with its local geometry for proximity."""
+    out: list[tuple[shapely.Geometry, MapFeature]] = []
+    rbs = network.roadblocks
+    signalised = {int(c) for p in sim.programs.values() for c in p.connectors}
+    for seg in network.segments:
+        poly = seg.polygon
+        ring = np.asarray(poly.exterior.coords)[:-1]
+        if seg.kind == "lane":
+            out.append((poly, MapFeature(seg.feature_id, "LANE", place.coords(ring), roadblock_id=rbs[seg.roadblock].feature_id,
+                                         lane_index=seg.lane_index, speed_limit_mps=seg.speed_limit_mps)))
+        else:
+            entry, exit_ = network.segments[seg.entry_lane], network.segments[seg.exit_lane]
+            group = network.connector_groups[(seg.junction, entry.roadblock, exit_.roadblock)]
+            out.append((poly, MapFeature(seg.feature_id, "LANE_CONNECTOR", place.coords(ring), roadblock_id=group,
+                                         entry_lane_id=entry.feature_id, exit_lane_id=exit_.feature_id,
+                                         intersection_id=network.junctions[seg.junction].feature_id,
+                                         turn_type=seg.turn_type, speed_limit_mps=seg.speed_limit_mps,
+                                         has_traffic_light=seg.index in signalised)))
+        # baseline paths share their lane's id: nuPlan links them by lane_fid / lane_connector_fid
+        out.append((shapely.LineString(seg.xy), MapFeature(seg.feature_id, "BASELINE_PATH", place.coords(seg.xy),
+                                                          lane_id=seg.feature_id)))
+    for j in network.junctions:
+        kind = {"signal": "TRAFFIC_LIGHT", "all_way_stop": "STOP_SIGN", "two_way_stop": "STOP_SIGN"}[j.control]
+        ring = np.asarray(j.polygon.exterior.coords)[:-1]
+        out.append((j.polygon, MapFeature(j.feature_id, "INTERSECTION", place.coords(ring), intersection_type=kind,
+                                          has_traffic_light=j.control == "signal")))
+    for sl in network.stop_lines:
+        ring = np.asarray(sl.polygon.exterior.coords)[:-1]
+        out.append((sl.polygon, MapFeature(sl.feature_id, "STOP_LINE", place.coords(ring),
+                                           lane_id=network.segments[sl.lane].feature_id, stop_line_type=sl.stop_type)))
+    for cw in network.crosswalks:
+        ring = np.asarray(cw.polygon.exterior.coords)[:-1]
+        out.append((cw.polygon, MapFeature(cw.feature_id, "CROSSWALK", place.coords(ring))))
+    return out
+
+
+def _scenario(config: SyntheticConfig, log_index: int, index: int, vid: int, f0: int, window: int, table: _Table,
+              rec: Recording, network: Network, features: list[tuple[shapely.Geometry, MapFeature]],
+              place: _Placement, warmup: int) -> Scenario:
+    rows = _ego_rows(table, vid)
+    rows = rows[(table.step[rows] >= f0) & (table.step[rows] < f0 + window)]
+    ex, ey, eh = table.x_m[rows], table.y_m[rows], table.heading_rad[rows]
+    v, a = table.speed_mps[rows], table.accel_mps2[rows]
+    yaw_rate = np.gradient(np.unwrap(eh), DT_S)
+    log_start_us = LOG_EPOCH_US + log_index * 3_600_000_000
+    timestamps = log_start_us + (warmup + f0 + np.arange(window, dtype=np.int64)) * FRAME_INTERVAL_US
+    wx, wy = place.xy(ex, ey)
+    ego = EgoTrack(timestamps.astype(np.int64), wx, wy, place.heading(eh),
+                   # rear-axle states as nuPlan's ego_pose: velocity along the heading, lateral
+                   # acceleration from speed and yaw rate
+                   v.copy(), np.zeros(window), a.copy(), v * yaw_rate, yaw_rate)
+    agents = _agents(table, rec, network, vid, f0, window, ex, ey, place, dataset_prefix(config), log_index)
+    sig = _signals(table, rec, network, vid, f0, f0 + window)
+    scenario_type, tags = scenario_type_and_tags(tag_frames(sig))
+    # map features near the ego path
+    box = shapely.box(ex.min() - MAP_MARGIN_M, ey.min() - MAP_MARGIN_M, ex.max() + MAP_MARGIN_M, ey.max() + MAP_MARGIN_M)
+    chosen = [f for geom, f in features if geom.intersects(box)]
+    chosen.sort(key=lambda f: (f.layer, f.feature_id))
+    conns = sorted({f.feature_id for f in chosen if f.layer == "LANE_CONNECTOR" and f.has_traffic_light}, key=int)
+    by_id = {s.feature_id: s.index for s in network.segments if s.kind == "connector"}
+    tl_frame, tl_conn, tl_status = [], [], []
+    for fid in conns:
+        status = rec.signal_status[by_id[fid]][f0:f0 + window]
+        tl_frame.append(np.arange(window, dtype=np.int32))
+        tl_conn.append(np.full(window, fid, object))
+        tl_status.append(np.array(STATUS_NAMES, object)[status])
+    if conns:
+        frame = np.concatenate(tl_frame)
+        order = np.lexsort((np.concatenate(tl_conn).astype(str), frame))
+        lights = TrafficLights(frame[order], np.concatenate(tl_conn)[order], np.concatenate(tl_status)[order])
+    else:
+        lights = TrafficLights.empty()
+    scenario_id = f"{dataset_prefix(config)}{index:08x}"
+    meta = ScenarioMeta(
+        scenario_id=scenario_id, source="synthetic",
+        log_name=f"synthetic_{config.preset}_s{config.seed}_l{log_index:05d}", location="synthetic",
+        map_name=f"synthetic-city-s{config.seed}-l{log_index:05d}", map_version="1.0",
+        start_timestamp_us=int(timestamps[0]), end_timestamp_us=int(timestamps[-1]), num_frames=window,
+        frame_interval_us=FRAME_INTERVAL_US, scenario_type=scenario_type, tags=tags,
+        split=config.split_of_log(log_index), seed=config.seed, preset=config.preset)
+    return Scenario(meta, ego, agents, tuple(chosen), lights)
+
+
+def _agents(table: _Table, rec: Recording, network: Network, ego_vid: int, f0: int, window: int,
+            ex: np.ndarray, ey: np.ndarray, place: _Placement, prefix: str, log_index: int) -> AgentTracks:
+    """Vehicles, pedestrians and parked cars within AGENT_RADIUS_M of the ego, per frame."""
+    token_base = int(hashlib.sha256(f"{prefix}:{log_index}".encode()).hexdigest()[:8], 16) << 32
+    parts = []
+    rows = table.rows(f0, f0 + window)
+    rows = rows[table.vid[rows] != ego_vid]
+    frame = table.step[rows] - f0
+    c = table.length_m[rows] / 2 - table.rear_m[rows]
+    h = table.heading_rad[rows]
+    parts.append((frame, table.vid[rows], np.zeros(len(rows), int), table.x_m[rows] + c * np.cos(h),
+                  table.y_m[rows] + c * np.sin(h), h, table.length_m[rows], table.width_m[rows],
+                  table.speed_mps[rows]))
+    ped = table.ped[(table.ped[:, 0] >= f0) & (table.ped[:, 0] < f0 + window)]
+    if len(ped):
+        parts.append((ped[:, 0].astype(np.int64) - f0, ped[:, 1].astype(np.int64) + (1 << 28), np.ones(len(ped), int),
+                      ped[:, 2], ped[:, 3], ped[:, 4], ped[:, 6], ped[:, 6], ped[:, 5]))
+    cars = network.parked_cars
+    if cars:
+        n = len(cars)
+        frames = np.repeat(np.arange(window), n)
+        idx = np.tile(np.arange(n), window)
+        arr = np.array([[p.x_m, p.y_m, p.heading_rad, p.length_m, p.width_m] for p in cars])
+        parts.append((frames, idx + (1 << 29), np.zeros(len(idx), int), arr[idx, 0], arr[idx, 1], arr[idx, 2],
+                      arr[idx, 3], arr[idx, 4], np.zeros(len(idx))))
+    frame, oid, cat, x, y, h, length, width, speed = (np.concatenate(col) for col in zip(*parts))
+    near = np.hypot(x - ex[frame], y - ey[frame]) <= AGENT_RADIUS_M
+    frame, oid, cat, x, y, h, length, width, speed = (col[near] for col in (frame, oid, cat, x, y, h, length, width, speed))
+    tokens = np.array([f"{token_base + int(o):016x}" for o in oid], object)
+    order = np.lexsort((tokens.astype(str), frame))
+    wx, wy = place.xy(x[order], y[order])
+    wh = place.heading(h[order])
+    speed = speed[order]
+    return AgentTracks(frame[order].astype(np.int32), tokens[order], np.array(["vehicle", "pedestrian"], object)[cat[order]],
+                       wx, wy, wh, np.round(length[order], 6), np.round(width[order], 6),
+                       np.round(speed * np.cos(wh), 6), np.round(speed * np.sin(wh), 6))

@@ -1,0 +1,114 @@
+"""Fixed-time signal programs (CommonRoad-style cycles with a random offset per junction).
+
+Most junctions run two phases, one per pair of opposing approaches, with permissive left turns:
+a left-turner must find a gap in the opposing traffic (the simulator enforces it). The others
+run protected phases: four-way junctions a four-phase program (lefts of one opposing pair, then
+their straights and rights, then the same for the other pair), three-way junctions split phasing
+(one approach at a time); there no two movements that are green together cross or merge.
+Some junctions with crosswalks end the cycle with an exclusive pedestrian phase: a walk interval
+during which pedestrians may start, then a clearance interval, all vehicles red throughout.
+Yellow follows the ITE rule Y = t + v / (2a) with t = 1 s, a = 3.05 m/s², at least 3 s.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from tiwm_data.synthetic.geometry import wrap_angle
+from tiwm_data.synthetic.network import Junction, Network
+
+GREEN, YELLOW, RED = 0, 1, 2
+STATUS_NAMES = ("green", "yellow", "red")
+ALL_RED_S = 1.0
+WALK_S = 5.0
+PED_CLEARANCE_S = 10.0
+PED_PHASE_PROBABILITY = 0.4
+
+
+@dataclass(frozen=True)
+class SignalProgram:
+    """One junction's cycle. Interval k starts at `starts_s[k]` (cycle time) and shows `states[k]`.
+
+    Attributes:
+        connectors: connector segment indices this program controls, (C,).
+        starts_s: interval start times within the cycle, (K,), starting at 0.
+        states: status of each connector in each interval, (K, C) in {GREEN, YELLOW, RED}.
+        walk: whether pedestrians may start crossing in each interval, (K,).
+        permissive: connectors whose green means "go after yielding to opposing traffic".
+        cycle_s: cycle length.
+        offset_s: cycle time at simulation time 0.
+    """
+
+    connectors: np.ndarray
+    starts_s: np.ndarray
+    states: np.ndarray
+    walk: np.ndarray
+    cycle_s: float
+    offset_s: float
+    permissive: frozenset[int]
+
+    def interval_at(self, time_s: float) -> int:
+        tau = (time_s + self.offset_s) % self.cycle_s
+        return int(np.searchsorted(self.starts_s, tau, side="right") - 1)
+
+
+def _opposite_pair(approaches: list[int], heads: dict[int, float]) -> list[int]:
+    """The two approaches closest to facing each other."""
+    best = min(((a, b) for i, a in enumerate(approaches) for b in approaches[i + 1:]),
+               key=lambda p: abs(abs(float(wrap_angle(heads[p[0]] - heads[p[1]]))) - np.pi))
+    return list(best)
+
+
+def _phases(junction: Junction, network: Network, permissive: bool) -> list[list[int]]:
+    by_approach: dict[int, list[int]] = {}
+    for c in junction.connectors:
+        rb = network.segments[network.segments[c].entry_lane].roadblock
+        by_approach.setdefault(rb, []).append(c)
+    approaches = sorted(by_approach)
+    heads = {rb: float(network.segments[network.roadblocks[rb].lanes[0]].heading_rad[-1]) for rb in approaches}
+    pair_a = _opposite_pair(approaches, heads)
+    pair_b = [rb for rb in approaches if rb not in pair_a]
+    if permissive:
+        return [[c for rb in pair for c in by_approach[rb]] for pair in (pair_a, pair_b)]
+    if len(approaches) != 4:
+        return [by_approach[rb] for rb in approaches]
+    phases = []
+    for pair in (pair_a, pair_b):
+        conns = [c for rb in pair for c in by_approach[rb]]
+        phases.append([c for c in conns if network.segments[c].turn_type == "LEFT"])
+        phases.append([c for c in conns if network.segments[c].turn_type != "LEFT"])
+    return [p for p in phases if p]
+
+
+def build_program(junction: Junction, network: Network, rng: np.random.Generator) -> SignalProgram:
+    permissive = bool(rng.random() < 0.65)
+    phases = _phases(junction, network, permissive)
+    junction.phases = phases
+    conns = np.array(sorted(junction.connectors), dtype=np.int64)
+    column = {int(c): k for k, c in enumerate(conns)}
+    starts: list[float] = []
+    rows: list[np.ndarray] = []
+    walk: list[bool] = []
+    t = 0.0
+    for phase in phases:
+        is_left = all(network.segments[c].turn_type == "LEFT" for c in phase)
+        green = float(rng.uniform(5.0, 8.0) if is_left else rng.uniform(15.0, 30.0))
+        speed = max(network.segments[c].speed_limit_mps for c in phase)
+        yellow = max(3.0, 1.0 + speed / (2 * 3.05))
+        for state, duration in ((GREEN, green), (YELLOW, yellow), (RED, ALL_RED_S)):
+            row = np.full(len(conns), RED, np.int8)
+            row[[column[c] for c in phase]] = state
+            starts.append(t)
+            rows.append(row)
+            walk.append(False)
+            t += duration
+    if junction.has_crosswalks and rng.random() < PED_PHASE_PROBABILITY:
+        for duration, can_walk in ((WALK_S, True), (PED_CLEARANCE_S, False)):
+            starts.append(t)
+            rows.append(np.full(len(conns), RED, np.int8))
+            walk.append(can_walk)
+            t += duration
+    lefts = frozenset(int(c) for c in conns if network.segments[int(c)].turn_type == "LEFT") if permissive else frozenset()
+    return SignalProgram(conns, np.array(starts), np.stack(rows), np.array(walk), t, float(rng.uniform(0.0, t)), lefts)
