@@ -39,6 +39,7 @@ CROSSWALK_WIDTH_M = 3.0
 STOP_LINE_DEPTH_M = 2.0
 STOP_BAR_TO_CROSSWALK_M = 1.2  # MUTCD: at least 4 ft before the crosswalk
 MIN_CONNECTOR_RADIUS_M = 4.0
+CONFLICT_HALF_WIDTH_M = 1.5
 
 
 class NetworkRejected(Exception):
@@ -195,8 +196,8 @@ def build_network(rng: np.random.Generator, max_attempts: int = 50) -> Network:
 def _grid(rng: np.random.Generator) -> tuple[np.ndarray, list[tuple[int, int]], list[tuple[int, float]]]:
     """Junction nodes, internal edges and boundary arms (node, outward heading)."""
     nx, ny = rng.choice([2, 3], p=[0.4, 0.6]), rng.choice([2, 3], p=[0.5, 0.5])
-    xs = np.concatenate([[0.0], np.cumsum(rng.uniform(110.0, 190.0, nx - 1))])
-    ys = np.concatenate([[0.0], np.cumsum(rng.uniform(110.0, 190.0, ny - 1))])
+    xs = np.concatenate([[0.0], np.cumsum(rng.uniform(130.0, 230.0, nx - 1))])
+    ys = np.concatenate([[0.0], np.cumsum(rng.uniform(130.0, 230.0, ny - 1))])
     nodes = np.array([[x, y] for y in ys for x in xs]) + rng.uniform(-10.0, 10.0, (nx * ny, 2))
 
     def node(i: int, j: int) -> int:
@@ -251,7 +252,7 @@ def _roads(rng: np.random.Generator, nodes: np.ndarray, edges: list[tuple[int, i
 
     def template() -> tuple[int, float, float]:
         return (int(rng.choice([1, 2, 3], p=[0.35, 0.5, 0.15])), float(rng.uniform(3.1, 3.6)),
-                float(rng.choice([11.2, 13.4, 15.6])))
+                float(rng.choice([11.2, 13.4, 15.6, 17.9, 20.1], p=[0.15, 0.25, 0.3, 0.2, 0.1])))
 
     for a, b in edges:
         chord = nodes[b] - nodes[a]
@@ -387,9 +388,9 @@ def _junction(rng: np.random.Generator, ids: _Ids, n: int, nodes: np.ndarray, ro
     r = rng.random()
     # all-way stops only where every road is narrow: their capacity is one vehicle every few seconds
     narrow = all(len(roadblocks[rb].lanes) == 1 for rb, _ in arriving)
-    if r < 0.65 or (not narrow and r < 0.8):
+    if r < 0.45 or (not narrow and r < 0.6):
         control = "signal"
-    elif narrow and r < 0.85:
+    elif narrow and r < 0.7:
         control = "all_way_stop"
     else:
         control = "two_way_stop"
@@ -422,7 +423,9 @@ def _junction(rng: np.random.Generator, ids: _Ids, n: int, nodes: np.ndarray, ro
                 junction.connectors.append(seg.index)
             connector_groups[(n, in_rb, out_rb)] = group
     conns = [segments[c] for c in junction.connectors]
-    shrunk = [c.polygon.buffer(-0.1 * c.width_m) for c in conns]
+    # Swept corridor of the widest vehicle (2.6 m, plus its body cutting inside tight curves); it is
+    # narrower than any lane pitch, so parallel neighbouring connectors do not conflict.
+    shrunk = [LineString(c.xy).buffer(CONFLICT_HALF_WIDTH_M, cap_style="flat") for c in conns]
     for i, ci in enumerate(conns):
         for j in range(i + 1, len(conns)):
             cj = conns[j]

@@ -24,7 +24,7 @@ STATUS_NAMES = ("green", "yellow", "red")
 ALL_RED_S = 1.0
 WALK_S = 5.0
 PED_CLEARANCE_S = 10.0
-PED_PHASE_PROBABILITY = 0.4
+PED_PHASE_PROBABILITY = 0.3
 
 
 @dataclass(frozen=True)
@@ -92,9 +92,13 @@ def build_program(junction: Junction, network: Network, rng: np.random.Generator
     rows: list[np.ndarray] = []
     walk: list[bool] = []
     t = 0.0
-    for phase in phases:
+    main = max(range(len(phases)), key=lambda i: len(phases[i]))  # the widest road gets most green
+    for i, phase in enumerate(phases):
         is_left = all(network.segments[c].turn_type == "LEFT" for c in phase)
-        green = float(rng.uniform(5.0, 8.0) if is_left else rng.uniform(15.0, 30.0))
+        if is_left:
+            green = float(rng.uniform(5.0, 8.0))
+        else:
+            green = float(rng.uniform(20.0, 34.0) if i == main else rng.uniform(8.0, 16.0))
         speed = max(network.segments[c].speed_limit_mps for c in phase)
         yellow = max(3.0, 1.0 + speed / (2 * 3.05))
         for state, duration in ((GREEN, green), (YELLOW, yellow), (RED, ALL_RED_S)):

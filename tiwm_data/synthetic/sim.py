@@ -39,9 +39,9 @@ B_SAFE_MPS2 = 2.5
 OBS_NONE, OBS_VEHICLE, OBS_SIGNAL, OBS_STOP_SIGN, OBS_CROSSWALK, OBS_YIELD = range(6)
 
 DENSITIES = {  # extra spacing between initial vehicles (m), entry-lane arrival rate (1/s)
-    "free": ((30.0, 90.0), 0.025),
-    "moderate": ((12.0, 45.0), 0.05),
-    "dense": ((2.0, 15.0), 0.09),
+    "free": ((40.0, 100.0), 0.02),
+    "moderate": ((20.0, 60.0), 0.04),
+    "dense": ((5.0, 25.0), 0.07),
 }
 
 
@@ -200,7 +200,7 @@ class Simulation:
             self.L[k], self.W[k], self.rear[k] = PACIFICA.length_m, PACIFICA.width_m, PACIFICA.rear_axle_to_rear_m
             self.wb[k] = PACIFICA.wheelbase_m
             self.v0f[k], self.T[k], self.s0[k] = rng.uniform(0.85, 1.1), rng.uniform(1.2, 1.8), rng.uniform(1.5, 2.5)
-            self.amax[k], self.bcomf[k], self.alat[k] = rng.uniform(1.2, 1.8), rng.uniform(1.5, 2.2), rng.uniform(1.5, 2.0)
+            self.amax[k], self.bcomf[k], self.alat[k] = rng.uniform(1.2, 1.8), rng.uniform(1.5, 2.2), rng.uniform(1.8, 2.6)
         else:
             kind = rng.choice(3, p=[0.55, 0.37, 0.08])
             length, width = [(rng.uniform(4.4, 4.9), rng.uniform(1.75, 1.9)),
@@ -208,7 +208,7 @@ class Simulation:
                              (rng.uniform(8.5, 12.0), rng.uniform(2.5, 2.6))][kind]
             self.L[k], self.W[k], self.rear[k], self.wb[k] = length, width, 0.22 * length, 0.6 * length
             self.v0f[k], self.T[k], self.s0[k] = rng.uniform(0.8, 1.15), rng.uniform(1.0, 2.0), rng.uniform(1.5, 3.0)
-            self.amax[k], self.bcomf[k], self.alat[k] = rng.uniform(1.2, 2.2), rng.uniform(1.5, 3.0), rng.uniform(1.5, 2.3)
+            self.amax[k], self.bcomf[k], self.alat[k] = rng.uniform(1.2, 2.2), rng.uniform(1.5, 3.0), rng.uniform(2.0, 3.0)
         self.gap[k], self.lead[k], self.a_cap[k] = np.inf, -1, np.inf
         self.lc[k], self.lc_hold[k], self.d[k], self.dd[k] = False, 0.0, 0.0, 0.0
         self.brake_until[k], self.stop_time[k], self.stopped_ok[k], self.yellow[k] = -1.0, 0.0, False, -1
@@ -355,7 +355,7 @@ class Simulation:
         v = self.v[k]
         if k in self.claims.get(conn, ()):
             # a claim made on approach binds only once the vehicle can no longer stop comfortably
-            if v * v / (2 * 3.0) > dist_to_stop:
+            if v * v / (2 * 3.0) > dist_to_stop or dist_to_stop <= 0.0:
                 return True, OBS_NONE
             self.claims[conn].discard(k)
         control = lane.control
@@ -442,7 +442,7 @@ class Simulation:
                     ok, kind = self._may_enter(k, seg, conn, dist_to_stop, time_s)
                     if ok:
                         self.claims.setdefault(conn, set()).add(k)
-                    elif dist_to_stop > -0.5:
+                    else:
                         # IDM stands still s0 behind an obstacle: shift it so the bumper stops at the line
                         obs_gap = max(dist_to_stop + self.s0[k] - 0.5, 0.0)
                         if obs_gap < gap:
