@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Iterator
+from functools import lru_cache
+from pathlib import Path
 from typing import Any
 
 from tiwm_data.scenario import Scenario
@@ -25,7 +28,8 @@ class SyntheticSource:
         return self.config.to_dict()
 
     def fingerprint(self) -> dict[str, Any]:
-        return {"generator": "tiwm_data.synthetic", "generator_version": GENERATOR_VERSION}
+        return {"generator": "tiwm_data.synthetic", "generator_version": GENERATOR_VERSION,
+                "generator_code_sha256": _generator_code_hash()}
 
     def num_parts(self) -> int:
         return self.config.num_parts
@@ -35,3 +39,12 @@ class SyntheticSource:
 
         for log_index in self.config.logs_in_part(part_index):
             yield from generate_log(self.config, log_index)
+
+
+@lru_cache(maxsize=1)
+def _generator_code_hash() -> str:
+    """Hash of the generator's source, so that a resumed build refuses parts made by other code."""
+    digest = hashlib.sha256()
+    for path in sorted(Path(__file__).parent.glob("*.py")):
+        digest.update(path.name.encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()

@@ -1,0 +1,1 @@
+"""The versioned shard schemas, one JSON file per table (installed as `tiwm_data.schemas`)."""

@@ -1,0 +1,217 @@
+"""Tiny hand-made scenarios and a picklable fake source for the dataset tests.
+
+`make_scenario` builds a scenario that passes `Scenario.validate()`: the ego drives straight east at
+a constant 10 m/s, a lead vehicle follows the same lane, a pedestrian appears half-way through
+(absent = no row before), and the map has one feature of every layer.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+
+from tiwm_data.constants import FRAME_INTERVAL_US, MAP_LAYERS
+from tiwm_data.scenario import AgentTracks, EgoTrack, MapFeature, Scenario, ScenarioMeta, TrafficLights
+
+
+def make_scenario(
+    scenario_id: str = "s-0000",
+    num_frames: int = 8,
+    seed: int = 0,
+    split: str = "train",
+    log_name: str = "log-0000",
+    start_timestamp_us: int = 1_000_000,
+) -> Scenario:
+    """A valid scenario; `seed` perturbs positions so that different seeds give different data."""
+    rng = np.random.default_rng(seed)
+    dt_s = FRAME_INTERVAL_US / 1e6
+    t_us = start_timestamp_us + FRAME_INTERVAL_US * np.arange(num_frames, dtype=np.int64)
+    x0_m = float(rng.uniform(0.0, 100.0))
+    speed_mps = 10.0
+    ego_x = x0_m + speed_mps * dt_s * np.arange(num_frames)
+    zeros = np.zeros(num_frames)
+    ego = EgoTrack(
+        timestamp_us=t_us,
+        x_world_m=ego_x,
+        y_world_m=zeros + 1.5,
+        heading_world_rad=zeros.copy(),
+        vx_body_mps=zeros + speed_mps,
+        vy_body_mps=zeros.copy(),
+        ax_body_mps2=zeros.copy(),
+        ay_body_mps2=zeros.copy(),
+        yaw_rate_radps=zeros.copy(),
+    )
+
+    # Lead vehicle in every frame; pedestrian (heading pi, walking west) only in the second half.
+    frames: list[int] = []
+    tokens: list[str] = []
+    categories: list[str] = []
+    xs: list[float] = []
+    headings: list[float] = []
+    lengths: list[float] = []
+    widths: list[float] = []
+    vxs: list[float] = []
+    for k in range(num_frames):
+        frames.append(k)
+        tokens.append("a-lead")
+        categories.append("vehicle")
+        xs.append(ego_x[k] + 20.0)
+        headings.append(0.0)
+        lengths.append(4.8)
+        widths.append(2.0)
+        vxs.append(speed_mps)
+        if k >= num_frames // 2:
+            frames.append(k)
+            tokens.append("b-ped")
+            categories.append("pedestrian")
+            xs.append(x0_m + 30.0 - 1.2 * dt_s * k)
+            headings.append(float(np.pi))
+            lengths.append(0.6)
+            widths.append(0.6)
+            vxs.append(-1.2)
+    n = len(frames)
+    agents = AgentTracks(
+        frame_index=np.array(frames, dtype=np.int32),
+        track_token=np.array(tokens, dtype=object),
+        category=np.array(categories, dtype=object),
+        x_world_m=np.array(xs),
+        y_world_m=np.full(n, 1.5) + rng.normal(0.0, 0.01, n),
+        heading_world_rad=np.array(headings),
+        length_m=np.array(lengths),
+        width_m=np.array(widths),
+        vx_world_mps=np.array(vxs),
+        vy_world_mps=np.zeros(n),
+    )
+
+    def box(x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
+        return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=np.float64)
+
+    # Features listed in (layer, feature_id) order, the order they come back from the tables.
+    features = (
+        MapFeature("bp-1", "BASELINE_PATH", np.array([[0.0, 1.5], [50.0, 1.5], [100.0, 1.5]]), lane_id="lane-1"),
+        MapFeature("cw-1", "CROSSWALK", box(120.0, -3.0, 124.0, 6.0)),
+        MapFeature("ix-1", "INTERSECTION", box(120.0, -10.0, 140.0, 10.0), intersection_type="TRAFFIC_LIGHT"),
+        MapFeature("lane-1", "LANE", box(0.0, 0.0, 120.0, 3.0), roadblock_id="rb-1", lane_index=0,
+                   speed_limit_mps=13.4),
+        MapFeature("lane-2", "LANE", box(0.0, -3.0, 120.0, 0.0), roadblock_id="rb-1", lane_index=1,
+                   speed_limit_mps=13.4),
+        MapFeature(
+            "lc-1", "LANE_CONNECTOR", box(120.0, 0.0, 140.0, 3.0), roadblock_id="rbc-1",
+            entry_lane_id="lane-1", exit_lane_id="lane-3", intersection_id="ix-1", turn_type="STRAIGHT",
+            speed_limit_mps=13.4, has_traffic_light=True,
+        ),
+        MapFeature("sl-1", "STOP_LINE", box(118.0, 0.0, 119.0, 3.0), lane_id="lane-1", stop_line_type="TRAFFIC_LIGHT"),
+    )
+    lights_frames = np.repeat(np.arange(num_frames, dtype=np.int32), 2)
+    lights = TrafficLights(
+        frame_index=lights_frames,
+        lane_connector_id=np.array(["lc-1", "lc-2"] * num_frames, dtype=object),
+        status=np.array(
+            ["green" if k < num_frames - 2 else "yellow" for k in range(num_frames) for _ in (0, 1)],
+            dtype=object,
+        ),
+    )
+    meta = ScenarioMeta(
+        scenario_id=scenario_id,
+        source="synthetic",
+        log_name=log_name,
+        location="synthetic",
+        map_name="fake-city",
+        map_version="0.0.1",
+        start_timestamp_us=start_timestamp_us,
+        end_timestamp_us=int(t_us[-1]),
+        num_frames=num_frames,
+        frame_interval_us=FRAME_INTERVAL_US,
+        scenario_type="following_lane_with_lead",
+        tags=("following_lane_with_lead", "on_pickup_dropoff"),
+        split=split,
+        seed=seed,
+        preset="nuplan-like",
+    )
+    scenario = Scenario(meta, ego, agents, features, lights)
+    scenario.validate()
+    if sorted(MAP_LAYERS) != sorted({f.layer for f in features}):
+        raise RuntimeError("factory must cover every map layer")
+    return scenario
+
+
+class FakeSource:
+    """A picklable ScenarioSource: `num_parts` parts of `scenarios_per_part` hand-made scenarios.
+
+    `fail_part` makes `part_scenarios` raise in that part while the file `fail_flag` exists, so a
+    test can crash a build (even in a worker process) and then let the re-run succeed. `delay_s`
+    slows every part down so a test can kill a build mid-way.
+    """
+
+    name = "synthetic"
+
+    def __init__(
+        self,
+        num_parts: int = 3,
+        scenarios_per_part: int = 2,
+        seed: int = 0,
+        num_frames: int = 8,
+        fail_part: int | None = None,
+        fail_flag: str | None = None,
+        delay_s: float = 0.0,
+    ) -> None:
+        self.num_parts_ = num_parts
+        self.scenarios_per_part = scenarios_per_part
+        self.seed = seed
+        self.num_frames = num_frames
+        self.fail_part = fail_part
+        self.fail_flag = fail_flag
+        self.delay_s = delay_s
+
+    def config_dict(self) -> dict[str, Any]:
+        # Failure injection and delay are not config: a crashed build and its re-run must match.
+        return {
+            "source": "fake",
+            "num_parts": self.num_parts_,
+            "scenarios_per_part": self.scenarios_per_part,
+            "seed": self.seed,
+            "num_frames": self.num_frames,
+        }
+
+    def fingerprint(self) -> dict[str, Any]:
+        return {"generator": "tests.factories.FakeSource", "generator_version": "1"}
+
+    def num_parts(self) -> int:
+        return self.num_parts_
+
+    def part_scenarios(self, part_index: int) -> Iterator[Scenario]:
+        if self.delay_s:
+            time.sleep(self.delay_s)
+        if part_index == self.fail_part and self.fail_flag and os.path.exists(self.fail_flag):
+            raise RuntimeError(f"injected failure in part {part_index}")
+        for k in range(self.scenarios_per_part):
+            index = part_index * self.scenarios_per_part + k
+            yield make_scenario(
+                scenario_id=f"s-{self.seed:03d}-{index:05d}",
+                num_frames=self.num_frames,
+                seed=self.seed * 100_003 + index,
+                split="val" if index % 10 == 9 else "train",
+                log_name=f"log-{part_index:04d}",
+                start_timestamp_us=1_000_000 + index * 10_000_000,
+            )
+
+
+def values_equal(a: Any, b: Any) -> bool:
+    """Deep equality for dataclasses, tuples and numpy arrays (arrays: same dtype kind, exact values)."""
+    if dataclasses.is_dataclass(a) and not isinstance(a, type):
+        return type(a) is type(b) and all(
+            values_equal(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a)
+        )
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        a_arr, b_arr = np.asarray(a), np.asarray(b)
+        return a_arr.dtype == b_arr.dtype and a_arr.shape == b_arr.shape and bool(np.all(a_arr == b_arr))
+    if isinstance(a, (tuple, list)):
+        return (
+            isinstance(b, type(a)) and len(a) == len(b) and all(values_equal(x, y) for x, y in zip(a, b))
+        )
+    return type(a) is type(b) and a == b

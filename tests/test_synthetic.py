@@ -1,0 +1,117 @@
+"""The synthetic city: determinism, map invariants, physical sanity, configuration errors."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import shapely
+
+from tiwm_data.errors import ConfigError
+from tiwm_data.stats import compute_statistics
+from tiwm_data.synthetic.config import SyntheticConfig
+from tiwm_data.synthetic.log import generate_log
+from tiwm_data.synthetic.network import build_network
+from tiwm_data.synthetic.source import SyntheticSource
+
+
+def _equal(a: object, b: object) -> bool:
+    """Exact, array-aware equality of (nested) dataclasses."""
+    if dataclasses.is_dataclass(a):
+        return type(a) is type(b) and all(
+            _equal(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a)
+        )
+    if isinstance(a, np.ndarray):
+        return isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape and bool(
+            np.all(a == b)
+        )
+    if isinstance(a, (tuple, list)):
+        return len(a) == len(b) and all(_equal(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+@pytest.fixture(scope="module")
+def log0() -> list:
+    return generate_log(SyntheticConfig(num_scenarios=16, seed=3), 0)
+
+
+def test_log_is_deterministic(log0: list) -> None:
+    again = generate_log(SyntheticConfig(num_scenarios=16, seed=3), 0)
+    assert _equal(log0, again)
+
+
+def test_other_seed_gives_other_log(log0: list) -> None:
+    other = generate_log(SyntheticConfig(num_scenarios=16, seed=4), 0)
+    assert not np.allclose(other[0].ego.x_world_m[:5], log0[0].ego.x_world_m[:5])
+
+
+def test_log_does_not_depend_on_dataset_size(log0: list) -> None:
+    # the last log of a 13-scenario dataset is log 1 cut to 5 scenarios; log 0 is the same
+    short = generate_log(SyntheticConfig(num_scenarios=13, seed=3), 0)
+    assert _equal(short, log0)
+    cut = generate_log(SyntheticConfig(num_scenarios=13, seed=3), 1)
+    full = generate_log(SyntheticConfig(num_scenarios=16, seed=3), 1)
+    assert len(cut) == 5 and _equal(cut, full[:5])
+
+
+def test_scenarios_are_valid_and_shaped_for_sixteen_samples(log0: list) -> None:
+    assert len(log0) == 8
+    ids = [s.meta.scenario_id for s in log0]
+    assert ids == sorted(ids) and len(set(ids)) == 8
+    for scenario in log0:
+        scenario.validate()
+        assert scenario.meta.num_frames == 241  # 12 s at 20 Hz: 16 samples of 1.5 s history + 3 s future
+        layers = {f.layer for f in scenario.map_features}
+        assert {"LANE", "LANE_CONNECTOR", "INTERSECTION", "BASELINE_PATH"} <= layers
+        assert scenario.meta.split == "train"
+
+
+def test_every_tenth_log_is_validation() -> None:
+    config = SyntheticConfig(num_scenarios=80)
+    assert [config.split_of_log(i) for i in range(10)] == ["train"] * 9 + ["val"]
+
+
+def test_ego_has_pacifica_motion_within_comfort_and_no_overlaps(log0: list) -> None:
+    stats = compute_statistics(log0)
+    assert stats["physical"]["vehicle_overlap_frames"] == 0
+    assert stats["comfort"]["share_frames_within_all"] >= 0.95
+
+
+def test_network_invariants() -> None:
+    network = build_network(np.random.default_rng(11))
+    lanes, connectors = network.lanes, network.connectors
+    assert connectors and len(network.junctions) >= 4
+    for c in connectors:
+        assert network.segments[c.entry_lane].kind == "lane" and network.segments[c.exit_lane].kind == "lane"
+        # a connector starts where its entry lane ends and ends where its exit lane starts
+        assert np.allclose(c.xy[0], network.segments[c.entry_lane].xy[-1])
+        assert np.allclose(c.xy[-1], network.segments[c.exit_lane].xy[0])
+        assert network.junctions[c.junction].polygon.buffer(0.5).contains(shapely.LineString(c.xy))
+    for lane in lanes:
+        assert lane.polygon.is_valid
+        if lane.junction >= 0:
+            assert lane.successors, "every lane that reaches a junction continues through it"
+    for stop in network.stop_lines:
+        assert stop.polygon.is_valid and stop.polygon.area > 1.0
+        assert network.segments[stop.lane].polygon.buffer(0.1).contains(stop.polygon)
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [("num_scenarios", 0), ("num_scenarios", 10**12), ("seed", -1), ("preset", "rainy"),
+     ("scenario_duration_s", 3.0), ("scenarios_per_log", 0), ("num_scenarios", 2.5)],
+)
+def test_config_rejects_bad_values(field: str, value: object) -> None:
+    with pytest.raises(ConfigError, match=field):
+        SyntheticConfig(**{field: value})
+
+
+def test_source_parts_cover_the_dataset_exactly() -> None:
+    config = SyntheticConfig(num_scenarios=70, scenarios_per_log=8, logs_per_part=4)
+    source = SyntheticSource(config)
+    assert source.num_parts() == 3
+    logs = [list(config.logs_in_part(p)) for p in range(source.num_parts())]
+    assert logs == [[0, 1, 2, 3], [4, 5, 6, 7], [8]]
+    assert sum(config.scenarios_in_log(i) for i in range(config.num_logs)) == 70
+    assert SyntheticSource.from_config_dict(source.config_dict()).config == config

@@ -1,0 +1,198 @@
+"""`tiwm-data`: build, describe and validate datasets. A thin layer over the library functions.
+
+Exit codes: 0 success; 1 `validate` found problems; 2 bad input (any TiwmError or bad option),
+printed as one line `tiwm-data: error: <message>` on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+from tiwm_data.build import build_dataset
+from tiwm_data.dataset import Dataset, open_dataset
+from tiwm_data.errors import TiwmError
+from tiwm_data.executors import EXECUTOR_NAMES
+from tiwm_data.sources import ScenarioSource
+from tiwm_data.synthetic.config import PRESETS, SyntheticConfig
+from tiwm_data.synthetic.source import SyntheticSource
+from tiwm_data.validate import validate_dataset
+
+PROG = "tiwm-data"
+EXIT_INVALID = 1
+EXIT_ERROR = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports errors in one line (no usage dump), like every other error here."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_ERROR, f"{PROG}: error: {message} (see {self.prog} --help)\n")
+
+
+def make_source(args: argparse.Namespace) -> ScenarioSource:
+    """The source named by `--source`, with its config validated."""
+    config = SyntheticConfig(num_scenarios=args.scenarios, seed=args.seed, preset=args.preset)
+    return SyntheticSource(config)
+
+
+def _cmd_build(args: argparse.Namespace) -> int:
+    source = make_source(args)
+    result = build_dataset(
+        source,
+        args.out,
+        executor=args.executor,
+        workers=args.workers,
+        overwrite=args.overwrite,
+        progress=not args.no_progress,
+    )
+    manifest = result.manifest
+    if result.already_complete:
+        print(f"{result.path}: already complete, nothing to do (content hash {manifest['content_hash']})")
+    else:
+        resumed = f", {result.parts_reused} reused from an interrupted build" if result.parts_reused else ""
+        print(
+            f"{result.path}: built {manifest['num_scenarios']} scenarios in {manifest['num_parts']} parts"
+            f"{resumed}; content hash {manifest['content_hash']}"
+        )
+    return 0
+
+
+def collect_info(dataset: Dataset) -> dict[str, Any]:
+    """Counts, split, samples, schema, hash, build config and realism statistics of a dataset."""
+    # Imported here so that build and validate do not depend on the statistics modules.
+    from tiwm_data.samples import sample_anchor_frames
+    from tiwm_data.stats import compute_statistics
+
+    scenarios = dataset.scan("scenarios").select("log_name", "split", "num_frames").collect()
+    splits = {row["split"]: row["len"] for row in scenarios.group_by("split").len().sort("split").iter_rows(named=True)}
+    num_samples = sum(len(sample_anchor_frames(int(n))) for n in scenarios["num_frames"])
+    return {
+        "path": str(dataset.path),
+        "schema_version": dataset.schema_version,
+        "content_hash": dataset.content_hash,
+        "counts": {
+            "scenarios": dataset.num_rows("scenarios"),
+            "logs": scenarios["log_name"].n_unique(),
+            "frames": dataset.num_rows("ego"),
+            "agent_rows": dataset.num_rows("agents"),
+            "map_features": dataset.num_rows("map_features"),
+            "traffic_light_rows": dataset.num_rows("traffic_lights"),
+            "samples": num_samples,
+            "parts": dataset.num_parts,
+            "bytes": sum(dataset.manifest["tables"][t]["num_bytes"] for t in dataset.manifest["tables"]),
+        },
+        "splits": splits,
+        "build_config": dataset.build_config,
+        "source_fingerprint": dict(dataset.manifest["source_fingerprint"]),
+        "statistics": compute_statistics(dataset.iter_scenarios()),
+    }
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    from tiwm_data.stats import format_statistics
+
+    info = collect_info(open_dataset(args.dir))
+    if args.json:
+        print(json.dumps(info, indent=2, sort_keys=True))
+        return 0
+    counts = info["counts"]
+    lines = [
+        f"dataset        {info['path']}",
+        f"schema         {info['schema_version']}",
+        f"content hash   {info['content_hash']}",
+        f"scenarios      {counts['scenarios']} from {counts['logs']} logs, {counts['parts']} parts, "
+        f"{counts['bytes'] / 1e6:.1f} MB",
+        "split          " + ", ".join(f"{k} {v}" for k, v in info["splits"].items()),
+        f"samples        {counts['samples']}",
+        f"frames         {counts['frames']}",
+        f"agent rows     {counts['agent_rows']}",
+        f"map features   {counts['map_features']}",
+        f"light rows     {counts['traffic_light_rows']}",
+        "build config   " + json.dumps(info["build_config"], sort_keys=True),
+        "",
+        *format_statistics(info["statistics"]),
+    ]
+    print("\n".join(lines))
+    return 0
+
+
+def _cmd_validate(args: argparse.Namespace) -> int:
+    report = validate_dataset(args.dir)
+    if report.ok:
+        rows = ", ".join(f"{name} {n}" for name, n in report.num_rows.items())
+        print(f"{report.path}: OK ({report.num_files} files; {rows}; content hash {report.content_hash})")
+        return 0
+    for problem in report.problems:
+        print(problem, file=sys.stderr)
+    if report.suppressed:
+        print(f"... and {report.suppressed} more problems", file=sys.stderr)
+    total = len(report.problems) + report.suppressed
+    print(f"{PROG}: {report.path}: INVALID ({total} problems)", file=sys.stderr)
+    return EXIT_INVALID
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog=PROG,
+        description="Build, describe and validate tiwm datasets.",
+        epilog="exit status: 0 ok, 1 validate found problems, 2 bad input or error (one line on stderr)",
+    )
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    build = commands.add_parser("build", help="build a dataset (resumes an interrupted build)")
+    build.add_argument("--source", choices=["synthetic"], required=True, help="scenario source")
+    build.add_argument("--out", required=True, type=Path, help="output dataset directory")
+    build.add_argument("--scenarios", type=int, default=720, help="number of scenarios (default 720)")
+    build.add_argument("--seed", type=int, default=0, help="master seed (default 0)")
+    build.add_argument("--preset", choices=sorted(PRESETS), default="nuplan-like", help="generator preset")
+    build.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
+    build.add_argument("--executor", choices=EXECUTOR_NAMES, default="local", help="where parts run")
+    build.add_argument("--overwrite", action="store_true",
+                       help="replace a different tiwm dataset or build in --out (never foreign files)")
+    build.add_argument("--no-progress", action="store_true", help="no progress bar")
+    build.set_defaults(run=_cmd_build)
+
+    info = commands.add_parser("info", help="counts, split, statistics, schema version")
+    info.add_argument("dir", type=Path, help="dataset directory")
+    info.add_argument("--json", action="store_true", help="print JSON")
+    info.set_defaults(run=_cmd_info)
+
+    validate = commands.add_parser("validate", help="check checksums, schemas and invariants")
+    validate.add_argument("dir", type=Path, help="dataset directory")
+    validate.set_defaults(run=_cmd_validate)
+    return parser
+
+
+def _terminate(signum: int, frame: Any) -> None:
+    # SIGTERM takes the same clean path as Ctrl-C: stop workers, drop unfinished parts.
+    raise KeyboardInterrupt
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the `tiwm-data` console script; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminate) if in_main_thread else None
+    try:
+        return int(args.run(args))
+    except TiwmError as exc:
+        message = " ".join(str(exc).split())
+        print(f"{PROG}: error: {message}", file=sys.stderr)
+        return EXIT_ERROR
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted; re-run the same command to resume", file=sys.stderr)
+        return 130
+    finally:
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, previous)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,134 @@
+"""Pluggable executors: run a module-level function over argument tuples, yielding as tasks finish.
+
+An executor only needs `map_unordered`; a Ray executor is one more class with the same method.
+Results must be small (the build returns per-file metadata only), so nothing large reaches the
+parent process.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import multiprocessing
+import os
+import signal
+import sys
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from typing import Any, Final, Protocol, TypeVar
+
+from tiwm_data.errors import ConfigError
+
+R = TypeVar("R")
+
+EXECUTOR_NAMES: Final[tuple[str, ...]] = ("local", "sequential")
+MAX_WORKERS: Final[int] = 1024
+_PR_SET_PDEATHSIG: Final[int] = 1
+
+
+class Executor(Protocol):
+    """Runs `fn(*args)` for every args tuple and yields the results in completion order.
+
+    If a task raises, the exception propagates from the iterator; closing the iterator (or leaving
+    the loop) cancels tasks not yet started and waits for running ones, so no task outlives it.
+    """
+
+    name: str
+    workers: int
+
+    def map_unordered(self, fn: Callable[..., R], tasks: Iterable[tuple[Any, ...]]) -> Iterator[R]:
+        ...
+
+
+class SequentialExecutor:
+    """Runs tasks one after the other in this process (debugging, tiny builds)."""
+
+    name = "sequential"
+    workers = 1
+
+    def map_unordered(self, fn: Callable[..., R], tasks: Iterable[tuple[Any, ...]]) -> Iterator[R]:
+        for args in tasks:
+            yield fn(*args)
+
+
+def default_workers() -> int:
+    """CPUs this process may use."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
+def _init_worker(parent_pid: int) -> None:
+    """Worker start-up: leave Ctrl-C to the parent, and die with it (Linux) instead of lingering."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent_pid:
+        os._exit(1)  # the parent died before prctl took effect
+
+
+class LocalProcessExecutor:
+    """A pool of local worker processes (spawned: no inherited threads or locks).
+
+    At most `workers` tasks are submitted at a time: a million-part build holds no million futures,
+    and on Ctrl-C/SIGTERM (workers ignore SIGINT; the parent stops the pool) only the tasks already
+    running finish, at most one per worker. Workers are killed if the parent dies.
+    """
+
+    name = "local"
+
+    def __init__(self, workers: int | None = None) -> None:
+        self.workers = validate_workers(workers)
+
+    def map_unordered(self, fn: Callable[..., R], tasks: Iterable[tuple[Any, ...]]) -> Iterator[R]:
+        pending_args = iter(tasks)
+        context = multiprocessing.get_context("spawn")
+        pool = ProcessPoolExecutor(
+            max_workers=self.workers, mp_context=context, initializer=_init_worker,
+            initargs=(os.getpid(),),
+        )
+        in_flight: set[Future[R]] = set()
+        try:
+            def refill() -> None:
+                while len(in_flight) < self.workers:
+                    args = next(pending_args, None)
+                    if args is None:
+                        return
+                    in_flight.add(pool.submit(fn, *args))
+
+            refill()
+            while in_flight:
+                done, _ = wait(in_flight, return_when=FIRST_COMPLETED)
+                for future in done:
+                    in_flight.discard(future)
+                    yield future.result()
+                refill()
+        finally:
+            for future in in_flight:
+                future.cancel()
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+def validate_workers(workers: int | None) -> int:
+    """None -> all usable CPUs; otherwise an int in [1, MAX_WORKERS] or ConfigError."""
+    if workers is None:
+        return default_workers()
+    if isinstance(workers, bool) or not isinstance(workers, int):
+        raise ConfigError(f"workers: must be an integer, got {workers!r}")
+    if not 1 <= workers <= MAX_WORKERS:
+        raise ConfigError(f"workers: must be in [1, {MAX_WORKERS}], got {workers}")
+    return workers
+
+
+def get_executor(name: str, workers: int | None = None) -> Executor:
+    """An executor by name: "local" (process pool, default all cores) or "sequential"."""
+    if name == "local":
+        return LocalProcessExecutor(workers)
+    if name == "sequential":
+        validate_workers(workers)
+        return SequentialExecutor()
+    raise ConfigError(f"executor: unknown executor {name!r}; known executors: {', '.join(EXECUTOR_NAMES)}")

@@ -1,0 +1,127 @@
+"""Atomic, deterministic file writes: Parquet parts and JSON documents.
+
+Every file is written under a hidden temp name in its final directory, fsynced, then renamed, so a
+reader or a resumed build sees either the whole file or nothing. Parquet bytes depend only on the
+data and the pyarrow version (no timestamps), so equal data gives equal checksums.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Final
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from tiwm_data.errors import OutputDirError
+from tiwm_data.schema import SCHEMA_VERSION, validate_table
+
+#: Temp files are `.<final name>.tmp-<pid>`; a resumed build deletes leftovers.
+TEMP_MARKER: Final[str] = ".tmp-"
+PARQUET_COMPRESSION: Final[str] = "zstd"
+#: Key-value metadata stored in every part's footer.
+META_TABLE_KEY: Final[bytes] = b"tiwm.table"
+META_VERSION_KEY: Final[bytes] = b"tiwm.schema_version"
+
+
+@dataclass(frozen=True)
+class FileRecord:
+    """What the manifest records about one written file.
+
+    Attributes:
+        path: path relative to the dataset root, with "/" separators.
+        num_rows: rows in the file.
+        num_bytes: file size in bytes.
+        sha256: hex digest of the file's bytes.
+    """
+
+    path: str
+    num_rows: int
+    num_bytes: int
+    sha256: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"path": self.path, "num_rows": self.num_rows, "num_bytes": self.num_bytes, "sha256": self.sha256}
+
+
+def is_temp_name(name: str) -> bool:
+    return name.startswith(".") and TEMP_MARKER in name
+
+
+def _temp_path(path: Path) -> Path:
+    return path.with_name(f".{path.name}{TEMP_MARKER}{os.getpid()}")
+
+
+def _fsync_dir(directory: Path) -> None:
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return  # Some platforms cannot open directories; the rename is still atomic there.
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write `data` to `path` atomically (temp name in the same directory, fsync, rename)."""
+    temp = _temp_path(path)
+    try:
+        with open(temp, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(temp, path)
+    except OSError as exc:
+        temp.unlink(missing_ok=True)
+        raise OutputDirError(f"{path}: cannot write ({exc.strerror or exc})") from None
+    except BaseException:
+        temp.unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+
+
+def json_bytes(document: Any) -> bytes:
+    """Canonical JSON (sorted keys, 2-space indent, trailing newline) so equal documents give equal bytes."""
+    return (json.dumps(document, indent=2, sort_keys=True) + "\n").encode("utf-8")
+
+
+def atomic_write_json(path: Path, document: Any) -> None:
+    atomic_write_bytes(path, json_bytes(document))
+
+
+def sha256_file(path: Path, chunk_bytes: int = 1 << 20) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while chunk := handle.read(chunk_bytes):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def parquet_bytes(table_name: str, table: pa.Table) -> bytes:
+    """Serialise one part of a table: schema-checked, zstd, table name and schema version in the footer."""
+    validate_table(table_name, table)
+    table = table.replace_schema_metadata(
+        {META_TABLE_KEY: table_name.encode(), META_VERSION_KEY: SCHEMA_VERSION.encode()}
+    )
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink, compression=PARQUET_COMPRESSION, row_group_size=1 << 20)
+    return sink.getvalue().to_pybytes()
+
+
+def write_parquet_part(root: Path, table_name: str, part_index: int, table: pa.Table) -> FileRecord:
+    """Write `root/<table>/part-NNNNN.parquet` atomically and return its record."""
+    relative = f"{table_name}/{part_file_name(part_index)}"
+    data = parquet_bytes(table_name, table)
+    atomic_write_bytes(root / relative, data)
+    return FileRecord(relative, table.num_rows, len(data), hashlib.sha256(data).hexdigest())
+
+
+def part_file_name(part_index: int) -> str:
+    return f"part-{part_index:05d}.parquet"
