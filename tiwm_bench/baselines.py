@@ -8,17 +8,16 @@ A baseline reads only frames <= t of the track.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
 from typing import Final
 
 import numpy as np
 
+from tiwm_bench.metrics import MetricInputError, PlanningMetrics, per_step_l2_m, summarize_l2
 from tiwm_data.errors import ConfigError, ScenarioError
 from tiwm_data.samples import SampleSpec, future_poses_in_ego_frame_batch, sample_anchor_frames
 from tiwm_data.scenario import EgoTrack, Scenario
-
-from tiwm_bench.metrics import PlanningMetrics, per_step_l2_m, summarize_l2
 
 Baseline = Callable[[EgoTrack, np.ndarray, SampleSpec], np.ndarray]
 
@@ -66,7 +65,11 @@ def constant_velocity(ego: EgoTrack, anchors: np.ndarray, spec: SampleSpec = Sam
 
 
 def stationary(ego: EgoTrack, anchors: np.ndarray, spec: SampleSpec = SampleSpec()) -> np.ndarray:
-    """The ego stays where it is: zeros (num_anchors, future_steps, 2). Raises ScenarioError for anchors off the track."""
+    """The ego stays where it is: zeros (num_anchors, future_steps, 2).
+
+    Raises:
+        ScenarioError: an anchor lies outside the track.
+    """
     anchors = _checked_anchors(ego, anchors, 0)
     return np.zeros((anchors.size, spec.future_steps, 2), dtype=np.float64)
 
@@ -102,25 +105,19 @@ class ScenarioPlans:
     gt_xy_m: np.ndarray
 
 
-def plan_scenarios(
-    scenarios: Iterable[Scenario], baseline: Baseline, spec: SampleSpec = SampleSpec()
-) -> Iterator[ScenarioPlans]:
-    """Every sample of every scenario (anchors from `sample_anchor_frames`), with plan and target.
+def plan_scenario(scenario: Scenario, baseline: Baseline, spec: SampleSpec = SampleSpec()) -> ScenarioPlans:
+    """Every sample of one scenario (anchors from `sample_anchor_frames`), with plan and target.
 
-    Scenarios without a sample are skipped. A scenario whose frame interval differs from
-    `spec.frame_interval_us` is cut with the same step and stride in seconds at its own rate.
+    The result may hold no sample (a scenario too short). A scenario whose frame interval differs
+    from `spec.frame_interval_us` is cut with the same step and stride in seconds at its own rate.
     """
-    for scenario in scenarios:
-        meta = scenario.meta
-        own_spec = spec if meta.frame_interval_us == spec.frame_interval_us else replace(
-            spec, frame_interval_us=meta.frame_interval_us
-        )
-        anchors = sample_anchor_frames(len(scenario.ego), own_spec)
-        if anchors.size == 0:
-            continue
-        gt = future_poses_in_ego_frame_batch(scenario.ego, anchors, own_spec)[..., :2]
-        pred = baseline(scenario.ego, anchors, own_spec)
-        yield ScenarioPlans(meta.scenario_id, anchors, pred, gt)
+    meta = scenario.meta
+    if meta.frame_interval_us != spec.frame_interval_us:
+        spec = replace(spec, frame_interval_us=meta.frame_interval_us)
+    anchors = sample_anchor_frames(len(scenario.ego), spec)
+    gt = future_poses_in_ego_frame_batch(scenario.ego, anchors, spec)[..., :2]
+    pred = baseline(scenario.ego, anchors, spec)
+    return ScenarioPlans(meta.scenario_id, anchors, pred, gt)
 
 
 def evaluate_baseline(
@@ -133,6 +130,16 @@ def evaluate_baseline(
     Raises:
         MetricInputError: there is no sample at all, or the spec's waypoints do not reach 3 s.
     """
-    errors = [per_step_l2_m(plans.pred_xy_m, plans.gt_xy_m) for plans in plan_scenarios(scenarios, baseline, spec)]
+    errors: list[np.ndarray] = []
+    num_scenarios = 0
+    for scenario in scenarios:
+        num_scenarios += 1
+        plans = plan_scenario(scenario, baseline, spec)
+        errors.append(per_step_l2_m(plans.pred_xy_m, plans.gt_xy_m))
     stacked = np.concatenate(errors) if errors else np.zeros((0, spec.future_steps))
+    if stacked.shape[0] == 0:
+        needed = spec.history_span_frames + spec.future_span_frames + 1
+        raise MetricInputError(
+            f"scenarios: no samples to score in {num_scenarios} scenarios (a sample needs {needed} frames)"
+        )
     return summarize_l2(stacked, float(spec.step_s))
