@@ -133,6 +133,7 @@ class Simulation:
         self.seg_len = np.array([s.length_m for s in segs])
         self.seg_speed = np.array([s.speed_limit_mps for s in segs])
         self.seg_kappa = np.array([float(np.max(np.abs(s.curvature_1pm))) for s in segs])
+        self.is_exit_lane = np.array([s.kind == "lane" and s.junction < 0 for s in segs])
         # Concatenated centrelines for vectorised pose lookup: global arc = seg offset + s.
         self._seg_offset = np.concatenate([[0.0], np.cumsum(self.seg_len + 10.0)])[:-1]
         self._pts_start = np.concatenate([[0], np.cumsum([len(s.xy) for s in segs])])[:-1]
@@ -662,6 +663,12 @@ class Simulation:
                 self._finish_lane_change(int(k))
         for k in idx[self.s[idx] > self.seg_len[self.seg[idx]]]:
             self._advance_segment(int(k))
+        # leave the map once the front bumper reaches the map edge, before the box overhangs it
+        seg = self.seg[idx]
+        leaving = (self.next_seg[idx] < 0) & self.is_exit_lane[seg] & (
+            self.s[idx] + self.L[idx] - self.rear[idx] >= self.seg_len[seg])
+        for k in idx[leaving & self.alive[idx]]:
+            self._despawn(int(k))
 
     def _finish_lane_change(self, k: int) -> None:
         target = int(self.lc_target[k])
