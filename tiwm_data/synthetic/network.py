@@ -195,9 +195,9 @@ def build_network(rng: np.random.Generator, max_attempts: int = 50) -> Network:
 
 def _grid(rng: np.random.Generator) -> tuple[np.ndarray, list[tuple[int, int]], list[tuple[int, float]]]:
     """Junction nodes, internal edges and boundary arms (node, outward heading)."""
-    nx, ny = rng.choice([2, 3], p=[0.4, 0.6]), rng.choice([2, 3], p=[0.5, 0.5])
-    xs = np.concatenate([[0.0], np.cumsum(rng.uniform(130.0, 230.0, nx - 1))])
-    ys = np.concatenate([[0.0], np.cumsum(rng.uniform(130.0, 230.0, ny - 1))])
+    nx, ny = rng.choice([2, 3], p=[0.6, 0.4]), rng.choice([2, 3], p=[0.6, 0.4])
+    xs = np.concatenate([[0.0], np.cumsum(rng.uniform(180.0, 320.0, nx - 1))])
+    ys = np.concatenate([[0.0], np.cumsum(rng.uniform(180.0, 320.0, ny - 1))])
     nodes = np.array([[x, y] for y in ys for x in xs]) + rng.uniform(-10.0, 10.0, (nx * ny, 2))
 
     def node(i: int, j: int) -> int:

@@ -134,6 +134,8 @@ class Simulation:
         self.seg_speed = np.array([s.speed_limit_mps for s in segs])
         self.seg_kappa = np.array([float(np.max(np.abs(s.curvature_1pm))) for s in segs])
         self.is_exit_lane = np.array([s.kind == "lane" and s.junction < 0 for s in segs])
+        self.straight_corridors = self._straight_corridors()
+        self._fork_s = self._fork_lengths()
         # Concatenated centrelines for vectorised pose lookup: global arc = seg offset + s.
         self._seg_offset = np.concatenate([[0.0], np.cumsum(self.seg_len + 10.0)])[:-1]
         self._pts_start = np.concatenate([[0], np.cumsum([len(s.xy) for s in segs])])[:-1]
@@ -204,6 +206,8 @@ class Simulation:
             self.amax[k], self.bcomf[k], self.alat[k] = rng.uniform(1.2, 1.8), rng.uniform(1.5, 2.2), rng.uniform(1.8, 2.6)
         else:
             kind = rng.choice(3, p=[0.55, 0.37, 0.08])
+            if kind == 2 and seg not in self.straight_corridors:
+                kind = 1  # a long vehicle's body would sweep over its neighbours in a tight turn
             length, width = [(rng.uniform(4.4, 4.9), rng.uniform(1.75, 1.9)),
                              (rng.uniform(4.9, 5.6), rng.uniform(1.9, 2.1)),
                              (rng.uniform(8.5, 12.0), rng.uniform(2.5, 2.6))][kind]
@@ -234,6 +238,43 @@ class Simulation:
                 make_ego = False
                 s += self.L[k] + self.s0[k] + v * self.T[k] + float(self.rng.uniform(*extra))
 
+    def _fork_lengths(self, clearance_m: float = 3.2) -> dict[tuple[int, int], float]:
+        """For connectors leaving the same lane: the arc length after which they are more than
+        `clearance_m` apart (wider than any vehicle), so vehicles on them no longer interact."""
+        out: dict[tuple[int, int], float] = {}
+        for lane in self.net.lanes:
+            for a in lane.successors:
+                for b in lane.successors:
+                    if a == b:
+                        continue
+                    sa, sb = self.net.segments[a], self.net.segments[b]
+                    s = np.arange(0.0, min(sa.length_m, sb.length_m), 0.25)
+                    pa = np.column_stack([np.interp(s, sa.s_m, sa.xy[:, 0]), np.interp(s, sa.s_m, sa.xy[:, 1])])
+                    pb = np.column_stack([np.interp(s, sb.s_m, sb.xy[:, 0]), np.interp(s, sb.s_m, sb.xy[:, 1])])
+                    apart = np.flatnonzero(np.hypot(*(pa - pb).T) > clearance_m)
+                    out[(a, b)] = float(s[apart[0]]) if apart.size else float(s[-1])
+        return out
+
+    def _straight_corridors(self) -> frozenset[int]:
+        """Lanes from which going straight at every junction leads off the map. Buses and trucks
+        spawn only there and never turn or change lanes, so their long bodies never sweep."""
+        segs = self.net.segments
+        ok: dict[int, bool] = {}
+
+        def reaches_exit(lane: int, seen: frozenset[int]) -> bool:
+            if lane not in ok:
+                seg = segs[lane]
+                straight = [c for c in seg.successors if segs[c].turn_type == "STRAIGHT"]
+                if seg.junction < 0:
+                    ok[lane] = True
+                elif lane in seen or not straight:
+                    ok[lane] = False
+                else:
+                    ok[lane] = reaches_exit(segs[straight[0]].exit_lane, seen | {lane})
+            return ok[lane]
+
+        return frozenset(s.index for s in segs if s.kind == "lane" and reaches_exit(s.index, frozenset()))
+
     # ----------------------------------------------------------------------------- routes
     def _exit_choices(self, lane: Segment, k: int) -> list[tuple[int, str]]:
         """(exit roadblock, turn type) reachable from the lane's roadblock at its junction."""
@@ -247,9 +288,8 @@ class Simulation:
         if self.ego[k]:  # egos stay in the city while they can
             inside = [c for c in choices if self.net.roadblocks[c[0]].to_junction >= 0]
             choices = inside or choices
-        if self.L[k] > 8.0:  # long vehicles do not turn where they can go straight
-            straight = [c for c in choices if c[1] == "STRAIGHT"]
-            choices = straight or choices
+        if self.L[k] > 8.0:  # long vehicles only live on straight corridors (see _straight_corridors)
+            choices = [c for c in choices if c[1] == "STRAIGHT"]
         return choices
 
     def _enter_lane(self, k: int, lane_index: int) -> None:
@@ -283,10 +323,11 @@ class Simulation:
             if self.lc[k]:
                 tgt = int(self.lc_target[k])
                 occ.setdefault(tgt, []).append((self._mapped_s(k, tgt), int(k)))
-            if self.net.segments[self.seg[k]].kind == "connector" and self.s[k] < 8.0:
-                # vehicles just past a fork are still ahead of followers on every sibling connector
-                for sib in self.net.segments[self.net.segments[self.seg[k]].entry_lane].successors:
-                    if sib != self.seg[k]:
+            seg = self.net.segments[self.seg[k]]
+            if seg.kind == "connector":
+                # until its rear clears the fork, a vehicle is ahead of followers on sibling connectors
+                for sib in self.net.segments[seg.entry_lane].successors:
+                    if sib != seg.index and self.s[k] - self.rear[k] < self._fork_s[(seg.index, sib)]:
                         occ.setdefault(sib, []).append((float(self.s[k]), int(k)))
         for lst in occ.values():
             lst.sort()
@@ -531,7 +572,7 @@ class Simulation:
 
     def _consider_lane_change(self, k: int, seg: Segment, occ: dict[int, list[tuple[float, int]]]) -> bool:
         """Start a mandatory or MOBIL lane change when one is safe; returns whether one started."""
-        if seg.kind != "lane" or self.lc[k] or self.lc_hold[k] < 3.0 or self.v[k] < 4.0:
+        if seg.kind != "lane" or self.lc[k] or self.lc_hold[k] < 3.0 or self.v[k] < 4.0 or self.L[k] > 8.0:
             return False
         remaining = (seg.stop_s_m if seg.junction >= 0 else seg.length_m) - self.s[k]
         lc_dist = float(np.clip(self.v[k] * self.rng.uniform(3.5, 6.0), 25.0, 60.0))
