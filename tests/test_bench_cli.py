@@ -12,6 +12,7 @@ from factories import FakeSource
 
 from tiwm_bench import cli
 from tiwm_data.build import build_dataset
+from tiwm_data.console import EXIT_ERROR
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +34,7 @@ def _run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]
 
 
 def _assert_one_line_error(code: int, err: str, expected: str) -> None:
-    assert code == cli.EXIT_ERROR, err
+    assert code == EXIT_ERROR, err
     lines = err.strip().splitlines()
     assert len(lines) == 1, err
     assert lines[0].startswith("tiwm-bench: error: "), err

@@ -11,6 +11,7 @@ import pytest
 from factories import FakeSource
 
 from tiwm_data import cli
+from tiwm_data.console import EXIT_ERROR
 
 
 @pytest.fixture
@@ -29,7 +30,7 @@ def _run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]
 
 
 def _assert_one_line_error(code: int, err: str, expected: str) -> None:
-    assert code == cli.EXIT_ERROR, err
+    assert code == EXIT_ERROR, err
     lines = err.strip().splitlines()
     assert len(lines) == 1, err
     assert lines[0].startswith("tiwm-data: error: "), err

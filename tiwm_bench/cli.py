@@ -12,17 +12,17 @@ import os
 import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
 from tiwm_bench.baselines import BASELINES, evaluate_baseline, get_baseline
 from tiwm_bench.metrics import PROTOCOL_HORIZONS_S, MetricInputError
+from tiwm_data.console import OneLineParser, report_error
 from tiwm_data.dataset import Dataset, open_dataset
 from tiwm_data.errors import OutputDirError, TiwmError
 from tiwm_data.samples import SampleSpec
 from tiwm_data.scenario import Scenario
 
 PROG = "tiwm-bench"
-EXIT_ERROR = 2
 SPLIT_CHOICES = ("val", "train", "all")
 
 # (label, PlanningMetrics field) in table order.
@@ -37,13 +37,6 @@ TABLE_ROWS: tuple[tuple[str, str], ...] = (
     ("L2@3s  AVG", "l2_avg_3s_m"),
     ("ADE  all steps", "ade_all_steps_m"),
 )
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports errors in one line (no usage dump), like every other error here."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(EXIT_ERROR, f"{PROG}: error: {message} (see {self.prog} --help)\n")
 
 
 def split_scenarios(dataset: Dataset, split: str) -> Iterator[Scenario]:
@@ -111,7 +104,7 @@ def _cmd_baseline(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(
+    parser = OneLineParser(
         prog=PROG,
         description="Score planners on a tiwm dataset (open-loop L2, MAX and AVG protocols).",
         epilog="exit status: 0 ok, 2 bad input or error (one line on stderr)",
@@ -133,9 +126,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.run(args))
     except TiwmError as exc:
-        message = " ".join(str(exc).split())
-        print(f"{PROG}: error: {message}", file=sys.stderr)
-        return EXIT_ERROR
+        return report_error(PROG, exc)
 
 
 if __name__ == "__main__":

@@ -13,9 +13,10 @@ import sys
 import threading
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
 from tiwm_data.build import build_dataset
+from tiwm_data.console import OneLineParser, report_error
 from tiwm_data.dataset import Dataset, open_dataset
 from tiwm_data.errors import TiwmError
 from tiwm_data.executors import EXECUTOR_NAMES
@@ -26,14 +27,6 @@ from tiwm_data.validate import validate_dataset
 
 PROG = "tiwm-data"
 EXIT_INVALID = 1
-EXIT_ERROR = 2
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports errors in one line (no usage dump), like every other error here."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(EXIT_ERROR, f"{PROG}: error: {message} (see {self.prog} --help)\n")
 
 
 def make_source(args: argparse.Namespace) -> ScenarioSource:
@@ -139,7 +132,7 @@ def _cmd_validate(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(
+    parser = OneLineParser(
         prog=PROG,
         description="Build, describe and validate tiwm datasets.",
         epilog="exit status: 0 ok, 1 validate found problems, 2 bad input or error (one line on stderr)",
@@ -183,9 +176,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.run(args))
     except TiwmError as exc:
-        message = " ".join(str(exc).split())
-        print(f"{PROG}: error: {message}", file=sys.stderr)
-        return EXIT_ERROR
+        return report_error(PROG, exc)
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; re-run the same command to resume", file=sys.stderr)
         return 130
