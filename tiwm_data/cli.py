@@ -1,4 +1,4 @@
-"""`tiwm-data`: build, describe and validate datasets. A thin layer over the library functions.
+"""`tiwm-data`: build, describe, validate, rasterize and draw datasets. A thin layer over library functions.
 
 Exit codes: 0 success; 1 `validate` found problems; 2 bad input (any TiwmError or bad option),
 printed as one line `tiwm-data: error: <message>` on stderr.
@@ -20,6 +20,8 @@ from tiwm_data.console import OneLineParser, report_error
 from tiwm_data.dataset import Dataset, open_dataset
 from tiwm_data.errors import TiwmError
 from tiwm_data.executors import EXECUTOR_NAMES
+from tiwm_data.raster import RasterConfig
+from tiwm_data.raster_cache import build_raster_cache
 from tiwm_data.sources import ScenarioSource
 from tiwm_data.synthetic.config import PRESETS, SyntheticConfig
 from tiwm_data.synthetic.source import SyntheticSource
@@ -116,11 +118,40 @@ def _cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _raster_config(args: argparse.Namespace) -> RasterConfig:
+    return RasterConfig(layout=args.layout, size_px=args.size, resolution_m_per_px=args.resolution)
+
+
+def _cmd_raster(args: argparse.Namespace) -> int:
+    config = _raster_config(args)
+    result = build_raster_cache(args.dir, config, executor=args.executor, workers=args.workers,
+                                overwrite=args.overwrite, progress=not args.no_progress)
+    frames = sum(p["num_rows"] for p in result.manifest["parts"])
+    size_mb = sum(p["num_bytes"] for p in result.manifest["parts"]) / 1e6
+    done = "already complete" if result.parts_built == 0 else f"cached {frames} frames"
+    resumed = f" ({result.parts_reused} parts reused)" if result.parts_built and result.parts_reused else ""
+    print(f"{result.path}: {done}{resumed}; {config.layout} {config.size_px}px @ "
+          f"{config.resolution_m_per_px} m/px, {size_mb:.1f} MB")
+    return 0
+
+
+def _cmd_show(args: argparse.Namespace) -> int:
+    from tiwm_data.show import find_scenario, render_frame, render_sample_strip, save_png  # matplotlib: only here, render_frame, render_sample_strip, save_png
+
+    scenario = find_scenario(open_dataset(args.dir), args.scenario)
+    config = _raster_config(args)
+    figure = (render_sample_strip if args.strip else render_frame)(scenario, args.frame, config)
+    save_png(figure, args.out)
+    print(f"{args.out}: {'sample strip' if args.strip else 'frame'} {args.frame} of {args.scenario}")
+    return 0
+
+
 def _cmd_validate(args: argparse.Namespace) -> int:
     report = validate_dataset(args.dir)
     if report.ok:
         rows = ", ".join(f"{name} {n}" for name, n in report.num_rows.items())
-        print(f"{report.path}: OK ({report.num_files} files; {rows}; content hash {report.content_hash})")
+        caches = f"; raster caches {', '.join(report.raster_caches)}" if report.raster_caches else ""
+        print(f"{report.path}: OK ({report.num_files} files; {rows}; content hash {report.content_hash}{caches})")
         return 0
     for problem in report.problems:
         print(problem, file=sys.stderr)
@@ -134,7 +165,7 @@ def _cmd_validate(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(
         prog=PROG,
-        description="Build, describe and validate tiwm datasets.",
+        description="Build, describe, validate, rasterize and draw tiwm datasets.",
         epilog="exit status: 0 ok, 1 validate found problems, 2 bad input or error (one line on stderr)",
     )
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -151,6 +182,30 @@ def build_parser() -> argparse.ArgumentParser:
                        help="replace a different tiwm dataset or build in --out (never foreign files)")
     build.add_argument("--no-progress", action="store_true", help="no progress bar")
     build.set_defaults(run=_cmd_build)
+
+    def raster_options(sub: argparse.ArgumentParser) -> None:
+        sub.add_argument("--layout", choices=["tiwm6", "nuplan4"], default="tiwm6",
+                         help="tiwm6 (paper input, 6 channels) or nuplan4 (nuPlan's RasterFeatureBuilder)")
+        sub.add_argument("--size", type=int, default=None, help="pixels per side (default 256 tiwm6, 224 nuplan4)")
+        sub.add_argument("--resolution", type=float, default=0.5, help="metres per pixel (default 0.5)")
+
+    raster = commands.add_parser("raster", help="cache the rasters of every sample frame (resumable)")
+    raster.add_argument("dir", type=Path, help="dataset directory")
+    raster_options(raster)
+    raster.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
+    raster.add_argument("--executor", choices=EXECUTOR_NAMES, default="local", help="where parts run")
+    raster.add_argument("--overwrite", action="store_true", help="rebuild a stale cache of the same config")
+    raster.add_argument("--no-progress", action="store_true", help="no progress bar")
+    raster.set_defaults(run=_cmd_raster)
+
+    show = commands.add_parser("show", help="draw a frame (or a sample's five frames) as a PNG")
+    show.add_argument("dir", type=Path, help="dataset directory")
+    show.add_argument("--scenario", required=True, help="scenario_id")
+    show.add_argument("--frame", type=int, required=True, help="frame index (the sample's frame t with --strip)")
+    show.add_argument("--out", type=Path, default=Path("frame.png"), help="PNG to write (default frame.png)")
+    show.add_argument("--strip", action="store_true", help="the sample's frames t-1.5 ... t and t+0.5 s")
+    raster_options(show)
+    show.set_defaults(run=_cmd_show)
 
     info = commands.add_parser("info", help="counts, split, statistics, schema version")
     info.add_argument("dir", type=Path, help="dataset directory")

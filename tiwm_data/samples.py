@@ -155,16 +155,45 @@ def future_poses_in_ego_frame_batch(
                 f" but the track has {num_frames} frames"
             )
     future = anchors[:, None] + np.arange(1, spec.future_steps + 1, dtype=np.int64) * spec.step_frames
-    x0 = ego.x_world_m[anchors][:, None]
-    y0 = ego.y_world_m[anchors][:, None]
-    h0 = ego.heading_world_rad[anchors][:, None]
-    dx = ego.x_world_m[future] - x0
-    dy = ego.y_world_m[future] - y0
+    return poses_in_anchor_frame(ego.x_world_m, ego.y_world_m, ego.heading_world_rad, anchors, future)
+
+
+def history_poses_in_ego_frame_batch(
+    ego: EgoTrack, anchors: np.ndarray, spec: SampleSpec = SampleSpec()
+) -> np.ndarray:
+    """Past rear-axle poses (t-1.5 ... t s) of many samples in the ego frame at each anchor.
+
+    Returns:
+        float64 (num_samples, history_frames, 3): x_m, y_m, heading_rad; the last pose is (0, 0, 0).
+    """
+    anchors = np.asarray(anchors, dtype=np.int64).reshape(-1)
+    if anchors.size and (anchors.min() < spec.history_span_frames or anchors.max() >= len(ego)):
+        raise ScenarioError(f"ego: anchors need {spec.history_span_frames} frames of history inside the track")
+    past = anchors[:, None] + np.arange(-(spec.history_frames - 1), 1, dtype=np.int64) * spec.step_frames
+    return poses_in_anchor_frame(ego.x_world_m, ego.y_world_m, ego.heading_world_rad, anchors, past)
+
+
+def poses_in_anchor_frame(x_world_m: np.ndarray, y_world_m: np.ndarray, heading_world_rad: np.ndarray,
+                          anchors: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """Poses of `frames` (num_samples, K) in the ego frame at each sample's anchor frame.
+
+    Args:
+        x_world_m, y_world_m, heading_world_rad: (num_frames,) rear-axle track, world frame.
+        anchors: int (num_samples,); frames: int (num_samples, K).
+
+    Returns:
+        float64 (num_samples, K, 3): x_m forward, y_m left, heading_rad relative, wrapped.
+    """
+    x0 = x_world_m[anchors][:, None]
+    y0 = y_world_m[anchors][:, None]
+    h0 = heading_world_rad[anchors][:, None]
+    dx = x_world_m[frames] - x0
+    dy = y_world_m[frames] - y0
     cos_h, sin_h = np.cos(h0), np.sin(h0)
     # ego_from_world is the inverse rotation of the anchor pose applied after the translation.
     x_ego = cos_h * dx + sin_h * dy
     y_ego = -sin_h * dx + cos_h * dy
-    heading_ego = wrap_angle_rad(ego.heading_world_rad[future] - h0)
+    heading_ego = wrap_angle_rad(heading_world_rad[frames] - h0)
     return np.stack([x_ego, y_ego, heading_ego], axis=-1)
 
 

@@ -46,6 +46,7 @@ class ValidationReport:
         num_rows: table name -> rows.
         content_hash: the manifest's content hash (recomputed and compared).
         suppressed: problems found beyond MAX_PROBLEMS.
+        raster_caches: names of the raster caches checked (`rasters/<layout>-<hash>`).
     """
 
     path: Path
@@ -54,6 +55,7 @@ class ValidationReport:
     num_rows: dict[str, int] = field(default_factory=dict)
     content_hash: str = ""
     suppressed: int = 0
+    raster_caches: list[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -281,4 +283,18 @@ def validate_dataset(path: str | Path) -> ValidationReport:
                 tables[name] = table
         if len(tables) == len(TABLE_NAMES):
             checker.check_part(files, tables)
+    _check_raster_caches(report, dataset)
     return report
+
+
+def _check_raster_caches(report: ValidationReport, dataset: Dataset) -> None:
+    """Raster caches inside the dataset: intact parts, matching config hash, made from this dataset."""
+    from tiwm_data.raster_cache import CACHE_MANIFEST, find_raster_caches  # rasterizer only when needed
+
+    for cache in find_raster_caches(dataset):
+        for problem in cache.validate():
+            report.add(problem)
+        if cache.manifest["dataset_content_hash"] != dataset.content_hash:
+            report.add(f"{cache.path / CACHE_MANIFEST}: field dataset_content_hash is not this dataset's "
+                       "(stale cache: re-run `tiwm-data raster --overwrite`)")
+        report.raster_caches.append(cache.path.name)

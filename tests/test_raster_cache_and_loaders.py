@@ -1,0 +1,190 @@
+"""Raster cache, PyTorch Dataset and pictures, on a small synthetic dataset built once."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader, DistributedSampler
+
+from tiwm_data.build import build_dataset
+from tiwm_data.dataset import open_dataset
+from tiwm_data.errors import ConfigError, DatasetError, OutputDirError
+from tiwm_data.loaders import RasterSampleDataset
+from tiwm_data.raster import RasterConfig
+from tiwm_data.raster_cache import (
+    build_raster_cache,
+    cache_path,
+    cached_frames,
+    decode_frame,
+    encode_frame,
+    open_raster_cache,
+)
+from tiwm_data.synthetic.config import SyntheticConfig
+from tiwm_data.synthetic.source import SyntheticSource
+from tiwm_data.validate import validate_dataset
+
+TIWM6 = RasterConfig()
+SMALL4 = RasterConfig(layout="nuplan4", size_px=64)
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    # 10 scenarios: log 0 (8, train) and log 1 cut to 2 (val), as two parts so the loaders cross parts
+    out = tmp_path_factory.mktemp("loaders") / "synth"
+    config = SyntheticConfig(num_scenarios=10, seed=5, logs_per_part=1, val_every_n_logs=2)
+    build_dataset(SyntheticSource(config), out, executor="sequential", progress=False)
+    build_raster_cache(out, TIWM6, executor="sequential", progress=False)
+    return out
+
+
+def test_cached_frames_cover_every_sample_frame() -> None:
+    frames = cached_frames(241)
+    assert frames.tolist() == list(range(0, 200, 10))  # frames t-1.5 ... t and t+0.5 of anchors 30 ... 180
+    assert cached_frames(20).size == 0  # too short for any sample
+
+
+@pytest.mark.parametrize("config", [TIWM6, SMALL4], ids=["tiwm6", "nuplan4"])
+def test_frame_encoding_is_lossless(config: RasterConfig) -> None:
+    rng = np.random.default_rng(0)
+    if config.layout == "tiwm6":
+        frame = (rng.random(config.shape) < 0.1).astype(np.uint8)
+        encoding = "packbits"
+    else:
+        frame = rng.choice(np.array([0.0, 0.5, 1.0], np.float32), size=config.shape)
+        encoding = "halves"
+    decoded = decode_frame(encode_frame(frame, encoding), encoding, config.shape)
+    assert decoded.dtype == frame.dtype and np.array_equal(decoded, frame)
+
+
+def test_cache_layout_manifest_and_resume(dataset_dir: Path) -> None:
+    root = cache_path(dataset_dir, TIWM6)
+    assert root.name == f"tiwm6-{TIWM6.config_hash()[:12]}"
+    manifest = json.loads((root / "cache.json").read_text())
+    assert manifest["dataset_content_hash"] == open_dataset(dataset_dir).content_hash
+    assert manifest["frame_shape"] == [6, 256, 256] and manifest["encoding"] == "packbits"
+    assert sum(p["num_rows"] for p in manifest["parts"]) == 10 * 20
+    reference = {p.name: p.read_bytes() for p in root.glob("part-*.parquet")}
+    # an interrupted run: one part and the manifest are gone, plus a stray temp file
+    (root / "cache.json").unlink()
+    (root / "part-00001.parquet").unlink()
+    (root / ".part-00001.parquet.tmp-123").write_bytes(b"junk")
+    result = build_raster_cache(dataset_dir, TIWM6, executor="sequential", progress=False)
+    assert (result.parts_built, result.parts_reused) == (1, 1)
+    assert {p.name: p.read_bytes() for p in root.glob("part-*.parquet")} == reference
+    assert not list(root.glob(".*"))
+    again = build_raster_cache(dataset_dir, TIWM6, executor="sequential", progress=False)
+    assert again.parts_built == 0
+    report = validate_dataset(dataset_dir)
+    assert report.ok and report.raster_caches == [root.name]
+
+
+def test_damaged_or_stale_cache_is_reported(dataset_dir: Path, tmp_path: Path) -> None:
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(dataset_dir, copy)
+    part = cache_path(copy, TIWM6) / "part-00000.parquet"
+    part.write_bytes(part.read_bytes()[:-100])
+    problems = validate_dataset(copy).problems
+    assert any("part-00000.parquet" in p and "raster cache" in p for p in problems)
+    manifest = cache_path(copy, TIWM6) / "cache.json"
+    document = json.loads(manifest.read_text())
+    document["dataset_content_hash"] = "0" * 64
+    manifest.write_text(json.dumps(document))
+    with pytest.raises(DatasetError, match="stale"):
+        open_raster_cache(open_dataset(copy), TIWM6)
+    with pytest.raises(OutputDirError, match="--overwrite"):
+        build_raster_cache(copy, TIWM6, executor="sequential", progress=False)
+    rebuilt = build_raster_cache(copy, TIWM6, executor="sequential", progress=False, overwrite=True)
+    assert rebuilt.parts_built == 2 and validate_dataset(copy).ok
+
+
+def test_items_have_documented_shapes_and_targets(dataset_dir: Path) -> None:
+    ds = RasterSampleDataset(dataset_dir, split="train")
+    assert ds.source == "cache" and len(ds) == 8 * 16
+    item = ds[3]
+    assert item["rasters"].shape == (5, 6, 256, 256) and item["rasters"].dtype == torch.uint8
+    assert set(torch.unique(item["rasters"]).tolist()) <= {0.0, 1.0}
+    assert item["history_poses"].shape == (4, 3) and item["target_poses"].shape == (6, 3)
+    assert torch.all(item["history_poses"][-1] == 0)  # the pose at t is the origin of the ego frame
+    assert ds.input_frames(0).tolist() == [0, 10, 20, 30, 40]
+    assert ds[0]["rasters"][:, 0].sum() > 0  # the ego is drawn in every frame
+    val = RasterSampleDataset(dataset_dir, split="val")
+    assert len(val) == 2 * 16
+
+
+def test_cache_and_on_the_fly_give_identical_arrays(dataset_dir: Path) -> None:
+    cached = RasterSampleDataset(dataset_dir, split="all", source="cache")
+    fly = RasterSampleDataset(dataset_dir, split="all", source="onthefly")
+    for index in (0, 17, 100, len(cached) - 1):
+        assert torch.equal(cached[index]["rasters"], fly[index]["rasters"])
+        assert torch.equal(cached[index]["target_poses"], fly[index]["target_poses"])
+
+
+def test_on_the_fly_nuplan4_is_channels_first(dataset_dir: Path) -> None:
+    ds = RasterSampleDataset(dataset_dir, split="all", config=SMALL4)
+    assert ds.source == "onthefly"  # no cache was built for this config
+    assert ds[0]["rasters"].shape == (5, 4, 64, 64)
+    with pytest.raises(DatasetError, match="tiwm-data raster"):
+        RasterSampleDataset(dataset_dir, config=SMALL4, source="cache")
+
+
+def test_bad_arguments(dataset_dir: Path) -> None:
+    with pytest.raises(ConfigError, match="split"):
+        RasterSampleDataset(dataset_dir, split="test")
+    with pytest.raises(ConfigError, match="source"):
+        RasterSampleDataset(dataset_dir, source="disk")
+    with pytest.raises(IndexError):
+        RasterSampleDataset(dataset_dir)[10_000]
+
+
+def test_dataloader_workers_and_distributed_sampler(dataset_dir: Path) -> None:
+    ds = RasterSampleDataset(dataset_dir, split="train")
+    serial = [b["index"] for b in DataLoader(ds, batch_size=16, num_workers=0)]
+    parallel = [b["index"] for b in DataLoader(ds, batch_size=16, num_workers=2)]
+    assert all(torch.equal(a, b) for a, b in zip(serial, parallel))
+    batch = next(iter(DataLoader(ds, batch_size=4, num_workers=2)))
+    assert torch.equal(batch["rasters"][1], ds[1]["rasters"])
+    seen = []
+    for rank in range(2):
+        sampler = DistributedSampler(ds, num_replicas=2, rank=rank, shuffle=True, seed=3)
+        seen.append({int(i) for b in DataLoader(ds, batch_size=8, sampler=sampler) for i in b["index"]})
+    assert not seen[0] & seen[1] and seen[0] | seen[1] == set(range(len(ds)))
+
+
+def test_pictures(dataset_dir: Path, tmp_path: Path) -> None:
+    from tiwm_data.cli import main
+
+    sid = open_dataset(dataset_dir).read_table("scenarios")["scenario_id"][0].as_py()
+    frame_png, strip_png = tmp_path / "frame.png", tmp_path / "strip.png"
+    assert main(["show", str(dataset_dir), "--scenario", sid, "--frame", "100", "--out", str(frame_png)]) == 0
+    assert main(["show", str(dataset_dir), "--scenario", sid, "--frame", "100", "--strip", "--out", str(strip_png)]) == 0
+    for png in (frame_png, strip_png):
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main(["show", str(dataset_dir), "--scenario", sid, "--frame", "5", "--strip", "--out",
+                 str(tmp_path / "bad.png")]) == 2
+    assert not (tmp_path / "bad.png").exists()
+
+
+def test_packed_rasters_unpack_to_the_same_bits(dataset_dir: Path) -> None:
+    from tiwm_data.loaders import unpack_rasters
+
+    full = RasterSampleDataset(dataset_dir, split="all")
+    for source in ("cache", "onthefly"):
+        packed = RasterSampleDataset(dataset_dir, split="all", source=source, packed=True)
+        item = packed[21]["rasters"]
+        assert item.shape == (5, 6, 256, 32) and item.dtype == torch.uint8
+        assert torch.equal(unpack_rasters(item), full[21]["rasters"])
+    with pytest.raises(ConfigError, match="packed"):
+        RasterSampleDataset(dataset_dir, config=SMALL4, packed=True)
+
+
+def test_float_rasters_on_request(dataset_dir: Path) -> None:
+    ds = RasterSampleDataset(dataset_dir, split="all", float_rasters=True)
+    item = ds[2]["rasters"]
+    assert item.dtype == torch.float32
+    assert torch.equal(item, RasterSampleDataset(dataset_dir, split="all")[2]["rasters"].float())
