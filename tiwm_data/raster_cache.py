@@ -4,7 +4,8 @@ Layout, inside the dataset directory:
 
     rasters/<layout>-<config hash[:12]>/
         cache.json              format, cache version, raster config and its full hash, the
-                                dataset's content hash, frames per scenario, per-part rows/size/sha256
+                                dataset's content hash and schema version, the frame shape and
+                                encoding, per-part rows/size/sha256
         part-NNNNN.parquet      one row per (scenario_id, frame_index), part k of the dataset
 
 Each row's `raster_zstd` is one frame, encoded losslessly and zstd-compressed on its own (so a
@@ -192,6 +193,7 @@ def build_raster_cache(dataset_path: str | Path, config: RasterConfig, *, execut
         "raster_config": config.to_dict(),
         "raster_config_hash": config.config_hash(),
         "dataset_content_hash": dataset.content_hash,
+        "dataset_schema_version": dataset.schema_version,
         "sample_spec": {"history_frames": spec.history_frames, "future_steps": spec.future_steps,
                         "step_s": spec.step_s, "stride_s": spec.stride_s},
         "encoding": encoding_for(config),
