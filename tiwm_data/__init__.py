@@ -5,9 +5,9 @@
 
 from typing import Any
 
-from tiwm_data.dataset import open_dataset
+__version__ = "0.1.0"  # before the imports below: tiwm_data.dataset reads it
 
-__version__ = "0.1.0"
+from tiwm_data.dataset import open_dataset  # noqa: E402
 __all__ = ["RasterSampleDataset", "open_dataset"]
 
 
