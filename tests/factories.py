@@ -215,3 +215,24 @@ def values_equal(a: Any, b: Any) -> bool:
             isinstance(b, type(a)) and len(a) == len(b) and all(values_equal(x, y) for x, y in zip(a, b))
         )
     return type(a) is type(b) and a == b
+
+
+def run_cli(main, capsys, *argv: str) -> tuple[int, str, str]:
+    """Run a console entry point in-process: (exit code, stdout, stderr)."""
+    try:
+        code = main(list(argv))
+    except SystemExit as exc:  # argparse exits for bad options and --help
+        code = int(exc.code or 0)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def assert_one_line_error(code: int, err: str, program: str, expected: str) -> None:
+    """The error contract of every command line: exit 2 and one line `<program>: error: ...`."""
+    from tiwm_data.console import EXIT_ERROR
+
+    assert code == EXIT_ERROR, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith(f"{program}: error: "), err
+    assert expected in lines[0], err

@@ -8,10 +8,9 @@ import sys
 from pathlib import Path
 
 import pytest
-from factories import FakeSource
+from factories import FakeSource, assert_one_line_error, run_cli
 
 from tiwm_data import cli
-from tiwm_data.console import EXIT_ERROR
 
 
 @pytest.fixture
@@ -21,20 +20,11 @@ def fake_source(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def _run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
-    try:
-        code = cli.main(list(argv))
-    except SystemExit as exc:  # argparse exits for bad options and --help
-        code = int(exc.code or 0)
-    out, err = capsys.readouterr()
-    return code, out, err
+    return run_cli(cli.main, capsys, *argv)
 
 
 def _assert_one_line_error(code: int, err: str, expected: str) -> None:
-    assert code == EXIT_ERROR, err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("tiwm-data: error: "), err
-    assert expected in lines[0], err
+    assert_one_line_error(code, err, "tiwm-data", expected)
 
 
 @pytest.fixture
