@@ -102,10 +102,7 @@ class Junction:
     xy: np.ndarray
     control: str  # "signal", "all_way_stop" or "two_way_stop"
     connectors: list[int] = field(default_factory=list)
-    incoming: list[int] = field(default_factory=list)  # roadblocks
     polygon: Polygon | None = None
-    # signal phases: lists of connector indices green together (filled by signals.py)
-    phases: list[list[int]] = field(default_factory=list)
     has_crosswalks: bool = False
 
 
@@ -395,7 +392,6 @@ def _junction(rng: np.random.Generator, ids: _Ids, n: int, nodes: np.ndarray, ro
     else:
         control = "two_way_stop"
     junction = Junction(n, ids("INTERSECTION"), nodes[n], control)
-    junction.incoming = [rb for rb, _ in arriving]
     out_road = {rb: k for rb, k in leaving}
     for in_rb, in_road in arriving:
         in_lanes = roadblocks[in_rb].lanes

@@ -85,7 +85,6 @@ def _phases(junction: Junction, network: Network, permissive: bool) -> list[list
 def build_program(junction: Junction, network: Network, rng: np.random.Generator) -> SignalProgram:
     permissive = bool(rng.random() < 0.65)
     phases = _phases(junction, network, permissive)
-    junction.phases = phases
     conns = np.array(sorted(junction.connectors), dtype=np.int64)
     column = {int(c): k for k, c in enumerate(conns)}
     starts: list[float] = []

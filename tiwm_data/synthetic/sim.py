@@ -96,7 +96,6 @@ class EgoInfo:
     lead_gap_m: float
     obstacle: int
     lc_started: bool
-    lc_active: bool
 
 
 @dataclass
@@ -513,7 +512,7 @@ class Simulation:
             started = (k + tick) % 10 == 0 and self._consider_lane_change(k, seg, occ)
             if self.ego[k]:
                 self.ego_info[int(self.vid[k])] = EgoInfo(seg_i, int(self.vid[lead]) if lead >= 0 else -1,
-                                                          float(gap), int(obstacle), started, bool(self.lc[k]))
+                                                          float(gap), int(obstacle), started)
         self.crosswalk_unsafe = unsafe
         self._update_pedestrians(time_s)
 
@@ -810,7 +809,7 @@ class Simulation:
         rec.frames.append(Frame(self.vid[idx].copy(), x, y, h, self.v[idx].copy(), self.a[idx].copy(),
                                 self.L[idx].copy(), self.W[idx].copy(), self.rear[idx].copy(), self.seg[idx].copy(),
                                 self.ego[idx].copy(), peds))
-        rec.ego.append({vid: EgoInfo(i.seg, i.lead_vid, i.lead_gap_m, i.obstacle, i.lc_started, i.lc_active)
+        rec.ego.append({vid: EgoInfo(i.seg, i.lead_vid, i.lead_gap_m, i.obstacle, i.lc_started)
                         for vid, i in self.ego_info.items()})
         for info in self.ego_info.values():
             info.lc_started = False
