@@ -21,7 +21,7 @@ from tiwm_data.stats import (
     StatisticsAccumulator,
     StreamingHistogram,
     agents_within_radius_per_frame,
-    build_drivable_tree,
+    build_drivable_area,
     build_lane_lookup,
     comfort_within_bounds,
     compute_statistics,
@@ -380,14 +380,14 @@ def test_overlap_between_two_agents_does_not_involve_the_ego() -> None:
 
 
 def test_outside_drivable_area_uses_the_0_3_m_tolerance() -> None:
-    tree = build_drivable_tree((
+    area = build_drivable_area((
         rect("l", "LANE", 0, 0, 100, 3.5, roadblock_id="r", lane_index=0),
         rect("j", "INTERSECTION", 100, -10, 120, 10),
         rect("s", "STOP_LINE", 0, 10, 100, 20),  # not drivable
     ))
     x = np.array([50.0, 50.0, 50.0, 110.0, 50.0, 125.0])
     y = np.array([1.0, 3.7, 3.9, 9.0, 15.0, 0.0])
-    np.testing.assert_array_equal(outside_drivable_area(x, y, tree), [False, False, True, False, True, True])
+    np.testing.assert_array_equal(outside_drivable_area(x, y, area), [False, False, True, False, True, True])
     assert outside_drivable_area(x, y, None).all()
 
 
@@ -401,7 +401,7 @@ def test_moving_vehicles_off_drivable_counts_ego_and_moving_vehicle_agents_only(
         (0, "walker_off", "pedestrian", 20.0, -5.0, 0.0, 0.5, 0.5, 1.5, 0.0),
     ]
     scenario = make_scenario(ego, make_agents(rows), features)
-    counts = moving_vehicles_off_drivable(scenario, build_drivable_tree(features))
+    counts = moving_vehicles_off_drivable(scenario, build_drivable_area(features))
     assert counts == {"ego_moving": 5, "ego_off": 0, "agents_moving": 2, "agents_off": 1}
 
 

@@ -534,26 +534,25 @@ def vehicle_overlaps(
     return OverlapCounts(pairs, ego_pairs)
 
 
-def build_drivable_tree(map_features: Sequence[MapFeature]) -> shapely.STRtree | None:
-    """STRtree over the LANE, LANE_CONNECTOR and INTERSECTION polygons; None if the map has none."""
+def build_drivable_area(
+    map_features: Sequence[MapFeature], tolerance_m: float = DRIVABLE_AREA_TOLERANCE_M
+) -> shapely.Geometry | None:
+    """Union of the LANE, LANE_CONNECTOR and INTERSECTION polygons grown by `tolerance_m` (nuPlan's
+    0.3 m drivable-area tolerance), prepared for fast point queries; None if the map has none."""
     polygons = _polygons_of([f for f in map_features if f.layer in DRIVABLE_LAYERS])
-    return shapely.STRtree(polygons) if len(polygons) else None
+    if not len(polygons):
+        return None
+    area = shapely.union_all(polygons).buffer(tolerance_m)
+    shapely.prepare(area)
+    return area
 
 
-def outside_drivable_area(
-    x_m: np.ndarray,
-    y_m: np.ndarray,
-    drivable_tree: shapely.STRtree | None,
-    tolerance_m: float = DRIVABLE_AREA_TOLERANCE_M,
-) -> np.ndarray:
-    """Whether each point is farther than `tolerance_m` from every drivable polygon.
-
-    Being within the tolerance of one polygon of the union is the same as being inside the union
-    buffered by the tolerance, so no union or buffer is ever built.
+def outside_drivable_area(x_m: np.ndarray, y_m: np.ndarray, drivable_area: shapely.Geometry | None) -> np.ndarray:
+    """Whether each point lies outside the (tolerance-grown) drivable area.
 
     Args:
         x_m, y_m: float (num_points,) world coordinates.
-        drivable_tree: from `build_drivable_tree`; None means no drivable area, so every point
+        drivable_area: from `build_drivable_area`; None means no drivable area, so every point
             is outside.
 
     Returns:
@@ -561,20 +560,16 @@ def outside_drivable_area(
     """
     x = np.asarray(x_m, dtype=np.float64).reshape(-1)
     y = np.asarray(y_m, dtype=np.float64).reshape(-1)
-    outside = np.ones(x.size, dtype=bool)
-    if drivable_tree is None or x.size == 0:
-        return outside
-    hits = drivable_tree.query(shapely.points(x, y), predicate="dwithin", distance=tolerance_m)
-    outside[hits[0]] = False
-    return outside
+    if drivable_area is None or x.size == 0:
+        return np.ones(x.size, dtype=bool)
+    return ~shapely.contains_xy(drivable_area, x, y)
 
 
 def moving_vehicles_off_drivable(
     scenario: Scenario,
-    drivable_tree: shapely.STRtree | None,
+    drivable_area: shapely.Geometry | None,
     vehicle: VehicleParameters = PACIFICA,
     moving_speed_mps: float = MOVING_VEHICLE_SPEED_MPS,
-    tolerance_m: float = DRIVABLE_AREA_TOLERANCE_M,
 ) -> dict[str, int]:
     """Moving vehicle observations (ego frames and vehicle-agent rows faster than moving_speed_mps)
     and how many of them have their box centre outside the drivable area.
@@ -585,13 +580,12 @@ def moving_vehicles_off_drivable(
     ego, agents = scenario.ego, scenario.agents
     ego_moving = ego_speed_mps(ego) > moving_speed_mps
     centre = ego_box_centre_world_m(ego, vehicle)[ego_moving]
-    ego_off = outside_drivable_area(centre[:, 0], centre[:, 1], drivable_tree, tolerance_m)
+    ego_off = outside_drivable_area(centre[:, 0], centre[:, 1], drivable_area)
     if len(agents):
         moving = (agents.category == "vehicle") & (
             np.hypot(agents.vx_world_mps, agents.vy_world_mps) > moving_speed_mps
         )
-        agents_off = outside_drivable_area(agents.x_world_m[moving], agents.y_world_m[moving],
-                                           drivable_tree, tolerance_m)
+        agents_off = outside_drivable_area(agents.x_world_m[moving], agents.y_world_m[moving], drivable_area)
     else:
         agents_off = np.zeros(0, dtype=bool)
     return {
@@ -879,7 +873,7 @@ class StatisticsAccumulator:
         self.ego_overlap_frames += int(np.count_nonzero(overlaps.ego_pairs_per_frame))
         self.scenarios_with_overlap += int(frames_with_overlap > 0)
 
-        off = moving_vehicles_off_drivable(scenario, build_drivable_tree(scenario.map_features), self.vehicle)
+        off = moving_vehicles_off_drivable(scenario, build_drivable_area(scenario.map_features), self.vehicle)
         self.off_drivable.update(off)
         self.scenarios_with_off_drivable += int(off["ego_off"] + off["agents_off"] > 0)
 
