@@ -188,3 +188,28 @@ def test_float_rasters_on_request(dataset_dir: Path) -> None:
     item = ds[2]["rasters"]
     assert item.dtype == torch.float32
     assert torch.equal(item, RasterSampleDataset(dataset_dir, split="all")[2]["rasters"].float())
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["raster", "{ds}", "--layout", "tiwm7"], "invalid choice: 'tiwm7'"),
+        (["raster", "{ds}", "--size", "3"], "size_px: must lie in [16, 4096]"),
+        (["raster", "{ds}", "--resolution", "0"], "resolution_m_per_px"),
+        (["raster", "{missing}"], "no such dataset directory"),
+        (["show", "{ds}", "--scenario", "nope", "--frame", "1"], "no scenario 'nope'"),
+        (["show", "{ds}", "--scenario", "{sid}", "--frame", "999"], "frame: needs frames 999..999"),
+    ],
+    ids=["layout", "size", "resolution", "missing", "scenario", "frame"],
+)
+def test_raster_and_show_bad_inputs(dataset_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                    argv: list[str], expected: str) -> None:
+    from factories import assert_one_line_error, run_cli
+
+    from tiwm_data.cli import main
+
+    sid = open_dataset(dataset_dir).read_table("scenarios")["scenario_id"][0].as_py()
+    argv = [a.format(ds=dataset_dir, missing=tmp_path / "missing", sid=sid) for a in argv]
+    code, _, err = run_cli(main, capsys, *argv, *(["--out", str(tmp_path / "x.png")] if argv[0] == "show" else []))
+    assert_one_line_error(code, err, "tiwm-data", expected)
+    assert not (tmp_path / "x.png").exists()
