@@ -65,6 +65,10 @@ def test_scenarios_are_valid_and_shaped_for_sixteen_samples(log0: list) -> None:
         layers = {f.layer for f in scenario.map_features}
         assert {"LANE", "LANE_CONNECTOR", "INTERSECTION", "BASELINE_PATH"} <= layers
         assert scenario.meta.split == "train"
+        # every lane and connector comes with its baseline path, and every path with its lane
+        lanes = {f.feature_id for f in scenario.map_features if f.layer in ("LANE", "LANE_CONNECTOR")}
+        paths = [f.lane_id for f in scenario.map_features if f.layer == "BASELINE_PATH"]
+        assert sorted(paths) == sorted(lanes)
 
 
 def test_every_tenth_log_is_validation() -> None:

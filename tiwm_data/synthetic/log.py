@@ -240,7 +240,11 @@ def _scenario(config: SyntheticConfig, log_index: int, index: int, vid: int, f0:
     scenario_type, tags = scenario_type_and_tags(tag_frames(sig))
     # map features near the ego path
     box = shapely.box(ex.min() - MAP_MARGIN_M, ey.min() - MAP_MARGIN_M, ex.max() + MAP_MARGIN_M, ey.max() + MAP_MARGIN_M)
-    chosen = [f for geom, f in features if geom.intersects(box)]
+    near = {(f.layer, f.feature_id) for geom, f in features if geom.intersects(box)}
+    # a lane and its baseline path travel together, as in nuPlan's map (one may reach the box alone)
+    lanes = {fid for layer, fid in near if layer in ("LANE", "LANE_CONNECTOR", "BASELINE_PATH")}
+    chosen = [f for _, f in features if (f.layer, f.feature_id) in near
+              or (f.layer in ("LANE", "LANE_CONNECTOR", "BASELINE_PATH") and f.feature_id in lanes)]
     chosen.sort(key=lambda f: (f.layer, f.feature_id))
     conns = sorted({f.feature_id for f in chosen if f.layer == "LANE_CONNECTOR" and f.has_traffic_light}, key=int)
     by_id = {s.feature_id: s.index for s in network.segments if s.kind == "connector"}
