@@ -73,7 +73,7 @@ class ResNetEncoder(nn.Module):
         )
         stages = []
         channels = widths[0]
-        for index, (width, blocks) in enumerate(zip(widths, blocks_per_stage)):
+        for index, (width, blocks) in enumerate(zip(widths, blocks_per_stage, strict=True)):
             stride = 1 if index == 0 else 2
             layers = [BasicBlock(channels, width, stride)]
             layers += [BasicBlock(width, width) for _ in range(blocks - 1)]
@@ -85,18 +85,15 @@ class ResNetEncoder(nn.Module):
         self._init_weights()
 
     def _init_weights(self) -> None:
-        # He init for ReLU networks, and the last BN of each residual branch starts at zero so
-        # every block begins as the identity: the standard recipe that makes ResNets train from
-        # scratch without warm-up.
+        # He init (fan-out) for the ReLU convs, BN as identity: the usual ResNet recipe. The
+        # residual branches' last BN is not zero-initialised, so every weight gets a gradient
+        # from the first step.
         for module in self.modules():
             if isinstance(module, nn.Conv2d):
                 nn.init.kaiming_normal_(module.weight, mode="fan_out", nonlinearity="relu")
             elif isinstance(module, nn.BatchNorm2d):
                 nn.init.ones_(module.weight)
                 nn.init.zeros_(module.bias)
-        for module in self.modules():
-            if isinstance(module, BasicBlock):
-                nn.init.zeros_(module.bn2.weight)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, C, H, W) -> (B, widths[-1], H / stride, W / stride)."""

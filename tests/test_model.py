@@ -1,0 +1,342 @@
+"""TIWM model, losses, variants and profiles: shapes, the causal mask, closed-form losses, registries."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+import torch
+
+from tiwm_bench.losses import PAPER_INTENT_LOSS_WEIGHT, best_mode_by_ade, intent_loss, trajectory_loss
+from tiwm_bench.model import TIWM, ModelConfig, causal_block_mask, format_parameter_counts, prepare_rasters
+from tiwm_bench.profiles import PROFILE_NAMES, TrainConfig, get_profile, parameter_counts
+from tiwm_bench.variants import VARIANT_NAMES, build_model, get_variant
+from tiwm_data.errors import ConfigError
+
+SMOKE = get_profile("smoke").model
+PAPER_PARAMETERS = 14.2e6  # paper Table I
+
+
+def random_frames(batch: int, frames: int, config: ModelConfig = SMOKE, seed: int = 0) -> torch.Tensor:
+    """Binary uint8 rasters (batch, frames, C, S, S) converted with .float(), as the loader's."""
+    generator = torch.Generator().manual_seed(seed)
+    size = config.input_size_px
+    raw = (torch.rand(batch, frames, config.in_channels, size, size, generator=generator) > 0.8).to(torch.uint8)
+    return raw.float()
+
+
+def smoke_model(variant: str = "future-no-intent", seed: int = 0) -> TIWM:
+    torch.manual_seed(seed)
+    return build_model(SMOKE, variant)
+
+
+# -- shapes ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("variant", VARIANT_NAMES)
+def test_forward_shapes_for_every_variant(variant: str) -> None:
+    model = smoke_model(variant)
+    b, k, n, d = 3, SMOKE.num_modes, SMOKE.num_tokens, SMOKE.d_model
+    out = model(random_frames(b, SMOKE.history_frames))
+    assert out.trajectories.shape == (b, k, SMOKE.future_steps, 2)
+    assert out.mode_logits.shape == (b, k)
+    assert out.intent.shape == (b, n, d)
+    assert out.belief.shape == (b, n, d)
+    assert out.best_mode_trajectory().shape == (b, SMOKE.future_steps, 2)
+    assert model.encode_frame_tokens(random_frames(b, 1)[:, 0]).shape == (b, n, d)
+
+
+@pytest.mark.parametrize("variant", VARIANT_NAMES)
+def test_every_parameter_trains_except_unused_queries(variant: str) -> None:
+    """Backward through the variant's full loss reaches every parameter. In current-no-intent the
+    future queries feed nothing the loss reads: they stay in the graph (so DDP needs no
+    find_unused_parameters) but their gradient is exactly zero."""
+    spec = get_variant(variant)
+    model = smoke_model(variant)
+    frames = random_frames(4, SMOKE.history_frames + 1)
+    out = model(frames[:, :-1])
+    loss = trajectory_loss(out.trajectories, out.mode_logits, torch.randn(4, SMOKE.future_steps, 2)).total
+    if spec.uses_intent_loss:
+        target = model.encode_frame_tokens(frames[:, -1])
+        loss = loss + intent_loss(out.intent, target, spec.intent_loss_weight)
+    loss.backward()
+    assert all(p.grad is not None for p in model.parameters())
+    zero = {name for name, p in model.named_parameters() if not p.grad.any()}
+    expected = {"intent_chain.future_queries"} if variant == "current-no-intent" else set()
+    assert zero == expected
+
+
+@torch.no_grad()
+def test_output_scale_multiplies_the_decoded_points() -> None:
+    frames = random_frames(2, SMOKE.history_frames)
+    outputs = []
+    for scale_m in (1.0, 5.0):
+        torch.manual_seed(3)
+        outputs.append(TIWM(dataclasses.replace(SMOKE, output_scale_m=scale_m)).eval()(frames))
+    torch.testing.assert_close(outputs[1].trajectories, 5.0 * outputs[0].trajectories)
+    torch.testing.assert_close(outputs[1].mode_logits, outputs[0].mode_logits)
+
+
+def test_forward_rejects_wrong_frames() -> None:
+    model = smoke_model()
+    with pytest.raises(ValueError, match="prepare_rasters"):
+        model(random_frames(2, SMOKE.history_frames + 1))  # five frames, not four
+    with pytest.raises(ValueError, match="float"):
+        model(random_frames(2, SMOKE.history_frames).to(torch.uint8))
+
+
+def test_prepare_rasters_max_pools_and_keeps_thin_features() -> None:
+    raw = torch.zeros(2, 5, 6, 256, 256, dtype=torch.uint8)
+    raw[0, 0, 3, 10, 13] = 1  # one stop-line pixel: a stride would drop it, max-pooling keeps it
+    out = prepare_rasters(raw, 64)
+    assert out.dtype == torch.float32 and out.shape == (2, 5, 6, 64, 64)
+    assert out[0, 0, 3, 10 // 4, 13 // 4] == 1.0 and out.sum() == 1.0
+    assert prepare_rasters(raw, 256).shape == raw.shape
+    with pytest.raises(ConfigError, match="multiple"):
+        prepare_rasters(raw, 96)
+
+
+@pytest.mark.parametrize("factor", [2, 4])
+def test_prepare_rasters_equals_max_pool2d(factor: int) -> None:
+    raw = (torch.rand(2, 3, 6, 32, 32, generator=torch.Generator().manual_seed(factor)) > 0.7).to(torch.uint8)
+    expected = torch.nn.functional.max_pool2d(raw.float().flatten(0, 1), factor).reshape(2, 3, 6, 32 // factor, -1)
+    assert torch.equal(prepare_rasters(raw, 32 // factor), expected)
+
+
+# -- token learner and causal mask -----------------------------------------------------------------
+
+
+def test_token_learner_weights_sum_to_one_over_hw() -> None:
+    model = smoke_model().eval()
+    features = model.projection(model.encoder(random_frames(3, 1)[:, 0]))
+    weights = model.token_learner.attention_maps(features)
+    h = SMOKE.feature_map_px
+    assert weights.shape == (3, SMOKE.num_tokens, h * h)
+    assert torch.all(weights >= 0)
+    torch.testing.assert_close(weights.sum(dim=-1), torch.ones(3, SMOKE.num_tokens))
+    # The tokens are those weights applied to the features: one token by hand.
+    token = (weights[0, 2][:, None] * features[0].flatten(1).T).sum(dim=0)
+    torch.testing.assert_close(model.token_learner(features)[0, 2], token)
+
+
+def test_causal_block_mask_by_hand() -> None:
+    mask = causal_block_mask(3, 2)  # slots [a a b b q q]
+    blocked = torch.tensor([
+        [0, 0, 1, 1, 1, 1],
+        [0, 0, 1, 1, 1, 1],
+        [0, 0, 0, 0, 1, 1],
+        [0, 0, 0, 0, 1, 1],
+        [0, 0, 0, 0, 0, 0],
+        [0, 0, 0, 0, 0, 0],
+    ], dtype=torch.bool)
+    assert torch.equal(mask, blocked)
+
+
+@torch.no_grad()
+def test_later_frame_never_changes_earlier_slots_and_queries_see_all() -> None:
+    model = smoke_model().eval()  # eval: BatchNorm uses running stats, so samples stay independent
+    frames = random_frames(2, SMOKE.history_frames)
+
+    def slots(x: torch.Tensor) -> torch.Tensor:
+        tokens = torch.stack([model.encode_frame_tokens(x[:, i]) for i in range(x.shape[1])], dim=1)
+        return model.intent_chain(tokens)  # (B, F + 1, N, D)
+
+    reference = slots(frames)
+    last = SMOKE.history_frames - 1
+    for changed in range(SMOKE.history_frames):
+        perturbed = frames.clone()
+        perturbed[:, changed] = 1.0 - perturbed[:, changed]
+        out = slots(perturbed)
+        for slot in range(SMOKE.history_frames + 1):
+            same = torch.allclose(out[:, slot], reference[:, slot], atol=1e-6)
+            # Slots before the changed frame must not move; its own slot, later ones and Q must.
+            assert same == (slot < changed), (changed, slot)
+    # forward's belief and intent are slots F-1 and F of the same chain.
+    out = model(frames)
+    torch.testing.assert_close(out.belief, reference[:, last])
+    torch.testing.assert_close(out.intent, reference[:, last + 1])
+
+
+@torch.no_grad()
+def test_current_decoder_ignores_intent_future_decoder_reads_it() -> None:
+    belief = torch.randn(2, SMOKE.num_tokens, SMOKE.d_model)
+    intent_a, intent_b = torch.randn(2, 2, SMOKE.num_tokens, SMOKE.d_model)
+    for variant, reads_intent in (("current-no-intent", False), ("future-no-intent", True)):
+        predictor = smoke_model(variant).eval().predictor
+        traj_a, logits_a = predictor(belief, intent_a)
+        traj_b, logits_b = predictor(belief, intent_b)
+        assert torch.allclose(traj_a, traj_b) != reads_intent
+        assert torch.allclose(logits_a, logits_b) != reads_intent
+
+
+# -- determinism and parameter counts ----------------------------------------------------------------
+
+
+def test_deterministic_on_cpu_with_fixed_seed() -> None:
+    def run() -> tuple[torch.Tensor, torch.Tensor]:
+        model = smoke_model("future-intent", seed=7)  # train mode: dropout draws from the seed too
+        torch.manual_seed(11)
+        out = model(random_frames(4, SMOKE.history_frames))
+        out.trajectories.sum().backward()
+        return out.trajectories.detach(), model.encoder.stem[0].weight.grad.clone()
+
+    (traj_1, grad_1), (traj_2, grad_2) = run(), run()
+    assert torch.equal(traj_1, traj_2) and torch.equal(grad_1, grad_2)
+
+
+def test_paper_profile_has_the_papers_parameter_count() -> None:
+    profile = get_profile("paper")
+    counts = {}
+    for variant in VARIANT_NAMES:  # Table I: the same 14.2 M for all four
+        with torch.device("meta"):
+            counts[variant] = parameter_counts(build_model(profile.model, variant))
+    totals = {c["total"] for c in counts.values()}
+    assert len(totals) == 1
+    total = totals.pop()
+    assert abs(total - PAPER_PARAMETERS) <= 0.02 * PAPER_PARAMETERS, total
+    paper = counts["future-no-intent"]
+    assert sum(v for k, v in paper.items() if k != "total") == total
+    # ResNet-18 without its fc, 6 input channels: 11,176,512 - 3·64·7·7 + 6·64·7·7.
+    assert paper["encoder"] == 11_185_920
+    assert "14.276 M" in format_parameter_counts(paper)
+
+
+# -- losses -------------------------------------------------------------------------------------------
+
+
+def _modes_around(target: torch.Tensor, offsets_m: list[float], best: int) -> torch.Tensor:
+    """(B, K, T, 2): mode k is the target shifted by offsets_m[k] along x; mode `best` exact."""
+    modes = target[:, None].repeat(1, len(offsets_m), 1, 1)
+    for k, offset in enumerate(offsets_m):
+        modes[:, k, :, 0] += 0.0 if k == best else offset
+    return modes
+
+
+def test_trajectory_loss_perfect_best_mode_leaves_only_cross_entropy() -> None:
+    target = torch.randn(3, 6, 2)
+    modes = _modes_around(target, [5.0, -2.0, 0.0, 1.0, 3.0, 4.0], best=2)
+    loss = trajectory_loss(modes, torch.zeros(3, 6), target, weight=2.0)
+    assert torch.equal(loss.best_mode, torch.full((3,), 2))
+    assert loss.regression.item() == 0.0
+    assert loss.classification.item() == pytest.approx(math.log(6))  # uniform logits
+    assert loss.total.item() == pytest.approx(2.0 * math.log(6))
+    confident = torch.full((3, 6), -30.0)
+    confident[:, 2] = 30.0
+    assert trajectory_loss(modes, confident, target).total.item() == pytest.approx(0.0, abs=1e-6)
+
+
+@pytest.mark.parametrize(
+    "offset_m, expected",
+    [(0.5, 0.5 * 0.5**2 / 2), (3.0, (3.0 - 0.5) / 2)],  # quadratic / linear branch, x only: mean over (x, y)
+    ids=["quadratic-branch", "linear-branch"],
+)
+def test_trajectory_loss_smooth_l1_of_a_constant_offset(offset_m: float, expected: float) -> None:
+    target = torch.zeros(2, 6, 2)
+    modes = target[:, None].repeat(1, 2, 1, 1)
+    modes[:, 0, :, 0] = offset_m
+    modes[:, 1, :, 0] = offset_m + 10.0
+    loss = trajectory_loss(modes, torch.zeros(2, 2), target)
+    assert loss.regression.item() == pytest.approx(expected)
+
+
+def test_best_mode_is_chosen_by_ade_not_fde() -> None:
+    target = torch.zeros(1, 6, 2)
+    modes = torch.zeros(1, 2, 6, 2)
+    modes[0, 0, :, 0] = 1.0  # ADE 1, FDE 1
+    modes[0, 1, -1, 0] = 3.0  # ADE 0.5, FDE 3
+    assert best_mode_by_ade(modes, target).tolist() == [1]
+
+
+def test_trajectory_loss_shape_errors() -> None:
+    with pytest.raises(ValueError, match="target_xy_m"):
+        trajectory_loss(torch.zeros(2, 6, 6, 2), torch.zeros(2, 6), torch.zeros(2, 6, 3))
+    with pytest.raises(ValueError, match="mode_logits"):
+        trajectory_loss(torch.zeros(2, 6, 6, 2), torch.zeros(2, 5), torch.zeros(2, 6, 2))
+
+
+def test_intent_loss_closed_forms() -> None:
+    intent = torch.randn(2, 4, 8)
+    assert intent_loss(intent, intent.clone()).item() == pytest.approx(0.0, abs=1e-5)
+    assert intent_loss(intent, 3.0 * intent).item() == pytest.approx(0.0, abs=1e-5)  # scale-free
+    e = torch.eye(8)
+    unit_a, unit_b = e[0].expand(2, 4, 8), e[1].expand(2, 4, 8)
+    assert intent_loss(unit_a, unit_b).item() == pytest.approx(math.sqrt(2) * PAPER_INTENT_LOSS_WEIGHT, rel=1e-5)
+    assert intent_loss(unit_a, -unit_a, weight=1.0).item() == pytest.approx(2.0, rel=1e-5)
+    # Mean over tokens: half the tokens orthogonal, half identical.
+    half = unit_a.clone()
+    half[:, :2] = unit_b[:, :2]
+    assert intent_loss(half, unit_a, weight=1.0).item() == pytest.approx(math.sqrt(2) / 2, rel=1e-5)
+
+
+def test_intent_loss_gradient_detach_and_finite_at_zero() -> None:
+    intent = torch.randn(2, 4, 8, requires_grad=True)
+    target = torch.randn(2, 4, 8, requires_grad=True)
+    intent_loss(intent, target).backward()
+    assert intent.grad is not None and target.grad is None
+    intent_loss(intent, target, detach_target=False).backward()
+    assert target.grad is not None
+    same = torch.randn(2, 4, 8, requires_grad=True)
+    intent_loss(same, same.detach().clone()).backward()
+    assert torch.isfinite(same.grad).all()
+    with pytest.raises(ValueError, match="same"):
+        intent_loss(torch.zeros(2, 4, 8), torch.zeros(2, 5, 8))
+
+
+# -- registries and configs ------------------------------------------------------------------------
+
+
+def test_variant_registry() -> None:
+    assert VARIANT_NAMES == ("current-no-intent", "current-intent", "future-no-intent", "future-intent")
+    specs = {name: get_variant(name) for name in VARIANT_NAMES}
+    assert [s.uses_intent_in_decoder for s in specs.values()] == [False, False, True, True]
+    assert [s.intent_loss_weight for s in specs.values()] == [0.0, 100.0, 0.0, 100.0]
+    with pytest.raises(ConfigError) as error:
+        get_variant("future-tokens")
+    for name in VARIANT_NAMES:
+        assert name in str(error.value)
+
+
+def test_profile_registry_and_paper_hyperparameters() -> None:
+    assert set(PROFILE_NAMES) == {"paper", "cpu", "smoke"}
+    with pytest.raises(ConfigError) as error:
+        get_profile("gpu")
+    for name in PROFILE_NAMES:
+        assert name in str(error.value)
+    for name in PROFILE_NAMES:
+        train = get_profile(name).train
+        assert (train.batch_size, train.learning_rate, train.weight_decay) == (32, 1e-4, 1e-4)
+        assert train.adam_betas == (0.9, 0.999) and train.lr_schedule == "cosine"
+    paper = get_profile("paper")
+    config = paper.model
+    assert (config.d_model, config.num_tokens, config.num_heads, config.num_layers) == (256, 16, 8, 2)
+    assert (config.encoder_widths, config.encoder_blocks, config.in_channels) == ((64, 128, 256, 512), (2, 2, 2, 2), 6)
+    assert paper.input_size_px == 256 and paper.downsample_factor == 1
+    assert get_profile("cpu").downsample_factor == 2
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        ({"d_model": 30}, "num_heads"),
+        ({"input_size_px": 100}, "multiple of the encoder stride"),
+        ({"encoder_blocks": (2, 2)}, "one entry per stage"),
+        ({"num_tokens": 0}, "num_tokens"),
+        ({"dropout": 1.5}, "dropout"),
+        ({"token_learner_kernel_px": 2}, "odd"),
+        ({"output_scale_m": 0.0}, "output_scale_m"),
+    ],
+    ids=["heads", "stride", "stages", "tokens", "dropout", "kernel", "scale"],
+)
+def test_model_config_validation(overrides: dict, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        ModelConfig(**overrides)
+
+
+def test_train_config_validation() -> None:
+    with pytest.raises(ConfigError, match="lr_schedule"):
+        TrainConfig(lr_schedule="step")
+    with pytest.raises(ConfigError, match="min_learning_rate"):
+        TrainConfig(min_learning_rate=1.0)
+    with pytest.raises(ConfigError, match="epochs"):
+        TrainConfig(epochs=0)

@@ -1,0 +1,196 @@
+"""Named model + training profiles (SPEC §7): `paper`, `cpu` and `smoke`.
+
+    profile  input      encoder widths        D    N   FFN   params    use
+    paper    256² px    64, 128, 256, 512     256  16  2048  14.28 M   the paper's model; a GPU job
+    cpu      128² px    16, 32, 64, 128       128  16  512   1.20 M    four variants in ~1 h, 2 CPU cores
+    smoke    64² px     8, 16, 32 (3 stages)  32   8   64    0.05 M    tests; seconds
+
+Every profile reads the loader's 256² tiwm6 rasters (the default raster cache) and max-pools them
+to its `input_size_px` with `prepare_rasters`, so one cache serves all profiles.
+
+How `paper` lands on the paper's 14.2 M (Table I): the parts the paper fixes — ResNet-18 with a
+6-channel stem (11.19 M), the 1×1 projection to D = 256 (0.13 M), the 2-layer 8-head
+TransformerEncoder at PyTorch's default feed-forward width 2048 (2.63 M) and one D-wide cross
+attention (0.26 M) — already sum to 14.21 M. The open choices are kept small: token-learner
+hidden width 64 with 1×1 convs (17 k), predictor MLP D → 128 → 12 (34 k), queries, embeddings,
+mode head and norms (14 k). Total 14,276,066 (+0.5 %). A smaller feed-forward width (1024) would
+drop 1.05 M and miss the paper's count, which is why the default 2048 is kept.
+
+The `cpu` sizes were chosen by measured speed: forward + backward + AdamW at batch 32 on the
+2-core development machine (torch 2.13 CPU, 2 threads) runs 57-64 samples/s depending on the
+variant, max-pooling from the 256² uint8 rasters included (the intent-loss variants also encode
+frame t+1). 5 epochs of the default synthetic dataset's 10 368 training samples thus take about
+15 min per variant, an hour for the four. The same measurement gives 430-470 samples/s for
+`smoke`. A half-width ResNet-18 (32 … 256) at 128² ran only ~9 samples/s there, hence quarter widths.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Final
+
+from tiwm_bench.model import ModelConfig, format_parameter_counts, parameter_counts
+from tiwm_data.errors import ConfigError
+
+__all__ = [
+    "PROFILES", "PROFILE_NAMES", "LR_SCHEDULES", "Profile", "TrainConfig", "get_profile",
+    "parameter_counts", "format_parameter_counts",
+]
+
+#: Learning-rate schedules a `TrainConfig` may name. "cosine" decays from `learning_rate` to
+#: `min_learning_rate` over all optimizer steps of the run (paper: "cosine decay").
+LR_SCHEDULES: Final[tuple[str, ...]] = ("cosine", "constant")
+
+
+def _check_positive(owner: str, name: str, value: object, integer: bool = False) -> None:
+    kinds = (int,) if integer else (int, float)
+    if isinstance(value, bool) or not isinstance(value, kinds) or not value > 0 or value == float("inf"):
+        raise ConfigError(f"{owner}.{name}: must be a finite {'integer' if integer else 'number'} > 0, got {value!r}")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings (paper §IV-A). Frozen; validated on construction.
+
+    Attributes:
+        epochs: passes over the training split.
+        batch_size: samples per optimizer step (per process under DDP: the global batch is
+            batch_size · world_size).
+        learning_rate: AdamW's peak learning rate.
+        min_learning_rate: where the cosine schedule ends.
+        lr_schedule: one of `LR_SCHEDULES`.
+        weight_decay: AdamW's decoupled weight decay.
+        adam_betas: AdamW (β₁, β₂).
+        adam_eps: AdamW ε.
+        trajectory_loss_weight: λ_traj of the trajectory loss.
+        smooth_l1_beta_m: SmoothL1's quadratic-to-linear switch, metres.
+        detach_intent_target: stop the intent loss's gradient into T^gt_{t+1}.
+        grad_clip_norm: clip the global gradient norm to this (None: no clipping, as the paper).
+        seed: seed of weights, shuffling and dropout.
+    """
+
+    epochs: int = 100
+    batch_size: int = 32
+    learning_rate: float = 1e-4
+    min_learning_rate: float = 0.0
+    lr_schedule: str = "cosine"
+    weight_decay: float = 1e-4
+    adam_betas: tuple[float, float] = (0.9, 0.999)
+    adam_eps: float = 1e-8
+    trajectory_loss_weight: float = 1.0
+    smooth_l1_beta_m: float = 1.0
+    detach_intent_target: bool = True
+    grad_clip_norm: float | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "batch_size"):
+            _check_positive("TrainConfig", name, getattr(self, name), integer=True)
+        for name in ("learning_rate", "adam_eps", "trajectory_loss_weight", "smooth_l1_beta_m"):
+            _check_positive("TrainConfig", name, getattr(self, name))
+        for name in ("min_learning_rate", "weight_decay"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value < float("inf"):
+                raise ConfigError(f"TrainConfig.{name}: must be a finite number >= 0, got {value!r}")
+        if self.min_learning_rate > self.learning_rate:
+            raise ConfigError(
+                f"TrainConfig.min_learning_rate: {self.min_learning_rate} exceeds learning_rate {self.learning_rate}"
+            )
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(f"TrainConfig.lr_schedule: unknown schedule {self.lr_schedule!r}; known: {LR_SCHEDULES}")
+        betas = self.adam_betas
+        if not isinstance(betas, tuple) or len(betas) != 2 or not all(
+                isinstance(b, (int, float)) and not isinstance(b, bool) and 0.0 <= b < 1.0 for b in betas):
+            raise ConfigError(f"TrainConfig.adam_betas: must be a tuple of two numbers in [0, 1), got {betas!r}")
+        if self.grad_clip_norm is not None:
+            _check_positive("TrainConfig", "grad_clip_norm", self.grad_clip_norm)
+        if not isinstance(self.detach_intent_target, bool):
+            raise ConfigError(f"TrainConfig.detach_intent_target: must be a bool, got {self.detach_intent_target!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ConfigError(f"TrainConfig.seed: must be an integer >= 0, got {self.seed!r}")
+
+
+@dataclass(frozen=True)
+class Profile:
+    """A named model + training setup.
+
+    Attributes:
+        name: registry key.
+        description: one line for `--help` and reports.
+        model: architecture.
+        train: optimisation settings.
+        raster_size_px: size of the loader's rasters this profile expects (the tiwm6 raster
+            config's size_px); `prepare_rasters(rasters, input_size_px)` max-pools them by
+            `downsample_factor`.
+    """
+
+    name: str
+    description: str
+    model: ModelConfig
+    train: TrainConfig = field(default_factory=TrainConfig)
+    raster_size_px: int = 256
+
+    def __post_init__(self) -> None:
+        _check_positive(f"Profile {self.name!r}", "raster_size_px", self.raster_size_px, integer=True)
+        if self.raster_size_px % self.model.input_size_px:
+            raise ConfigError(
+                f"Profile {self.name!r}: raster_size_px {self.raster_size_px} is not a multiple of the model's "
+                f"input_size_px {self.model.input_size_px}"
+            )
+
+    @property
+    def input_size_px(self) -> int:
+        """Height = width of the frames the encoder sees."""
+        return self.model.input_size_px
+
+    @property
+    def downsample_factor(self) -> int:
+        """Max-pool factor from loader rasters to encoder input."""
+        return self.raster_size_px // self.model.input_size_px
+
+
+PROFILES: Final[dict[str, Profile]] = {
+    profile.name: profile
+    for profile in (
+        Profile(
+            name="paper",
+            description="the paper's model: 256² input, ResNet-18, D=256, ~14.3 M parameters (GPU job)",
+            model=ModelConfig(),
+            train=TrainConfig(epochs=100),
+        ),
+        Profile(
+            name="cpu",
+            description="reduced: 128² input (max-pooled 2x), quarter-width ResNet-18, D=128; "
+                        "the four variants in about an hour on 2 CPU cores",
+            model=ModelConfig(
+                input_size_px=128, encoder_widths=(16, 32, 64, 128), d_model=128, feedforward_dim=512,
+                token_learner_hidden=32, predictor_hidden=64,
+            ),
+            train=TrainConfig(epochs=5),
+        ),
+        Profile(
+            name="smoke",
+            description="tiny: 64² input (max-pooled 4x), 3-stage ResNet, D=32, N=8; seconds, for tests",
+            model=ModelConfig(
+                input_size_px=64, encoder_widths=(8, 16, 32), encoder_blocks=(1, 1, 1), d_model=32,
+                num_tokens=8, token_learner_hidden=16, num_heads=4, feedforward_dim=64, predictor_hidden=32,
+            ),
+            train=TrainConfig(epochs=2),
+        ),
+    )
+}
+
+#: Registry keys.
+PROFILE_NAMES: Final[tuple[str, ...]] = tuple(PROFILES)
+
+
+def get_profile(name: str) -> Profile:
+    """The profile called `name`.
+
+    Raises:
+        ConfigError: unknown name (the message lists the known ones).
+    """
+    try:
+        return PROFILES[name]
+    except (KeyError, TypeError):
+        raise ConfigError(f"profile: unknown profile {name!r}; known profiles are {', '.join(PROFILE_NAMES)}") from None

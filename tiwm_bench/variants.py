@@ -1,0 +1,82 @@
+"""The four TIWM ablation variants of the paper's Table I (§IV-C), as frozen specs.
+
+    name                 decoder context      intent loss    Table I row
+    current-no-intent    T_t                  off            Current token without intent loss
+    current-intent       T_t                  λ = 100        Current token with intent loss
+    future-no-intent     T_t and I_{t+1}      off            Future token without intent loss
+    future-intent        T_t and I_{t+1}      λ = 100        Future token with intent loss
+
+All four build the same network (same parameter count, as in Table I); they differ only in what
+the trajectory predictor reads and in whether the intent loss is added.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Final
+
+from tiwm_bench.losses import PAPER_INTENT_LOSS_WEIGHT
+from tiwm_bench.model import TIWM, ModelConfig
+from tiwm_data.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class VariantSpec:
+    """One ablation variant.
+
+    Attributes:
+        name: registry key, e.g. "future-no-intent".
+        uses_intent_in_decoder: the predictor reads [T_t; I_{t+1}] (True) or T_t only (False).
+        intent_loss_weight: λ_intent; 0 means the intent loss is not computed at all.
+        table_label: the row's label in the paper's Table I.
+    """
+
+    name: str
+    uses_intent_in_decoder: bool
+    intent_loss_weight: float
+    table_label: str
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.uses_intent_in_decoder, bool):
+            raise ConfigError(
+                f"VariantSpec.uses_intent_in_decoder: must be a bool, got {self.uses_intent_in_decoder!r}")
+        weight = self.intent_loss_weight
+        if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not 0.0 <= weight < float("inf"):
+            raise ConfigError(f"VariantSpec.intent_loss_weight: must be a finite number >= 0, got {weight!r}")
+
+    @property
+    def uses_intent_loss(self) -> bool:
+        """Whether training needs T^gt_{t+1} (the token learner on the real frame t+1)."""
+        return self.intent_loss_weight > 0.0
+
+
+VARIANTS: Final[dict[str, VariantSpec]] = {
+    spec.name: spec
+    for spec in (
+        VariantSpec("current-no-intent", False, 0.0, "Current token without intent loss"),
+        VariantSpec("current-intent", False, PAPER_INTENT_LOSS_WEIGHT, "Current token with intent loss"),
+        VariantSpec("future-no-intent", True, 0.0, "Future token without intent loss"),
+        VariantSpec("future-intent", True, PAPER_INTENT_LOSS_WEIGHT, "Future token with intent loss"),
+    )
+}
+
+#: Registry keys in Table I order.
+VARIANT_NAMES: Final[tuple[str, ...]] = tuple(VARIANTS)
+
+
+def get_variant(name: str) -> VariantSpec:
+    """The variant called `name`.
+
+    Raises:
+        ConfigError: unknown name (the message lists the known ones).
+    """
+    try:
+        return VARIANTS[name]
+    except (KeyError, TypeError):
+        raise ConfigError(f"variant: unknown variant {name!r}; known variants are {', '.join(VARIANT_NAMES)}") from None
+
+
+def build_model(config: ModelConfig, variant: VariantSpec | str) -> TIWM:
+    """A freshly initialised TIWM for `variant` (a spec or a registry name)."""
+    spec = get_variant(variant) if isinstance(variant, str) else variant
+    return TIWM(config, uses_intent_in_decoder=spec.uses_intent_in_decoder)
