@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from typing import Final
 
 from tiwm_bench.model import ModelConfig, format_parameter_counts, parameter_counts
+from tiwm_bench.registry import lookup
 from tiwm_data.errors import ConfigError
 
 __all__ = [
@@ -190,7 +191,4 @@ def get_profile(name: str) -> Profile:
     Raises:
         ConfigError: unknown name (the message lists the known ones).
     """
-    try:
-        return PROFILES[name]
-    except (KeyError, TypeError):
-        raise ConfigError(f"profile: unknown profile {name!r}; known profiles are {', '.join(PROFILE_NAMES)}") from None
+    return lookup(PROFILES, name, "profile")

@@ -17,6 +17,7 @@ from typing import Final
 
 from tiwm_bench.losses import PAPER_INTENT_LOSS_WEIGHT
 from tiwm_bench.model import TIWM, ModelConfig
+from tiwm_bench.registry import lookup
 from tiwm_data.errors import ConfigError
 
 
@@ -70,10 +71,7 @@ def get_variant(name: str) -> VariantSpec:
     Raises:
         ConfigError: unknown name (the message lists the known ones).
     """
-    try:
-        return VARIANTS[name]
-    except (KeyError, TypeError):
-        raise ConfigError(f"variant: unknown variant {name!r}; known variants are {', '.join(VARIANT_NAMES)}") from None
+    return lookup(VARIANTS, name, "variant")
 
 
 def build_model(config: ModelConfig, variant: VariantSpec | str) -> TIWM:

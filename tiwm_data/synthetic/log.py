@@ -12,7 +12,7 @@ import hashlib
 import numpy as np
 import shapely
 
-from tiwm_data.constants import FRAME_INTERVAL_US, PACIFICA
+from tiwm_data.constants import FRAME_INTERVAL_US
 from tiwm_data.scenario import AgentTracks, EgoTrack, MapFeature, Scenario, ScenarioMeta, TrafficLights
 from tiwm_data.synthetic.config import SyntheticConfig
 from tiwm_data.synthetic.geometry import wrap_angle

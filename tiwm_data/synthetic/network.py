@@ -381,7 +381,6 @@ def _classify_turns(in_heading: float, exits: list[tuple[int, float]]) -> dict[i
 def _junction(rng: np.random.Generator, ids: _Ids, n: int, nodes: np.ndarray, roads: list[_Road],
               roadblocks: list[Roadblock], segments: list[Segment], arriving: list[tuple[int, int]],
               leaving: list[tuple[int, int]], connector_groups: dict[tuple[int, int, int], str]) -> Junction:
-    degree = len(arriving)
     r = rng.random()
     # all-way stops only where every road is narrow: their capacity is one vehicle every few seconds
     narrow = all(len(roadblocks[rb].lanes) == 1 for rb, _ in arriving)
@@ -392,7 +391,6 @@ def _junction(rng: np.random.Generator, ids: _Ids, n: int, nodes: np.ndarray, ro
     else:
         control = "two_way_stop"
     junction = Junction(n, ids("INTERSECTION"), nodes[n], control)
-    out_road = {rb: k for rb, k in leaving}
     for in_rb, in_road in arriving:
         in_lanes = roadblocks[in_rb].lanes
         in_heading = float(segments[in_lanes[0]].heading_rad[-1])
