@@ -1,4 +1,5 @@
-"""`tiwm-bench`: score planners on a dataset. A thin layer over `tiwm_bench.baselines` and `.metrics`.
+"""`tiwm-bench`: score planners on a dataset and train TIWM variants. A thin layer over
+`tiwm_bench.baselines`, `.metrics` and `.train`.
 
 Exit codes: 0 success; 2 bad input (any TiwmError or bad option), printed as one line
 `tiwm-bench: error: <message>` on stderr.
@@ -16,6 +17,8 @@ from typing import Any
 
 from tiwm_bench.baselines import BASELINES, evaluate_baseline, get_baseline
 from tiwm_bench.metrics import PROTOCOL_HORIZONS_S, MetricInputError
+from tiwm_bench.profiles import PROFILE_NAMES
+from tiwm_bench.variants import VARIANT_NAMES
 from tiwm_data.console import OneLineParser, report_error
 from tiwm_data.dataset import Dataset, open_dataset
 from tiwm_data.errors import OutputDirError, TiwmError
@@ -103,6 +106,42 @@ def _cmd_baseline(args: argparse.Namespace) -> int:
     return 0
 
 
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    value = _non_negative_int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    # Imported here: torch is only needed by the commands that train.
+    from tiwm_bench.train import train_variant
+
+    result = train_variant(args.data, args.variant, args.profile, args.out, epochs=args.epochs, seed=args.seed,
+                           resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress,
+                           num_workers=args.workers)
+    final = result.final
+    if "val_ade_m" not in final:  # a non-zero rank under torchrun: rank 0 reports
+        return 0
+    done = "already complete" if result.start_epoch >= result.epochs else (
+        f"resumed, epochs {result.start_epoch + 1}-{result.epochs}" if result.start_epoch
+        else f"{result.epochs} epoch{'s' if result.epochs != 1 else ''}")
+    print(f"run       {result.run_dir} ({result.variant}, profile {result.profile}, {done})")
+    print(f"val ADE   {final['val_ade_m']:.3f} m  (MAX protocol, highest-weight mode)")
+    print(f"val FDE   {final['val_fde_m']:.3f} m")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(
         prog=PROG,
@@ -117,6 +156,22 @@ def build_parser() -> argparse.ArgumentParser:
     baseline.add_argument("--split", choices=SPLIT_CHOICES, default="val", help="samples to score (default val)")
     baseline.add_argument("--json", type=Path, default=None, metavar="OUT", help="also write the report as JSON")
     baseline.set_defaults(run=_cmd_baseline)
+
+    run = commands.add_parser("run", help="train one TIWM variant (checkpoint every epoch, resumable)")
+    run.add_argument("variant", choices=VARIANT_NAMES, metavar="VARIANT",
+                     help=f"which variant: {', '.join(VARIANT_NAMES)}")
+    run.add_argument("--data", required=True, type=Path, help="dataset directory")
+    run.add_argument("--profile", choices=PROFILE_NAMES, default="cpu",
+                     help=f"model + training profile: {', '.join(PROFILE_NAMES)} (default cpu)")
+    run.add_argument("--out", required=True, type=Path, help="run directory")
+    run.add_argument("--epochs", type=_positive_int, default=None, help="override the profile's epochs")
+    run.add_argument("--seed", type=_non_negative_int, default=None, help="override the profile's seed")
+    existing = run.add_mutually_exclusive_group()
+    existing.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    existing.add_argument("--overwrite", action="store_true", help="replace the run in --out")
+    run.add_argument("--workers", type=_non_negative_int, default=0, help="DataLoader worker processes (default 0)")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.set_defaults(run=_cmd_run)
     return parser
 
 

@@ -1,0 +1,253 @@
+"""Training on a tiny synthetic dataset (smoke profile): files, determinism, resume, refusals, NaN stop, CLI."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+from factories import assert_one_line_error, run_cli
+
+from tiwm_bench import cli, train
+from tiwm_bench.losses import TrajectoryLoss
+from tiwm_bench.metrics import MetricInputError
+from tiwm_bench.train import (
+    EPOCH_FIELDS,
+    WALL_CLOCK_FIELDS,
+    TrainingError,
+    checkpoint_name,
+    load_checkpoint,
+    read_metrics,
+    train_variant,
+)
+from tiwm_data.build import build_dataset
+from tiwm_data.errors import ConfigError, OutputDirError
+from tiwm_data.raster import RasterConfig
+from tiwm_data.raster_cache import build_raster_cache
+from tiwm_data.synthetic.config import SyntheticConfig
+from tiwm_data.synthetic.source import SyntheticSource
+
+# Small enough for seconds per run: 2 steps of 32 per epoch, 16 validation samples.
+LIMITS: dict[str, Any] = {"max_train_samples": 64, "max_val_samples": 16, "progress": False}
+VARIANT = "future-intent"  # both loss terms
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """10 synthetic scenarios (128 train and 32 val samples) with a tiwm6 raster cache."""
+    out = tmp_path_factory.mktemp("train") / "synth"
+    config = SyntheticConfig(num_scenarios=10, logs_per_part=1, val_every_n_logs=2)
+    build_dataset(SyntheticSource(config), out, executor="sequential", progress=False)
+    build_raster_cache(out, RasterConfig(), executor="sequential", progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def straight_run(dataset_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """2 uninterrupted epochs of the smoke profile, seed 0."""
+    out = tmp_path_factory.mktemp("runs") / "straight"
+    result = train_variant(dataset_dir, VARIANT, "smoke", out, epochs=2, seed=0, **LIMITS)
+    assert result.start_epoch == 0 and result.epochs == 2 and result.final["epoch"] == 2
+    return out
+
+
+def _without_wall_clock(lines: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    return [{k: v for k, v in line.items() if k not in WALL_CLOCK_FIELDS} for line in lines]
+
+
+def _assert_same_weights(run_a: Path, run_b: Path) -> None:
+    a = load_checkpoint(run_a / "last.pt")["model"]
+    b = load_checkpoint(run_b / "last.pt")["model"]
+    assert a.keys() == b.keys()
+    for name in a:
+        assert torch.equal(a[name], b[name]), name
+
+
+def test_run_directory_layout(straight_run: Path, dataset_dir: Path) -> None:
+    lines = read_metrics(straight_run)
+    assert [line["epoch"] for line in lines] == [1, 2]
+    for line in lines:
+        assert set(line) == set(EPOCH_FIELDS)
+        for key in ("train_loss", "train_traj_loss", "train_intent_loss", "val_ade_m", "val_fde_m",
+                    "val_l2_1s_m", "val_l2_2s_m", "val_l2_3s_m", "samples_per_s", "wall_s"):
+            assert math.isfinite(line[key]) and line[key] >= 0, key
+        assert line["train_loss"] == pytest.approx(line["train_traj_loss"] + line["train_intent_loss"])
+        assert line["train_samples"] == 64 and line["val"]["num_samples"] == 16
+        # MAX protocol: ADE is the mean of L2 at 1, 2, 3 s; FDE is L2 at 3 s.
+        assert line["val_ade_m"] == pytest.approx((line["val_l2_1s_m"] + line["val_l2_2s_m"] + line["val_l2_3s_m"]) / 3)
+        assert line["val_fde_m"] == line["val_l2_3s_m"]
+    assert lines[1]["steps"] == 4 and lines[1]["learning_rate"] == pytest.approx(0.0, abs=1e-12)  # cosine to 0
+
+    run = json.loads((straight_run / "run.json").read_text())
+    assert run["variant"]["name"] == VARIANT and run["profile"] == "smoke"
+    assert run["epochs"] == 2 and run["seed"] == 0 and run["train_config"]["batch_size"] == 32
+    assert run["train_config"]["learning_rate"] == 1e-4 and run["train_config"]["weight_decay"] == 1e-4
+    assert run["dataset"]["path"] == str(dataset_dir) and len(run["dataset"]["content_hash"]) == 64
+
+    checkpoints = sorted(p.name for p in (straight_run / "checkpoints").iterdir())
+    assert checkpoints == [checkpoint_name(1), checkpoint_name(2)] == ["epoch-001.pt", "epoch-002.pt"]
+    last = straight_run / "last.pt"
+    assert not last.is_symlink()
+    assert last.read_bytes() == (straight_run / "checkpoints" / "epoch-002.pt").read_bytes()
+    checkpoint = load_checkpoint(last)
+    assert checkpoint["epoch"] == 2 and {"model", "optimizer", "scheduler", "rng"} <= set(checkpoint)
+    assert not any(p.name.startswith(".") for p in straight_run.rglob("*"))  # no temp files left
+
+
+def test_same_seed_same_curve_other_seed_other_curve(straight_run: Path, dataset_dir: Path, tmp_path: Path) -> None:
+    train_variant(dataset_dir, VARIANT, "smoke", tmp_path / "again", epochs=2, seed=0, **LIMITS)
+    assert _without_wall_clock(read_metrics(tmp_path / "again")) == _without_wall_clock(read_metrics(straight_run))
+    _assert_same_weights(straight_run, tmp_path / "again")
+
+    train_variant(dataset_dir, VARIANT, "smoke", tmp_path / "seed1", epochs=2, seed=1, **LIMITS)
+    assert read_metrics(tmp_path / "seed1")[0]["train_loss"] != read_metrics(straight_run)[0]["train_loss"]
+
+
+def test_resume_after_a_crash_matches_the_uninterrupted_run(straight_run: Path, dataset_dir: Path,
+                                                          tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    out = tmp_path / "crashed"
+    real_epoch = train._run_epoch
+
+    def crash_in_epoch_2(epoch: int, *args: Any, **kwargs: Any) -> dict[str, Any]:
+        if epoch == 2:
+            raise RuntimeError("simulated crash")
+        return real_epoch(epoch, *args, **kwargs)
+
+    monkeypatch.setattr(train, "_run_epoch", crash_in_epoch_2)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        train_variant(dataset_dir, VARIANT, "smoke", out, epochs=2, seed=0, **LIMITS)
+    monkeypatch.setattr(train, "_run_epoch", real_epoch)
+    assert [line["epoch"] for line in read_metrics(out)] == [1]
+    assert load_checkpoint(out / "last.pt")["epoch"] == 1
+
+    with pytest.raises(OutputDirError, match=r"partial run \(1 of 2 epochs\).*--resume.*--overwrite"):
+        train_variant(dataset_dir, VARIANT, "smoke", out, epochs=2, seed=0, **LIMITS)
+
+    result = train_variant(dataset_dir, VARIANT, "smoke", out, epochs=2, seed=0, resume=True, **LIMITS)
+    assert result.start_epoch == 1 and result.final["epoch"] == 2
+    assert _without_wall_clock(read_metrics(out)) == _without_wall_clock(read_metrics(straight_run))
+    _assert_same_weights(straight_run, out)
+
+
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(dataset_dir: Path, tmp_path: Path,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    out = tmp_path / "nan"
+    real_loss = train.trajectory_loss
+    calls = {"n": 0}
+
+    def poisoned(*args: Any, **kwargs: Any) -> TrajectoryLoss:
+        calls["n"] += 1
+        loss = real_loss(*args, **kwargs)
+        if calls["n"] == 4:  # epoch 2 (2 steps per epoch), step 2
+            return TrajectoryLoss(loss.total * float("nan"), loss.regression, loss.classification, loss.best_mode)
+        return loss
+
+    monkeypatch.setattr(train, "trajectory_loss", poisoned)
+    with pytest.raises(TrainingError, match=r"non-finite loss at epoch 2, step 2/2.*last good checkpoint is epoch 1"):
+        train_variant(dataset_dir, VARIANT, "smoke", out, epochs=2, seed=0, **LIMITS)
+    assert load_checkpoint(out / "last.pt")["epoch"] == 1
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["epoch-001.pt"]
+    assert [line["epoch"] for line in read_metrics(out)] == [1]
+
+
+def test_refusals_and_overwrite(straight_run: Path, dataset_dir: Path, tmp_path: Path) -> None:
+    # A complete run of this config: refused without --resume; with it, nothing is retrained.
+    with pytest.raises(OutputDirError, match=r"complete run of this config.*--resume.*--overwrite"):
+        train_variant(dataset_dir, VARIANT, "smoke", straight_run, epochs=2, seed=0, **LIMITS)
+    before = (straight_run / "last.pt").read_bytes()
+    result = train_variant(dataset_dir, VARIANT, "smoke", straight_run, epochs=2, seed=0, resume=True, **LIMITS)
+    assert result.start_epoch == 2 and result.final == read_metrics(straight_run)[-1]
+    assert (straight_run / "last.pt").read_bytes() == before
+
+    # Another config (seed, epochs, variant) in the same directory: refused, even with --resume.
+    copy = tmp_path / "copy"
+    shutil.copytree(straight_run, copy)
+    for kwargs, field in (({"seed": 3}, "seed"), ({"epochs": 3}, "epochs")):
+        with pytest.raises(OutputDirError, match=f"another config or dataset.*{field}.*--overwrite"):
+            train_variant(dataset_dir, VARIANT, "smoke", copy, **{"epochs": 2, "seed": 0, **kwargs},
+                          resume=True, **LIMITS)
+    with pytest.raises(OutputDirError, match="variant"):
+        train_variant(dataset_dir, "current-no-intent", "smoke", copy, epochs=2, seed=0, **LIMITS)
+
+    # --overwrite replaces it.
+    result = train_variant(dataset_dir, "current-no-intent", "smoke", copy, epochs=1, seed=0, overwrite=True, **LIMITS)
+    assert result.final["epoch"] == 1 and result.final["train_intent_loss"] is None
+    assert [line["epoch"] for line in read_metrics(copy)] == [1]
+    assert sorted(p.name for p in (copy / "checkpoints").iterdir()) == ["epoch-001.pt"]
+    assert json.loads((copy / "run.json").read_text())["variant"]["name"] == "current-no-intent"
+
+    # A directory with other files is not a run directory.
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("mine")
+    with pytest.raises(OutputDirError, match="not a tiwm run directory"):
+        train_variant(dataset_dir, VARIANT, "smoke", other, epochs=1, **LIMITS)
+
+
+def test_bad_options(dataset_dir: Path, tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="known variants are current-no-intent"):
+        train_variant(dataset_dir, "no-such-variant", "smoke", tmp_path / "a")
+    with pytest.raises(ConfigError, match="known profiles are paper, cpu, smoke"):
+        train_variant(dataset_dir, VARIANT, "laptop", tmp_path / "a")
+    with pytest.raises(ConfigError, match="epochs"):
+        train_variant(dataset_dir, VARIANT, "smoke", tmp_path / "a", epochs=0)
+    with pytest.raises(ConfigError, match="not both"):
+        train_variant(dataset_dir, VARIANT, "smoke", tmp_path / "a", resume=True, overwrite=True)
+    with pytest.raises(ConfigError, match="max_train_samples"):
+        train_variant(dataset_dir, VARIANT, "smoke", tmp_path / "a", max_train_samples=0)
+    assert not (tmp_path / "a").exists()
+
+
+def test_cli_run(dataset_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "cli"
+    argv = ("run", "current-no-intent", "--data", str(dataset_dir), "--profile", "smoke", "--out", str(out),
+            "--epochs", "1", "--seed", "2", "--no-progress")
+    code, stdout, err = run_cli(cli.main, capsys, *argv)
+    assert code == 0, err
+    assert f"run       {out}" in stdout
+    final = read_metrics(out)[-1]
+    assert f"val ADE   {final['val_ade_m']:.3f} m" in stdout and f"val FDE   {final['val_fde_m']:.3f} m" in stdout
+    assert err == ""  # --no-progress: nothing on stderr
+
+    code, _, err = run_cli(cli.main, capsys, *argv)
+    assert_one_line_error(code, err, "tiwm-bench", "pass --resume to continue it or --overwrite")
+    code, stdout, err = run_cli(cli.main, capsys, *argv, "--resume")
+    assert code == 0 and "already complete" in stdout, err
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (("run", "bogus", "--data", "d", "--out", "o"), "invalid choice: 'bogus' (choose from 'current-no-intent'"),
+        (("run", "future-intent", "--data", "d", "--out", "o", "--profile", "huge"),
+         "invalid choice: 'huge' (choose from 'paper', 'cpu', 'smoke')"),
+        (("run", "future-intent", "--data", "d", "--out", "o", "--epochs", "0"), "expected an integer >= 1"),
+        (("run", "future-intent", "--out", "o"), "--data"),
+        (("run", "future-intent", "--data", "d", "--out", "o", "--resume", "--overwrite"), "not allowed with"),
+    ],
+    ids=["unknown-variant", "unknown-profile", "zero-epochs", "no-data", "resume-and-overwrite"],
+)
+def test_cli_bad_input_is_one_line(argv: tuple[str, ...], expected: str, capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, err = run_cli(cli.main, capsys, *argv)
+    assert_one_line_error(code, err, "tiwm-bench", expected)
+
+
+def test_cli_missing_dataset_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, err = run_cli(cli.main, capsys, "run", "future-intent", "--data", str(tmp_path / "none"),
+                           "--out", str(tmp_path / "o"), "--profile", "smoke", "--no-progress")
+    assert_one_line_error(code, err, "tiwm-bench", "no such dataset directory")
+
+
+def test_non_finite_predictions_in_validation_stop_the_run(dataset_dir: Path, tmp_path: Path,
+                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    def diverged(*args: Any, **kwargs: Any) -> None:
+        raise MetricInputError("pred_xy_m: not finite (NaN or inf) at index (0, 0, 0)")
+
+    monkeypatch.setattr(train, "evaluate_planning", diverged)
+    with pytest.raises(TrainingError, match=r"validation after epoch 1: pred_xy_m: not finite"):
+        train_variant(dataset_dir, VARIANT, "smoke", tmp_path / "diverged", epochs=1, **LIMITS)
+    assert not (tmp_path / "diverged" / "last.pt").exists()

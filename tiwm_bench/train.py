@@ -1,0 +1,630 @@
+"""Train one TIWM variant (paper §IV-A, SPEC §7): AdamW, cosine decay, a checkpoint every epoch.
+
+    from tiwm_bench.train import train_variant
+    result = train_variant("data/synth", "future-no-intent", "cpu", "runs/fni")
+    result.final["val_ade_m"]
+
+Run directory (everything written atomically, by rank 0 only):
+
+    OUT/run.json                    what defines the run: variant, profile, model + train configs,
+                                    dataset path + content hash, seed, epochs, sample limits
+    OUT/metrics.jsonl               one JSON line per finished epoch (see `EPOCH_FIELDS`)
+    OUT/checkpoints/epoch-NNN.pt    model, optimizer, scheduler, RNG states, epoch, metrics so far
+    OUT/last.pt                     a plain copy of the newest epoch checkpoint (no symlink)
+
+Determinism and resume: the weights are initialised from `seed`; every epoch reseeds the Python,
+numpy and torch generators from (seed, epoch) and shuffles with `DistributedSampler(seed, epoch)`,
+so epoch e consumes the same samples and dropout masks whether it follows epoch e-1 in the same
+process or in a resumed one. On CPU `torch.use_deterministic_algorithms(True)` is on during the run,
+so the same seed gives the same loss curve bit for bit, and `resume=True` after an interruption
+ends at the same weights and the same metrics.jsonl (except the wall-clock fields
+`WALL_CLOCK_FIELDS`) as an uninterrupted run. metrics.jsonl is rewritten from the checkpoint's
+record after each checkpoint, so it never runs ahead of the newest checkpoint.
+
+Under `torchrun` (WORLD_SIZE > 1) the run initialises `torch.distributed` (nccl on GPU, gloo on
+CPU), wraps the model in DistributedDataParallel and shards every epoch with a DistributedSampler;
+the profile's batch size is per process. Validation runs on rank 0 over the whole split.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import random
+import shutil
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, Subset
+from tqdm import tqdm
+
+from tiwm_bench.losses import intent_loss, trajectory_loss
+from tiwm_bench.metrics import MetricInputError, evaluate_planning
+from tiwm_bench.model import TIWM, prepare_rasters
+from tiwm_bench.profiles import Profile, TrainConfig, get_profile
+from tiwm_bench.variants import VariantSpec, build_model, get_variant
+from tiwm_data.dataset import open_dataset
+from tiwm_data.errors import ConfigError, OutputDirError, TiwmError
+from tiwm_data.loaders import RasterSampleDataset
+from tiwm_data.writer import atomic_write_bytes, atomic_write_json
+
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "EPOCH_FIELDS",
+    "RUN_FORMAT",
+    "WALL_CLOCK_FIELDS",
+    "RunResult",
+    "TrainingError",
+    "checkpoint_name",
+    "load_checkpoint",
+    "read_metrics",
+    "run_identity",
+    "train_variant",
+]
+
+RUN_FORMAT: Final[str] = "tiwm-run-1"
+CHECKPOINT_FORMAT: Final[str] = "tiwm-checkpoint-1"
+RUN_FILE: Final[str] = "run.json"
+METRICS_FILE: Final[str] = "metrics.jsonl"
+CHECKPOINT_DIR: Final[str] = "checkpoints"
+LAST_CHECKPOINT: Final[str] = "last.pt"
+
+#: Keys of every metrics.jsonl line. val_* are the MAX protocol on the highest-weight mode
+#: (means over validation samples, metres); "val" holds every protocol's mean and std.
+EPOCH_FIELDS: Final[tuple[str, ...]] = (
+    "epoch", "steps", "learning_rate", "train_loss", "train_traj_loss", "train_intent_loss",
+    "val_ade_m", "val_fde_m", "val_l2_1s_m", "val_l2_2s_m", "val_l2_3s_m", "val",
+    "train_samples", "samples_per_s", "train_wall_s", "wall_s",
+)
+#: The fields that depend on the machine's speed, not on the computation.
+WALL_CLOCK_FIELDS: Final[frozenset[str]] = frozenset({"samples_per_s", "train_wall_s", "wall_s"})
+
+
+class TrainingError(TiwmError):
+    """Training cannot go on (a non-finite loss); the message names the epoch and step."""
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """What `train_variant` returns.
+
+    Attributes:
+        run_dir: the run directory.
+        variant: variant name.
+        profile: profile name.
+        epochs: epochs of the run (all finished).
+        start_epoch: epochs that were already done when this call began (0: a fresh run).
+        final: the last metrics.jsonl line (see `EPOCH_FIELDS`).
+        num_parameters: trainable parameters of the model.
+    """
+
+    run_dir: Path
+    variant: str
+    profile: str
+    epochs: int
+    start_epoch: int
+    final: dict[str, Any]
+    num_parameters: int
+
+
+def checkpoint_name(epoch: int) -> str:
+    """File name of the checkpoint written after `epoch` (1-based): epoch-001.pt, …"""
+    return f"epoch-{epoch:03d}.pt"
+
+
+def run_identity(variant: VariantSpec, profile: Profile, train: TrainConfig, dataset_path: Path,
+                 content_hash: str, max_train_samples: int | None, max_val_samples: int | None) -> dict[str, Any]:
+    """The run.json document: everything that decides the run's result (JSON-ready)."""
+    return {
+        "format": RUN_FORMAT,
+        "variant": asdict(variant),
+        "profile": profile.name,
+        "profile_description": profile.description,
+        "raster_size_px": profile.raster_size_px,
+        "model_config": asdict(profile.model),
+        "train_config": asdict(train),
+        "dataset": {"path": str(dataset_path), "content_hash": content_hash},
+        "seed": train.seed,
+        "epochs": train.epochs,
+        "max_train_samples": max_train_samples,
+        "max_val_samples": max_val_samples,
+    }
+
+
+def _comparable(identity: dict[str, Any]) -> dict[str, Any]:
+    """The identity without what may change without changing the result (the dataset's path)."""
+    out = {k: v for k, v in identity.items() if k not in ("dataset", "profile_description")}
+    out["content_hash"] = (identity.get("dataset") or {}).get("content_hash")
+    return out
+
+
+def _json_roundtrip(document: dict[str, Any]) -> dict[str, Any]:
+    """`document` as it reads back from JSON (tuples become lists), for comparisons."""
+    return json.loads(json.dumps(document))
+
+
+def read_metrics(run_dir: str | Path) -> list[dict[str, Any]]:
+    """The metrics.jsonl lines of a run directory, oldest first ([] if there is none)."""
+    path = Path(run_dir) / METRICS_FILE
+    if not path.is_file():
+        return []
+    return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Read a checkpoint written by `train_variant` (a pickle: load only checkpoints you trust).
+
+    Raises:
+        OutputDirError: missing, unreadable or not a tiwm checkpoint.
+    """
+    path = Path(path)
+    try:
+        checkpoint = torch.load(path, map_location=map_location, weights_only=False)
+    except (OSError, RuntimeError, EOFError, ValueError) as exc:
+        raise OutputDirError(f"{path}: cannot read checkpoint ({exc})") from None
+    if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
+        raise OutputDirError(f"{path}: not a tiwm training checkpoint")
+    return checkpoint
+
+
+# --- process setup ---------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class _Dist:
+    """This process's place in the job: rank, world size, whether we initialised torch.distributed."""
+
+    rank: int
+    world_size: int
+    local_rank: int
+    initialised_here: bool
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def enabled(self) -> bool:
+        return self.world_size > 1
+
+
+def _env_int(name: str, default: int) -> int:
+    value = os.environ.get(name)
+    if value is None or value == "":
+        return default
+    try:
+        return int(value)
+    except ValueError:
+        raise ConfigError(f"environment {name}={value!r}: expected an integer (as torchrun sets it)") from None
+
+
+def _setup_distributed(device: torch.device | None) -> tuple[_Dist, torch.device]:
+    """Read torchrun's environment, pick the device and start the process group if needed."""
+    world_size = _env_int("WORLD_SIZE", 1)
+    rank, local_rank = _env_int("RANK", 0), _env_int("LOCAL_RANK", 0)
+    if device is None:
+        device = torch.device(f"cuda:{local_rank}" if world_size > 1 else "cuda") if torch.cuda.is_available() \
+            else torch.device("cpu")
+    if world_size > 1 and device.type == "cuda" and device.index is None:
+        device = torch.device("cuda", local_rank)  # one GPU per process
+    initialised = False
+    if world_size > 1 and not dist.is_initialized():
+        if device.type == "cuda":
+            torch.cuda.set_device(device)
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+        initialised = True
+    if world_size > 1:
+        rank, world_size = dist.get_rank(), dist.get_world_size()
+    return _Dist(rank, world_size, local_rank, initialised), device
+
+
+def _barrier(ctx: _Dist) -> None:
+    if ctx.enabled:
+        dist.barrier()
+
+
+def _epoch_seed(seed: int, epoch: int) -> int:
+    """A 32-bit seed for epoch `epoch` (1-based) of a run seeded `seed`."""
+    return int(np.random.SeedSequence([seed, epoch]).generate_state(1)[0])
+
+
+def _seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def _rng_states() -> dict[str, Any]:
+    states: dict[str, Any] = {"python": random.getstate(), "numpy": np.random.get_state(),
+                              "torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        states["cuda"] = torch.cuda.get_rng_state_all()
+    return states
+
+
+def _restore_rng_states(states: dict[str, Any]) -> None:
+    random.setstate(states["python"])
+    np.random.set_state(states["numpy"])
+    torch.set_rng_state(states["torch"])
+    if "cuda" in states and torch.cuda.is_available() and len(states["cuda"]) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(states["cuda"])
+
+
+@contextmanager
+def _deterministic(enabled: bool) -> Iterator[None]:
+    """`torch.use_deterministic_algorithms(True)` for the block (then the caller's setting again)."""
+    previous = torch.are_deterministic_algorithms_enabled()
+    if enabled:
+        torch.use_deterministic_algorithms(True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(previous)
+
+
+# --- the model step --------------------------------------------------------------------------
+
+class _TrainStep(nn.Module):
+    """One forward pass of the training loss's inputs, as a module so that DDP sees all of it.
+
+    forward(rasters (B, F + 1, C, S, S) float) -> (trajectories, mode_logits, intent, target tokens
+    of frame t+1 or an empty tensor when the variant has no intent loss). The target pass runs in
+    the same (train) mode as the history frames, so its BatchNorm uses batch statistics too; with
+    `detach_target` it runs under no_grad and costs no activation memory.
+    """
+
+    def __init__(self, model: TIWM, with_intent_target: bool, detach_target: bool) -> None:
+        super().__init__()
+        self.model = model
+        self.with_intent_target = with_intent_target
+        self.detach_target = detach_target
+
+    def forward(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        history, next_frame = frames[:, :-1], frames[:, -1]
+        out = self.model(history)
+        if not self.with_intent_target:
+            target = out.intent.new_zeros(0)
+        elif self.detach_target:
+            with torch.no_grad():
+                target = self.model.encode_frame_tokens(next_frame)
+        else:
+            target = self.model.encode_frame_tokens(next_frame)
+        return out.trajectories, out.mode_logits, out.intent, target
+
+
+def _limit(dataset: Dataset, max_samples: int | None) -> Dataset:
+    """The first `max_samples` samples (all if None)."""
+    if max_samples is None or max_samples >= len(dataset):
+        return dataset
+    return Subset(dataset, range(max_samples))
+
+
+def _check_limit(name: str, value: int | None) -> None:
+    if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+        raise ConfigError(f"{name}: must be None or an integer >= 1, got {value!r}")
+
+
+@torch.no_grad()
+def _validate(model: TIWM, loader: DataLoader, input_size_px: int, device: torch.device) -> dict[str, Any]:
+    """MAX/AVG metrics of the highest-weight mode over the loader's samples."""
+    was_training = model.training
+    model.eval()
+    preds, targets = [], []
+    for batch in loader:
+        frames = prepare_rasters(batch["rasters"].to(device, non_blocking=True), input_size_px)
+        out = model(frames[:, :-1])
+        preds.append(out.best_mode_trajectory().double().cpu().numpy())
+        targets.append(batch["target_poses"][..., :2].double().numpy())
+    model.train(was_training)
+    return evaluate_planning(np.concatenate(preds), np.concatenate(targets)).to_dict()
+
+
+def _checkpoint_bytes(document: dict[str, Any]) -> bytes:
+    buffer = io.BytesIO()
+    torch.save(document, buffer)
+    return buffer.getvalue()
+
+
+def _existing_epochs(run_dir: Path) -> int:
+    """Epoch of last.pt (0 if there is none)."""
+    last = run_dir / LAST_CHECKPOINT
+    if not last.is_file():
+        return 0
+    return int(load_checkpoint(last)["epoch"])
+
+
+def _clear_run(run_dir: Path) -> None:
+    """Delete the files a run writes (and nothing else) from `run_dir`."""
+    for name in (RUN_FILE, METRICS_FILE, LAST_CHECKPOINT):
+        (run_dir / name).unlink(missing_ok=True)
+    shutil.rmtree(run_dir / CHECKPOINT_DIR, ignore_errors=True)
+
+
+def _plan_run_dir(run_dir: Path, identity: dict[str, Any], resume: bool, overwrite: bool) -> str:
+    """Decide what to do with `run_dir` without touching it: "fresh", "resume" or "clear".
+
+    Raises:
+        OutputDirError: the directory holds another run or other files (and not `overwrite`), or
+            this run (and neither `resume` nor `overwrite`).
+    """
+    if run_dir.exists() and not run_dir.is_dir():
+        raise OutputDirError(f"{run_dir}: exists and is not a directory")
+    if not run_dir.is_dir() or not any(run_dir.iterdir()):
+        return "fresh"
+    run_file = run_dir / RUN_FILE
+    if not run_file.is_file():
+        if overwrite:
+            return "clear"
+        raise OutputDirError(f"{run_dir}: not empty and not a tiwm run directory (no {RUN_FILE}); "
+                             "choose another --out or pass --overwrite")
+    try:
+        existing = json.loads(run_file.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        if overwrite:
+            return "clear"
+        raise OutputDirError(f"{run_file}: unreadable ({exc}); pass --overwrite to start over") from None
+    if overwrite:
+        return "clear"
+    mine, theirs = _comparable(_json_roundtrip(identity)), _comparable(existing if isinstance(existing, dict) else {})
+    if mine != theirs:
+        differing = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+        raise OutputDirError(
+            f"{run_dir}: holds a run of another config or dataset (differs in {', '.join(differing)}); "
+            "choose another --out or pass --overwrite to replace it"
+        )
+    done, total = _existing_epochs(run_dir), int(identity["epochs"])
+    if not resume:
+        state = "a complete run" if done >= total else f"a partial run ({done} of {total} epochs)"
+        raise OutputDirError(f"{run_dir}: already holds {state} of this config; "
+                             "pass --resume to continue it or --overwrite to start over")
+    return "resume"
+
+
+def _epoch_loader(dataset: Dataset, train: TrainConfig, ctx: _Dist, shuffle: bool, num_workers: int,
+                  device: torch.device) -> tuple[DataLoader, DistributedSampler | None, torch.Generator]:
+    sampler = DistributedSampler(dataset, num_replicas=ctx.world_size, rank=ctx.rank, shuffle=True,
+                                 seed=train.seed, drop_last=False) if shuffle else None
+    generator = torch.Generator()
+    generator.manual_seed(train.seed)
+    loader = DataLoader(dataset, batch_size=train.batch_size, sampler=sampler, shuffle=False,
+                        num_workers=num_workers, generator=generator, pin_memory=device.type == "cuda",
+                        persistent_workers=num_workers > 0)
+    return loader, sampler, generator
+
+
+def train_variant(data: str | Path, variant: str | VariantSpec, profile: str | Profile, out_dir: str | Path, *,
+                  epochs: int | None = None, seed: int | None = None, resume: bool = False,
+                  overwrite: bool = False, device: str | torch.device | None = None, progress: bool = True,
+                  num_workers: int = 0, max_train_samples: int | None = None,
+                  max_val_samples: int | None = None) -> RunResult:
+    """Train `variant` with `profile` on the dataset at `data`, writing the run to `out_dir`.
+
+    Args:
+        data: dataset directory (raster cache used when built, else rasterized on the fly).
+        variant: a `VariantSpec` or a registry name (`VARIANT_NAMES`).
+        profile: a `Profile` or a registry name (`PROFILE_NAMES`).
+        out_dir: run directory (created).
+        epochs: override the profile's epoch count (the cosine decay spans the run's steps).
+        seed: override the profile's seed.
+        resume: continue the run in `out_dir` from its last checkpoint (a finished run is just
+            reported; an empty `out_dir` starts a fresh one).
+        overwrite: replace whatever run `out_dir` holds.
+        device: torch device; None picks cuda when available, else cpu.
+        progress: show a tqdm bar with samples/s on stderr (rank 0).
+        num_workers: DataLoader worker processes.
+        max_train_samples: train on the first this many training samples only (tests, smoke runs).
+        max_val_samples: validate on the first this many validation samples only.
+
+    Raises:
+        ConfigError: unknown variant/profile or a bad option.
+        OutputDirError: `out_dir` holds another run or this run without `resume`/`overwrite`.
+        TrainingError: the loss became NaN or infinite (the last good checkpoint stays).
+        DatasetError: the dataset cannot be read.
+    """
+    spec = get_variant(variant) if isinstance(variant, str) else variant
+    prof = get_profile(profile) if isinstance(profile, str) else profile
+    overrides: dict[str, Any] = {}
+    if epochs is not None:
+        overrides["epochs"] = epochs
+    if seed is not None:
+        overrides["seed"] = seed
+    train = TrainConfig(**{**asdict(prof.train), **overrides}) if overrides else prof.train
+    if resume and overwrite:
+        raise ConfigError("resume and overwrite: pass one of them, not both")
+    _check_limit("max_train_samples", max_train_samples)
+    _check_limit("max_val_samples", max_val_samples)
+    if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 0:
+        raise ConfigError(f"num_workers: must be an integer >= 0, got {num_workers!r}")
+    run_dir = Path(out_dir)
+    dataset = open_dataset(data)
+    identity = run_identity(spec, prof, train, dataset.path, dataset.content_hash, max_train_samples,
+                            max_val_samples)
+
+    ctx, dev = _setup_distributed(torch.device(device) if device is not None else None)
+    try:
+        plan = _plan_run_dir(run_dir, identity, resume, overwrite)
+        _barrier(ctx)  # every rank has looked before rank 0 changes anything
+        if ctx.is_main:
+            try:
+                run_dir.mkdir(parents=True, exist_ok=True)
+                (run_dir / CHECKPOINT_DIR).mkdir(exist_ok=True)
+            except OSError as exc:
+                raise OutputDirError(f"{run_dir}: cannot create ({exc.strerror or exc})") from None
+            if plan == "clear":
+                _clear_run(run_dir)
+                (run_dir / CHECKPOINT_DIR).mkdir(exist_ok=True)
+            atomic_write_json(run_dir / RUN_FILE, identity)
+        _barrier(ctx)
+        with _deterministic(dev.type == "cpu"):
+            return _train(data, spec, prof, train, run_dir, plan == "resume", ctx, dev, progress, num_workers,
+                          max_train_samples, max_val_samples)
+    finally:
+        if ctx.initialised_here:
+            dist.destroy_process_group()
+
+
+def _train(data: str | Path, spec: VariantSpec, prof: Profile, train: TrainConfig, run_dir: Path, resume: bool,
+           ctx: _Dist, device: torch.device, progress: bool, num_workers: int,
+           max_train_samples: int | None, max_val_samples: int | None) -> RunResult:
+    train_set = _limit(RasterSampleDataset(data, split="train"), max_train_samples)
+    val_set = _limit(RasterSampleDataset(data, split="val"), max_val_samples)
+    train_loader, sampler, generator = _epoch_loader(train_set, train, ctx, True, num_workers, device)
+    val_loader, _, _ = _epoch_loader(val_set, train, ctx, False, num_workers, device)
+
+    _seed_everything(train.seed)
+    model = build_model(prof.model, spec).to(device)
+    step_module: nn.Module = _TrainStep(model, spec.uses_intent_loss, train.detach_intent_target)
+    if ctx.enabled:
+        step_module = nn.parallel.DistributedDataParallel(
+            step_module, device_ids=[device.index] if device.type == "cuda" else None)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=train.learning_rate, betas=train.adam_betas,
+                                  eps=train.adam_eps, weight_decay=train.weight_decay)
+    steps_per_epoch = len(train_loader)
+    total_steps = steps_per_epoch * train.epochs
+    if train.lr_schedule == "cosine":
+        scheduler: torch.optim.lr_scheduler.LRScheduler = torch.optim.lr_scheduler.CosineAnnealingLR(
+            optimizer, T_max=total_steps, eta_min=train.min_learning_rate)
+    else:
+        scheduler = torch.optim.lr_scheduler.ConstantLR(optimizer, factor=1.0, total_iters=0)
+
+    history: list[dict[str, Any]] = []
+    start_epoch = 0
+    if resume and (run_dir / LAST_CHECKPOINT).is_file():
+        checkpoint = load_checkpoint(run_dir / LAST_CHECKPOINT, map_location=device)
+        model.load_state_dict(checkpoint["model"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        scheduler.load_state_dict(checkpoint["scheduler"])
+        _restore_rng_states(checkpoint["rng"])
+        history = list(checkpoint["metrics"])
+        start_epoch = int(checkpoint["epoch"])
+        if ctx.is_main:  # metrics.jsonl may lag the checkpoint if the last run died in between
+            _write_metrics(run_dir, history)
+
+    num_parameters = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    for epoch in range(start_epoch + 1, train.epochs + 1):
+        record = _run_epoch(epoch, step_module, model, optimizer, scheduler, train_loader, sampler, generator,
+                            val_loader, spec, prof, train, ctx, device, progress)
+        history.append(record)
+        if ctx.is_main:
+            checkpoint = {
+                "format": CHECKPOINT_FORMAT, "epoch": epoch, "model": model.state_dict(),
+                "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "rng": _rng_states(),
+                "metrics": history, "variant": spec.name, "profile": prof.name,
+                "model_config": asdict(prof.model), "train_config": asdict(train),
+            }
+            data_bytes = _checkpoint_bytes(checkpoint)
+            atomic_write_bytes(run_dir / CHECKPOINT_DIR / checkpoint_name(epoch), data_bytes)
+            atomic_write_bytes(run_dir / LAST_CHECKPOINT, data_bytes)
+            _write_metrics(run_dir, history)
+        _barrier(ctx)
+    if not history:
+        raise OutputDirError(f"{run_dir}: the run has no finished epoch")
+    return RunResult(run_dir=run_dir, variant=spec.name, profile=prof.name, epochs=train.epochs,
+                     start_epoch=start_epoch, final=history[-1], num_parameters=num_parameters)
+
+
+def _write_metrics(run_dir: Path, history: list[dict[str, Any]]) -> None:
+    text = "".join(json.dumps(record, sort_keys=True) + "\n" for record in history)
+    atomic_write_bytes(run_dir / METRICS_FILE, text.encode("utf-8"))
+
+
+def _run_epoch(epoch: int, step_module: nn.Module, model: TIWM, optimizer: torch.optim.Optimizer,
+               scheduler: torch.optim.lr_scheduler.LRScheduler, loader: DataLoader,
+               sampler: DistributedSampler | None, generator: torch.Generator, val_loader: DataLoader,
+               spec: VariantSpec, prof: Profile, train: TrainConfig, ctx: _Dist, device: torch.device,
+               progress: bool) -> dict[str, Any]:
+    """Train one epoch, validate on rank 0, return its metrics line."""
+    started = time.perf_counter()
+    _seed_everything(_epoch_seed(train.seed, epoch))
+    generator.manual_seed(_epoch_seed(train.seed, epoch))
+    if sampler is not None:
+        sampler.set_epoch(epoch)
+    step_module.train()
+    # Per-process sums (loss · samples) in float64; all-reduced at the end under DDP.
+    sums = torch.zeros(4, dtype=torch.float64, device=device)  # total, traj, intent, samples
+    bar = tqdm(total=len(loader.dataset) if sampler is None else len(sampler) * ctx.world_size,
+               desc=f"{spec.name} epoch {epoch}/{train.epochs}", unit="sample", file=sys.stderr,
+               disable=not progress or not ctx.is_main, leave=False, dynamic_ncols=True)
+    try:
+        for step, batch in enumerate(loader, start=1):
+            frames = prepare_rasters(batch["rasters"].to(device, non_blocking=True), prof.input_size_px)
+            target_xy_m = batch["target_poses"][..., :2].to(device, non_blocking=True)
+            trajectories, mode_logits, intent, target_tokens = step_module(frames)
+            traj = trajectory_loss(trajectories, mode_logits, target_xy_m, weight=train.trajectory_loss_weight,
+                                   smooth_l1_beta_m=train.smooth_l1_beta_m).total
+            if spec.uses_intent_loss:
+                intent_term = intent_loss(intent, target_tokens, weight=spec.intent_loss_weight,
+                                          detach_target=train.detach_intent_target)
+            else:
+                intent_term = torch.zeros((), device=device)
+            loss = traj + intent_term
+            batch_size = len(target_xy_m)
+            observed = torch.stack([loss.detach(), traj.detach(), intent_term.detach()]).double()
+            if ctx.enabled:  # every rank must see a non-finite loss on any rank, or the others would hang
+                checked = observed.clone()
+                dist.all_reduce(checked)
+            else:
+                checked = observed
+            if not bool(torch.isfinite(checked).all()):
+                raise TrainingError(
+                    f"non-finite loss at epoch {epoch}, step {step}/{len(loader)} "
+                    f"(loss {observed[0].item()}, trajectory {observed[1].item()}, intent {observed[2].item()}); "
+                    f"stopped, the last good checkpoint is epoch {epoch - 1}"
+                    + ("" if epoch > 1 else " (none: the first epoch failed)")
+                )
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if train.grad_clip_norm is not None:
+                nn.utils.clip_grad_norm_(model.parameters(), train.grad_clip_norm)
+            optimizer.step()
+            scheduler.step()
+            sums += torch.cat([observed * batch_size, observed.new_tensor([batch_size])])
+            elapsed = time.perf_counter() - started
+            seen = bar.n + batch_size * ctx.world_size
+            bar.set_postfix(loss=f"{observed[0].item():.4f}",
+                            samples_per_s=f"{seen / elapsed:.1f}" if elapsed > 0 else "-", refresh=False)
+            bar.update(batch_size * ctx.world_size)
+    finally:
+        bar.close()
+    if ctx.enabled:
+        dist.all_reduce(sums)
+    train_wall_s = time.perf_counter() - started
+    total, traj_sum, intent_sum, samples = (float(v) for v in sums.cpu())
+    record: dict[str, Any] = {
+        "epoch": epoch,
+        "steps": epoch * len(loader),
+        "learning_rate": float(optimizer.param_groups[0]["lr"]),
+        "train_loss": total / samples,
+        "train_traj_loss": traj_sum / samples,
+        "train_intent_loss": intent_sum / samples if spec.uses_intent_loss else None,
+        "train_samples": int(samples),
+        "samples_per_s": samples / train_wall_s if train_wall_s > 0 else math.inf,
+        "train_wall_s": train_wall_s,
+    }
+    if ctx.is_main:
+        try:
+            val = _validate(model, val_loader, prof.input_size_px, device)
+        except MetricInputError as exc:  # non-finite predictions: the weights diverged in the last step
+            raise TrainingError(f"validation after epoch {epoch}: {exc}; stopped, the last good checkpoint is "
+                                f"epoch {epoch - 1}") from None
+        record.update({
+            "val_ade_m": val["ade_m"]["mean"], "val_fde_m": val["fde_m"]["mean"],
+            "val_l2_1s_m": val["l2_1s_m"]["mean"], "val_l2_2s_m": val["l2_2s_m"]["mean"],
+            "val_l2_3s_m": val["l2_3s_m"]["mean"], "val": val,
+        })
+        record["wall_s"] = time.perf_counter() - started
+        if progress:
+            tqdm.write(f"{spec.name} epoch {epoch}/{train.epochs}: train loss {record['train_loss']:.4f}, "
+                       f"val ADE {record['val_ade_m']:.3f} m, FDE {record['val_fde_m']:.3f} m, "
+                       f"{record['samples_per_s']:.1f} samples/s", file=sys.stderr)
+    return {key: record[key] for key in EPOCH_FIELDS if key in record}
