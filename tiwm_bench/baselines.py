@@ -16,7 +16,7 @@ import numpy as np
 
 from tiwm_bench.metrics import MetricInputError, PlanningMetrics, per_step_l2_m, summarize_l2
 from tiwm_data.errors import ConfigError, ScenarioError
-from tiwm_data.samples import SampleSpec, future_poses_in_ego_frame_batch, sample_anchor_frames
+from tiwm_data.samples import SampleSpec, future_poses_in_ego_frame_batch, poses_in_anchor_frame, sample_anchor_frames
 from tiwm_data.scenario import EgoTrack, Scenario
 
 Baseline = Callable[[EgoTrack, np.ndarray, SampleSpec], np.ndarray]
@@ -54,12 +54,9 @@ def constant_velocity(ego: EgoTrack, anchors: np.ndarray, spec: SampleSpec = Sam
         ScenarioError: an anchor has no frame step_s before it, or lies outside the track.
     """
     anchors = _checked_anchors(ego, anchors, spec.step_frames)
-    previous = anchors - spec.step_frames
-    dx = ego.x_world_m[anchors] - ego.x_world_m[previous]
-    dy = ego.y_world_m[anchors] - ego.y_world_m[previous]
-    heading = ego.heading_world_rad[anchors]
-    cos_h, sin_h = np.cos(heading), np.sin(heading)
-    step_ego = np.stack([cos_h * dx + sin_h * dy, -sin_h * dx + cos_h * dy], axis=-1)  # (num_anchors, 2)
+    previous = (anchors - spec.step_frames)[:, None]
+    # the pose 0.5 s ago in the ego frame at t is -d
+    step_ego = -poses_in_anchor_frame(ego.x_world_m, ego.y_world_m, ego.heading_world_rad, anchors, previous)[:, 0, :2]
     k = np.arange(1, spec.future_steps + 1, dtype=np.float64)
     return k[None, :, None] * step_ego[:, None, :]
 

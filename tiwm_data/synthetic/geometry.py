@@ -5,11 +5,6 @@ from __future__ import annotations
 import numpy as np
 
 
-def wrap_angle(angle_rad: np.ndarray | float) -> np.ndarray | float:
-    """Wrap to (-pi, pi]."""
-    wrapped = np.pi - np.mod(np.pi - np.asarray(angle_rad), 2.0 * np.pi)
-    return float(wrapped) if np.ndim(wrapped) == 0 else wrapped
-
 
 def unit(heading_rad: float) -> np.ndarray:
     return np.array([np.cos(heading_rad), np.sin(heading_rad)])

@@ -14,8 +14,8 @@ import shapely
 
 from tiwm_data.constants import FRAME_INTERVAL_US
 from tiwm_data.scenario import AgentTracks, EgoTrack, MapFeature, Scenario, ScenarioMeta, TrafficLights
+from tiwm_data.samples import wrap_angle_rad
 from tiwm_data.synthetic.config import SyntheticConfig
-from tiwm_data.synthetic.geometry import wrap_angle
 from tiwm_data.synthetic.network import Network, build_network
 from tiwm_data.synthetic.signals import STATUS_NAMES
 from tiwm_data.synthetic.sim import DT_S, Recording, Simulation
@@ -80,7 +80,7 @@ class _Placement:
         return np.round(p[..., 0], 6), np.round(p[..., 1], 6)
 
     def heading(self, h: np.ndarray) -> np.ndarray:
-        return np.asarray(wrap_angle(np.asarray(h) + self.theta))
+        return np.asarray(wrap_angle_rad(np.asarray(h) + self.theta))
 
     def coords(self, xy: np.ndarray) -> np.ndarray:
         x, y = self.xy(xy[:, 0], xy[:, 1])

@@ -19,6 +19,9 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Point, Polygon
 
+from tiwm_data.boxes import box_corners
+from tiwm_data.samples import wrap_angle_rad
+
 from tiwm_data.synthetic.geometry import (
     arc_lengths,
     curvature,
@@ -30,7 +33,6 @@ from tiwm_data.synthetic.geometry import (
     slice_by_arc,
     tangent_headings,
     unit,
-    wrap_angle,
 )
 
 LANE_SPACING_M = 1.0
@@ -291,7 +293,7 @@ def _setbacks(rng: np.random.Generator, roads: list[_Road], num_nodes: int) -> d
         for idx, k in enumerate(order):
             best = 8.0
             for nb in (order[idx - 1], order[(idx + 1) % len(order)]):
-                alpha = abs(float(wrap_angle(heads[nb] - heads[k])))
+                alpha = abs(float(wrap_angle_rad(heads[nb] - heads[k])))
                 if alpha < np.deg2rad(50):
                     raise NetworkRejected("arms too close together")
                 if alpha > np.deg2rad(140):
@@ -367,7 +369,7 @@ def _build_once(rng: np.random.Generator) -> Network:
 
 def _classify_turns(in_heading: float, exits: list[tuple[int, float]]) -> dict[int, str]:
     """Turn type of each exit roadblock, from the heading change (left positive)."""
-    deltas = {rb: float(wrap_angle(h - in_heading)) for rb, h in exits}
+    deltas = {rb: float(wrap_angle_rad(h - in_heading)) for rb, h in exits}
     ordered = sorted(deltas, key=lambda rb: deltas[rb])
     turns = {}
     for rb in ordered:
@@ -446,7 +448,7 @@ def _mark_minor_approaches(arriving: list[tuple[int, int]], roadblocks: list[Roa
     best, best_pair = np.inf, None
     for i, (a, _) in enumerate(arriving):
         for b, _ in arriving[i + 1:]:
-            misalign = abs(abs(float(wrap_angle(heads[a] - heads[b]))) - np.pi)
+            misalign = abs(abs(float(wrap_angle_rad(heads[a] - heads[b]))) - np.pi)
             if misalign < best:
                 best, best_pair = misalign, (a, b)
     for rb, _ in arriving:
@@ -458,7 +460,7 @@ def _mark_minor_approaches(arriving: list[tuple[int, int]], roadblocks: list[Roa
 def _connector(ids: _Ids, index: int, a: Segment, b: Segment, turn: str) -> Segment:
     p0, p1 = a.xy[-1], b.xy[0]
     h0, h1 = float(a.heading_rad[-1]), float(b.heading_rad[0])
-    delta = abs(float(wrap_angle(h1 - h0)))
+    delta = abs(float(wrap_angle_rad(h1 - h0)))
     chord = float(np.hypot(*(p1 - p0)))
     if delta < 0.2:
         handle = chord / 3.0
@@ -591,17 +593,15 @@ def _parked_cars(rng: np.random.Generator, roads: list[_Road], refs: list[np.nda
                 length, width = float(rng.uniform(4.3, 5.3)), float(rng.uniform(1.8, 2.0))
                 p, h = point_at(ref, s + length / 2)
                 centre = p + side * (road.half_width_m + width / 2 + 0.3) * np.array([-np.sin(h), np.cos(h)])
-                heading = h if side < 0 else float(wrap_angle(h + np.pi))
+                heading = h if side < 0 else float(wrap_angle_rad(h + np.pi))
                 if rng.random() < 0.65:
                     box = _box_polygon(centre, heading, length, width)
                     if not box.intersects(drivable) and (walkways is None or not box.intersects(walkways)):
-                        cars.append(ParkedCar(float(centre[0]), float(centre[1]), float(wrap_angle(heading)),
+                        cars.append(ParkedCar(float(centre[0]), float(centre[1]), float(wrap_angle_rad(heading)),
                                               length, width))
                 s += length + float(rng.uniform(1.0, 4.0))
     return cars
 
 
 def _box_polygon(centre: np.ndarray, heading: float, length: float, width: float) -> Polygon:
-    c, s = np.cos(heading), np.sin(heading)
-    dx, dy = np.array([c, s]) * length / 2, np.array([-s, c]) * width / 2
-    return Polygon([centre + dx + dy, centre - dx + dy, centre - dx - dy, centre + dx - dy])
+    return Polygon(box_corners(centre[0], centre[1], heading, length, width))

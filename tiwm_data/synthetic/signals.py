@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tiwm_data.synthetic.geometry import wrap_angle
+from tiwm_data.samples import wrap_angle_rad
 from tiwm_data.synthetic.network import Junction, Network
 
 GREEN, YELLOW, RED = 0, 1, 2
@@ -57,7 +57,7 @@ class SignalProgram:
 def _opposite_pair(approaches: list[int], heads: dict[int, float]) -> list[int]:
     """The two approaches closest to facing each other."""
     best = min(((a, b) for i, a in enumerate(approaches) for b in approaches[i + 1:]),
-               key=lambda p: abs(abs(float(wrap_angle(heads[p[0]] - heads[p[1]]))) - np.pi))
+               key=lambda p: abs(abs(float(wrap_angle_rad(heads[p[0]] - heads[p[1]]))) - np.pi))
     return list(best)
 
 
