@@ -19,7 +19,7 @@ from tiwm_data.raster_cache import (
     build_raster_cache,
     cache_path,
     cached_frames,
-    decode_frame,
+    decode_frames,
     encode_frame,
     open_raster_cache,
 )
@@ -56,7 +56,7 @@ def test_frame_encoding_is_lossless(config: RasterConfig) -> None:
     else:
         frame = rng.choice(np.array([0.0, 0.5, 1.0], np.float32), size=config.shape)
         encoding = "halves"
-    decoded = decode_frame(encode_frame(frame, encoding), encoding, config.shape)
+    decoded = decode_frames([encode_frame(frame, encoding)], encoding, config.shape)[0]
     assert decoded.dtype == frame.dtype and np.array_equal(decoded, frame)
 
 

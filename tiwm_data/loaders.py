@@ -26,7 +26,14 @@ from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import ConfigError, DatasetError
 from tiwm_data.raster import RasterConfig, ScenarioRasterizer
 from tiwm_data.raster_cache import decode_frames, open_raster_cache, packed_frames
-from tiwm_data.samples import SampleSpec, poses_in_anchor_frame, sample_anchor_frames
+from tiwm_data.samples import (
+    SampleSpec,
+    future_frame_indices,
+    history_frame_indices,
+    input_frame_indices,
+    poses_in_anchor_frame,
+    sample_anchor_frames,
+)
 from tiwm_data.tables import scenarios_from_tables
 
 SOURCES = ("auto", "cache", "onthefly")
@@ -92,7 +99,6 @@ class RasterSampleDataset(TorchDataset):
         ego = dataset.read_table("ego", columns=["x_world_m", "y_world_m", "heading_world_rad"])
         x, y, h = (ego[c].to_numpy() for c in ("x_world_m", "y_world_m", "heading_world_rad"))
         starts = np.concatenate([[0], np.cumsum(scen["num_frames"])])
-        step = self.spec.step_frames
         ids, parts, anchors, history, targets = [], [], [], [], []
         for i, (sid, n, s) in enumerate(zip(scen["scenario_id"], scen["num_frames"], scen["split"])):
             if split != "all" and s != split:
@@ -101,8 +107,8 @@ class RasterSampleDataset(TorchDataset):
             if a.size == 0:
                 continue
             sl = slice(starts[i], starts[i + 1])
-            past = a[:, None] + np.arange(-(self.spec.history_frames - 1), 1) * step
-            future = a[:, None] + np.arange(1, self.spec.future_steps + 1) * step
+            past = history_frame_indices(a, self.spec)
+            future = future_frame_indices(a, self.spec)
             history.append(poses_in_anchor_frame(x[sl], y[sl], h[sl], a, past))
             targets.append(poses_in_anchor_frame(x[sl], y[sl], h[sl], a, future))
             ids.extend([sid] * a.size)
@@ -121,8 +127,7 @@ class RasterSampleDataset(TorchDataset):
 
     def input_frames(self, index: int) -> np.ndarray:
         """Frame indices of the sample's rasters, (history_frames + 1,)."""
-        a, step = int(self.anchor_frames[index]), self.spec.step_frames
-        return np.concatenate([a + np.arange(-(self.spec.history_frames - 1), 1) * step, [a + step]])
+        return input_frame_indices(int(self.anchor_frames[index]), self.spec)
 
     def rasters(self, index: int) -> np.ndarray:
         """The sample's frames as the rasterizer makes them: (history_frames + 1, *frame shape)."""

@@ -37,7 +37,7 @@ from tiwm_data.dataset import Dataset, open_dataset
 from tiwm_data.errors import DatasetError, OutputDirError
 from tiwm_data.executors import Executor, get_executor
 from tiwm_data.raster import RasterConfig, ScenarioRasterizer
-from tiwm_data.samples import SampleSpec, sample_anchor_frames
+from tiwm_data.samples import SampleSpec, input_frame_indices, sample_anchor_frames
 from tiwm_data.tables import scenarios_from_tables
 from tiwm_data.writer import FileRecord, atomic_write_bytes, atomic_write_json, is_temp_name, sha256_file
 
@@ -56,11 +56,7 @@ def cache_path(dataset_root: str | Path, config: RasterConfig) -> Path:
 
 def cached_frames(num_frames: int, spec: SampleSpec = SampleSpec()) -> np.ndarray:
     """Frames any sample of a scenario reads: its 4 history frames and the frame at t + step."""
-    anchors = sample_anchor_frames(num_frames, spec)
-    if anchors.size == 0:
-        return np.zeros(0, np.int64)
-    offsets = np.concatenate([-spec.step_frames * np.arange(spec.history_frames - 1, -1, -1), [spec.step_frames]])
-    return np.unique((anchors[:, None] + offsets[None, :]).ravel())
+    return np.unique(input_frame_indices(sample_anchor_frames(num_frames, spec), spec))
 
 
 def encoding_for(config: RasterConfig) -> str:
@@ -98,11 +94,6 @@ def packed_frames(blobs: list[bytes], shape: tuple[int, ...]) -> np.ndarray:
         raise ValueError(f"packed frames need a width that is a multiple of 8, got shape {shape}")
     packed = b"".join(_CODEC.decompress(b, decompressed_size=count // 8, asbytes=True) for b in blobs)
     return np.frombuffer(packed, np.uint8).reshape(len(blobs), *shape[:-1], shape[-1] // 8).copy()
-
-
-def decode_frame(blob: bytes, encoding: str, shape: tuple[int, ...]) -> np.ndarray:
-    """One frame of `decode_frames`."""
-    return decode_frames([blob], encoding, shape)[0]
 
 
 def _part_metadata(config: RasterConfig, frame_shape: tuple[int, ...], frame_dtype: str) -> dict[bytes, bytes]:

@@ -115,15 +115,28 @@ def sample_anchor_frames(num_frames: int, spec: SampleSpec = SampleSpec()) -> np
     return np.arange(first, last + 1, spec.stride_frames, dtype=np.int64)
 
 
-def history_frame_indices(anchor: int, spec: SampleSpec = SampleSpec()) -> np.ndarray:
-    """Input frames of the sample at `anchor`, oldest first (t-1.5, t-1.0, t-0.5, t). int64 (history_frames,)."""
+def history_frame_indices(anchor: int | np.ndarray, spec: SampleSpec = SampleSpec()) -> np.ndarray:
+    """History frames of the sample at `anchor`, oldest first (t-1.5, t-1.0, t-0.5, t).
+
+    int64 (history_frames,) for one anchor, (num_anchors, history_frames) for an array of anchors.
+    """
     offsets = np.arange(-(spec.history_frames - 1), 1, dtype=np.int64) * spec.step_frames
-    return int(anchor) + offsets
+    return np.asarray(anchor, dtype=np.int64)[..., None] + offsets
 
 
-def future_frame_indices(anchor: int, spec: SampleSpec = SampleSpec()) -> np.ndarray:
-    """Frames of the target poses of the sample at `anchor` (t+0.5 ... t+3.0 s). int64 (future_steps,)."""
-    return int(anchor) + np.arange(1, spec.future_steps + 1, dtype=np.int64) * spec.step_frames
+def input_frame_indices(anchor: int | np.ndarray, spec: SampleSpec = SampleSpec()) -> np.ndarray:
+    """Frames whose rasters a sample reads: its history and the frame at t + step (the target of
+    the intent loss). int64 (..., history_frames + 1), shaped like `history_frame_indices`."""
+    history = history_frame_indices(anchor, spec)
+    return np.concatenate([history, history[..., -1:] + spec.step_frames], axis=-1)
+
+
+def future_frame_indices(anchor: int | np.ndarray, spec: SampleSpec = SampleSpec()) -> np.ndarray:
+    """Frames of the target poses of the sample at `anchor` (t+0.5 ... t+3.0 s).
+
+    int64 (future_steps,) for one anchor, (num_anchors, future_steps) for an array of anchors.
+    """
+    return np.asarray(anchor, dtype=np.int64)[..., None] + np.arange(1, spec.future_steps + 1, dtype=np.int64) * spec.step_frames
 
 
 def future_poses_in_ego_frame_batch(
@@ -154,7 +167,7 @@ def future_poses_in_ego_frame_batch(
                 f"ego: anchor frame {anchor} needs frames {anchor}..{anchor + spec.future_span_frames}"
                 f" but the track has {num_frames} frames"
             )
-    future = anchors[:, None] + np.arange(1, spec.future_steps + 1, dtype=np.int64) * spec.step_frames
+    future = future_frame_indices(anchors, spec)
     return poses_in_anchor_frame(ego.x_world_m, ego.y_world_m, ego.heading_world_rad, anchors, future)
 
 
@@ -169,7 +182,7 @@ def history_poses_in_ego_frame_batch(
     anchors = np.asarray(anchors, dtype=np.int64).reshape(-1)
     if anchors.size and (anchors.min() < spec.history_span_frames or anchors.max() >= len(ego)):
         raise ScenarioError(f"ego: anchors need {spec.history_span_frames} frames of history inside the track")
-    past = anchors[:, None] + np.arange(-(spec.history_frames - 1), 1, dtype=np.int64) * spec.step_frames
+    past = history_frame_indices(anchors, spec)
     return poses_in_anchor_frame(ego.x_world_m, ego.y_world_m, ego.heading_world_rad, anchors, past)
 
 

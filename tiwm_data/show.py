@@ -16,7 +16,7 @@ from matplotlib.patches import Patch  # noqa: E402
 from tiwm_data.dataset import Dataset  # noqa: E402
 from tiwm_data.errors import ConfigError, DatasetError  # noqa: E402
 from tiwm_data.raster import RasterConfig, ScenarioRasterizer, pixel_from_ego  # noqa: E402
-from tiwm_data.samples import SampleSpec, poses_in_anchor_frame  # noqa: E402
+from tiwm_data.samples import SampleSpec, input_frame_indices, poses_in_anchor_frame  # noqa: E402
 from tiwm_data.scenario import Scenario  # noqa: E402
 from tiwm_data.tables import scenarios_from_tables  # noqa: E402
 from tiwm_data.writer import atomic_write_bytes  # noqa: E402
@@ -124,7 +124,7 @@ def render_sample_strip(scenario: Scenario, anchor: int, config: RasterConfig,
                         spec: SampleSpec = SampleSpec()) -> plt.Figure:
     """The five frames of the sample at `anchor`: t-1.5, t-1.0, t-0.5, t (inputs) and t+0.5 s (intent target)."""
     step = spec.step_frames
-    frames = np.concatenate([anchor + np.arange(-(spec.history_frames - 1), 1) * step, [anchor + step]])
+    frames = input_frame_indices(anchor, spec)
     _check_frames(scenario, np.concatenate([frames, [anchor + spec.future_span_frames]]))
     rasters = ScenarioRasterizer(scenario, config).frames(frames)
     fig, axes = plt.subplots(1, len(frames), figsize=(3.0 * len(frames) + 1.6, 3.4), dpi=120)
