@@ -6,17 +6,8 @@ import dataclasses
 
 import numpy as np
 import pytest
-from factories import make_scenario
 
-from tiwm_bench.baselines import (
-    BASELINES,
-    constant_velocity,
-    evaluate_baseline,
-    get_baseline,
-    plan_scenario,
-    stationary,
-)
-from tiwm_bench.metrics import MetricInputError
+from tiwm_bench.baselines import BASELINES, constant_velocity, get_baseline, stationary
 from tiwm_data.errors import ConfigError, ScenarioError
 from tiwm_data.samples import SampleSpec, future_poses_in_ego_frame_batch, sample_anchor_frames, wrap_angle_rad
 from tiwm_data.scenario import EgoTrack
@@ -149,40 +140,3 @@ def test_registry() -> None:
     assert get_baseline("stationary") is stationary
     with pytest.raises(ConfigError, match="baseline: unknown name 'mlp'; known: constant-velocity, stationary"):
         get_baseline("mlp")
-
-
-def test_evaluate_baseline_closed_form() -> None:
-    # make_scenario drives straight east at 10 m/s: constant velocity is perfect, stationary errs 5 m per 0.5 s.
-    scenarios = [make_scenario(f"s-{i}", num_frames=101, seed=i) for i in range(3)]
-    plans = plan_scenario(scenarios[0], stationary)
-    assert plans.scenario_id == "s-0" and plans.anchors.tolist() == [30, 40]
-    np.testing.assert_allclose(plans.gt_xy_m[0, :, 0], 5.0 * np.arange(1, 7), atol=1e-9)
-
-    cv = evaluate_baseline(scenarios, constant_velocity)
-    assert cv.num_samples == 6
-    assert cv.ade_m.mean == pytest.approx(0.0, abs=1e-9) and cv.fde_m.mean == pytest.approx(0.0, abs=1e-9)
-
-    still = evaluate_baseline(iter(scenarios), stationary)
-    expected = {"l2_1s_m": 10.0, "l2_2s_m": 20.0, "l2_3s_m": 30.0, "ade_m": 20.0, "fde_m": 30.0,
-                "l2_avg_1s_m": 7.5, "l2_avg_2s_m": 12.5, "l2_avg_3s_m": 17.5, "ade_all_steps_m": 17.5}
-    for name, value in expected.items():
-        assert getattr(still, name).mean == pytest.approx(value), name
-        assert getattr(still, name).std == pytest.approx(0.0, abs=1e-9), name
-
-
-def test_evaluate_baseline_at_another_frame_rate() -> None:
-    # The same ego rows declared at 10 Hz: 5 m/s, samples cut every 5 frames.
-    scenario = make_scenario(num_frames=101)
-    meta = dataclasses.replace(scenario.meta, frame_interval_us=100_000)
-    scenario = dataclasses.replace(scenario, meta=meta)
-    plans = plan_scenario(scenario, stationary)
-    assert plans.anchors.tolist() == list(range(15, 71, 5))
-    metrics = evaluate_baseline([scenario], stationary)
-    assert metrics.fde_m.mean == pytest.approx(15.0)
-
-
-def test_evaluate_baseline_without_samples() -> None:
-    with pytest.raises(MetricInputError, match=r"no samples to score in 2 scenarios \(a sample needs 91 frames\)"):
-        evaluate_baseline([make_scenario("a", num_frames=90), make_scenario("b", num_frames=8)], constant_velocity)
-    with pytest.raises(MetricInputError, match="no samples to score in 0 scenarios"):
-        evaluate_baseline([], stationary)

@@ -42,7 +42,7 @@ def test_stationary_on_val_table_and_json(dataset_dir: Path, tmp_path: Path,
     out_json = tmp_path / "stationary.json"
     code, out, err = _run(capsys, "baseline", "stationary", "--data", str(dataset_dir), "--json", str(out_json))
     assert code == 0, err
-    assert "split     val, 2 samples" in out
+    assert "split     val, 2 samples, top-1 by weight of 1 mode" in out
     # 10 m/s straight ahead, plan stays put: e_k = 5 k metres.
     assert _row(out, "ADE  (MAX: mean of L2@1,2,3 s)") == ["20.000", "±", "0.000"]
     assert _row(out, "FDE  (MAX: L2@3 s)") == ["30.000", "±", "0.000"]
@@ -50,14 +50,22 @@ def test_stationary_on_val_table_and_json(dataset_dir: Path, tmp_path: Path,
     assert _row(out, "L2@2s  AVG") == ["12.500", "±", "0.000"]
     assert _row(out, "ADE  all steps") == ["17.500", "±", "0.000"]
 
+    assert _row(out, "minADE_K  (best of K)") == ["17.500", "±", "0.000"]
+    # The pedestrian walking west reaches the front of the ego left standing at frame 40 by frame 100
+    # (x0 + 30 - 0.06·100 - 0.3 < x0 + 20 + 4.049), not the one left at frame 30: one sample of two.
+    assert _row(out, "collision@3s  MAX") == ["50.00", "%"]
+    assert _row(out, "collision@2s  MAX") == ["0.00", "%"]
+
     report = json.loads(out_json.read_text())
+    assert report["format"] == "tiwm-eval-1" and report["kind"] == "baseline"
     assert report["planner"] == "stationary" and report["split"] == "val"
-    assert report["dataset"] == str(dataset_dir) and len(report["content_hash"]) == 64
+    assert report["dataset"]["path"] == str(dataset_dir) and len(report["dataset"]["content_hash"]) == 64
     assert report["protocol"] == {"step_s": 0.5, "future_steps": 6, "horizons_s": [1.0, 2.0, 3.0]}
     metrics = report["metrics"]
     assert metrics["num_samples"] == 2
     assert metrics["l2_3s_m"] == metrics["fde_m"] == {"mean": pytest.approx(30.0), "std": pytest.approx(0.0)}
     assert metrics["l2_avg_1s_m"]["mean"] == pytest.approx(7.5)
+    assert metrics["collision"]["max_3s"] == 0.5 and metrics["num_modes"] == 1
     assert [p.name for p in tmp_path.iterdir()] == ["stationary.json"]  # no temporary left behind
 
 

@@ -24,12 +24,7 @@ from tiwm_bench.train import (
     read_metrics,
     train_variant,
 )
-from tiwm_data.build import build_dataset
 from tiwm_data.errors import ConfigError, OutputDirError
-from tiwm_data.raster import RasterConfig
-from tiwm_data.raster_cache import build_raster_cache
-from tiwm_data.synthetic.config import SyntheticConfig
-from tiwm_data.synthetic.source import SyntheticSource
 
 # Small enough for seconds per run: 2 steps of 32 per epoch, 16 validation samples.
 LIMITS: dict[str, Any] = {"max_train_samples": 64, "max_val_samples": 16, "progress": False}
@@ -37,13 +32,8 @@ VARIANT = "future-intent"  # both loss terms
 
 
 @pytest.fixture(scope="module")
-def dataset_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """10 synthetic scenarios (128 train and 32 val samples) with a tiwm6 raster cache."""
-    out = tmp_path_factory.mktemp("train") / "synth"
-    config = SyntheticConfig(num_scenarios=10, logs_per_part=1, val_every_n_logs=2)
-    build_dataset(SyntheticSource(config), out, executor="sequential", progress=False)
-    build_raster_cache(out, RasterConfig(), executor="sequential", progress=False)
-    return out
+def dataset_dir(small_synth: Path) -> Path:
+    return small_synth
 
 
 @pytest.fixture(scope="module")

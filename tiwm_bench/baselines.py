@@ -8,16 +8,14 @@ A baseline reads only frames <= t of the track.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
-from dataclasses import dataclass, replace
+from collections.abc import Callable
 from typing import Final
 
 import numpy as np
 
-from tiwm_bench.metrics import MetricInputError, PlanningMetrics, per_step_l2_m, summarize_l2
 from tiwm_data.errors import ConfigError, ScenarioError
-from tiwm_data.samples import SampleSpec, future_poses_in_ego_frame_batch, poses_in_anchor_frame, sample_anchor_frames
-from tiwm_data.scenario import EgoTrack, Scenario
+from tiwm_data.samples import SampleSpec, poses_in_anchor_frame
+from tiwm_data.scenario import EgoTrack
 
 Baseline = Callable[[EgoTrack, np.ndarray, SampleSpec], np.ndarray]
 
@@ -83,60 +81,3 @@ def get_baseline(name: str) -> Baseline:
         return BASELINES[name]
     except KeyError:
         raise ConfigError(f"baseline: unknown name {name!r}; known: {', '.join(sorted(BASELINES))}") from None
-
-
-@dataclass(frozen=True)
-class ScenarioPlans:
-    """The samples of one scenario, planned by a baseline.
-
-    Attributes:
-        scenario_id: the scenario.
-        anchors: int64 (num_samples,) anchor frames.
-        pred_xy_m: float64 (num_samples, future_steps, 2) planned x, y (ego frame at each anchor).
-        gt_xy_m: float64 (num_samples, future_steps, 2) logged future x, y (same frame).
-    """
-
-    scenario_id: str
-    anchors: np.ndarray
-    pred_xy_m: np.ndarray
-    gt_xy_m: np.ndarray
-
-
-def plan_scenario(scenario: Scenario, baseline: Baseline, spec: SampleSpec = SampleSpec()) -> ScenarioPlans:
-    """Every sample of one scenario (anchors from `sample_anchor_frames`), with plan and target.
-
-    The result may hold no sample (a scenario too short). A scenario whose frame interval differs
-    from `spec.frame_interval_us` is cut with the same step and stride in seconds at its own rate.
-    """
-    meta = scenario.meta
-    if meta.frame_interval_us != spec.frame_interval_us:
-        spec = replace(spec, frame_interval_us=meta.frame_interval_us)
-    anchors = sample_anchor_frames(len(scenario.ego), spec)
-    gt = future_poses_in_ego_frame_batch(scenario.ego, anchors, spec)[..., :2]
-    pred = baseline(scenario.ego, anchors, spec)
-    return ScenarioPlans(meta.scenario_id, anchors, pred, gt)
-
-
-def evaluate_baseline(
-    scenarios: Iterable[Scenario], baseline: Baseline, spec: SampleSpec = SampleSpec()
-) -> PlanningMetrics:
-    """Plan every sample of `scenarios` with `baseline` and score it (MAX, AVG and all-step ADE).
-
-    Only the per-waypoint errors (num_samples, future_steps) are kept in memory.
-
-    Raises:
-        MetricInputError: there is no sample at all, or the spec's waypoints do not reach 3 s.
-    """
-    errors: list[np.ndarray] = []
-    num_scenarios = 0
-    for scenario in scenarios:
-        num_scenarios += 1
-        plans = plan_scenario(scenario, baseline, spec)
-        errors.append(per_step_l2_m(plans.pred_xy_m, plans.gt_xy_m))
-    stacked = np.concatenate(errors) if errors else np.zeros((0, spec.future_steps))
-    if stacked.shape[0] == 0:
-        needed = spec.history_span_frames + spec.future_span_frames + 1
-        raise MetricInputError(
-            f"scenarios: no samples to score in {num_scenarios} scenarios (a sample needs {needed} frames)"
-        )
-    return summarize_l2(stacked, float(spec.step_s))

@@ -8,27 +8,25 @@ Exit codes: 0 success; 2 bad input (any TiwmError or bad option), printed as one
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from tiwm_bench.baselines import BASELINES, evaluate_baseline, get_baseline
-from tiwm_bench.metrics import PROTOCOL_HORIZONS_S, MetricInputError
+from tiwm_bench.baselines import BASELINES
 from tiwm_bench.profiles import PROFILE_NAMES
 from tiwm_bench.variants import VARIANT_NAMES
 from tiwm_data.console import OneLineParser, report_error
-from tiwm_data.dataset import Dataset, open_dataset
 from tiwm_data.errors import OutputDirError, TiwmError
-from tiwm_data.samples import SampleSpec
-from tiwm_data.scenario import Scenario
+from tiwm_data.writer import atomic_write_json
 
 PROG = "tiwm-bench"
 SPLIT_CHOICES = ("val", "train", "all")
+ALL_ABLATIONS = "all-ablations"
+MLP_BASELINE = "mlp-ego-history"
+RUN_CHOICES = (*VARIANT_NAMES, ALL_ABLATIONS, MLP_BASELINE)
 
-# (label, PlanningMetrics field) in table order.
+# (label, metrics field) in table order; metres, mean ± std over samples.
 TABLE_ROWS: tuple[tuple[str, str], ...] = (
     ("ADE  (MAX: mean of L2@1,2,3 s)", "ade_m"),
     ("FDE  (MAX: L2@3 s)", "fde_m"),
@@ -39,70 +37,42 @@ TABLE_ROWS: tuple[tuple[str, str], ...] = (
     ("L2@2s  AVG", "l2_avg_2s_m"),
     ("L2@3s  AVG", "l2_avg_3s_m"),
     ("ADE  all steps", "ade_all_steps_m"),
+    ("minADE_K  (best of K)", "min_ade_m"),
+    ("minFDE_K  (best of K)", "min_fde_m"),
+)
+# (label, collision field): fractions of samples, printed in percent.
+COLLISION_ROWS: tuple[tuple[str, str], ...] = (
+    ("collision@1s  MAX", "max_1s"), ("collision@2s  MAX", "max_2s"), ("collision@3s  MAX", "max_3s"),
+    ("collision@1s  AVG", "avg_1s"), ("collision@2s  AVG", "avg_2s"), ("collision@3s  AVG", "avg_3s"),
 )
 
 
-def split_scenarios(dataset: Dataset, split: str) -> Iterator[Scenario]:
-    """The dataset's scenarios of `split` ("train", "val" or "all"), part by part."""
-    for scenario in dataset.iter_scenarios():
-        if split == "all" or scenario.meta.split == split:
-            yield scenario
-
-
-def score_baseline(data_dir: Path, name: str, split: str, spec: SampleSpec = SampleSpec()) -> dict[str, Any]:
-    """Score baseline `name` on the samples of `split` in the dataset at `data_dir`; JSON-ready report."""
-    baseline = get_baseline(name)
-    dataset = open_dataset(data_dir)
-    try:
-        metrics = evaluate_baseline(split_scenarios(dataset, split), baseline, spec)
-    except MetricInputError as exc:
-        raise MetricInputError(f"{dataset.path} split {split!r}: {exc}") from None
-    return {
-        "planner": name,
-        "dataset": str(dataset.path),
-        "content_hash": dataset.content_hash,
-        "split": split,
-        "protocol": {
-            "step_s": float(spec.step_s),
-            "future_steps": spec.future_steps,
-            "horizons_s": list(PROTOCOL_HORIZONS_S),
-        },
-        "metrics": metrics.to_dict(),
-    }
-
-
-def format_report(report: dict[str, Any]) -> list[str]:
-    """The report as a small text table (mean ± std over samples, metres)."""
-    metrics = report["metrics"]
-    lines = [
-        f"planner   {report['planner']}",
-        f"dataset   {report['dataset']} (content hash {report['content_hash'][:12]})",
-        f"split     {report['split']}, {metrics['num_samples']} samples",
-        "",
-        f"{'metric':<32} {'mean ± std [m]':>17}",
-    ]
+def format_report(document: dict[str, Any]) -> list[str]:
+    """An eval document (`tiwm_bench.eval_run`) as a small text table."""
+    metrics = document["metrics"]
+    dataset = document["dataset"]
+    lines = [f"planner   {document['planner']}"
+             + (f" (epoch {document['checkpoint_epoch']}, seed {document['seed']})" if document["seed"] is not None
+                else ""),
+             f"dataset   {dataset['path']} (content hash {dataset['content_hash'][:12]})",
+             f"split     {document['split']}, {metrics['num_samples']} samples, "
+             f"top-1 by weight of {metrics['num_modes']} mode{'s' if metrics['num_modes'] != 1 else ''}",
+             "",
+             f"{'metric':<32} {'mean ± std [m]':>17}"]
     for label, field in TABLE_ROWS:
         lines.append(f"{label:<32} {metrics[field]['mean']:>8.3f} ± {metrics[field]['std']:.3f}")
+    for label, field in COLLISION_ROWS:
+        lines.append(f"{label:<32} {100.0 * metrics['collision'][field]:>8.2f} %")
     return lines
 
 
-def write_json(path: Path, document: dict[str, Any]) -> None:
-    """Write `document` to `path` through a temporary file; OutputDirError if it cannot be written."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        tmp.write_text(json.dumps(document, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-        os.replace(tmp, path)
-    except OSError as exc:
-        if tmp.parent.is_dir():
-            tmp.unlink(missing_ok=True)
-        raise OutputDirError(f"{path}: cannot write ({exc.strerror or exc})") from None
-
-
 def _cmd_baseline(args: argparse.Namespace) -> int:
-    report = score_baseline(args.data, args.name, args.split)
+    from tiwm_bench.eval_run import evaluate_reference
+
+    document = evaluate_reference(args.name, args.data, split=args.split)
     if args.json is not None:
-        write_json(args.json, report)
-    print("\n".join(format_report(report)))
+        atomic_write_json(args.json, document)
+    print("\n".join(format_report(document)))
     return 0
 
 
@@ -123,29 +93,112 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _note_raster_source(data: Path) -> None:
+    """Say so when training or scoring will rasterize on the fly (slower) for want of a cache."""
+    from tiwm_data.dataset import open_dataset
+    from tiwm_data.raster_cache import open_raster_cache
+    from tiwm_data.raster_config import RasterConfig
+
+    if open_raster_cache(open_dataset(data), RasterConfig()) is None:
+        print(f"{PROG}: note: {data} has no tiwm6 raster cache; rasterizing on the fly (slower). "
+              f"`tiwm-data raster {data}` builds it once.", file=sys.stderr)
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
-    # Imported here: torch is only needed by the commands that train.
+    if args.variant == MLP_BASELINE:
+        return _run_mlp(args)
+    _note_raster_source(args.data)
+    if args.variant == ALL_ABLATIONS:
+        from tiwm_bench.ablations import run_all_ablations
+
+        result = run_all_ablations(args.data, args.profile, args.out, seeds=args.seeds, seed=args.seed,
+                                   epochs=args.epochs, resume=args.resume, overwrite=args.overwrite,
+                                   progress=not args.no_progress, num_workers=args.workers)
+        print((Path(result["report_dir"]) / "report.md").read_text(encoding="utf-8"))
+        print(f"report    {result['report_dir']}  ({result['wall_s']:.0f} s)")
+        return 0
+    from tiwm_bench.profiles import get_profile
     from tiwm_bench.train import train_variant
 
-    result = train_variant(args.data, args.variant, args.profile, args.out, epochs=args.epochs, seed=args.seed,
-                           resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress,
-                           num_workers=args.workers)
-    final = result.final
-    if "val_ade_m" not in final:  # a non-zero rank under torchrun: rank 0 reports
-        return 0
-    done = "already complete" if result.start_epoch >= result.epochs else (
-        f"resumed, epochs {result.start_epoch + 1}-{result.epochs}" if result.start_epoch
-        else f"{result.epochs} epoch{'s' if result.epochs != 1 else ''}")
-    print(f"run       {result.run_dir} ({result.variant}, profile {result.profile}, {done})")
-    print(f"val ADE   {final['val_ade_m']:.3f} m  (MAX protocol, highest-weight mode)")
-    print(f"val FDE   {final['val_fde_m']:.3f} m")
+    first = args.seed if args.seed is not None else get_profile(args.profile).train.seed
+    seeds = [args.seed] if args.seeds == 1 else [first + i for i in range(args.seeds)]
+    for seed in seeds:
+        run_dir = args.out if args.seeds == 1 else args.out / f"seed-{seed}"
+        result = train_variant(args.data, args.variant, args.profile, run_dir, epochs=args.epochs, seed=seed,
+                               resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress,
+                               num_workers=args.workers)
+        final = result.final
+        if "val_ade_m" not in final:  # a non-zero rank under torchrun: rank 0 reports
+            continue
+        done = "already complete" if result.start_epoch >= result.epochs else (
+            f"resumed, epochs {result.start_epoch + 1}-{result.epochs}" if result.start_epoch
+            else f"{result.epochs} epoch{'s' if result.epochs != 1 else ''}")
+        print(f"run       {result.run_dir} ({result.variant}, profile {result.profile}, {done})")
+        print(f"val ADE   {final['val_ade_m']:.3f} m  (MAX protocol, highest-weight mode)")
+        print(f"val FDE   {final['val_fde_m']:.3f} m")
+    return 0
+
+
+def _run_mlp(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from tiwm_bench.mlp_baseline import MLPBaselineConfig, train_mlp_baseline
+
+    config = MLPBaselineConfig()
+    overrides = {k: v for k, v in (("seed", args.seed), ("epochs", args.epochs)) if v is not None}
+    result = train_mlp_baseline(args.data, args.out, replace(config, **overrides), resume=args.resume,
+                                overwrite=args.overwrite)
+    print(f"run       {args.out} ({MLP_BASELINE})")
+    print(f"val ADE   {result['final']['val_ade_m']:.3f} m  (MAX protocol)")
+    return 0
+
+
+def _run_dirs(root: Path) -> list[Path]:
+    """`root` if it is a run directory, else every run directory below it (sorted)."""
+    if (root / "run.json").is_file():
+        return [root]
+    found = sorted(path.parent for path in root.rglob("run.json"))
+    if not found:
+        raise OutputDirError(f"{root}: no run directory (run.json) here or below; "
+                             f"train one with `{PROG} run`")
+    return found
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from tiwm_bench.eval_run import evaluate_run
+
+    _note_raster_source(args.data)
+    for index, run_dir in enumerate(_run_dirs(args.run_path)):
+        document = evaluate_run(run_dir, args.data, split=args.split, checkpoint=args.checkpoint,
+                                num_workers=args.workers)
+        if index:
+            print()
+        print(f"run       {run_dir}")
+        print("\n".join(format_report(document)))
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from tiwm_bench.report import write_report
+
+    epochs = None
+    if args.epochs is not None:
+        try:
+            epochs = [int(text) for text in args.epochs.split(",") if text.strip()]
+        except ValueError:
+            raise OutputDirError(f"--epochs: expected comma-separated epochs like 1,10,100, got {args.epochs!r}") \
+                from None
+    report_dir = write_report(args.run_dir, out_dir=args.out, long_run=args.long, table2_epochs=epochs)
+    print((Path(report_dir) / "report.md").read_text(encoding="utf-8"))
+    print(f"report    {report_dir}")
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(
         prog=PROG,
-        description="Score planners on a tiwm dataset (open-loop L2, MAX and AVG protocols).",
+        description="Train TIWM variants and baselines on a tiwm dataset and score them "
+                    "(open-loop L2 under the MAX and AVG protocols, best-of-K, collision rate).",
         epilog="exit status: 0 ok, 2 bad input or error (one line on stderr)",
     )
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -157,21 +210,42 @@ def build_parser() -> argparse.ArgumentParser:
     baseline.add_argument("--json", type=Path, default=None, metavar="OUT", help="also write the report as JSON")
     baseline.set_defaults(run=_cmd_baseline)
 
-    run = commands.add_parser("run", help="train one TIWM variant (checkpoint every epoch, resumable)")
-    run.add_argument("variant", choices=VARIANT_NAMES, metavar="VARIANT",
-                     help=f"which variant: {', '.join(VARIANT_NAMES)}")
+    run = commands.add_parser("run", help="train a TIWM variant, the MLP baseline, or all-ablations "
+                                          "(every variant and baseline, scored, with the report)")
+    run.add_argument("variant", choices=RUN_CHOICES, metavar="VARIANT",
+                     help=f"what to train: {', '.join(RUN_CHOICES)}")
     run.add_argument("--data", required=True, type=Path, help="dataset directory")
     run.add_argument("--profile", choices=PROFILE_NAMES, default="cpu",
                      help=f"model + training profile: {', '.join(PROFILE_NAMES)} (default cpu)")
     run.add_argument("--out", required=True, type=Path, help="run directory")
     run.add_argument("--epochs", type=_positive_int, default=None, help="override the profile's epochs")
     run.add_argument("--seed", type=_non_negative_int, default=None, help="override the profile's seed")
+    run.add_argument("--seeds", type=_positive_int, default=1,
+                     help="train each variant with this many seeds (seed, seed+1, ...; runs in OUT/.../seed-S)")
     existing = run.add_mutually_exclusive_group()
     existing.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     existing.add_argument("--overwrite", action="store_true", help="replace the run in --out")
     run.add_argument("--workers", type=_non_negative_int, default=0, help="DataLoader worker processes (default 0)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.set_defaults(run=_cmd_run)
+
+    evaluate = commands.add_parser("eval", help="score a trained run (or every run below a directory): "
+                                                "MAX/AVG L2, ADE/FDE, minADE_K, collision; writes eval.json")
+    evaluate.add_argument("run_path", type=Path, metavar="RUN", help="run directory, or a directory of runs")
+    evaluate.add_argument("--data", required=True, type=Path, help="dataset directory")
+    evaluate.add_argument("--split", choices=SPLIT_CHOICES, default="val", help="samples to score (default val)")
+    evaluate.add_argument("--checkpoint", type=_positive_int, default=None, metavar="EPOCH",
+                          help="score this epoch's checkpoint (default the last; writes eval-epoch-NNN.json)")
+    evaluate.add_argument("--workers", type=_non_negative_int, default=0, help="DataLoader worker processes")
+    evaluate.set_defaults(run=_cmd_eval)
+
+    report = commands.add_parser("report", help="Table I/II (md, csv, json) and Fig. 2/3 (png) from scored runs")
+    report.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="an all-ablations directory or a run")
+    report.add_argument("--out", type=Path, default=None, help="report directory (default RUN_DIR/report)")
+    report.add_argument("--long", type=Path, default=None, metavar="RUN",
+                        help="the long run for Fig. 3 (default: the best variant's run in RUN_DIR)")
+    report.add_argument("--epochs", default=None, metavar="E1,E2,...", help="Table II epochs (default: chosen)")
+    report.set_defaults(run=_cmd_report)
     return parser
 
 

@@ -42,9 +42,11 @@ def _as_float_array(values: Any, name: str) -> np.ndarray:
     return array
 
 
-def _check_finite(array: np.ndarray, name: str) -> None:
-    if not np.all(np.isfinite(array)):
-        bad = np.argwhere(~np.isfinite(array))[0]
+def _check_finite(array: np.ndarray, name: str, where: np.ndarray | None = None) -> None:
+    """Raise unless every entry (every entry where `where` is True) is finite."""
+    bad_mask = ~np.isfinite(array) if where is None else ~np.isfinite(array) & where
+    if np.any(bad_mask):
+        bad = np.argwhere(bad_mask)[0]
         raise MetricInputError(f"{name}: not finite (NaN or inf) at index {tuple(int(i) for i in bad)}")
 
 

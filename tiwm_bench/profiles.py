@@ -3,7 +3,7 @@
     profile  input      encoder widths        D    N   FFN   params    use
     paper    256² px    64, 128, 256, 512     256  16  2048  14.28 M   the paper's model; a GPU job
     cpu      128² px    16, 32, 64, 128       128  16  512   1.20 M    four variants in ~1 h, 2 CPU cores
-    smoke    64² px     8, 16, 32 (3 stages)  32   8   64    0.05 M    tests; seconds
+    smoke    64² px     8, 16, 32 (3 stages)  32   8   64    0.05 M    tests; seconds (2,048 train samples)
 
 Every profile reads the loader's 256² tiwm6 rasters (the default raster cache) and max-pools them
 to its `input_size_px` with `prepare_rasters`, so one cache serves all profiles.
@@ -123,6 +123,8 @@ class Profile:
         raster_size_px: size of the loader's rasters this profile expects (the tiwm6 raster
             config's size_px); `prepare_rasters(rasters, input_size_px)` max-pools them by
             `downsample_factor`.
+        max_train_samples, max_val_samples: train / validate on the first this many samples of
+            each split only (None: all); `smoke` sets them so that a whole ablation takes seconds.
     """
 
     name: str
@@ -130,9 +132,14 @@ class Profile:
     model: ModelConfig
     train: TrainConfig = field(default_factory=TrainConfig)
     raster_size_px: int = 256
+    max_train_samples: int | None = None
+    max_val_samples: int | None = None
 
     def __post_init__(self) -> None:
         _check_positive(f"Profile {self.name!r}", "raster_size_px", self.raster_size_px, integer=True)
+        for name in ("max_train_samples", "max_val_samples"):
+            if getattr(self, name) is not None:
+                _check_positive(f"Profile {self.name!r}", name, getattr(self, name), integer=True)
         if self.raster_size_px % self.model.input_size_px:
             raise ConfigError(
                 f"Profile {self.name!r}: raster_size_px {self.raster_size_px} is not a multiple of the model's "
@@ -177,6 +184,8 @@ PROFILES: Final[dict[str, Profile]] = {
                 num_tokens=8, token_learner_hidden=16, num_heads=4, feedforward_dim=64, predictor_hidden=32,
             ),
             train=TrainConfig(epochs=2),
+            max_train_samples=2048,
+            max_val_samples=512,
         ),
     )
 }

@@ -29,7 +29,6 @@ the profile's batch size is per process. Validation runs on rank 0 over the whol
 from __future__ import annotations
 
 import io
-import json
 import math
 import os
 import random
@@ -49,10 +48,12 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Subset
 from tqdm import tqdm
 
+from tiwm_bench.inference import predict_loader
 from tiwm_bench.losses import intent_loss, trajectory_loss
 from tiwm_bench.metrics import MetricInputError, evaluate_planning
 from tiwm_bench.model import TIWM, prepare_rasters
 from tiwm_bench.profiles import Profile, TrainConfig, get_profile
+from tiwm_bench.run_dir import METRICS_FILE, RUN_FILE, plan_run_dir, read_metrics, write_metrics
 from tiwm_bench.variants import VariantSpec, build_model, get_variant
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import ConfigError, OutputDirError, TiwmError
@@ -75,8 +76,6 @@ __all__ = [
 
 RUN_FORMAT: Final[str] = "tiwm-run-1"
 CHECKPOINT_FORMAT: Final[str] = "tiwm-checkpoint-1"
-RUN_FILE: Final[str] = "run.json"
-METRICS_FILE: Final[str] = "metrics.jsonl"
 CHECKPOINT_DIR: Final[str] = "checkpoints"
 LAST_CHECKPOINT: Final[str] = "last.pt"
 
@@ -140,26 +139,6 @@ def run_identity(variant: VariantSpec, profile: Profile, train: TrainConfig, dat
         "max_train_samples": max_train_samples,
         "max_val_samples": max_val_samples,
     }
-
-
-def _comparable(identity: dict[str, Any]) -> dict[str, Any]:
-    """The identity without what may change without changing the result (the dataset's path)."""
-    out = {k: v for k, v in identity.items() if k not in ("dataset", "profile_description")}
-    out["content_hash"] = (identity.get("dataset") or {}).get("content_hash")
-    return out
-
-
-def _json_roundtrip(document: dict[str, Any]) -> dict[str, Any]:
-    """`document` as it reads back from JSON (tuples become lists), for comparisons."""
-    return json.loads(json.dumps(document))
-
-
-def read_metrics(run_dir: str | Path) -> list[dict[str, Any]]:
-    """The metrics.jsonl lines of a run directory, oldest first ([] if there is none)."""
-    path = Path(run_dir) / METRICS_FILE
-    if not path.is_file():
-        return []
-    return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
@@ -314,19 +293,10 @@ def _check_limit(name: str, value: int | None) -> None:
         raise ConfigError(f"{name}: must be None or an integer >= 1, got {value!r}")
 
 
-@torch.no_grad()
 def _validate(model: TIWM, loader: DataLoader, input_size_px: int, device: torch.device) -> dict[str, Any]:
     """MAX/AVG metrics of the highest-weight mode over the loader's samples."""
-    was_training = model.training
-    model.eval()
-    preds, targets = [], []
-    for batch in loader:
-        frames = prepare_rasters(batch["rasters"].to(device, non_blocking=True), input_size_px)
-        out = model(frames[:, :-1])
-        preds.append(out.best_mode_trajectory().double().cpu().numpy())
-        targets.append(batch["target_poses"][..., :2].double().numpy())
-    model.train(was_training)
-    return evaluate_planning(np.concatenate(preds), np.concatenate(targets)).to_dict()
+    predictions = predict_loader(model, loader, input_size_px, device)
+    return evaluate_planning(predictions.best_mode_xy_m(), predictions.target_xy_m).to_dict()
 
 
 def _checkpoint_bytes(document: dict[str, Any]) -> bytes:
@@ -348,46 +318,6 @@ def _clear_run(run_dir: Path) -> None:
     for name in (RUN_FILE, METRICS_FILE, LAST_CHECKPOINT):
         (run_dir / name).unlink(missing_ok=True)
     shutil.rmtree(run_dir / CHECKPOINT_DIR, ignore_errors=True)
-
-
-def _plan_run_dir(run_dir: Path, identity: dict[str, Any], resume: bool, overwrite: bool) -> str:
-    """Decide what to do with `run_dir` without touching it: "fresh", "resume" or "clear".
-
-    Raises:
-        OutputDirError: the directory holds another run or other files (and not `overwrite`), or
-            this run (and neither `resume` nor `overwrite`).
-    """
-    if run_dir.exists() and not run_dir.is_dir():
-        raise OutputDirError(f"{run_dir}: exists and is not a directory")
-    if not run_dir.is_dir() or not any(run_dir.iterdir()):
-        return "fresh"
-    run_file = run_dir / RUN_FILE
-    if not run_file.is_file():
-        if overwrite:
-            return "clear"
-        raise OutputDirError(f"{run_dir}: not empty and not a tiwm run directory (no {RUN_FILE}); "
-                             "choose another --out or pass --overwrite")
-    try:
-        existing = json.loads(run_file.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        if overwrite:
-            return "clear"
-        raise OutputDirError(f"{run_file}: unreadable ({exc}); pass --overwrite to start over") from None
-    if overwrite:
-        return "clear"
-    mine, theirs = _comparable(_json_roundtrip(identity)), _comparable(existing if isinstance(existing, dict) else {})
-    if mine != theirs:
-        differing = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
-        raise OutputDirError(
-            f"{run_dir}: holds a run of another config or dataset (differs in {', '.join(differing)}); "
-            "choose another --out or pass --overwrite to replace it"
-        )
-    done, total = _existing_epochs(run_dir), int(identity["epochs"])
-    if not resume:
-        state = "a complete run" if done >= total else f"a partial run ({done} of {total} epochs)"
-        raise OutputDirError(f"{run_dir}: already holds {state} of this config; "
-                             "pass --resume to continue it or --overwrite to start over")
-    return "resume"
 
 
 def _epoch_loader(dataset: Dataset, train: TrainConfig, ctx: _Dist, shuffle: bool, num_workers: int,
@@ -422,8 +352,9 @@ def train_variant(data: str | Path, variant: str | VariantSpec, profile: str | P
         device: torch device; None picks cuda when available, else cpu.
         progress: show a tqdm bar with samples/s on stderr (rank 0).
         num_workers: DataLoader worker processes.
-        max_train_samples: train on the first this many training samples only (tests, smoke runs).
-        max_val_samples: validate on the first this many validation samples only.
+        max_train_samples: train on the first this many training samples only (None: the
+            profile's limit, which is None = all except for `smoke`).
+        max_val_samples: validate on the first this many validation samples only (likewise).
 
     Raises:
         ConfigError: unknown variant/profile or a bad option.
@@ -443,6 +374,8 @@ def train_variant(data: str | Path, variant: str | VariantSpec, profile: str | P
         raise ConfigError("resume and overwrite: pass one of them, not both")
     _check_limit("max_train_samples", max_train_samples)
     _check_limit("max_val_samples", max_val_samples)
+    max_train_samples = prof.max_train_samples if max_train_samples is None else max_train_samples
+    max_val_samples = prof.max_val_samples if max_val_samples is None else max_val_samples
     if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 0:
         raise ConfigError(f"num_workers: must be an integer >= 0, got {num_workers!r}")
     run_dir = Path(out_dir)
@@ -452,7 +385,7 @@ def train_variant(data: str | Path, variant: str | VariantSpec, profile: str | P
 
     ctx, dev = _setup_distributed(torch.device(device) if device is not None else None)
     try:
-        plan = _plan_run_dir(run_dir, identity, resume, overwrite)
+        plan = plan_run_dir(run_dir, identity, resume, overwrite, _existing_epochs)
         _barrier(ctx)  # every rank has looked before rank 0 changes anything
         if ctx.is_main:
             try:
@@ -508,7 +441,7 @@ def _train(data: str | Path, spec: VariantSpec, prof: Profile, train: TrainConfi
         history = list(checkpoint["metrics"])
         start_epoch = int(checkpoint["epoch"])
         if ctx.is_main:  # metrics.jsonl may lag the checkpoint if the last run died in between
-            _write_metrics(run_dir, history)
+            write_metrics(run_dir, history)
 
     num_parameters = sum(p.numel() for p in model.parameters() if p.requires_grad)
     for epoch in range(start_epoch + 1, train.epochs + 1):
@@ -525,17 +458,12 @@ def _train(data: str | Path, spec: VariantSpec, prof: Profile, train: TrainConfi
             data_bytes = _checkpoint_bytes(checkpoint)
             atomic_write_bytes(run_dir / CHECKPOINT_DIR / checkpoint_name(epoch), data_bytes)
             atomic_write_bytes(run_dir / LAST_CHECKPOINT, data_bytes)
-            _write_metrics(run_dir, history)
+            write_metrics(run_dir, history)
         _barrier(ctx)
     if not history:
         raise OutputDirError(f"{run_dir}: the run has no finished epoch")
     return RunResult(run_dir=run_dir, variant=spec.name, profile=prof.name, epochs=train.epochs,
                      start_epoch=start_epoch, final=history[-1], num_parameters=num_parameters)
-
-
-def _write_metrics(run_dir: Path, history: list[dict[str, Any]]) -> None:
-    text = "".join(json.dumps(record, sort_keys=True) + "\n" for record in history)
-    atomic_write_bytes(run_dir / METRICS_FILE, text.encode("utf-8"))
 
 
 def _run_epoch(epoch: int, step_module: nn.Module, model: TIWM, optimizer: torch.optim.Optimizer,

@@ -197,17 +197,26 @@ def poses_in_anchor_frame(x_world_m: np.ndarray, y_world_m: np.ndarray, heading_
     Returns:
         float64 (num_samples, K, 3): x_m forward, y_m left, heading_rad relative, wrapped.
     """
-    x0 = x_world_m[anchors][:, None]
-    y0 = y_world_m[anchors][:, None]
-    h0 = heading_world_rad[anchors][:, None]
-    dx = x_world_m[frames] - x0
-    dy = y_world_m[frames] - y0
-    cos_h, sin_h = np.cos(h0), np.sin(h0)
-    # ego_from_world is the inverse rotation of the anchor pose applied after the translation.
-    x_ego = cos_h * dx + sin_h * dy
-    y_ego = -sin_h * dx + cos_h * dy
-    heading_ego = wrap_angle_rad(heading_world_rad[frames] - h0)
+    x_ego, y_ego, heading_ego = to_anchor_frame(
+        x_world_m[frames], y_world_m[frames], heading_world_rad[frames],
+        x_world_m[anchors][:, None], y_world_m[anchors][:, None], heading_world_rad[anchors][:, None])
     return np.stack([x_ego, y_ego, heading_ego], axis=-1)
+
+
+def to_anchor_frame(x_world_m: np.ndarray, y_world_m: np.ndarray, heading_world_rad: np.ndarray,
+                    anchor_x_world_m: np.ndarray, anchor_y_world_m: np.ndarray,
+                    anchor_heading_world_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World poses expressed in the frame of anchor poses (x forward, y left); all arguments broadcast.
+
+    Returns:
+        (x_m, y_m, heading_rad) in the anchor frame, heading wrapped to (-pi, pi].
+    """
+    dx = x_world_m - anchor_x_world_m
+    dy = y_world_m - anchor_y_world_m
+    cos_h, sin_h = np.cos(anchor_heading_world_rad), np.sin(anchor_heading_world_rad)
+    # ego_from_world is the inverse rotation of the anchor pose applied after the translation.
+    return (cos_h * dx + sin_h * dy, -sin_h * dx + cos_h * dy,
+            wrap_angle_rad(heading_world_rad - anchor_heading_world_rad))
 
 
 def future_poses_in_ego_frame(ego: EgoTrack, anchor: int, spec: SampleSpec = SampleSpec()) -> np.ndarray:

@@ -1,0 +1,101 @@
+"""Benchmark training throughput: samples/s of the real training loop per profile and variant.
+
+Each measurement is one `train_variant` epoch over the first N training samples of the dataset
+(raster cache, shuffled DataLoader, forward + backward + AdamW, the intent target pass where the
+variant has one), so the figure is what `tiwm-bench run` achieves, data loading included. The
+validation pass is not counted (`samples_per_s` covers the training steps only).
+
+    python scripts/bench_train.py                                    # data/synth, smoke + cpu + paper
+    python scripts/bench_train.py --profiles paper --samples paper=2048 --out bench-results/bench_train_gpu.json
+
+On a GPU machine the JSON also has the peak GPU memory per run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from tiwm_bench.profiles import PROFILE_NAMES, get_profile
+from tiwm_bench.train import train_variant
+
+#: Training samples per measurement on CPU: enough steps to amortise the first batch's warm-up.
+DEFAULT_SAMPLES = {"smoke": 2048, "cpu": 512, "paper": 96}
+VARIANTS = ("future-no-intent", "future-intent")  # without and with the extra frame-t+1 encoder pass
+
+
+def parse_samples(items: list[str]) -> dict[str, int]:
+    samples = dict(DEFAULT_SAMPLES)
+    for item in items:
+        name, _, value = item.partition("=")
+        if name not in PROFILE_NAMES or not value.isdigit():
+            raise SystemExit(f"--samples: expected PROFILE=N with PROFILE in {PROFILE_NAMES}, got {item!r}")
+        samples[name] = int(value)
+    return samples
+
+
+def measure(data: Path, profile: str, variant: str, num_samples: int, workers: int) -> dict:
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    with tempfile.TemporaryDirectory(prefix="bench-train-") as out:
+        started = time.perf_counter()
+        result = train_variant(data, variant, profile, Path(out) / "run", epochs=1, progress=False,
+                               num_workers=workers, max_train_samples=num_samples, max_val_samples=32)
+        wall_s = time.perf_counter() - started
+    record = {
+        "profile": profile, "variant": variant, "device": device, "train_samples": result.final["train_samples"],
+        "batch_size": get_profile(profile).train.batch_size, "samples_per_s": result.final["samples_per_s"],
+        "train_wall_s": result.final["train_wall_s"], "wall_s_with_setup_and_val": wall_s,
+        "num_parameters": result.num_parameters, "workers": workers,
+    }
+    if device == "cuda":
+        record["peak_gpu_memory_gib"] = torch.cuda.max_memory_allocated() / 2**30
+        record["gpu"] = torch.cuda.get_device_name()
+    return record
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, default=Path("data/synth"), help="dataset with a tiwm6 raster cache")
+    parser.add_argument("--profiles", nargs="+", choices=PROFILE_NAMES, default=["smoke", "cpu", "paper"])
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS))
+    parser.add_argument("--samples", nargs="*", default=[], metavar="PROFILE=N",
+                        help=f"training samples per measurement (defaults {DEFAULT_SAMPLES})")
+    parser.add_argument("--workers", type=int, default=0, help="DataLoader workers (default 0, as tiwm-bench run)")
+    parser.add_argument("--out", type=Path, default=Path("bench-results/bench_train.json"))
+    args = parser.parse_args()
+    samples = parse_samples(args.samples)
+
+    results = []
+    for profile in args.profiles:
+        for variant in args.variants:
+            record = measure(args.data, profile, variant, samples[profile], args.workers)
+            results.append(record)
+            memory = f", peak GPU memory {record['peak_gpu_memory_gib']:.2f} GiB" if "peak_gpu_memory_gib" in record \
+                else ""
+            print(f"{profile:<6} {variant:<18} {record['samples_per_s']:8.1f} samples/s on {record['device']} "
+                  f"({record['train_samples']} samples, batch {record['batch_size']}, "
+                  f"{record['num_parameters'] / 1e6:.2f} M parameters{memory})", flush=True)
+    document = {
+        "benchmark": "bench_train",
+        "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count(),
+                    "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
+                    "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None},
+        "data": str(args.data),
+        "results": results,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(document, indent=2) + "\n", encoding="utf-8")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

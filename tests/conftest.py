@@ -1,0 +1,23 @@
+"""Fixtures shared by the training, baseline and ablation tests (built at test time, never committed)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from tiwm_data.build import build_dataset
+from tiwm_data.raster import RasterConfig
+from tiwm_data.raster_cache import build_raster_cache
+from tiwm_data.synthetic.config import SyntheticConfig
+from tiwm_data.synthetic.source import SyntheticSource
+
+
+@pytest.fixture(scope="session")
+def small_synth(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """10 synthetic scenarios (128 train and 32 val samples) with a tiwm6 raster cache. Read only."""
+    out = tmp_path_factory.mktemp("small-synth") / "synth"
+    config = SyntheticConfig(num_scenarios=10, logs_per_part=1, val_every_n_logs=2)
+    build_dataset(SyntheticSource(config), out, executor="sequential", progress=False)
+    build_raster_cache(out, RasterConfig(), executor="sequential", progress=False)
+    return out

@@ -1,0 +1,100 @@
+"""`tiwm-bench run all-ablations`: the paper's experiment on the user's data (SPEC §7–8).
+
+Trains the four Table I variants and the MLP baseline for every seed, scores them and the
+training-free baselines on the validation split, and writes the report:
+
+    OUT/<variant>/                      one run per variant (one seed), or
+    OUT/<variant>/seed-<s>/             one per seed with --seeds > 1
+    OUT/baselines/mlp-ego-history[/seed-<s>]/
+    OUT/baselines/constant-velocity/eval.json, OUT/baselines/stationary/eval.json
+    OUT/report/                         Table I/II (md, csv, json), Fig. 2/3 (png), report.md
+
+Every run directory gets its eval.json (`tiwm_bench.eval_run`). Interrupted? Run the same command
+with `--resume`: finished runs are kept, the interrupted one continues from its last checkpoint.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from tiwm_bench.eval_run import evaluate_reference, evaluate_run
+from tiwm_bench.mlp_baseline import MLPBaselineConfig, train_mlp_baseline
+from tiwm_bench.profiles import Profile, get_profile
+from tiwm_bench.report import write_report
+from tiwm_bench.train import train_variant
+from tiwm_bench.variants import VARIANT_NAMES, get_variant
+from tiwm_data.errors import ConfigError
+
+__all__ = ["REFERENCE_BASELINES", "run_all_ablations", "run_directory"]
+
+#: Training-free planners scored beside the variants.
+REFERENCE_BASELINES: tuple[str, ...] = ("constant-velocity", "stationary")
+MLP_BASELINE = "mlp-ego-history"
+
+
+def run_directory(out_dir: Path, planner: str, seed: int, num_seeds: int) -> Path:
+    """Where `planner`'s run with `seed` lives: OUT/<planner> for one seed, OUT/<planner>/seed-<s> else."""
+    base = out_dir / "baselines" / planner if planner == MLP_BASELINE else out_dir / planner
+    return base if num_seeds == 1 else base / f"seed-{seed}"
+
+
+def _say(message: str) -> None:
+    print(f"[all-ablations] {message}", file=sys.stderr, flush=True)
+
+
+def run_all_ablations(data: str | Path, profile: str | Profile, out_dir: str | Path, *, seeds: int = 1,
+                      seed: int | None = None, epochs: int | None = None, variants: Sequence[str] = VARIANT_NAMES,
+                      resume: bool = False, overwrite: bool = False, progress: bool = True, num_workers: int = 0,
+                      log: Callable[[str], None] = _say) -> dict[str, Any]:
+    """Train, score and report every variant and baseline; returns {"report_dir", "wall_s", "runs"}.
+
+    Args:
+        data: dataset directory.
+        profile: a `Profile` or registry name (paper, cpu, smoke).
+        out_dir: the ablation's directory (see the module docstring).
+        seeds: how many seeds per planner; seed, seed + 1, … (seed defaults to the profile's).
+        epochs: override the profile's epochs.
+        variants: which TIWM variants (default all four, Table I order).
+        resume, overwrite: passed to every training run (see `train_variant`).
+
+    Raises:
+        ConfigError: unknown profile or variant, seeds < 1 (before anything is trained).
+        OutputDirError, TrainingError, DatasetError: from the runs.
+    """
+    prof = get_profile(profile) if isinstance(profile, str) else profile
+    specs = [get_variant(name) for name in variants]  # unknown names fail before any training
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
+        raise ConfigError(f"seeds: must be an integer >= 1, got {seeds!r}")
+    first_seed = prof.train.seed if seed is None else seed
+    seed_list = [first_seed + i for i in range(seeds)]
+    out = Path(out_dir)
+    started = time.perf_counter()
+    runs: list[dict[str, Any]] = []
+    for s in seed_list:
+        for spec in specs:
+            run_dir = run_directory(out, spec.name, s, seeds)
+            log(f"train {spec.name} (profile {prof.name}, seed {s}) -> {run_dir}")
+            train_variant(data, spec, prof, run_dir, epochs=epochs, seed=s, resume=resume, overwrite=overwrite,
+                          progress=progress, num_workers=num_workers)
+            document = evaluate_run(run_dir, data, num_workers=num_workers)
+            log(f"{spec.name} seed {s}: val ADE {document['metrics']['ade_m']['mean']:.3f} m")
+            runs.append({"planner": spec.name, "seed": s, "run_dir": str(run_dir)})
+        mlp_dir = run_directory(out, MLP_BASELINE, s, seeds)
+        log(f"train {MLP_BASELINE} (seed {s}) -> {mlp_dir}")
+        train_mlp_baseline(data, mlp_dir, replace(MLPBaselineConfig(), seed=s), resume=resume, overwrite=overwrite)
+        document = evaluate_run(mlp_dir, data)
+        log(f"{MLP_BASELINE} seed {s}: val ADE {document['metrics']['ade_m']['mean']:.3f} m")
+        runs.append({"planner": MLP_BASELINE, "seed": s, "run_dir": str(mlp_dir)})
+    for name in REFERENCE_BASELINES:
+        document = evaluate_reference(name, data, out_dir=out / "baselines" / name)
+        log(f"{name}: val ADE {document['metrics']['ade_m']['mean']:.3f} m")
+        runs.append({"planner": name, "seed": None, "run_dir": str(out / "baselines" / name)})
+    report_dir = write_report(out)
+    wall_s = time.perf_counter() - started
+    log(f"report -> {report_dir} ({wall_s:.0f} s in all)")
+    return {"report_dir": report_dir, "wall_s": wall_s, "runs": runs}

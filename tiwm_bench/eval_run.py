@@ -1,0 +1,184 @@
+"""`tiwm-bench eval`: score a finished run (or a reference planner) with every SPEC §8 metric and
+write the result, stamped with what produced it, as `eval.json`.
+
+    from tiwm_bench.eval_run import evaluate_run
+    document = evaluate_run("runs/abl/future-no-intent", "data/synth")
+    document["metrics"]["ade_m"]["mean"]
+
+eval.json (format `EVAL_FORMAT`):
+
+    planner, kind           variant or baseline name; "tiwm", "mlp-baseline" or "baseline"
+    table_label             the row label for Table I
+    run_dir, checkpoint_epoch, seed, profile, num_parameters
+    dataset                 {path, content_hash} of the data it was scored on; split
+    trained_on              content hash of the training dataset (runs only)
+    config                  the run's model and train configs (runs), or the baseline's parameters
+    protocol                {step_s, future_steps, horizons_s}
+    metrics                 `SampleScores.summary()`: MAX/AVG L2, ADE/FDE, minADE_K/minFDE_K, collision
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Final
+
+import torch
+
+from tiwm_bench.baselines import get_baseline
+from tiwm_bench.evaluation import baseline_planner, evaluate_planner, lookup_planner, single_plan, split_scenarios
+from tiwm_bench.metrics import PROTOCOL_HORIZONS_S, MetricInputError
+from tiwm_bench.model import ModelConfig
+from tiwm_data.dataset import open_dataset
+from tiwm_data.errors import OutputDirError
+from tiwm_data.samples import SampleSpec, history_poses_in_ego_frame_batch
+from tiwm_data.writer import atomic_write_json
+
+__all__ = ["EVAL_FILE", "EVAL_FORMAT", "BASELINE_LABELS", "evaluate_run", "evaluate_reference", "read_run_json"]
+
+EVAL_FORMAT: Final[str] = "tiwm-eval-1"
+EVAL_FILE: Final[str] = "eval.json"
+
+#: Table I labels of the planners that are not TIWM variants.
+BASELINE_LABELS: Final[dict[str, str]] = {
+    "constant-velocity": "Constant velocity (last 0.5 s)",
+    "stationary": "Stationary",
+    "mlp-ego-history": "MLP on ego past poses",
+}
+
+
+def read_run_json(run_dir: str | Path) -> dict[str, Any]:
+    """The run.json of a training run directory (TIWM or MLP baseline).
+
+    Raises:
+        OutputDirError: no run.json, or unreadable.
+    """
+    path = Path(run_dir) / "run.json"
+    try:
+        document = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise OutputDirError(f"{run_dir}: not a run directory (no run.json)") from None
+    except (OSError, ValueError) as exc:
+        raise OutputDirError(f"{path}: unreadable ({exc})") from None
+    if not isinstance(document, dict) or "format" not in document:
+        raise OutputDirError(f"{path}: not a tiwm run file (no format field)")
+    return document
+
+
+def _protocol(spec: SampleSpec) -> dict[str, Any]:
+    return {"step_s": float(spec.step_s), "future_steps": spec.future_steps, "horizons_s": list(PROTOCOL_HORIZONS_S)}
+
+
+def _tiwm_planner(run_dir: Path, identity: dict[str, Any], data: Path, split: str, checkpoint: int | None,
+                  device: torch.device, batch_size: int, num_workers: int) -> tuple[Any, dict[str, Any]]:
+    from torch.utils.data import DataLoader
+
+    from tiwm_bench.inference import predict_loader
+    from tiwm_bench.train import CHECKPOINT_DIR, LAST_CHECKPOINT, checkpoint_name, load_checkpoint
+    from tiwm_bench.variants import VariantSpec, build_model
+    from tiwm_data.loaders import RasterSampleDataset
+
+    path = run_dir / (LAST_CHECKPOINT if checkpoint is None else f"{CHECKPOINT_DIR}/{checkpoint_name(checkpoint)}")
+    state = load_checkpoint(path, map_location=device)
+    config = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in identity["model_config"].items()})
+    model = build_model(config, VariantSpec(**identity["variant"])).to(device)
+    model.load_state_dict(state["model"])
+    dataset = RasterSampleDataset(data, split=split)
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers)
+    predictions = predict_loader(model, loader, config.input_size_px, device)
+    planner = lookup_planner([dataset.scenario_ids[i] for i in predictions.index],
+                             dataset.anchor_frames[predictions.index], predictions.modes_xy_m,
+                             predictions.mode_weights)
+    stamp = {
+        "kind": "tiwm", "planner": identity["variant"]["name"], "table_label": identity["variant"]["table_label"],
+        "checkpoint_epoch": int(state["epoch"]), "profile": identity["profile"],
+        "num_parameters": sum(p.numel() for p in model.parameters() if p.requires_grad),
+        "raster_source": dataset.source,
+    }
+    return planner, stamp
+
+
+def _mlp_planner(run_dir: Path, identity: dict[str, Any]) -> tuple[Any, dict[str, Any]]:
+    from tiwm_bench.mlp_baseline import load_mlp, predict_mlp
+
+    def planner(scenario, anchors, spec):
+        return single_plan(predict_mlp(run_dir, history_poses_in_ego_frame_batch(scenario.ego, anchors, spec)))
+
+    stamp = {"kind": "mlp-baseline", "planner": identity["planner"],
+             "table_label": BASELINE_LABELS[identity["planner"]], "checkpoint_epoch": identity["config"]["epochs"],
+             "profile": None, "num_parameters": sum(p.numel() for p in load_mlp(run_dir).parameters())}
+    return planner, stamp
+
+
+def evaluate_run(run_dir: str | Path, data: str | Path, *, split: str = "val", checkpoint: int | None = None,
+                 device: str | torch.device | None = None, batch_size: int = 64, num_workers: int = 0,
+                 write: bool = True, spec: SampleSpec = SampleSpec()) -> dict[str, Any]:
+    """Score the run in `run_dir` on `split` of the dataset at `data`; write `run_dir/eval.json`.
+
+    Args:
+        run_dir: a TIWM run (`tiwm-bench run`) or an MLP-baseline run directory.
+        data: dataset directory (raster cache used when built, else rasterized on the fly).
+        split: "val", "train" or "all".
+        checkpoint: epoch whose checkpoint to score (None: the last one).
+        device: torch device (None: cuda when available).
+        write: write eval.json into the run directory (checkpoint None only: an older epoch's score
+            goes to eval-epoch-NNN.json).
+
+    Raises:
+        OutputDirError: not a run directory, missing or unreadable checkpoint.
+        MetricInputError: the split has no samples.
+    """
+    run_dir = Path(run_dir)
+    identity = read_run_json(run_dir)
+    dataset = open_dataset(data)
+    dev = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if identity["format"] == "tiwm-run-1":
+        planner, stamp = _tiwm_planner(run_dir, identity, dataset.path, split, checkpoint, dev, batch_size,
+                                       num_workers)
+        config = {"model_config": identity["model_config"], "train_config": identity["train_config"]}
+        trained_on = identity["dataset"]["content_hash"]
+    elif identity["format"] == "tiwm-mlp-run-1":
+        planner, stamp = _mlp_planner(run_dir, identity)
+        config, trained_on = identity["config"], identity["dataset"]["content_hash"]
+    else:
+        raise OutputDirError(f"{run_dir}/run.json: unknown run format {identity['format']!r}")
+    document = _score(planner, dataset, split, spec, stamp)
+    document.update({"run_dir": str(run_dir), "seed": identity["seed"], "trained_on": trained_on, "config": config})
+    if write:
+        name = EVAL_FILE if checkpoint is None else f"eval-epoch-{checkpoint:03d}.json"
+        atomic_write_json(run_dir / name, document)
+    return document
+
+
+def evaluate_reference(name: str, data: str | Path, *, split: str = "val", out_dir: str | Path | None = None,
+                       spec: SampleSpec = SampleSpec()) -> dict[str, Any]:
+    """Score the training-free baseline `name` (`tiwm_bench.baselines`); write `out_dir/eval.json` if given."""
+    planner = baseline_planner(get_baseline(name))
+    dataset = open_dataset(data)
+    stamp = {"kind": "baseline", "planner": name, "table_label": BASELINE_LABELS[name], "checkpoint_epoch": None,
+             "profile": None, "num_parameters": 0}
+    document = _score(planner, dataset, split, spec, stamp)
+    document.update({"run_dir": None if out_dir is None else str(out_dir), "seed": None, "trained_on": None,
+                     "config": {"baseline": name, "step_s": float(spec.step_s)}})
+    if out_dir is not None:
+        out = Path(out_dir)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputDirError(f"{out}: cannot create ({exc.strerror or exc})") from None
+        atomic_write_json(out / EVAL_FILE, document)
+    return document
+
+
+def _score(planner: Any, dataset: Any, split: str, spec: SampleSpec, stamp: dict[str, Any]) -> dict[str, Any]:
+    try:
+        scores = evaluate_planner(split_scenarios(dataset, split), planner, spec)
+    except MetricInputError as exc:
+        raise MetricInputError(f"{dataset.path} split {split!r}: {exc}") from None
+    return {
+        "format": EVAL_FORMAT, **stamp,
+        "dataset": {"path": str(dataset.path), "content_hash": dataset.content_hash},
+        "split": split, "num_samples": len(scores.scenario_ids), "protocol": _protocol(spec),
+        "metrics": scores.summary(),
+    }
+
