@@ -1,0 +1,1 @@
+"""nuPlan source: log databases (SQLite) and map GeoPackages, read and written without nuPlan or GDAL."""

@@ -1,0 +1,102 @@
+"""nuPlan's log database layout (reference/nuplan-devkit.md §2.3): the tables and columns a log
+`.db` has, as CREATE TABLE statements for the exporter and as a checklist for the reader.
+
+Types follow nuPlan's ORM and its test-database generator: tokens are 8-byte BLOBs (`HexLen8`),
+timestamps INTEGER microseconds, poses FLOAT in the map frame (UTM metres). `lidar.translation`
+/ `rotation` and the camera intrinsics are pickled BLOBs in nuPlan; nothing here reads them.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from typing import Final
+
+from tiwm_data.errors import SourceError
+
+__all__ = ["TABLES", "READ_COLUMNS", "TOKEN_BYTES", "check_schema", "create_tables"]
+
+#: nuPlan tokens are 8 random bytes; in Python they appear as 16 hex characters.
+TOKEN_BYTES: Final[int] = 8
+
+#: (column, SQL type) per table, in nuPlan's column order.
+TABLES: Final[dict[str, tuple[tuple[str, str], ...]]] = {
+    "log": (
+        ("token", "BLOB NOT NULL PRIMARY KEY"), ("vehicle_name", "VARCHAR(64)"), ("date", "VARCHAR(64)"),
+        ("timestamp", "INTEGER"), ("logfile", "VARCHAR(64)"), ("location", "VARCHAR(64)"),
+        ("map_version", "VARCHAR(64)"),
+    ),
+    "ego_pose": (
+        ("token", "BLOB NOT NULL PRIMARY KEY"), ("timestamp", "INTEGER"),
+        *((name, "FLOAT") for name in ("x", "y", "z", "qw", "qx", "qy", "qz", "vx", "vy", "vz",
+                                       "acceleration_x", "acceleration_y", "acceleration_z",
+                                       "angular_rate_x", "angular_rate_y", "angular_rate_z")),
+        ("epsg", "INTEGER"), ("log_token", "BLOB NOT NULL"),
+    ),
+    "lidar": (
+        ("token", "BLOB NOT NULL PRIMARY KEY"), ("log_token", "BLOB NOT NULL"), ("channel", "VARCHAR(64)"),
+        ("model", "VARCHAR(64)"), ("translation", "BLOB"), ("rotation", "BLOB"),
+    ),
+    "lidar_pc": (
+        ("token", "BLOB NOT NULL PRIMARY KEY"), ("next_token", "BLOB"), ("prev_token", "BLOB"),
+        ("ego_pose_token", "BLOB NOT NULL"), ("lidar_token", "BLOB NOT NULL"), ("scene_token", "BLOB"),
+        ("filename", "VARCHAR(128)"), ("timestamp", "INTEGER"),
+    ),
+    "lidar_box": (
+        ("token", "BLOB NOT NULL PRIMARY KEY"), ("lidar_pc_token", "BLOB NOT NULL"),
+        ("track_token", "BLOB NOT NULL"), ("next_token", "BLOB"), ("prev_token", "BLOB"),
+        *((name, "FLOAT") for name in ("x", "y", "z", "width", "length", "height", "vx", "vy", "vz", "yaw",
+                                       "confidence")),
+    ),
+    "track": (
+        ("token", "BLOB NOT NULL PRIMARY KEY"), ("category_token", "BLOB NOT NULL"),
+        ("width", "FLOAT"), ("length", "FLOAT"), ("height", "FLOAT"),
+    ),
+    "category": (("token", "BLOB NOT NULL PRIMARY KEY"), ("name", "VARCHAR(64)"), ("description", "TEXT")),
+    "scene": (
+        ("token", "BLOB NOT NULL PRIMARY KEY"), ("log_token", "BLOB NOT NULL"), ("name", "TEXT"),
+        ("goal_ego_pose_token", "BLOB"), ("roadblock_ids", "TEXT"),
+    ),
+    "scenario_tag": (
+        ("token", "BLOB NOT NULL PRIMARY KEY"), ("lidar_pc_token", "BLOB NOT NULL"), ("type", "TEXT"),
+        ("agent_track_token", "BLOB"),
+    ),
+    "traffic_light_status": (
+        ("token", "BLOB NOT NULL PRIMARY KEY"), ("lidar_pc_token", "BLOB NOT NULL"),
+        ("lane_connector_id", "INTEGER"), ("status", "VARCHAR(8)"),
+    ),
+}
+
+#: The columns the reader needs, per table: a log lacking one of them cannot be converted.
+READ_COLUMNS: Final[dict[str, tuple[str, ...]]] = {
+    "log": ("token", "location", "map_version", "logfile"),
+    "ego_pose": ("token", "x", "y", "qw", "qx", "qy", "qz", "vx", "vy", "acceleration_x", "acceleration_y",
+                 "angular_rate_z"),
+    "lidar_pc": ("token", "ego_pose_token", "lidar_token", "scene_token", "timestamp"),
+    "lidar": ("token", "channel"),
+    "lidar_box": ("lidar_pc_token", "track_token", "x", "y", "yaw", "vx", "vy", "width", "length"),
+    "track": ("token", "category_token"),
+    "category": ("token", "name"),
+    "scene": ("token", "name"),
+    "scenario_tag": ("lidar_pc_token", "type"),
+    "traffic_light_status": ("lidar_pc_token", "lane_connector_id", "status"),
+}
+
+
+def create_tables(connection: sqlite3.Connection) -> None:
+    """Create every table of `TABLES` (empty) in `connection`."""
+    for table, columns in TABLES.items():
+        body = ", ".join(f'"{name}" {sql_type}' for name, sql_type in columns)
+        connection.execute(f'CREATE TABLE "{table}" ({body})')
+
+
+def check_schema(connection: sqlite3.Connection, where: str) -> None:
+    """Raise SourceError naming `where` (the file) and the first missing table or column of `READ_COLUMNS`."""
+    present = {row[0] for row in connection.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+    for table, needed in READ_COLUMNS.items():
+        if table not in present:
+            raise SourceError(f"{where}: not a nuPlan log database: table {table!r} is missing")
+        columns = {row[1] for row in connection.execute(f'PRAGMA table_info("{table}")')}
+        missing = [name for name in needed if name not in columns]
+        if missing:
+            raise SourceError(f"{where}: table {table!r} lacks column {missing[0]!r} "
+                              f"(has {', '.join(sorted(columns))})")
