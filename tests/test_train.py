@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -241,3 +244,23 @@ def test_non_finite_predictions_in_validation_stop_the_run(dataset_dir: Path, tm
     with pytest.raises(TrainingError, match=r"validation after epoch 1: pred_xy_m: not finite"):
         train_variant(dataset_dir, VARIANT, "smoke", tmp_path / "diverged", epochs=1, **LIMITS)
     assert not (tmp_path / "diverged" / "last.pt").exists()
+
+
+@pytest.mark.slow
+def test_torchrun_two_processes_shard_every_epoch(dataset_dir: Path, tmp_path: Path) -> None:
+    # Two gloo processes on the CPU: each epoch's 128 samples are split between them, so an epoch is
+    # 2 steps of 32 per process instead of 4; rank 0 alone writes the run and validates it.
+    out = tmp_path / "ddp"
+    done = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m",
+         "tiwm_bench.cli", "run", VARIANT, "--data", str(dataset_dir), "--profile", "smoke", "--epochs", "2",
+         "--out", str(out), "--no-progress"],
+        capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=300,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.count("val ADE") == 1  # rank 0 reports
+    lines = read_metrics(out)
+    assert [(line["epoch"], line["steps"], line["train_samples"]) for line in lines] == [(1, 2, 128), (2, 4, 128)]
+    assert math.isfinite(lines[-1]["val_ade_m"])
+    assert load_checkpoint(out / "last.pt")["epoch"] == 2
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["epoch-001.pt", "epoch-002.pt"]

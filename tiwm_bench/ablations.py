@@ -23,9 +23,11 @@ from pathlib import Path
 from typing import Any
 
 from tiwm_bench.eval_run import evaluate_reference, evaluate_run
+from tiwm_bench.mlp_baseline import PLANNER as MLP_BASELINE
 from tiwm_bench.mlp_baseline import MLPBaselineConfig, train_mlp_baseline
 from tiwm_bench.profiles import Profile, get_profile
 from tiwm_bench.report import write_report
+from tiwm_bench.run_dir import seed_run_dir
 from tiwm_bench.train import train_variant
 from tiwm_bench.variants import VARIANT_NAMES, get_variant
 from tiwm_data.errors import ConfigError
@@ -34,13 +36,12 @@ __all__ = ["REFERENCE_BASELINES", "run_all_ablations", "run_directory"]
 
 #: Training-free planners scored beside the variants.
 REFERENCE_BASELINES: tuple[str, ...] = ("constant-velocity", "stationary")
-MLP_BASELINE = "mlp-ego-history"
 
 
 def run_directory(out_dir: Path, planner: str, seed: int, num_seeds: int) -> Path:
     """Where `planner`'s run with `seed` lives: OUT/<planner> for one seed, OUT/<planner>/seed-<s> else."""
-    base = out_dir / "baselines" / planner if planner == MLP_BASELINE else out_dir / planner
-    return base if num_seeds == 1 else base / f"seed-{seed}"
+    return seed_run_dir(out_dir / "baselines" / planner if planner == MLP_BASELINE else out_dir / planner, seed,
+                        num_seeds)
 
 
 def _say(message: str) -> None:

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from tiwm_bench.baselines import BASELINES
+from tiwm_bench.mlp_baseline import PLANNER as MLP_BASELINE
 from tiwm_bench.profiles import PROFILE_NAMES
 from tiwm_bench.variants import VARIANT_NAMES
 from tiwm_data.console import OneLineParser, report_error
@@ -23,7 +24,6 @@ from tiwm_data.writer import atomic_write_json
 PROG = "tiwm-bench"
 SPLIT_CHOICES = ("val", "train", "all")
 ALL_ABLATIONS = "all-ablations"
-MLP_BASELINE = "mlp-ego-history"
 RUN_CHOICES = (*VARIANT_NAMES, ALL_ABLATIONS, MLP_BASELINE)
 
 # (label, metrics field) in table order; metres, mean ± std over samples.
@@ -118,12 +118,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
         print(f"report    {result['report_dir']}  ({result['wall_s']:.0f} s)")
         return 0
     from tiwm_bench.profiles import get_profile
+    from tiwm_bench.run_dir import seed_run_dir
     from tiwm_bench.train import train_variant
 
     first = args.seed if args.seed is not None else get_profile(args.profile).train.seed
     seeds = [args.seed] if args.seeds == 1 else [first + i for i in range(args.seeds)]
     for seed in seeds:
-        run_dir = args.out if args.seeds == 1 else args.out / f"seed-{seed}"
+        run_dir = seed_run_dir(args.out, seed, args.seeds)
         result = train_variant(args.data, args.variant, args.profile, run_dir, epochs=args.epochs, seed=seed,
                                resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress,
                                num_workers=args.workers)

@@ -11,13 +11,18 @@ from typing import Any, Final
 from tiwm_data.errors import OutputDirError
 from tiwm_data.writer import atomic_write_bytes
 
-__all__ = ["METRICS_FILE", "RUN_FILE", "plan_run_dir", "read_metrics", "write_metrics"]
+__all__ = ["METRICS_FILE", "RUN_FILE", "plan_run_dir", "read_metrics", "seed_run_dir", "write_metrics"]
 
 RUN_FILE: Final[str] = "run.json"
 METRICS_FILE: Final[str] = "metrics.jsonl"
 
 #: run.json keys that may change without changing the result (the dataset is compared by hash).
 _NOT_COMPARED: Final[frozenset[str]] = frozenset({"dataset", "profile_description"})
+
+
+def seed_run_dir(base: Path, seed: int, num_seeds: int) -> Path:
+    """Where the run with `seed` lives: `base` itself for one seed, `base/seed-<seed>` for several."""
+    return base if num_seeds == 1 else base / f"seed-{seed}"
 
 
 def comparable(identity: dict[str, Any]) -> dict[str, Any]:

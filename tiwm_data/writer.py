@@ -52,11 +52,13 @@ def is_temp_name(name: str) -> bool:
     return name.startswith(".") and TEMP_MARKER in name
 
 
-def _temp_path(path: Path) -> Path:
+def temp_path(path: Path) -> Path:
+    """Where `path` is written before its atomic rename: `.<name>.tmp-<pid>` beside it."""
     return path.with_name(f".{path.name}{TEMP_MARKER}{os.getpid()}")
 
 
-def _fsync_dir(directory: Path) -> None:
+def fsync_dir(directory: Path) -> None:
+    """Flush a directory entry (a rename) to disk, where the platform allows it."""
     try:
         fd = os.open(directory, os.O_RDONLY)
     except OSError:
@@ -71,7 +73,7 @@ def _fsync_dir(directory: Path) -> None:
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write `data` to `path` atomically (temp name in the same directory, fsync, rename)."""
-    temp = _temp_path(path)
+    temp = temp_path(path)
     try:
         with open(temp, "wb") as handle:
             handle.write(data)
@@ -84,7 +86,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     except BaseException:
         temp.unlink(missing_ok=True)
         raise
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
 
 
 def json_bytes(document: Any) -> bytes:

@@ -37,6 +37,7 @@ import shapely.errors
 from shapely.geometry.base import BaseGeometry
 
 from tiwm_data.errors import OutputDirError, SourceError
+from tiwm_data.writer import fsync_dir, temp_path
 
 #: PRAGMA application_id of a GeoPackage: the ASCII bytes "GPKG".
 GPKG_APPLICATION_ID: Final[int] = 0x47504B47
@@ -56,7 +57,6 @@ COLUMN_TYPES: Final[tuple[str, ...]] = ("INTEGER", "REAL", "TEXT")
 
 _SQLITE_MAGIC: Final[bytes] = b"SQLite format 3\x00"
 _PAGE_SIZE_BYTES: Final[int] = 4096
-_TEMP_MARKER: Final[str] = ".tmp-"
 _LAYER_DATA_TYPES: Final[tuple[str, ...]] = ("features", "attributes", "aspatial")  # "aspatial": GDAL < 2.2
 _ENVELOPE_BYTES: Final[dict[int, int]] = {0: 0, 1: 32, 2: 48, 3: 48, 4: 64}
 _WKB_TYPE_NAMES: Final[dict[int, str]] = {
@@ -562,7 +562,7 @@ def write_geopackage(path: str | os.PathLike[str], layers: Sequence[LayerSpec], 
     if srs.srs_id in _MANDATORY_SRS and srs != _MANDATORY_SRS[srs.srs_id]:
         raise ValueError(f"{path}: srs_id {srs.srs_id} is reserved for {_MANDATORY_SRS[srs.srs_id].srs_name!r}")
     encoded = [_encode_layer(layer, srs.srs_id) for layer in layers]  # fail on bad values before touching disk
-    temp = path.with_name(f".{path.name}{_TEMP_MARKER}{os.getpid()}")
+    temp = temp_path(path)
     journal = temp.with_name(temp.name + "-journal")
     try:
         temp.unlink(missing_ok=True)  # sqlite would otherwise open a stale temp file and add to it
@@ -583,7 +583,7 @@ def write_geopackage(path: str | os.PathLike[str], layers: Sequence[LayerSpec], 
         temp.unlink(missing_ok=True)
         journal.unlink(missing_ok=True)
         raise
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
 
 
 def _write_tables(connection: sqlite3.Connection, layers: list[_EncodedLayer], srs: SrsSpec) -> None:
@@ -725,16 +725,3 @@ def _encode_geometries(
             float(extents[:, 2].max()), float(extents[:, 3].max()),
         )
     return blobs, bounds
-
-
-def _fsync_dir(directory: Path) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return  # Some platforms cannot open directories; the rename is still atomic there.
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
