@@ -1,0 +1,261 @@
+"""nuPlan map.gpkg export and import (tiwm_data.nuplan.maps): synthetic maps round trip exactly, GDAL reads them
+the way nuPlan's GPKGMapsDB does, and bad files get errors naming the file, layer and column."""
+
+from __future__ import annotations
+
+import shutil
+import sqlite3
+from collections import defaultdict
+from dataclasses import fields, replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import shapely
+
+from tiwm_data.dataset import open_dataset
+from tiwm_data.errors import ScenarioError, SourceError
+from tiwm_data.nuplan.maps import MapIndex, load_map_index, parse_projected_crs, read_map_features, write_map_gpkg
+from tiwm_data.scenario import MapFeature, Scenario
+from tiwm_data.synthetic.config import SyntheticConfig
+from tiwm_data.synthetic.log import MAP_MARGIN_M, _Placement, _streams
+
+NUPLAN_LAYERS = ("lanes_polygons", "lane_connectors", "gen_lane_connectors_scaled_width_polygons", "baseline_paths",
+                 "intersections", "stop_polygons", "crosswalks", "lane_groups_polygons")
+
+
+def _placement_rotation(scenario: Scenario) -> float:
+    """The world rotation of a synthetic log's city (the generator draws its map box in the city's frame)."""
+    log_index = int(scenario.meta.map_name.rsplit("-l", 1)[1])
+    rng_place = _streams(SyntheticConfig(seed=scenario.meta.seed or 0), log_index)[3]
+    return _Placement(rng_place).theta
+
+
+@pytest.fixture(scope="module")
+def exported(small_synth: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[list[Scenario], dict[str, Path]]:
+    scenarios = list(open_dataset(small_synth).iter_scenarios())
+    by_map: dict[str, list[MapFeature]] = defaultdict(list)
+    for scenario in scenarios:
+        by_map[scenario.meta.map_name].extend(scenario.map_features)
+    out = tmp_path_factory.mktemp("maps")
+    paths = {}
+    for name, features in by_map.items():
+        paths[name] = out / name / "1.0" / "map.gpkg"
+        paths[name].parent.mkdir(parents=True)
+        write_map_gpkg(paths[name], features, utm_epsg=32611)
+    return scenarios, paths
+
+
+def _assert_same_features(got: tuple[MapFeature, ...], want: tuple[MapFeature, ...], where: str) -> None:
+    assert [(f.layer, f.feature_id) for f in got] == [(f.layer, f.feature_id) for f in want], where
+    for g, w in zip(got, want):
+        for f in fields(MapFeature):
+            a, b = getattr(g, f.name), getattr(w, f.name)
+            if f.name == "coords_world_m":
+                assert a.shape == b.shape and a.dtype == np.float64, (where, g.layer, g.feature_id)
+                np.testing.assert_allclose(a, b, rtol=0, atol=1e-9, err_msg=f"{where} {g.layer}/{g.feature_id}")
+            else:
+                assert a == b, (where, g.layer, g.feature_id, f.name, a, b)
+
+
+def test_round_trip_reproduces_every_scenarios_features(exported) -> None:
+    scenarios, paths = exported
+    assert len(scenarios) == 10 and len(paths) >= 2
+    for scenario in scenarios:
+        got = read_map_features(paths[scenario.meta.map_name], scenario.ego.x_world_m, scenario.ego.y_world_m,
+                                MAP_MARGIN_M, frame_rotation_rad=_placement_rotation(scenario), expected_epsg=32611)
+        _assert_same_features(got, scenario.map_features, scenario.meta.scenario_id)
+    # the cache reads each map once
+    index = load_map_index(paths[scenarios[0].meta.map_name])
+    assert load_map_index(paths[scenarios[0].meta.map_name]) is index and index.epsg == 32611
+
+
+def test_world_frame_query_contains_every_feature_touching_the_box(exported) -> None:
+    scenarios, paths = exported
+    scenario = scenarios[0]
+    index = MapIndex.open(paths[scenario.meta.map_name])
+    x, y = scenario.ego.x_world_m, scenario.ego.y_world_m
+    got = index.features_near(x, y, 30.0)
+    assert got and list(got) == sorted(got, key=lambda f: (f.layer, f.feature_id))
+    box = shapely.box(x.min() - 30, y.min() - 30, x.max() + 30, y.max() + 30)
+    keys = {(f.layer, f.feature_id) for f in got}
+    for f in index.features:
+        geom = (shapely.LineString(f.coords_world_m) if f.layer == "BASELINE_PATH"
+                else shapely.Polygon(f.coords_world_m))
+        if geom.intersects(box):
+            assert (f.layer, f.feature_id) in keys
+    for f in got:  # a lane and its baseline path come together, whichever reached the box
+        if f.layer in ("LANE", "LANE_CONNECTOR"):
+            assert ("BASELINE_PATH", f.feature_id) in keys
+        elif f.layer == "BASELINE_PATH":
+            assert ("LANE", f.lane_id) in keys or ("LANE_CONNECTOR", f.lane_id) in keys
+    assert len(index.features_near(x, y, 200.0)) >= len(got)
+
+
+def test_maps_without_tiwm_columns_read_as_nuplan(exported, tmp_path: Path) -> None:
+    """A real nuPlan map has none of our tiwm_ columns: those fields read as None, and a connector's
+    has_traffic_light is the devkit's bool(traffic_light_stop_line_fids)."""
+    scenarios, paths = exported
+    source = paths[scenarios[0].meta.map_name]
+    plain = _edit(source, tmp_path / "plain.gpkg",
+                  "ALTER TABLE lane_connectors DROP COLUMN tiwm_turn_type",
+                  "ALTER TABLE lane_connectors DROP COLUMN tiwm_has_traffic_light",
+                  "ALTER TABLE intersections DROP COLUMN tiwm_intersection_type",
+                  "ALTER TABLE intersections DROP COLUMN tiwm_has_traffic_light",
+                  "ALTER TABLE stop_polygons DROP COLUMN tiwm_lane_fid")
+    full, bare = MapIndex.open(source).features, MapIndex.open(plain).features
+    assert [(f.layer, f.feature_id) for f in full] == [(f.layer, f.feature_id) for f in bare]
+    for f, g in zip(full, bare):
+        np.testing.assert_array_equal(f.coords_world_m, g.coords_world_m)
+        assert (g.turn_type, g.intersection_type) == (None, None)
+        if f.layer == "LANE_CONNECTOR":
+            assert (f.entry_lane_id, f.exit_lane_id, f.roadblock_id, f.speed_limit_mps) == (
+                g.entry_lane_id, g.exit_lane_id, g.roadblock_id, g.speed_limit_mps)
+            assert g.has_traffic_light == f.has_traffic_light  # every signalised connector here has a light stop line
+        if f.layer == "STOP_LINE":
+            assert (g.lane_id, g.stop_line_type) == (None, f.stop_line_type)
+
+
+def test_gdal_reads_the_map_as_nuplan_does(exported) -> None:
+    pyogrio = pytest.importorskip("pyogrio")
+    geopandas = pytest.importorskip("geopandas")
+    pytest.importorskip("pyproj")
+    scenarios, paths = exported
+    path = paths[scenarios[0].meta.map_name]
+    meta = geopandas.read_file(path, layer="meta", engine="pyogrio")
+    crs = meta.loc[meta["key"] == "projectedCoordSystem", "value"].iloc[0]
+    assert crs == "EPSG:32611"
+    frames = {}
+    for layer in NUPLAN_LAYERS:
+        frame = pyogrio.read_dataframe(path, layer=layer, fid_as_index=True)
+        assert frame.crs.to_epsg() == 32611, layer
+        frames[layer] = frame.to_crs(crs)
+    index = MapIndex.open(path)
+    by_key = {(f.layer, f.feature_id): f for f in index.features}
+    lanes = frames["lanes_polygons"]
+    assert {"lane_fid", "lane_group_fid", "lane_index", "speed_limit_mps"} <= set(lanes.columns)
+    conns = frames["lane_connectors"]
+    assert {"entry_lane_fid", "exit_lane_fid", "lane_group_connector_fid", "speed_limit_mps",
+            "traffic_light_stop_line_fids", "intersection_fid"} <= set(conns.columns)
+    assert set(conns.geometry.geom_type) == {"LineString"}
+    for fid in lanes.index[:5]:
+        lane = by_key[("LANE", str(fid))]
+        row = lanes.loc[fid]
+        assert (str(int(row.lane_group_fid)), int(row.lane_index), float(row.speed_limit_mps)) == (
+            lane.roadblock_id, lane.lane_index, lane.speed_limit_mps)
+        np.testing.assert_array_equal(np.asarray(row.geometry.exterior.coords)[:-1], lane.coords_world_m)
+    signalised = 0
+    for fid in conns.index[:20]:
+        conn = by_key[("LANE_CONNECTOR", str(fid))]
+        row = conns.loc[fid]
+        assert (str(int(row.entry_lane_fid)), str(int(row.exit_lane_fid)), str(int(row.lane_group_connector_fid)),
+                str(int(row.intersection_fid))) == (conn.entry_lane_id, conn.exit_lane_id, conn.roadblock_id,
+                                                    conn.intersection_id)
+        # the devkit's has_traffic_lights(): bool(traffic_light_stop_line_fids)
+        assert isinstance(row.traffic_light_stop_line_fids, str)
+        assert bool(row.traffic_light_stop_line_fids) == conn.has_traffic_light
+        for stop_fid in filter(None, row.traffic_light_stop_line_fids.split(",")):
+            stop = by_key[("STOP_LINE", stop_fid)]
+            assert (stop.stop_line_type, stop.lane_id) == ("TRAFFIC_LIGHT", conn.entry_lane_id)
+        signalised += bool(conn.has_traffic_light)
+        # the connector's LINESTRING is its baseline path
+        baseline = by_key[("BASELINE_PATH", str(fid))]
+        np.testing.assert_array_equal(np.asarray(row.geometry.coords), baseline.coords_world_m)
+    gen = frames["gen_lane_connectors_scaled_width_polygons"]
+    assert set(gen.lane_connector_fid) == set(conns.index)
+    paths_df = frames["baseline_paths"]
+    on_lane = paths_df.lane_fid.notna()
+    assert (on_lane ^ paths_df.lane_connector_fid.notna()).all()
+    assert set(paths_df.lane_fid[on_lane].astype(int)) == set(lanes.index)
+    assert set(paths_df.lane_connector_fid[~on_lane].astype(int)) == set(conns.index)
+    stops = frames["stop_polygons"]
+    types = ("PED_CROSSING", "STOP_SIGN", "TRAFFIC_LIGHT", "TURN_STOP", "YIELD", "UNKNOWN")
+    for fid in stops.index:
+        assert types[int(stops.loc[fid, "stop_polygon_type_fid"])] == by_key[("STOP_LINE", str(fid))].stop_line_type
+    groups = frames["lane_groups_polygons"]
+    assert set(groups.index) == {int(lane.roadblock_id) for key, lane in by_key.items() if key[0] == "LANE"}
+    assert set(groups.geometry.geom_type) == {"Polygon"}
+    assert len(frames["intersections"]) and len(frames["crosswalks"]) >= 0
+
+
+def test_projected_crs_strings() -> None:
+    assert parse_projected_crs("epsg:32611") == 32611
+    assert parse_projected_crs("+proj=utm +zone=19 +datum=WGS84 +units=m +no_defs") == 32619
+    assert parse_projected_crs("+proj=utm +zone=48 +south +datum=WGS84") == 32748
+    with pytest.raises(ValueError, match="projectedCoordSystem"):
+        parse_projected_crs("WGS84")
+
+
+def _lane(fid: str, **kw) -> MapFeature:
+    coords = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 3.0], [0.0, 3.0]])
+    return MapFeature(fid, "LANE", coords, roadblock_id="1", lane_index=0, speed_limit_mps=10.0, **kw)
+
+
+def test_write_refuses_bad_features(tmp_path: Path) -> None:
+    out = tmp_path / "map.gpkg"
+    with pytest.raises(ScenarioError, match="LANE/017.*canonical"):
+        write_map_gpkg(out, [_lane("017")])
+    with pytest.raises(ScenarioError, match="LANE/a1"):
+        write_map_gpkg(out, [_lane("a1")])
+    with pytest.raises(ScenarioError, match="LANE/5: roadblock_id"):
+        write_map_gpkg(out, [replace(_lane("5"), roadblock_id="x")])
+    moved = replace(_lane("5"), coords_world_m=_lane("5").coords_world_m + 1.0)
+    with pytest.raises(ScenarioError, match="LANE/5: two copies differ in coords_world_m"):
+        write_map_gpkg(out, [_lane("5"), moved])
+    with pytest.raises(ScenarioError, match="LANE/5: two copies differ in speed_limit_mps"):
+        write_map_gpkg(out, [_lane("5"), replace(_lane("5"), speed_limit_mps=3.0)])
+    with pytest.raises(ScenarioError, match="LANE/5: field turn_type"):
+        write_map_gpkg(out, [_lane("5", turn_type="LEFT")])
+    path = MapFeature("9", "BASELINE_PATH", np.array([[0.0, 1.5], [10.0, 1.5]]), lane_id="6")
+    with pytest.raises(ScenarioError, match="BASELINE_PATH/9: lane_id '6'.*neither"):
+        write_map_gpkg(out, [_lane("5"), path])
+    with pytest.raises(ValueError, match="utm_epsg"):
+        write_map_gpkg(out, [_lane("5")], utm_epsg=4326)
+    assert not out.exists()
+    write_map_gpkg(out, [_lane("5"), _lane("5"), replace(path, lane_id="5")])  # identical copies merge
+    features = MapIndex.open(out).features
+    assert [(f.layer, f.feature_id) for f in features] == [("BASELINE_PATH", "9"), ("LANE", "5")]
+
+
+@pytest.fixture()
+def good_map(tmp_path: Path) -> Path:
+    out = tmp_path / "good.gpkg"
+    path = MapFeature("9", "BASELINE_PATH", np.array([[0.0, 1.5], [10.0, 1.5]]), lane_id="5")
+    write_map_gpkg(out, [_lane("5"), path], utm_epsg=32619)
+    return out
+
+
+def _edit(src: Path, dst: Path, *sql: str) -> Path:
+    shutil.copy(src, dst)
+    with sqlite3.connect(dst) as connection:
+        for statement in sql:
+            connection.execute(statement)
+    connection.close()
+    return dst
+
+
+def test_read_errors_name_the_file_layer_and_column(good_map: Path, tmp_path: Path) -> None:
+    assert MapIndex.open(good_map).epsg == 32619
+    with pytest.raises(SourceError, match="expected EPSG:32611"):
+        MapIndex.open(good_map, expected_epsg=32611)
+    no_layer = _edit(good_map, tmp_path / "no_layer.gpkg", "DROP TABLE crosswalks",
+                     "DELETE FROM gpkg_contents WHERE table_name = 'crosswalks'",
+                     "DELETE FROM gpkg_geometry_columns WHERE table_name = 'crosswalks'")
+    with pytest.raises(SourceError, match=r"no_layer\.gpkg: no layer 'crosswalks'"):
+        MapIndex.open(no_layer)
+    no_column = _edit(good_map, tmp_path / "no_column.gpkg", "ALTER TABLE lanes_polygons DROP COLUMN lane_index")
+    with pytest.raises(SourceError, match=r"no_column\.gpkg: layer 'lanes_polygons' has no column 'lane_index'"):
+        MapIndex.open(no_column)
+    curve = _edit(good_map, tmp_path / "curve.gpkg",
+                  "UPDATE gpkg_geometry_columns SET geometry_type_name = 'CURVEPOLYGON' "
+                  "WHERE table_name = 'crosswalks'")
+    with pytest.raises(SourceError, match=r"curve\.gpkg: layer 'crosswalks'.*CURVEPOLYGON"):
+        MapIndex.open(curve)
+    no_meta = _edit(good_map, tmp_path / "no_meta.gpkg", "DELETE FROM meta WHERE key = 'projectedCoordSystem'")
+    with pytest.raises(SourceError, match=r"no_meta\.gpkg: layer 'meta' has no 'projectedCoordSystem'"):
+        MapIndex.open(no_meta)
+    bad_type = _edit(good_map, tmp_path / "bad_type.gpkg", "UPDATE lanes_polygons SET lane_index = 'left'")
+    with pytest.raises(SourceError, match=r"bad_type\.gpkg: layer 'lanes_polygons' fid 5 column 'lane_index'"):
+        MapIndex.open(bad_type)
+    with pytest.raises(SourceError, match="missing.gpkg"):
+        read_map_features(tmp_path / "missing.gpkg", np.zeros(1), np.zeros(1))
