@@ -99,14 +99,16 @@ def _tiwm_planner(run_dir: Path, identity: dict[str, Any], data: Path, split: st
 
 
 def _mlp_planner(run_dir: Path, identity: dict[str, Any]) -> tuple[Any, dict[str, Any]]:
-    from tiwm_bench.mlp_baseline import load_mlp, predict_mlp
+    from tiwm_bench.mlp_baseline import load_mlp, plan_mlp
+
+    model = load_mlp(run_dir)
 
     def planner(scenario, anchors, spec):
-        return single_plan(predict_mlp(run_dir, history_poses_in_ego_frame_batch(scenario.ego, anchors, spec)))
+        return single_plan(plan_mlp(model, history_poses_in_ego_frame_batch(scenario.ego, anchors, spec)))
 
     stamp = {"kind": "mlp-baseline", "planner": identity["planner"],
              "table_label": BASELINE_LABELS[identity["planner"]], "checkpoint_epoch": identity["config"]["epochs"],
-             "profile": None, "num_parameters": sum(p.numel() for p in load_mlp(run_dir).parameters())}
+             "profile": None, "num_parameters": sum(p.numel() for p in model.parameters())}
     return planner, stamp
 
 

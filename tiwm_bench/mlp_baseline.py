@@ -51,7 +51,7 @@ from tiwm_data.writer import atomic_write_bytes, atomic_write_json
 
 __all__ = [
     "EPOCH_FIELDS", "MODEL_FORMAT", "PLANNER", "RUN_FORMAT", "EgoHistoryMLP", "MLPBaselineConfig",
-    "SamplePoses", "history_features", "load_mlp", "load_sample_poses", "num_parameters", "predict_mlp",
+    "SamplePoses", "history_features", "load_mlp", "load_sample_poses", "num_parameters", "plan_mlp", "predict_mlp",
     "train_mlp_baseline",
 ]
 
@@ -413,6 +413,18 @@ def load_mlp(out_dir: str | Path) -> EgoHistoryMLP:
     return model.eval()
 
 
+def plan_mlp(model: EgoHistoryMLP, history_poses: np.ndarray) -> np.ndarray:
+    """Plan with a loaded model (`load_mlp`): history_poses (S, H, 3) -> float64 (S, T, 2), as `predict_mlp`.
+
+    Raises:
+        ConfigError: `history_poses` has the wrong shape.
+    """
+    poses = np.asarray(history_poses)
+    if poses.ndim != 3 or poses.shape[1:] != (model.history_frames, 3):
+        raise ConfigError(f"history_poses: expected shape (S, {model.history_frames}, 3), got {poses.shape}")
+    return _plan(model, torch.from_numpy(np.ascontiguousarray(poses, dtype=np.float32)))
+
+
 def predict_mlp(out_dir: str | Path, history_poses: np.ndarray) -> np.ndarray:
     """Plan with the model of the run in `out_dir`.
 
@@ -427,8 +439,4 @@ def predict_mlp(out_dir: str | Path, history_poses: np.ndarray) -> np.ndarray:
     Raises:
         OutputDirError: no readable model. ConfigError: `history_poses` has the wrong shape.
     """
-    model = load_mlp(out_dir)
-    poses = np.asarray(history_poses)
-    if poses.ndim != 3 or poses.shape[1:] != (model.history_frames, 3):
-        raise ConfigError(f"history_poses: expected shape (S, {model.history_frames}, 3), got {poses.shape}")
-    return _plan(model, torch.from_numpy(np.ascontiguousarray(poses, dtype=np.float32)))
+    return plan_mlp(load_mlp(out_dir), history_poses)
