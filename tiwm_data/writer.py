@@ -1,4 +1,4 @@
-"""Atomic, deterministic file writes: Parquet parts and JSON documents.
+"""Atomic, deterministic file writes: Parquet parts, JSON documents and SQLite files.
 
 Every file is written under a hidden temp name in its final directory, fsynced, then renamed, so a
 reader or a resumed build sees either the whole file or nothing. Parquet bytes depend only on the
@@ -10,6 +10,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sqlite3
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
@@ -85,6 +88,40 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         raise OutputDirError(f"{path}: cannot write ({exc.strerror or exc})") from None
     except BaseException:
         temp.unlink(missing_ok=True)
+        raise
+    fsync_dir(path.parent)
+
+
+@contextmanager
+def atomic_sqlite_file(path: Path) -> Iterator[sqlite3.Connection]:
+    """A new SQLite database that appears at `path` whole or not at all.
+
+    Yields a connection to a temporary file beside `path` (a stale one is removed first: sqlite would
+    open it and add to it); on success the file is closed, fsynced and renamed over `path`; on any
+    error it and its journal are deleted and OSError / sqlite errors become OutputDirError.
+    """
+    temp = temp_path(path)
+    journal = temp.with_name(temp.name + "-journal")
+
+    def discard() -> None:
+        temp.unlink(missing_ok=True)
+        journal.unlink(missing_ok=True)
+
+    try:
+        discard()
+        connection = sqlite3.connect(temp, isolation_level=None)
+        try:
+            yield connection
+        finally:
+            connection.close()
+        with open(temp, "rb") as handle:
+            os.fsync(handle.fileno())
+        os.replace(temp, path)
+    except (OSError, sqlite3.OperationalError) as exc:
+        discard()
+        raise OutputDirError(f"{path}: cannot write ({exc})") from None
+    except BaseException:
+        discard()
         raise
     fsync_dir(path.parent)
 

@@ -36,8 +36,8 @@ import shapely
 import shapely.errors
 from shapely.geometry.base import BaseGeometry
 
-from tiwm_data.errors import OutputDirError, SourceError
-from tiwm_data.writer import fsync_dir, temp_path
+from tiwm_data.errors import SourceError
+from tiwm_data.writer import atomic_sqlite_file
 
 #: PRAGMA application_id of a GeoPackage: the ASCII bytes "GPKG".
 GPKG_APPLICATION_ID: Final[int] = 0x47504B47
@@ -562,28 +562,8 @@ def write_geopackage(path: str | os.PathLike[str], layers: Sequence[LayerSpec], 
     if srs.srs_id in _MANDATORY_SRS and srs != _MANDATORY_SRS[srs.srs_id]:
         raise ValueError(f"{path}: srs_id {srs.srs_id} is reserved for {_MANDATORY_SRS[srs.srs_id].srs_name!r}")
     encoded = [_encode_layer(layer, srs.srs_id) for layer in layers]  # fail on bad values before touching disk
-    temp = temp_path(path)
-    journal = temp.with_name(temp.name + "-journal")
-    try:
-        temp.unlink(missing_ok=True)  # sqlite would otherwise open a stale temp file and add to it
-        journal.unlink(missing_ok=True)
-        connection = sqlite3.connect(temp, isolation_level=None)
-        try:
-            _write_tables(connection, encoded, srs)
-        finally:
-            connection.close()
-        with open(temp, "rb") as handle:
-            os.fsync(handle.fileno())
-        os.replace(temp, path)
-    except (OSError, sqlite3.OperationalError) as exc:
-        temp.unlink(missing_ok=True)
-        journal.unlink(missing_ok=True)
-        raise OutputDirError(f"{path}: cannot write GeoPackage ({exc})") from None
-    except BaseException:
-        temp.unlink(missing_ok=True)
-        journal.unlink(missing_ok=True)
-        raise
-    fsync_dir(path.parent)
+    with atomic_sqlite_file(path) as connection:
+        _write_tables(connection, encoded, srs)
 
 
 def _write_tables(connection: sqlite3.Connection, layers: list[_EncodedLayer], srs: SrsSpec) -> None:

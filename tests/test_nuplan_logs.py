@@ -1,0 +1,103 @@
+"""nuPlan log databases: a scenario written as a log reads back unchanged; nuPlan's table layout and
+scene rule hold; bad files are named."""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tiwm_data.dataset import open_dataset
+from tiwm_data.errors import SourceError
+from tiwm_data.nuplan.logs import log_file_name, read_log, write_scenario_log
+
+
+@pytest.fixture(scope="module")
+def scenarios(small_synth: Path) -> list:
+    return list(open_dataset(small_synth).iter_scenarios())
+
+
+@pytest.fixture(scope="module")
+def exported(scenarios: list, tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    out = tmp_path_factory.mktemp("logs")
+    return [write_scenario_log(out / f"{log_file_name(s)}.db", s) for s in scenarios]
+
+
+def test_round_trip_is_exact(scenarios: list, exported: list[Path]) -> None:
+    for scenario, path in zip(scenarios, exported):
+        log = read_log(path)
+        assert log.logfile == path.stem and log.map_name == scenario.meta.map_name
+        assert log.location == scenario.meta.location
+        assert log.lidar_pc_tokens[0] == scenario.meta.scenario_id
+        for name in ("timestamp_us", "x_world_m", "y_world_m", "vx_body_mps", "vy_body_mps", "ax_body_mps2",
+                     "ay_body_mps2", "yaw_rate_radps"):
+            np.testing.assert_array_equal(getattr(log.ego, name), getattr(scenario.ego, name), err_msg=name)
+        np.testing.assert_allclose(log.ego.heading_world_rad, scenario.ego.heading_world_rad, rtol=0, atol=1e-12)
+        for name in ("frame_index", "track_token", "category", "x_world_m", "y_world_m", "heading_world_rad",
+                     "length_m", "width_m", "vx_world_mps", "vy_world_mps"):
+            np.testing.assert_array_equal(getattr(log.agents, name), getattr(scenario.agents, name), err_msg=name)
+        for name in ("frame_index", "lane_connector_id", "status"):
+            np.testing.assert_array_equal(getattr(log.traffic_lights, name), getattr(scenario.traffic_lights, name),
+                                          err_msg=name)
+        assert log.tags[0] == (30, scenario.meta.scenario_type)
+        assert sorted({kind for _, kind in log.tags}) == sorted(scenario.meta.tags)
+
+
+def test_nuplan_layout_and_scene_rule(scenarios: list, exported: list[Path]) -> None:
+    connection = sqlite3.connect(exported[0])
+    token, = connection.execute("SELECT token FROM log").fetchone()
+    assert isinstance(token, bytes) and len(token) == 8
+    assert connection.execute("SELECT typeof(token), typeof(timestamp) FROM lidar_pc LIMIT 1").fetchone() == \
+        ("blob", "integer")
+    # nuPlan's scenario query keeps the scenes ranked 3 … n-2 by name: the tagged lidar_pc must be in one.
+    names = [name for name, in connection.execute("SELECT name FROM scene ORDER BY name")]
+    kept = set(names[2:-2])
+    tagged_scene, = connection.execute(
+        """SELECT s.name FROM scenario_tag AS st JOIN lidar_pc AS lp ON lp.token = st.lidar_pc_token
+           JOIN scene AS s ON s.token = lp.scene_token WHERE st.type = ?""",
+        (scenarios[0].meta.scenario_type,)).fetchone()
+    assert tagged_scene in kept
+    # The ego is the rear axle of a nuPlan Pacifica log: one merged lidar, next/prev chain complete.
+    assert connection.execute("SELECT channel FROM lidar").fetchall() == [("MergedPointCloud",)]
+    assert connection.execute("SELECT COUNT(*) FROM lidar_pc WHERE next_token IS NULL").fetchone() == (1,)
+    connection.close()
+
+
+def test_writing_is_deterministic(scenarios: list, exported: list[Path], tmp_path: Path) -> None:
+    again = write_scenario_log(tmp_path / "again.db", scenarios[0])
+    assert again.read_bytes() == exported[0].read_bytes()
+    assert [p.name for p in tmp_path.iterdir()] == ["again.db"]  # no temporary left behind
+
+
+def _copy_with(src: Path, dst: Path, *statements: str) -> Path:
+    dst.write_bytes(src.read_bytes())
+    connection = sqlite3.connect(dst)
+    for statement in statements:
+        connection.execute(statement)
+    connection.commit()
+    connection.close()
+    return dst
+
+
+def test_bad_files_are_named(exported: list[Path], tmp_path: Path) -> None:
+    text = tmp_path / "text.db"
+    text.write_text("not a database")
+    with pytest.raises(SourceError, match=r"text\.db: not an SQLite database"):
+        read_log(text)
+    truncated = tmp_path / "truncated.db"
+    truncated.write_bytes(exported[0].read_bytes()[: exported[0].stat().st_size // 3])
+    with pytest.raises(SourceError, match=r"truncated\.db: unreadable SQLite database"):
+        read_log(truncated)
+    no_table = _copy_with(exported[0], tmp_path / "no_table.db", "DROP TABLE lidar_box")
+    with pytest.raises(SourceError, match=r"no_table\.db: not a nuPlan log database: table 'lidar_box' is missing"):
+        read_log(no_table)
+    no_column = _copy_with(exported[0], tmp_path / "no_column.db", "ALTER TABLE ego_pose DROP COLUMN qz")
+    with pytest.raises(SourceError, match=r"no_column\.db: table 'ego_pose' lacks column 'qz'"):
+        read_log(no_column)
+    category = _copy_with(exported[0], tmp_path / "category.db", "UPDATE category SET name = 'unicorn'")
+    with pytest.raises(SourceError, match=r"category\.db: category.name 'unicorn' is not a nuPlan category"):
+        read_log(category)
+    with pytest.raises(SourceError, match=r"missing\.db: no such log database"):
+        read_log(tmp_path / "missing.db")
