@@ -12,23 +12,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 import shapely
+from factories import placement_rotation_rad
 
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import ScenarioError, SourceError
 from tiwm_data.nuplan.maps import MapIndex, load_map_index, parse_projected_crs, read_map_features, write_map_gpkg
 from tiwm_data.scenario import MapFeature, Scenario
-from tiwm_data.synthetic.config import SyntheticConfig
-from tiwm_data.synthetic.log import MAP_MARGIN_M, _Placement, _streams
+from tiwm_data.synthetic.log import MAP_MARGIN_M
 
 NUPLAN_LAYERS = ("lanes_polygons", "lane_connectors", "gen_lane_connectors_scaled_width_polygons", "baseline_paths",
                  "intersections", "stop_polygons", "crosswalks", "lane_groups_polygons")
-
-
-def _placement_rotation(scenario: Scenario) -> float:
-    """The world rotation of a synthetic log's city (the generator draws its map box in the city's frame)."""
-    log_index = int(scenario.meta.map_name.rsplit("-l", 1)[1])
-    rng_place = _streams(SyntheticConfig(seed=scenario.meta.seed or 0), log_index)[3]
-    return _Placement(rng_place).theta
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +56,7 @@ def test_round_trip_reproduces_every_scenarios_features(exported) -> None:
     assert len(scenarios) == 10 and len(paths) >= 2
     for scenario in scenarios:
         got = read_map_features(paths[scenario.meta.map_name], scenario.ego.x_world_m, scenario.ego.y_world_m,
-                                MAP_MARGIN_M, frame_rotation_rad=_placement_rotation(scenario), expected_epsg=32611)
+                                MAP_MARGIN_M, frame_rotation_rad=placement_rotation_rad(scenario), expected_epsg=32611)
         _assert_same_features(got, scenario.map_features, scenario.meta.scenario_id)
     # the cache reads each map once
     index = load_map_index(paths[scenarios[0].meta.map_name])

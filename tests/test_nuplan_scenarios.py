@@ -1,0 +1,72 @@
+"""Scenario windows from nuPlan logs: a synthetic scenario exported as a log and a map comes back as
+the same scenario (ids, ego, agents, lights, map features); window rules on hand-made tag lists."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+from factories import placement_rotation_rad
+
+from tiwm_data.dataset import open_dataset
+from tiwm_data.errors import ConfigError
+from tiwm_data.nuplan.logs import log_file_name, read_log, write_scenario_log
+from tiwm_data.nuplan.maps import MapIndex, write_map_gpkg
+from tiwm_data.nuplan.scenarios import Window, WindowSpec, cut_windows, scenario_from_window
+from tiwm_data.scenario import MapFeature
+
+
+def test_round_trip_gives_the_same_scenarios(small_synth: Path, tmp_path: Path) -> None:
+    scenarios = list(open_dataset(small_synth).iter_scenarios())
+    by_map: dict[str, list[MapFeature]] = defaultdict(list)
+    for scenario in scenarios:
+        by_map[scenario.meta.map_name].extend(scenario.map_features)
+    maps = {}
+    for name, features in by_map.items():
+        write_map_gpkg(tmp_path / f"{name}.gpkg", features)
+        maps[name] = MapIndex.open(tmp_path / f"{name}.gpkg")
+    for original in scenarios:
+        log = read_log(write_scenario_log(tmp_path / f"{log_file_name(original)}.db", original))
+        (window,) = cut_windows(log)
+        assert (window.first_frame, window.last_frame) == (0, len(original.ego) - 1)
+        got = scenario_from_window(log, window, maps[original.meta.map_name], split=original.meta.split,
+                                   map_version=original.meta.map_version,
+                                   frame_rotation_rad=placement_rotation_rad(original))
+        same_meta = dataclasses.replace(original.meta, source="nuplan", log_name=log.logfile, seed=None, preset=None)
+        assert got.meta == same_meta
+        for table in ("ego", "agents", "traffic_lights"):
+            for name in type(getattr(original, table)).__dataclass_fields__:
+                a, b = getattr(getattr(got, table), name), getattr(getattr(original, table), name)
+                if name == "heading_world_rad":
+                    np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+                else:
+                    np.testing.assert_array_equal(a, b, err_msg=f"{table}.{name}")
+        assert [(f.layer, f.feature_id) for f in got.map_features] == \
+            [(f.layer, f.feature_id) for f in original.map_features]
+        for a, b in zip(got.map_features, original.map_features):
+            np.testing.assert_allclose(a.coords_world_m, b.coords_world_m, rtol=0, atol=1e-9)
+            assert dataclasses.replace(a, coords_world_m=None) == dataclasses.replace(b, coords_world_m=None)
+
+
+class _Log:
+    """The parts of LogContents that `cut_windows` reads: timestamps and tags."""
+
+    def __init__(self, num_frames: int, tags: list[tuple[int, str]]) -> None:
+        self.ego = type("Ego", (), {"timestamp_us": 50_000 * np.arange(num_frames, dtype=np.int64),
+                                    "__len__": lambda self: num_frames})()
+        self.tags = sorted(tags)
+
+
+def test_window_rules() -> None:
+    log = _Log(600, [(10, "a"), (30, "b"), (40, "a"), (300, "c"), (590, "a")])
+    # 10: no 1.5 s of history; 30: kept; 40: overlaps it; 300: kept; 590: runs past the end.
+    assert cut_windows(log) == [Window(0, 240, "b"), Window(270, 510, "c")]
+    assert cut_windows(log, WindowSpec(scenario_types=("a",))) == [Window(10, 250, "a")]
+    # 0.5 s + 0.5 s windows: 30's window [20, 40] shares frame 20 with 10's [0, 20]; 590's ends past frame 599.
+    assert cut_windows(log, WindowSpec(history_s=0.5, duration_s=1.0)) == [
+        Window(0, 20, "a"), Window(30, 50, "a"), Window(290, 310, "c")]
+    with pytest.raises(ConfigError, match="WindowSpec.history_s: 3 exceeds duration_s 2"):
+        WindowSpec(history_s=3, duration_s=2)
