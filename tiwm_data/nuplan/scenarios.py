@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tiwm_data.constants import FRAME_INTERVAL_US
-from tiwm_data.errors import ConfigError, SourceError
+from tiwm_data.errors import ConfigError, ScenarioError, SourceError
 from tiwm_data.nuplan.logs import LogContents
 from tiwm_data.nuplan.maps import MAP_MARGIN_M, MapIndex
 from tiwm_data.scenario import AgentTracks, EgoTrack, Scenario, ScenarioMeta, TrafficLights
@@ -109,7 +109,7 @@ def scenario_from_window(log: LogContents, window: Window, map_index: MapIndex, 
     scenario = Scenario(meta, ego, agents, features, lights)
     try:
         scenario.validate()
-    except Exception as exc:  # ScenarioError: name the log it came from
+    except ScenarioError as exc:  # name the log it came from
         raise SourceError(f"{log.path}: window at frame {first}: {exc}") from None
     return scenario
 
