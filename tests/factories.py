@@ -18,7 +18,7 @@ import numpy as np
 from tiwm_data.constants import FRAME_INTERVAL_US, MAP_LAYERS
 from tiwm_data.scenario import AgentTracks, EgoTrack, MapFeature, Scenario, ScenarioMeta, TrafficLights
 from tiwm_data.synthetic.config import SyntheticConfig
-from tiwm_data.synthetic.log import _Placement, _streams
+from tiwm_data.synthetic.log import city_frame_rotation_rad
 
 
 def make_scenario(
@@ -242,6 +242,4 @@ def assert_one_line_error(code: int, err: str, program: str, expected: str) -> N
 
 def placement_rotation_rad(scenario: Scenario) -> float:
     """The world rotation of a synthetic log's city (the generator draws its map box in the city's frame)."""
-    log_index = int(scenario.meta.map_name.rsplit("-l", 1)[1])
-    rng_place = _streams(SyntheticConfig(seed=scenario.meta.seed or 0), log_index)[3]
-    return _Placement(rng_place).theta
+    return city_frame_rotation_rad(SyntheticConfig(seed=scenario.meta.seed or 0), scenario.meta.map_name)

@@ -55,7 +55,7 @@ def test_progress_bar_goes_to_stderr(fake_source: None, tmp_path: Path, capsys: 
         ([], "the following arguments are required: COMMAND"),
         (["frobnicate"], "invalid choice: 'frobnicate'"),
         (["build", "--out", "X"], "the following arguments are required: --source"),
-        (["build", "--source", "nuplan", "--out", "X"], "argument --source: invalid choice: 'nuplan'"),
+        (["build", "--source", "nuplan", "--out", "X"], "--source nuplan needs --db-root and --map-root"),
         (["build", "--source", "synthetic", "--out", "X", "--scenarios", "many"], "invalid int value: 'many'"),
         (["build", "--source", "synthetic", "--out", "X", "--bogus"], "unrecognized arguments: --bogus"),
         (["build", "--source", "synthetic", "--out", "X", "--scenarios", "0"], "num_scenarios: must be in [1, "),

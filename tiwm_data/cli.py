@@ -18,7 +18,7 @@ from typing import Any
 from tiwm_data.build import build_dataset
 from tiwm_data.console import OneLineParser, report_error
 from tiwm_data.dataset import Dataset, open_dataset
-from tiwm_data.errors import TiwmError
+from tiwm_data.errors import ConfigError, TiwmError
 from tiwm_data.executors import EXECUTOR_NAMES
 from tiwm_data.raster import RasterConfig
 from tiwm_data.raster_cache import build_raster_cache
@@ -33,6 +33,15 @@ EXIT_INVALID = 1
 
 def make_source(args: argparse.Namespace) -> ScenarioSource:
     """The source named by `--source`, with its config validated."""
+    if args.source == "nuplan":
+        from tiwm_data.nuplan.source import NuPlanConfig, NuPlanSource
+
+        if args.db_root is None or args.map_root is None:
+            raise ConfigError("--source nuplan needs --db-root and --map-root")
+        return NuPlanSource(NuPlanConfig(
+            db_root=str(args.db_root.resolve()), map_root=str(args.map_root.resolve()),
+            scenario_types=tuple(args.scenario_types) if args.scenario_types else None,
+            log_names=tuple(args.logs) if args.logs else None, limit=args.limit))
     config = SyntheticConfig(num_scenarios=args.scenarios, seed=args.seed, preset=args.preset)
     return SyntheticSource(config)
 
@@ -171,7 +180,13 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     build = commands.add_parser("build", help="build a dataset (resumes an interrupted build)")
-    build.add_argument("--source", choices=["synthetic"], required=True, help="scenario source")
+    build.add_argument("--source", choices=["synthetic", "nuplan"], required=True, help="scenario source")
+    build.add_argument("--db-root", type=Path, default=None, help="nuplan: directory of log .db files")
+    build.add_argument("--map-root", type=Path, default=None, help="nuplan: maps root (nuplan-maps-v1.0.json)")
+    build.add_argument("--scenario-types", nargs="+", default=None, metavar="TYPE",
+                       help="nuplan: keep only windows of these scenario types")
+    build.add_argument("--logs", nargs="+", default=None, metavar="LOG", help="nuplan: read only these logs")
+    build.add_argument("--limit", type=int, default=None, help="nuplan: at most this many scenarios")
     build.add_argument("--out", required=True, type=Path, help="output dataset directory")
     build.add_argument("--scenarios", type=int, default=720, help="number of scenarios (default 720)")
     build.add_argument("--seed", type=int, default=0, help="master seed (default 0)")
@@ -215,7 +230,23 @@ def build_parser() -> argparse.ArgumentParser:
     validate = commands.add_parser("validate", help="check checksums, schemas and invariants")
     validate.add_argument("dir", type=Path, help="dataset directory")
     validate.set_defaults(run=_cmd_validate)
+
+    export = commands.add_parser("export-nuplan", help="write a dataset as nuPlan log databases and map GeoPackages")
+    export.add_argument("dir", type=Path, help="dataset directory")
+    export.add_argument("--out", required=True, type=Path, help="export root (splits/<split-dir>/*.db, maps/)")
+    export.add_argument("--split-dir", default="mini", help="directory under OUT/splits for the logs (default mini)")
+    export.add_argument("--overwrite", action="store_true", help="replace an earlier export in --out")
+    export.set_defaults(run=_cmd_export_nuplan)
     return parser
+
+
+def _cmd_export_nuplan(args: argparse.Namespace) -> int:
+    from tiwm_data.nuplan.export import export_nuplan
+
+    document = export_nuplan(args.dir, args.out, split_dir=args.split_dir, overwrite=args.overwrite)
+    print(f"{args.out}: {len(document['logs'])} logs in splits/{args.split_dir}, {len(document['maps'])} maps in "
+          f"maps/ (from {args.dir}, content hash {document['source_dataset']['content_hash'][:12]})")
+    return 0
 
 
 def _terminate(signum: int, frame: Any) -> None:

@@ -42,4 +42,8 @@ def source_from_config(config: dict[str, Any]) -> ScenarioSource:
         from tiwm_data.synthetic.source import SyntheticSource
 
         return SyntheticSource.from_config_dict(config)
-    raise ConfigError(f"source: unknown source {kind!r}; known sources: synthetic")
+    if kind == "nuplan":
+        from tiwm_data.nuplan.source import NuPlanSource
+
+        return NuPlanSource.from_config_dict(config)
+    raise ConfigError(f"source: unknown source {kind!r}; known sources: synthetic, nuplan")

@@ -292,6 +292,6 @@ def _read_lights(connection: sqlite3.Connection, index_of: dict[bytes, int]) -> 
         "SELECT lidar_pc_token, lane_connector_id, status FROM traffic_light_status") if bytes(t) in index_of]
     if not rows:
         return TrafficLights.empty()
-    rows.sort(key=lambda r: (r[0], int(r[1]) if r[1].isdigit() else 0, r[1]))
+    rows.sort()  # by frame, then connector id as text: the scenario model's order
     return TrafficLights(np.array([r[0] for r in rows], dtype=np.int32), np.array([r[1] for r in rows], dtype=object),
                          np.array([r[2] for r in rows], dtype=object))

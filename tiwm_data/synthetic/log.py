@@ -13,6 +13,7 @@ import numpy as np
 import shapely
 
 from tiwm_data.constants import FRAME_INTERVAL_US
+from tiwm_data.errors import ConfigError
 from tiwm_data.scenario import AgentTracks, EgoTrack, MapFeature, Scenario, ScenarioMeta, TrafficLights
 from tiwm_data.samples import wrap_angle_rad
 from tiwm_data.synthetic.config import SyntheticConfig
@@ -62,6 +63,27 @@ def generate_log(config: SyntheticConfig, log_index: int) -> list[Scenario]:
         scenarios.append(_scenario(config, log_index, first_index + k, vid, f0, window, table, rec,
                                    network, features, place, warmup))
     return scenarios
+
+
+def map_name_of_log(config: SyntheticConfig, log_index: int) -> str:
+    """The map name of log `log_index` (each log has its own city)."""
+    return f"synthetic-city-s{config.seed}-l{log_index:05d}"
+
+
+def city_frame_rotation_rad(config: SyntheticConfig, map_name: str) -> float:
+    """The angle by which the city of `map_name` was rotated into the world frame.
+
+    A scenario's map features were chosen with a box aligned with the city's own axes, so a reader
+    that re-selects them from a map file (the nuPlan round trip) needs this angle.
+
+    Raises:
+        ConfigError: `map_name` is not a map of this config's seed.
+    """
+    prefix = f"synthetic-city-s{config.seed}-l"
+    index = map_name[len(prefix):]
+    if not map_name.startswith(prefix) or not index.isdigit() or map_name_of_log(config, int(index)) != map_name:
+        raise ConfigError(f"map_name: {map_name!r} is not a synthetic city of seed {config.seed}")
+    return _Placement(_streams(config, int(index))[3]).theta
 
 
 class _Placement:
@@ -264,7 +286,7 @@ def _scenario(config: SyntheticConfig, log_index: int, index: int, vid: int, f0:
     meta = ScenarioMeta(
         scenario_id=scenario_id, source="synthetic",
         log_name=f"synthetic_{config.preset}_s{config.seed}_l{log_index:05d}", location="synthetic",
-        map_name=f"synthetic-city-s{config.seed}-l{log_index:05d}", map_version="1.0",
+        map_name=map_name_of_log(config, log_index), map_version="1.0",
         start_timestamp_us=int(timestamps[0]), end_timestamp_us=int(timestamps[-1]), num_frames=window,
         frame_interval_us=FRAME_INTERVAL_US, scenario_type=scenario_type, tags=tags,
         split=config.split_of_log(log_index), seed=config.seed, preset=config.preset)

@@ -1,0 +1,118 @@
+"""`tiwm-data export-nuplan`: nuPlan's layout, readable by our readers and by GDAL, refusals."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from factories import assert_one_line_error, run_cli
+
+from tiwm_data import cli
+from tiwm_data.dataset import open_dataset
+from tiwm_data.nuplan.logs import log_file_name, read_log
+from tiwm_data.nuplan.maps import MapIndex
+
+
+@pytest.fixture(scope="module")
+def export_dir(small_synth: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("export") / "synth-nuplan"
+    assert cli.main(["export-nuplan", str(small_synth), "--out", str(out)]) == 0
+    return out
+
+
+def test_layout_and_index(export_dir: Path, small_synth: Path) -> None:
+    scenarios = list(open_dataset(small_synth).iter_scenarios())
+    dbs = sorted(p.name for p in (export_dir / "splits" / "mini").iterdir())
+    assert dbs == sorted(f"{log_file_name(s)}.db" for s in scenarios)
+    index = json.loads((export_dir / "maps" / "nuplan-maps-v1.0.json").read_text())
+    assert set(index) == {s.meta.map_name for s in scenarios}
+    for name, entry in index.items():
+        assert entry == {"version": "1.0", "layers": {}}
+        assert MapIndex.open(export_dir / "maps" / name / "1.0" / "map.gpkg").epsg == 32611
+    document = json.loads((export_dir / "tiwm-export.json").read_text())
+    assert document["source_dataset"]["content_hash"] == open_dataset(small_synth).content_hash
+    assert {v["split"] for v in document["logs"].values()} == {"train", "val"}
+    assert all(isinstance(m["frame_rotation_rad"], float) for m in document["maps"].values())
+    log = read_log(export_dir / "splits" / "mini" / dbs[0])
+    assert log.map_name in index
+
+
+def test_gdal_reads_the_exported_maps(export_dir: Path) -> None:
+    pyogrio = pytest.importorskip("pyogrio")
+    (gpkg,) = list((export_dir / "maps").glob("*/1.0/map.gpkg"))[:1]
+    layers = {name for name, _ in pyogrio.list_layers(gpkg)}
+    assert {"lanes_polygons", "lane_connectors", "baseline_paths", "meta"} <= layers
+
+
+def test_refuses_a_non_empty_directory(export_dir: Path, small_synth: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, err = run_cli(cli.main, capsys, "export-nuplan", str(small_synth), "--out", str(export_dir))
+    assert_one_line_error(code, err, "tiwm-data", "not empty; choose another --out or pass --overwrite")
+    code, out, err = run_cli(cli.main, capsys, "export-nuplan", str(small_synth), "--out", str(export_dir),
+                             "--overwrite")
+    assert code == 0, err
+    assert "10 logs in splits/mini, 2 maps" in out
+
+
+def test_round_trip_build_gives_the_same_scenarios(export_dir: Path, small_synth: Path, tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "rt"
+    code, stdout, err = run_cli(cli.main, capsys, "build", "--source", "nuplan", "--db-root",
+                                str(export_dir / "splits" / "mini"), "--map-root", str(export_dir / "maps"),
+                                "--out", str(out), "--executor", "sequential", "--no-progress")
+    assert code == 0, err
+    direct = {s.meta.scenario_id: s for s in open_dataset(small_synth).iter_scenarios()}
+    back = {s.meta.scenario_id: s for s in open_dataset(out).iter_scenarios()}
+    assert sorted(back) == sorted(direct)
+    for sid, got in back.items():
+        want = direct[sid]
+        assert got.meta == dataclasses.replace(want.meta, source="nuplan", log_name=log_file_name(want), seed=None,
+                                               preset=None)
+        for table in ("ego", "agents", "traffic_lights"):
+            for name in type(getattr(want, table)).__dataclass_fields__:
+                a, b = getattr(getattr(got, table), name), getattr(getattr(want, table), name)
+                if name == "heading_world_rad":
+                    np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)  # the issue's tolerance
+                else:
+                    np.testing.assert_array_equal(a, b, err_msg=f"{sid} {table}.{name}")
+        assert [(f.layer, f.feature_id) for f in got.map_features] == [(f.layer, f.feature_id) for f in want.map_features]
+        for a, b in zip(got.map_features, want.map_features):
+            np.testing.assert_allclose(a.coords_world_m, b.coords_world_m, rtol=0, atol=1e-6)
+
+    code, _, err = run_cli(cli.main, capsys, "build", "--source", "nuplan", "--db-root", str(export_dir / "splits"
+                                                                                            / "mini"),
+                           "--map-root", str(export_dir / "maps"), "--out", str(tmp_path / "lim"), "--limit", "3",
+                           "--executor", "sequential", "--no-progress")
+    assert code == 0, err
+    assert open_dataset(tmp_path / "lim").num_scenarios == 3
+
+
+def test_build_bad_inputs(export_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    code, _, err = run_cli(cli.main, capsys, "build", "--source", "nuplan", "--db-root", str(empty),
+                           "--map-root", str(export_dir / "maps"), "--out", str(tmp_path / "x"))
+    assert_one_line_error(code, err, "tiwm-data", "no log databases (*.db)")
+    code, _, err = run_cli(cli.main, capsys, "build", "--source", "nuplan", "--out", str(tmp_path / "x"))
+    assert_one_line_error(code, err, "tiwm-data", "--source nuplan needs --db-root and --map-root")
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "broken.db").write_text("not sqlite")
+    code, _, err = run_cli(cli.main, capsys, "build", "--source", "nuplan", "--db-root", str(bad),
+                           "--map-root", str(export_dir / "maps"), "--out", str(tmp_path / "y"),
+                           "--executor", "sequential", "--no-progress")
+    assert_one_line_error(code, err, "tiwm-data", "broken.db: not an SQLite database")
+
+
+def test_log_whose_map_is_absent(export_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    maps = tmp_path / "maps"
+    maps.mkdir()
+    (maps / "nuplan-maps-v1.0.json").write_text("{}")
+    code, _, err = run_cli(cli.main, capsys, "build", "--source", "nuplan", "--db-root",
+                           str(export_dir / "splits" / "mini"), "--map-root", str(maps), "--out", str(tmp_path / "z"),
+                           "--executor", "sequential", "--no-progress")
+    assert_one_line_error(code, err, "tiwm-data", "is not in")
+    assert "(log.map_version)" in err and ".db: map 'synthetic-city-s0-l0000" in err
+    assert not (tmp_path / "z" / "manifest.json").exists()  # no dataset, no partial shard

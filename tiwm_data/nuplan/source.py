@@ -1,0 +1,164 @@
+"""nuPlan logs and maps as a `ScenarioSource`: `tiwm-data build --source nuplan`.
+
+    tiwm-data build --source nuplan --db-root nuplan-v1.1/splits/mini --map-root maps --out data/nuplan
+
+One part per log database (sorted by file name), so memory holds one log and one map at a time.
+Windows are cut by `tiwm_data.nuplan.scenarios` (filters: scenario types, log names, a limit on
+the number of scenarios, counted over the logs in file order). Splits: a `tiwm-export.json`
+written by `tiwm-data export-nuplan` two levels above the db root gives each log's split and each
+map's frame rotation; without it a log is "val" when the first byte of sha256(logfile) is below
+256 / 10 (≈ 10 % of logs), else "train", and frame rotations are 0.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+from tiwm_data.errors import ConfigError, SourceError
+from tiwm_data.nuplan.export import EXPORT_FILE, MAPS_INDEX_FILE
+from tiwm_data.nuplan.logs import read_log
+from tiwm_data.nuplan.maps import load_map_index
+from tiwm_data.nuplan.scenarios import WindowSpec, cut_windows, scenario_from_window
+from tiwm_data.scenario import Scenario
+
+__all__ = ["NuPlanConfig", "NuPlanSource"]
+
+
+@dataclass(frozen=True)
+class NuPlanConfig:
+    """What a nuPlan build reads. Frozen; validated on construction.
+
+    Attributes:
+        db_root: directory of log `.db` files.
+        map_root: nuPlan maps root (`nuplan-maps-v1.0.json`, `<map>/<version>/map.gpkg`).
+        scenario_types: keep only windows tagged with these types (None: all).
+        log_names: read only these logs (file stems; None: all).
+        limit: at most this many scenarios (None: all).
+        history_s, duration_s: the windows (see `WindowSpec`).
+    """
+
+    db_root: str
+    map_root: str
+    scenario_types: tuple[str, ...] | None = None
+    log_names: tuple[str, ...] | None = None
+    limit: int | None = None
+    history_s: float = 1.5
+    duration_s: float = 12.0
+
+    def __post_init__(self) -> None:
+        if self.limit is not None and (isinstance(self.limit, bool) or not isinstance(self.limit, int)
+                                       or self.limit < 1):
+            raise ConfigError(f"NuPlanConfig.limit: must be None or an integer >= 1, got {self.limit!r}")
+        WindowSpec(self.history_s, self.duration_s)  # validates both
+
+    @property
+    def window_spec(self) -> WindowSpec:
+        return WindowSpec(self.history_s, self.duration_s, self.scenario_types)
+
+
+class NuPlanSource:
+    """Scenarios cut from the nuPlan logs of `config.db_root`, one part per log."""
+
+    name = "nuplan"
+
+    def __init__(self, config: NuPlanConfig) -> None:
+        self.config = config
+        root = Path(config.db_root)
+        if not root.is_dir():
+            raise SourceError(f"{root}: no such db root directory")
+        logs = sorted(root.glob("*.db"))
+        if config.log_names is not None:
+            wanted = set(config.log_names)
+            logs = [p for p in logs if p.stem in wanted]
+        if not logs:
+            raise SourceError(f"{root}: no log databases (*.db)"
+                              + (" among the requested --logs" if config.log_names else ""))
+        self.logs = logs
+
+    @classmethod
+    def from_config_dict(cls, data: dict[str, Any]) -> NuPlanSource:
+        fields = {k: v for k, v in data.items() if k != "source"}
+        for name in ("scenario_types", "log_names"):
+            if fields.get(name) is not None:
+                fields[name] = tuple(fields[name])
+        return cls(NuPlanConfig(**fields))
+
+    def config_dict(self) -> dict[str, Any]:
+        return {"source": self.name, **asdict(self.config)}
+
+    def fingerprint(self) -> dict[str, Any]:
+        return {"reader": "tiwm_data.nuplan", "logs": {p.name: _sha256(p) for p in self.logs}}
+
+    def num_parts(self) -> int:
+        return len(self.logs)
+
+    def part_scenarios(self, part_index: int) -> Iterator[Scenario]:
+        path = self.logs[part_index]
+        log = read_log(path)
+        spec = self.config.window_spec
+        windows = cut_windows(log, spec)
+        if self.config.limit is not None:
+            # Logs before this one in file order use up the limit first (deterministic in any worker).
+            before = sum(len(cut_windows(read_log(p), spec)) for p in self.logs[:part_index])
+            windows = windows[:max(0, self.config.limit - before)]
+        if not windows:
+            return
+        export = _export_document(str(Path(self.config.db_root).resolve().parent.parent / EXPORT_FILE))
+        maps_index = _maps_index(str(Path(self.config.map_root) / MAPS_INDEX_FILE))
+        if log.map_name not in maps_index:
+            raise SourceError(f"{path}: map {log.map_name!r} (log.map_version) is not in "
+                              f"{Path(self.config.map_root) / MAPS_INDEX_FILE}")
+        version = str(maps_index[log.map_name]["version"])
+        gpkg = Path(self.config.map_root) / log.map_name / version / "map.gpkg"
+        if not gpkg.is_file():
+            raise SourceError(f"{path}: its map {gpkg} does not exist")
+        map_index = load_map_index(gpkg)
+        logs_info = export.get("logs", {})
+        split = logs_info.get(log.logfile, {}).get("split") or _hashed_split(log.logfile)
+        rotation = float(export.get("maps", {}).get(log.map_name, {}).get("frame_rotation_rad", 0.0))
+        scenarios = [scenario_from_window(log, window, map_index, split=split, map_version=version, spec=spec,
+                                          frame_rotation_rad=rotation) for window in windows]
+        yield from sorted(scenarios, key=lambda s: s.meta.scenario_id)
+
+
+def _hashed_split(logfile: str) -> str:
+    return "val" if hashlib.sha256(logfile.encode()).digest()[0] < 26 else "train"
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while chunk := handle.read(1 << 20):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+@lru_cache(maxsize=4)
+def _maps_index(path: str) -> dict[str, Any]:
+    try:
+        document = json.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise SourceError(f"{path}: no nuPlan map index (is --map-root the maps directory?)") from None
+    except (OSError, ValueError) as exc:
+        raise SourceError(f"{path}: unreadable map index ({exc})") from None
+    if not isinstance(document, dict):
+        raise SourceError(f"{path}: not a nuPlan map index (expected an object of maps)")
+    return document
+
+
+@lru_cache(maxsize=4)
+def _export_document(path: str) -> dict[str, Any]:
+    """tiwm-export.json beside an exported db root, or {} for real nuPlan data."""
+    try:
+        document = json.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return {}
+    except (OSError, ValueError) as exc:
+        raise SourceError(f"{path}: unreadable ({exc})") from None
+    return document if isinstance(document, dict) else {}
