@@ -116,3 +116,29 @@ def test_log_whose_map_is_absent(export_dir: Path, tmp_path: Path, capsys: pytes
     assert_one_line_error(code, err, "tiwm-data", "is not in")
     assert "(log.map_version)" in err and ".db: map 'synthetic-city-s0-l0000" in err
     assert not (tmp_path / "z" / "manifest.json").exists()  # no dataset, no partial shard
+
+
+def test_on_error_skip_converts_the_other_logs(export_dir: Path, tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    db_root = tmp_path / "dbs"
+    db_root.mkdir()
+    good = sorted((export_dir / "splits" / "mini").glob("*.db"))[:3]
+    for path in good:
+        (db_root / path.name).write_bytes(path.read_bytes())
+    (db_root / "0000-broken.db").write_text("not sqlite")  # sorts first: part 0
+    truncated = db_root / f"{good[0].stem}-truncated.db"  # "-" sorts before ".": part 1, just before its original
+    truncated.write_bytes(good[0].read_bytes()[:20000])
+    argv = ["build", "--source", "nuplan", "--db-root", str(db_root), "--map-root", str(export_dir / "maps"),
+            "--executor", "sequential", "--no-progress"]
+    code, _, err = run_cli(cli.main, capsys, *argv, "--out", str(tmp_path / "strict"))
+    assert_one_line_error(code, err, "tiwm-data", "0000-broken.db: not an SQLite database")
+    code, _, err = run_cli(cli.main, capsys, *argv, "--out", str(tmp_path / "skip"), "--on-error", "skip")
+    assert code == 0, err
+    assert "skipped part 0" in err and "0000-broken.db: not an SQLite database" in err
+    dataset = open_dataset(tmp_path / "skip")
+    assert dataset.num_scenarios == 3 and dataset.num_parts == 5
+    skipped = dataset.manifest["skipped_parts"]
+    assert [entry["part"] for entry in skipped] == [0, 1]
+    assert "0000-broken.db" in skipped[0]["error"] and "-truncated.db" in skipped[1]["error"]
+    code, _, err = run_cli(cli.main, capsys, "validate", str(tmp_path / "skip"))
+    assert code == 0, err  # the empty parts of skipped logs are whole, valid parts

@@ -20,7 +20,7 @@ from typing import Any, Final
 from tqdm import tqdm
 
 from tiwm_data.dataset import BUILD_DIR_NAME, DATASET_FORMAT, MANIFEST_NAME, make_manifest, open_dataset
-from tiwm_data.errors import OutputDirError, TiwmError
+from tiwm_data.errors import ConfigError, OutputDirError, TiwmError
 from tiwm_data.executors import Executor, get_executor
 from tiwm_data.schema import SCHEMA_VERSION, TABLE_NAMES
 from tiwm_data.sources import ScenarioSource
@@ -41,6 +41,10 @@ _PART_FILE = re.compile(r"part-(\d{5})\.parquet")
 _MARKER_FILE = re.compile(r"part-(\d{5})\.json")
 
 
+#: What a build does with a part whose input is bad: stop, or write it empty and list it.
+ON_ERROR_CHOICES: Final[tuple[str, ...]] = ("raise", "skip")
+
+
 @dataclass(frozen=True)
 class PartResult:
     """What a worker returns for one part: small metadata only.
@@ -49,23 +53,26 @@ class PartResult:
         part_index: source part index.
         num_scenarios: scenarios in the part.
         files: table name -> record of its part file.
+        skipped: with `on_error="skip"`, the error that made this part empty (None: built).
     """
 
     part_index: int
     num_scenarios: int
     files: dict[str, FileRecord]
+    skipped: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "part_index": self.part_index,
             "num_scenarios": self.num_scenarios,
             "files": {name: record.to_dict() for name, record in self.files.items()},
+            "skipped": self.skipped,
         }
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PartResult:
         files = {name: FileRecord(**data["files"][name]) for name in TABLE_NAMES}
-        return cls(int(data["part_index"]), int(data["num_scenarios"]), files)
+        return cls(int(data["part_index"]), int(data["num_scenarios"]), files, data.get("skipped"))
 
 
 @dataclass(frozen=True)
@@ -91,21 +98,29 @@ def _marker_path(root: Path, part_index: int) -> Path:
     return root / BUILD_DIR_NAME / _PARTS_DIR / f"part-{part_index:05d}.json"
 
 
-def build_part(source: ScenarioSource, part_index: int, out_dir: str) -> PartResult:
+def build_part(source: ScenarioSource, part_index: int, out_dir: str, on_error: str = "raise") -> PartResult:
     """Generate part `part_index` of `source`, write its five table files and its completion marker.
 
     Runs in a worker process; memory holds one part. If it fails, the files it already put in
     place have no marker, and the build (or its re-run) deletes them: the worker itself does not,
-    because an orphaned worker must never delete files a later build has completed.
+    because an orphaned worker must never delete files a later build has completed. With
+    `on_error="skip"` a part whose input is bad (a TiwmError) is written empty instead, with the
+    error in its result, so the other parts still make a dataset.
     """
     root = Path(out_dir)
     try:
-        scenarios = list(source.part_scenarios(part_index))
-        for scenario in scenarios:
-            scenario.validate()
+        skipped = None
+        try:
+            scenarios = list(source.part_scenarios(part_index))
+            for scenario in scenarios:
+                scenario.validate()
+        except TiwmError as exc:
+            if on_error != "skip":
+                raise
+            scenarios, skipped = [], str(exc)
         tables = scenarios_to_tables(scenarios)
         files = {name: write_parquet_part(root, name, part_index, tables[name]) for name in TABLE_NAMES}
-        result = PartResult(part_index, len(scenarios), files)
+        result = PartResult(part_index, len(scenarios), files, skipped)
         atomic_write_json(_marker_path(root, part_index), result.to_dict())
         return result
     except TiwmError as exc:
@@ -289,6 +304,7 @@ def build_dataset(
     workers: int | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    on_error: str = "raise",
 ) -> BuildResult:
     """Build (or resume, or confirm) the dataset of `source` in `out_dir`.
 
@@ -299,10 +315,14 @@ def build_dataset(
         workers: pool size for "local"; default all usable CPUs.
         overwrite: replace a different tiwm dataset or build found in out_dir.
         progress: show a progress bar (parts done / total) on stderr.
+        on_error: "raise" (a bad part stops the build) or "skip" (it becomes an empty part and is
+            listed, with its error, under "skipped_parts" in the manifest).
 
     Raises OutputDirError for an output we may not use, ConfigError for bad options; a failing
     part aborts the build, leaving the completed parts for a resume and no partial files.
     """
+    if on_error not in ON_ERROR_CHOICES:
+        raise ConfigError(f"on_error: {on_error!r} is not one of {ON_ERROR_CHOICES}")
     runner = get_executor(executor, workers) if isinstance(executor, str) else executor
     root = Path(out_dir)
     num_parts = source.num_parts()
@@ -313,6 +333,7 @@ def build_dataset(
             "build_config": source.config_dict(),
             "source_fingerprint": source.fingerprint(),
             "num_parts": num_parts,
+            "on_error": on_error,
         }
     )
     status = _prepare_out_dir(root, state, overwrite)
@@ -335,7 +356,7 @@ def build_dataset(
         total=num_parts, initial=reused, unit="part", desc="build", file=sys.stderr,
         disable=not progress, dynamic_ncols=True,
     )
-    results = runner.map_unordered(build_part, ((source, k, str(root)) for k in todo))
+    results = runner.map_unordered(build_part, ((source, k, str(root), on_error) for k in todo))
     try:
         for result in results:
             done[result.part_index] = result
@@ -361,6 +382,9 @@ def build_dataset(
         [done[k].files for k in range(num_parts)],
         sum(r.num_scenarios for r in done.values()),
     )
+    skipped = [{"part": k, "error": done[k].skipped} for k in range(num_parts) if done[k].skipped is not None]
+    if skipped:
+        manifest["skipped_parts"] = skipped
     atomic_write_json(root / MANIFEST_NAME, manifest)
     shutil.rmtree(root / BUILD_DIR_NAME)
     return BuildResult(root, manifest, len(todo), reused, False)

@@ -55,6 +55,7 @@ def _cmd_build(args: argparse.Namespace) -> int:
         workers=args.workers,
         overwrite=args.overwrite,
         progress=not args.no_progress,
+        on_error=args.on_error,
     )
     manifest = result.manifest
     if result.already_complete:
@@ -65,6 +66,8 @@ def _cmd_build(args: argparse.Namespace) -> int:
             f"{result.path}: built {manifest['num_scenarios']} scenarios in {manifest['num_parts']} parts"
             f"{resumed}; content hash {manifest['content_hash']}"
         )
+    for entry in manifest.get("skipped_parts", []):
+        print(f"{PROG}: skipped part {entry['part']}: {entry['error']}", file=sys.stderr)
     return 0
 
 
@@ -187,6 +190,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="nuplan: keep only windows of these scenario types")
     build.add_argument("--logs", nargs="+", default=None, metavar="LOG", help="nuplan: read only these logs")
     build.add_argument("--limit", type=int, default=None, help="nuplan: at most this many scenarios")
+    build.add_argument("--on-error", choices=["raise", "skip"], default="raise",
+                       help="a bad input (e.g. a broken log): stop (default) or skip it, listed in the manifest")
     build.add_argument("--out", required=True, type=Path, help="output dataset directory")
     build.add_argument("--scenarios", type=int, default=720, help="number of scenarios (default 720)")
     build.add_argument("--seed", type=int, default=0, help="master seed (default 0)")
