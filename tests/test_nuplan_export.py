@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
+import sqlite3
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +33,10 @@ def test_layout_and_index(export_dir: Path, small_synth: Path) -> None:
     assert set(index) == {s.meta.map_name for s in scenarios}
     for name, entry in index.items():
         assert entry == {"version": "1.0", "layers": {}}
-        assert MapIndex.open(export_dir / "maps" / name / "1.0" / "map.gpkg").epsg == 32611
+        map_index = MapIndex.open(export_dir / "maps" / name / "1.0" / "map.gpkg")
+        assert map_index.epsg == 32611
+        lanes = [f for f in map_index.features if f.layer == "LANE"]
+        assert lanes and all(lane.roadblock_id in map_index.roadblock_polygons for lane in lanes)
     document = json.loads((export_dir / "tiwm-export.json").read_text())
     assert document["source_dataset"]["content_hash"] == open_dataset(small_synth).content_hash
     assert {v["split"] for v in document["logs"].values()} == {"train", "val"}
@@ -142,3 +147,28 @@ def test_on_error_skip_converts_the_other_logs(export_dir: Path, tmp_path: Path,
     assert "0000-broken.db" in skipped[0]["error"] and "-truncated.db" in skipped[1]["error"]
     code, _, err = run_cli(cli.main, capsys, "validate", str(tmp_path / "skip"))
     assert code == 0, err  # the empty parts of skipped logs are whole, valid parts
+
+
+def test_bad_log_and_map_from_the_command_line(export_dir: Path, tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    one = sorted((export_dir / "splits" / "mini").glob("*.db"))[0]
+    db_root = tmp_path / "dbs"
+    db_root.mkdir()
+    broken = db_root / one.name
+    broken.write_bytes(one.read_bytes())
+    with sqlite3.connect(broken) as connection:
+        connection.execute("DROP TABLE scenario_tag")
+    argv = ["build", "--source", "nuplan", "--db-root", str(db_root), "--executor", "sequential", "--no-progress"]
+    code, _, err = run_cli(cli.main, capsys, *argv, "--map-root", str(export_dir / "maps"), "--out", str(tmp_path / "a"))
+    assert_one_line_error(code, err, "tiwm-data", f"{one.name}: not a nuPlan log database: table 'scenario_tag'")
+
+    broken.write_bytes(one.read_bytes())
+    maps = tmp_path / "maps"
+    shutil.copytree(export_dir / "maps", maps)
+    (gpkg,) = list(maps.glob(f"{read_log(broken).map_name}/*/map.gpkg"))
+    with sqlite3.connect(gpkg) as connection:
+        connection.execute("UPDATE gpkg_geometry_columns SET geometry_type_name = 'CURVEPOLYGON' "
+                           "WHERE table_name = 'crosswalks'")
+    code, _, err = run_cli(cli.main, capsys, *argv, "--map-root", str(maps), "--out", str(tmp_path / "b"))
+    assert_one_line_error(code, err, "tiwm-data", "map.gpkg: layer 'crosswalks'")
+    assert "CURVEPOLYGON" in err and not (tmp_path / "b" / "manifest.json").exists()

@@ -55,7 +55,7 @@ field survives a round trip exactly). fids are `int(feature_id)`; ids must be ca
 (f) The devkit hard-codes IntersectionType.DEFAULT ("GPKG does not support intersection types yet").
 (g) nuPlan's StopLineType numbers: PED_CROSSING 0, STOP_SIGN 1, TRAFFIC_LIGHT 2, TURN_STOP 3, YIELD 4, UNKNOWN 5.
 (h) One row per LANE roadblock_id (fid = that id): the union of its lanes; if the lanes do not touch, the union
-    closed by 1 cm, and if still in pieces its convex hull. Not read back.
+    closed by 1 cm, and if still in pieces its convex hull. Read back as `MapIndex.roadblock_polygons`.
 (i) projectedCoordSystem = "EPSG:<utm_epsg>" (the layers' SRS is the same WGS 84 / UTM zone); tiwm_map_format = "1".
 
 A field a layer does not store (e.g. a LANE with a turn_type) is refused on write rather than dropped. nuPlan's
@@ -84,7 +84,7 @@ import math
 import os
 import re
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Final
 
@@ -356,6 +356,8 @@ class MapIndex:
         path: the file.
         epsg: EPSG code of `meta.projectedCoordSystem` (the layers' coordinates are in that CRS).
         features: every feature, sorted by (layer, feature_id).
+        roadblock_polygons: `lane_groups_polygons` by fid (a LANE's roadblock_id): nuPlan's roadblocks,
+            which the scenario model has no layer for.
     """
 
     path: Path
@@ -363,6 +365,7 @@ class MapIndex:
     features: tuple[MapFeature, ...]
     _geometries: tuple[BaseGeometry, ...]
     _tree: shapely.STRtree
+    roadblock_polygons: dict[str, BaseGeometry] = field(default_factory=dict)
 
     @classmethod
     def open(cls, path: str | os.PathLike[str], expected_epsg: int | None = None) -> MapIndex:
@@ -395,11 +398,17 @@ class MapIndex:
                 if layer.geometries is None:
                     raise SourceError(f"{path}: layer {name!r} is an attributes table, expected a feature layer")
                 layers[name] = layer
+            if LANE_GROUPS not in available:
+                raise SourceError(f"{path}: no layer {LANE_GROUPS!r} (nuPlan's roadblock polygons)")
+            roadblocks = gpkg.read_layer(LANE_GROUPS)
+            if roadblocks.geometries is None:
+                raise SourceError(f"{path}: layer {LANE_GROUPS!r} is an attributes table, expected a feature layer")
         built = _Builder(path, layers).build()
         built.sort(key=lambda item: (item[1].layer, item[1].feature_id))
         geometries = tuple(g for g, _ in built)
         tree = shapely.STRtree(np.array(geometries, dtype=object))
-        return cls(path, epsg, tuple(f for _, f in built), geometries, tree)
+        return cls(path, epsg, tuple(f for _, f in built), geometries, tree,
+                   {str(int(fid)): geometry for fid, geometry in zip(roadblocks.fids, roadblocks.geometries)})
 
     def features_near(self, x_world_m: np.ndarray, y_world_m: np.ndarray, margin_m: float = MAP_MARGIN_M,
                       frame_rotation_rad: float = 0.0) -> tuple[MapFeature, ...]:
