@@ -14,43 +14,21 @@ import json
 import os
 import platform
 import shutil
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
-
-def _tree_rss_bytes(pid: int) -> int:
-    """Total resident memory of a process and all its descendants (Linux /proc)."""
-    total, stack = 0, [pid]
-    while stack:
-        p = stack.pop()
-        try:
-            with open(f"/proc/{p}/statm") as f:
-                total += int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-            for task in os.listdir(f"/proc/{p}/task"):
-                with open(f"/proc/{p}/task/{task}/children") as f:
-                    stack.extend(int(c) for c in f.read().split())
-        except (FileNotFoundError, ProcessLookupError):
-            continue
-    return total
+from benchlib import run_measured
 
 
 def bench_one(num_scenarios: int, workers: int, seed: int, workdir: Path) -> dict:
     out = workdir / f"synth-{num_scenarios}"
     cmd = [sys.executable, "-m", "tiwm_data.cli", "build", "--source", "synthetic", "--out", str(out),
            "--scenarios", str(num_scenarios), "--seed", str(seed), "--workers", str(workers), "--no-progress"]
-    start = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    peak = 0
-    while proc.poll() is None:
-        peak = max(peak, _tree_rss_bytes(proc.pid))
-        time.sleep(0.1)
-    wall_s = time.perf_counter() - start
-    stdout, stderr = proc.communicate()
-    if proc.returncode != 0:
-        raise SystemExit(f"build of {num_scenarios} scenarios failed:\n{stderr}")
+    run = run_measured(cmd)
+    if run.returncode != 0:
+        raise SystemExit(f"build of {num_scenarios} scenarios failed:\n{run.stderr}")
+    wall_s, peak = run.wall_s, run.peak_rss_bytes
     disk = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     shutil.rmtree(out)
     return {"num_scenarios": num_scenarios, "workers": workers, "wall_s": round(wall_s, 2),

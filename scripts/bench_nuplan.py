@@ -4,8 +4,8 @@ lidar_pc frames/s and peak memory of each step (the conversion streams: one log 
     python scripts/bench_nuplan.py                                   # data/synth, 2 workers
     python scripts/bench_nuplan.py --data data/synth --work /tmp/bench-nuplan --out bench-results/bench_nuplan.json
 
-Each step runs as its own `tiwm-data` process under /usr/bin/time-like accounting (the peak RSS
-of the whole process tree, sampled), so the figures are what a user's command costs.
+Each step runs as its own `tiwm-data` process (the peak RSS of its whole process tree sampled by
+`benchlib.run_measured`), so the figures are what a user's command costs.
 """
 
 from __future__ import annotations
@@ -15,43 +15,20 @@ import json
 import os
 import platform
 import shutil
-import subprocess
 import sys
-import time
 from pathlib import Path
+
+from benchlib import run_measured
 
 from tiwm_data.dataset import open_dataset
 
 
-def _tree_rss_bytes(pid: int) -> int:
-    """Resident memory of `pid` and its descendants (Linux /proc), 0 where unreadable."""
-    total, stack = 0, [pid]
-    while stack:
-        current = stack.pop()
-        try:
-            with open(f"/proc/{current}/status", encoding="ascii") as handle:
-                for line in handle:
-                    if line.startswith("VmRSS:"):
-                        total += int(line.split()[1]) * 1024
-            with open(f"/proc/{current}/task/{current}/children", encoding="ascii") as handle:
-                stack.extend(int(child) for child in handle.read().split())
-        except (OSError, ValueError):
-            continue
-    return total
-
-
 def run_step(argv: list[str]) -> dict[str, float]:
     """Run a command; wall seconds and peak tree RSS (sampled every 50 ms)."""
-    started = time.perf_counter()
-    process = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    peak = 0
-    while process.poll() is None:
-        peak = max(peak, _tree_rss_bytes(process.pid))
-        time.sleep(0.05)
-    out, err = process.communicate()
-    if process.returncode != 0:
-        raise SystemExit(f"{' '.join(argv)} failed ({process.returncode}): {err.strip()[-500:]}")
-    return {"wall_s": time.perf_counter() - started, "peak_rss_mb": peak / 1e6, "stdout": out.strip()}
+    run = run_measured(argv, poll_s=0.05)
+    if run.returncode != 0:
+        raise SystemExit(f"{' '.join(argv)} failed ({run.returncode}): {run.stderr.strip()[-500:]}")
+    return {"wall_s": run.wall_s, "peak_rss_mb": run.peak_rss_bytes / 1e6, "stdout": run.stdout.strip()}
 
 
 def main() -> None:
