@@ -11,7 +11,7 @@ import pytest
 
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import SourceError
-from tiwm_data.nuplan.logs import log_file_name, read_log, write_scenario_log
+from tiwm_data.nuplan.logs import log_file_name, read_log, read_log_tags, write_scenario_log
 
 
 @pytest.fixture(scope="module")
@@ -42,6 +42,9 @@ def test_round_trip_is_exact(scenarios: list, exported: list[Path]) -> None:
             np.testing.assert_array_equal(getattr(log.traffic_lights, name), getattr(scenario.traffic_lights, name),
                                           err_msg=name)
         assert log.tags[0] == (30, scenario.meta.scenario_type)
+        timestamps, tags = read_log_tags(path)  # the light read used to count windows
+        np.testing.assert_array_equal(timestamps, log.ego.timestamp_us)
+        assert tags == log.tags
         assert sorted({kind for _, kind in log.tags}) == sorted(scenario.meta.tags)
 
 

@@ -30,7 +30,7 @@ def test_round_trip_gives_the_same_scenarios(small_synth: Path, tmp_path: Path) 
         maps[name] = MapIndex.open(tmp_path / f"{name}.gpkg")
     for original in scenarios:
         log = read_log(write_scenario_log(tmp_path / f"{log_file_name(original)}.db", original))
-        (window,) = cut_windows(log)
+        (window,) = cut_windows(log.ego.timestamp_us, log.tags)
         assert (window.first_frame, window.last_frame) == (0, len(original.ego) - 1)
         got = scenario_from_window(log, window, maps[original.meta.map_name], split=original.meta.split,
                                    map_version=original.meta.map_version,
@@ -51,22 +51,13 @@ def test_round_trip_gives_the_same_scenarios(small_synth: Path, tmp_path: Path) 
             assert dataclasses.replace(a, coords_world_m=None) == dataclasses.replace(b, coords_world_m=None)
 
 
-class _Log:
-    """The parts of LogContents that `cut_windows` reads: timestamps and tags."""
-
-    def __init__(self, num_frames: int, tags: list[tuple[int, str]]) -> None:
-        self.ego = type("Ego", (), {"timestamp_us": 50_000 * np.arange(num_frames, dtype=np.int64),
-                                    "__len__": lambda self: num_frames})()
-        self.tags = sorted(tags)
-
-
 def test_window_rules() -> None:
-    log = _Log(600, [(10, "a"), (30, "b"), (40, "a"), (300, "c"), (590, "a")])
+    log = (50_000 * np.arange(600, dtype=np.int64), [(10, "a"), (30, "b"), (40, "a"), (300, "c"), (590, "a")])
     # 10: no 1.5 s of history; 30: kept; 40: overlaps it; 300: kept; 590: runs past the end.
-    assert cut_windows(log) == [Window(0, 240, "b"), Window(270, 510, "c")]
-    assert cut_windows(log, WindowSpec(scenario_types=("a",))) == [Window(10, 250, "a")]
+    assert cut_windows(*log) == [Window(0, 240, "b"), Window(270, 510, "c")]
+    assert cut_windows(*log, WindowSpec(scenario_types=("a",))) == [Window(10, 250, "a")]
     # 0.5 s + 0.5 s windows: 30's window [20, 40] shares frame 20 with 10's [0, 20]; 590's ends past frame 599.
-    assert cut_windows(log, WindowSpec(history_s=0.5, duration_s=1.0)) == [
+    assert cut_windows(*log, WindowSpec(history_s=0.5, duration_s=1.0)) == [
         Window(0, 20, "a"), Window(30, 50, "a"), Window(290, 310, "c")]
     with pytest.raises(ConfigError, match="WindowSpec.history_s: 3 exceeds duration_s 2"):
         WindowSpec(history_s=3, duration_s=2)

@@ -39,7 +39,7 @@ from tiwm_data.samples import wrap_angle_rad
 from tiwm_data.scenario import AgentTracks, EgoTrack, Scenario, TrafficLights
 from tiwm_data.writer import atomic_sqlite_file
 
-__all__ = ["LIDAR_CHANNEL", "LogContents", "log_file_name", "read_log", "write_scenario_log"]
+__all__ = ["LIDAR_CHANNEL", "LogContents", "log_file_name", "read_log", "read_log_tags", "write_scenario_log"]
 
 #: nuPlan's merged lidar channel: its scenario queries filter lidar_pc by this sensor.
 LIDAR_CHANNEL: Final[str] = "MergedPointCloud"
@@ -208,6 +208,19 @@ def _connect_read_only(path: Path) -> sqlite3.Connection:
     return connection
 
 
+def _with_log(path: str | Path, read):
+    """`read(connection, path)` on one read-only connection; SQLite errors name the file."""
+    path = Path(path)
+    connection = _connect_read_only(path)
+    try:
+        check_schema(connection, str(path))
+        return read(connection, path)
+    except sqlite3.DatabaseError as exc:
+        raise SourceError(f"{path}: unreadable SQLite database ({exc})") from None
+    finally:
+        connection.close()
+
+
 def read_log(path: str | Path) -> LogContents:
     """Read a nuPlan log database (one read-only connection).
 
@@ -215,33 +228,51 @@ def read_log(path: str | Path) -> LogContents:
         SourceError: not SQLite, truncated or corrupt, a table or column missing, no merged lidar,
             a box of an unknown category (the message names the file).
     """
-    path = Path(path)
-    connection = _connect_read_only(path)
-    try:
-        return _read(connection, path)
-    except sqlite3.DatabaseError as exc:
-        raise SourceError(f"{path}: unreadable SQLite database ({exc})") from None
-    finally:
-        connection.close()
+    return _with_log(path, _read)
+
+
+def read_log_tags(path: str | Path) -> tuple[np.ndarray, list[tuple[int, str]]]:
+    """Only what window cutting needs: int64 (F,) lidar_pc timestamps and the sorted (frame, type)
+    tags, as in `read_log` but without ego poses, boxes or lights (cheap, for counting windows)."""
+
+    def read(connection: sqlite3.Connection, path: Path) -> tuple[np.ndarray, list[tuple[int, str]]]:
+        frames = _merged_lidar_frames(connection, path, "lp.token, lp.timestamp", "")
+        index_of = {bytes(r[0]): i for i, r in enumerate(frames)}
+        return np.array([r[1] for r in frames], dtype=np.int64), _read_tags(connection, index_of)
+
+    return _with_log(path, read)
+
+
+def _merged_lidar_frames(connection: sqlite3.Connection, path: Path, columns: str, joins: str) -> list:
+    """The merged-lidar lidar_pc rows in timestamp order (SourceError if there are none)."""
+    frames = connection.execute(
+        f"""SELECT {columns}
+            FROM lidar_pc AS lp
+            JOIN lidar AS ld ON ld.token = lp.lidar_token
+            {joins}
+            WHERE ld.channel = ?
+            ORDER BY lp.timestamp""", (LIDAR_CHANNEL,)).fetchall()
+    if not frames:
+        raise SourceError(f"{path}: no lidar_pc of the {LIDAR_CHANNEL} sensor")
+    return frames
+
+
+def _read_tags(connection: sqlite3.Connection, index_of: dict[bytes, int]) -> list[tuple[int, str]]:
+    return sorted((index_of[bytes(t)], str(kind)) for t, kind in
+                  connection.execute("SELECT lidar_pc_token, type FROM scenario_tag") if bytes(t) in index_of)
 
 
 def _read(connection: sqlite3.Connection, path: Path) -> LogContents:
-    check_schema(connection, str(path))
     row = connection.execute("SELECT logfile, location, map_version FROM log").fetchone()
     if row is None:
         raise SourceError(f"{path}: table 'log' is empty")
     logfile, location, map_name = row
-    frames = connection.execute(
-        """SELECT lp.token, lp.timestamp, s.name, ep.x, ep.y, ep.qw, ep.qx, ep.qy, ep.qz, ep.vx, ep.vy,
-                  ep.acceleration_x, ep.acceleration_y, ep.angular_rate_z
-           FROM lidar_pc AS lp
-           JOIN lidar AS ld ON ld.token = lp.lidar_token
-           JOIN ego_pose AS ep ON ep.token = lp.ego_pose_token
-           LEFT JOIN scene AS s ON s.token = lp.scene_token
-           WHERE ld.channel = ?
-           ORDER BY lp.timestamp""", (LIDAR_CHANNEL,)).fetchall()
-    if not frames:
-        raise SourceError(f"{path}: no lidar_pc of the {LIDAR_CHANNEL} sensor")
+    frames = _merged_lidar_frames(
+        connection, path,
+        """lp.token, lp.timestamp, s.name, ep.x, ep.y, ep.qw, ep.qx, ep.qy, ep.qz, ep.vx, ep.vy,
+           ep.acceleration_x, ep.acceleration_y, ep.angular_rate_z""",
+        """JOIN ego_pose AS ep ON ep.token = lp.ego_pose_token
+           LEFT JOIN scene AS s ON s.token = lp.scene_token""")
     tokens = [bytes(r[0]).hex() for r in frames]
     index_of = {bytes(r[0]): i for i, r in enumerate(frames)}
     numbers = np.array([r[3:] for r in frames], dtype=np.float64)
@@ -258,8 +289,7 @@ def _read(connection: sqlite3.Connection, path: Path) -> LogContents:
         path=path, logfile=str(logfile), location=str(location), map_name=str(map_name), lidar_pc_tokens=tokens,
         scene_names=[str(r[2]) if r[2] is not None else "" for r in frames], ego=ego,
         agents=_read_agents(connection, path, index_of), traffic_lights=_read_lights(connection, index_of),
-        tags=sorted((index_of[bytes(t)], str(kind)) for t, kind in
-                    connection.execute("SELECT lidar_pc_token, type FROM scenario_tag") if bytes(t) in index_of),
+        tags=_read_tags(connection, index_of),
     )
 
 

@@ -62,24 +62,30 @@ class Window:
     scenario_type: str
 
 
-def frame_interval_us(log: LogContents) -> int:
-    """The log's lidar_pc period (median spacing; nuPlan logs are 20 Hz)."""
-    if len(log.ego) < 2:
+def frame_interval_us(timestamp_us: np.ndarray) -> int:
+    """The lidar_pc period of a log (median spacing; nuPlan logs are 20 Hz)."""
+    if len(timestamp_us) < 2:
         return FRAME_INTERVAL_US
-    return int(np.median(np.diff(log.ego.timestamp_us)))
+    return int(np.median(np.diff(timestamp_us)))
 
 
-def cut_windows(log: LogContents, spec: WindowSpec = WindowSpec()) -> list[Window]:
-    """The log's scenario windows in time order (see the module docstring)."""
-    interval_us = frame_interval_us(log)
+def cut_windows(timestamp_us: np.ndarray, tags: list[tuple[int, str]],
+                spec: WindowSpec = WindowSpec()) -> list[Window]:
+    """A log's scenario windows in time order (see the module docstring).
+
+    Args:
+        timestamp_us: int64 (F,) the log's lidar_pc timestamps (`LogContents.ego.timestamp_us`).
+        tags: (frame, type) sorted by frame, then type (`LogContents.tags`).
+    """
+    interval_us = frame_interval_us(timestamp_us)
     history = round(spec.history_s * 1e6 / interval_us)
     length = round(spec.duration_s * 1e6 / interval_us)
     windows: list[Window] = []
-    for frame, kind in log.tags:  # sorted by (frame, type)
+    for frame, kind in tags:
         if spec.scenario_types is not None and kind not in spec.scenario_types:
             continue
         first, last = frame - history, frame - history + length
-        if first < 0 or last >= len(log.ego) or (windows and first <= windows[-1].last_frame):
+        if first < 0 or last >= len(timestamp_us) or (windows and first <= windows[-1].last_frame):
             continue
         windows.append(Window(first, last, kind))
     return windows
@@ -102,7 +108,7 @@ def scenario_from_window(log: LogContents, window: Window, map_index: MapIndex, 
     meta = ScenarioMeta(
         scenario_id=log.lidar_pc_tokens[first], source="nuplan", log_name=log.logfile, location=log.location,
         map_name=log.map_name, map_version=map_version, start_timestamp_us=int(ego.timestamp_us[0]),
-        end_timestamp_us=int(ego.timestamp_us[-1]), num_frames=len(ego), frame_interval_us=frame_interval_us(log),
+        end_timestamp_us=int(ego.timestamp_us[-1]), num_frames=len(ego), frame_interval_us=frame_interval_us(log.ego.timestamp_us),
         scenario_type=window.scenario_type, tags=tags, split=split,
     )
     features = map_index.features_near(ego.x_world_m, ego.y_world_m, spec.map_margin_m, frame_rotation_rad)

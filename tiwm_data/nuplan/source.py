@@ -22,7 +22,7 @@ from typing import Any
 
 from tiwm_data.errors import ConfigError, SourceError
 from tiwm_data.nuplan.export import EXPORT_FILE, MAPS_INDEX_FILE
-from tiwm_data.nuplan.logs import read_log
+from tiwm_data.nuplan.logs import read_log, read_log_tags
 from tiwm_data.nuplan.maps import load_map_index
 from tiwm_data.nuplan.scenarios import WindowSpec, cut_windows, scenario_from_window
 from tiwm_data.scenario import Scenario
@@ -102,10 +102,11 @@ class NuPlanSource:
         path = self.logs[part_index]
         log = read_log(path)
         spec = self.config.window_spec
-        windows = cut_windows(log, spec)
+        windows = cut_windows(log.ego.timestamp_us, log.tags, spec)
         if self.config.limit is not None:
-            # Logs before this one in file order use up the limit first (deterministic in any worker).
-            before = sum(len(cut_windows(read_log(p), spec)) for p in self.logs[:part_index])
+            # Logs before this one in file order use up the limit first (deterministic in any worker);
+            # counting their windows needs only their timestamps and tags.
+            before = sum(len(cut_windows(*read_log_tags(p), spec)) for p in self.logs[:part_index])
             windows = windows[:max(0, self.config.limit - before)]
         if not windows:
             return
