@@ -9,8 +9,11 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import shutil
+import sqlite3
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -243,3 +246,16 @@ def assert_one_line_error(code: int, err: str, program: str, expected: str) -> N
 def placement_rotation_rad(scenario: Scenario) -> float:
     """The world rotation of a synthetic log's city (the generator draws its map box in the city's frame)."""
     return city_frame_rotation_rad(SyntheticConfig(seed=scenario.meta.seed or 0), scenario.meta.map_name)
+
+
+def copy_with_sql(src: Path, dst: Path, *statements: str) -> Path:
+    """A copy of the SQLite file `src` at `dst` with `statements` applied (to break a fixture on purpose)."""
+    shutil.copy(src, dst)
+    connection = sqlite3.connect(dst)
+    try:
+        for statement in statements:
+            connection.execute(statement)
+        connection.commit()
+    finally:
+        connection.close()
+    return dst

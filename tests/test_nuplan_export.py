@@ -5,12 +5,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
-import sqlite3
 from pathlib import Path
 
 import numpy as np
 import pytest
-from factories import assert_one_line_error, run_cli
+from factories import assert_one_line_error, copy_with_sql, run_cli
 
 from tiwm_data import cli
 from tiwm_data.dataset import open_dataset
@@ -154,10 +153,7 @@ def test_bad_log_and_map_from_the_command_line(export_dir: Path, tmp_path: Path,
     one = sorted((export_dir / "splits" / "mini").glob("*.db"))[0]
     db_root = tmp_path / "dbs"
     db_root.mkdir()
-    broken = db_root / one.name
-    broken.write_bytes(one.read_bytes())
-    with sqlite3.connect(broken) as connection:
-        connection.execute("DROP TABLE scenario_tag")
+    broken = copy_with_sql(one, db_root / one.name, "DROP TABLE scenario_tag")
     argv = ["build", "--source", "nuplan", "--db-root", str(db_root), "--executor", "sequential", "--no-progress"]
     code, _, err = run_cli(cli.main, capsys, *argv, "--map-root", str(export_dir / "maps"), "--out", str(tmp_path / "a"))
     assert_one_line_error(code, err, "tiwm-data", f"{one.name}: not a nuPlan log database: table 'scenario_tag'")
@@ -166,9 +162,8 @@ def test_bad_log_and_map_from_the_command_line(export_dir: Path, tmp_path: Path,
     maps = tmp_path / "maps"
     shutil.copytree(export_dir / "maps", maps)
     (gpkg,) = list(maps.glob(f"{read_log(broken).map_name}/*/map.gpkg"))
-    with sqlite3.connect(gpkg) as connection:
-        connection.execute("UPDATE gpkg_geometry_columns SET geometry_type_name = 'CURVEPOLYGON' "
-                           "WHERE table_name = 'crosswalks'")
+    copy_with_sql(export_dir / "maps" / gpkg.relative_to(maps), gpkg,
+                  "UPDATE gpkg_geometry_columns SET geometry_type_name = 'CURVEPOLYGON' WHERE table_name = 'crosswalks'")
     code, _, err = run_cli(cli.main, capsys, *argv, "--map-root", str(maps), "--out", str(tmp_path / "b"))
     assert_one_line_error(code, err, "tiwm-data", "map.gpkg: layer 'crosswalks'")
     assert "CURVEPOLYGON" in err and not (tmp_path / "b" / "manifest.json").exists()

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from factories import copy_with_sql
 
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import SourceError
@@ -74,16 +75,6 @@ def test_writing_is_deterministic(scenarios: list, exported: list[Path], tmp_pat
     assert [p.name for p in tmp_path.iterdir()] == ["again.db"]  # no temporary left behind
 
 
-def _copy_with(src: Path, dst: Path, *statements: str) -> Path:
-    dst.write_bytes(src.read_bytes())
-    connection = sqlite3.connect(dst)
-    for statement in statements:
-        connection.execute(statement)
-    connection.commit()
-    connection.close()
-    return dst
-
-
 def test_bad_files_are_named(exported: list[Path], tmp_path: Path) -> None:
     text = tmp_path / "text.db"
     text.write_text("not a database")
@@ -93,13 +84,13 @@ def test_bad_files_are_named(exported: list[Path], tmp_path: Path) -> None:
     truncated.write_bytes(exported[0].read_bytes()[: exported[0].stat().st_size // 3])
     with pytest.raises(SourceError, match=r"truncated\.db: unreadable SQLite database"):
         read_log(truncated)
-    no_table = _copy_with(exported[0], tmp_path / "no_table.db", "DROP TABLE lidar_box")
+    no_table = copy_with_sql(exported[0], tmp_path / "no_table.db", "DROP TABLE lidar_box")
     with pytest.raises(SourceError, match=r"no_table\.db: not a nuPlan log database: table 'lidar_box' is missing"):
         read_log(no_table)
-    no_column = _copy_with(exported[0], tmp_path / "no_column.db", "ALTER TABLE ego_pose DROP COLUMN qz")
+    no_column = copy_with_sql(exported[0], tmp_path / "no_column.db", "ALTER TABLE ego_pose DROP COLUMN qz")
     with pytest.raises(SourceError, match=r"no_column\.db: table 'ego_pose' lacks column 'qz'"):
         read_log(no_column)
-    category = _copy_with(exported[0], tmp_path / "category.db", "UPDATE category SET name = 'unicorn'")
+    category = copy_with_sql(exported[0], tmp_path / "category.db", "UPDATE category SET name = 'unicorn'")
     with pytest.raises(SourceError, match=r"category\.db: category.name 'unicorn' is not a nuPlan category"):
         read_log(category)
     with pytest.raises(SourceError, match=r"missing\.db: no such log database"):

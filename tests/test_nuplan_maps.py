@@ -3,8 +3,6 @@ the way nuPlan's GPKGMapsDB does, and bad files get errors naming the file, laye
 
 from __future__ import annotations
 
-import shutil
-import sqlite3
 from collections import defaultdict
 from dataclasses import fields, replace
 from pathlib import Path
@@ -12,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import shapely
-from factories import placement_rotation_rad
+from factories import copy_with_sql, placement_rotation_rad
 
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import ScenarioError, SourceError
@@ -90,7 +88,7 @@ def test_maps_without_tiwm_columns_read_as_nuplan(exported, tmp_path: Path) -> N
     has_traffic_light is the devkit's bool(traffic_light_stop_line_fids)."""
     scenarios, paths = exported
     source = paths[scenarios[0].meta.map_name]
-    plain = _edit(source, tmp_path / "plain.gpkg",
+    plain = copy_with_sql(source, tmp_path / "plain.gpkg",
                   "ALTER TABLE lane_connectors DROP COLUMN tiwm_turn_type",
                   "ALTER TABLE lane_connectors DROP COLUMN tiwm_has_traffic_light",
                   "ALTER TABLE intersections DROP COLUMN tiwm_intersection_type",
@@ -218,36 +216,27 @@ def good_map(tmp_path: Path) -> Path:
     return out
 
 
-def _edit(src: Path, dst: Path, *sql: str) -> Path:
-    shutil.copy(src, dst)
-    with sqlite3.connect(dst) as connection:
-        for statement in sql:
-            connection.execute(statement)
-    connection.close()
-    return dst
-
-
 def test_read_errors_name_the_file_layer_and_column(good_map: Path, tmp_path: Path) -> None:
     assert MapIndex.open(good_map).epsg == 32619
     with pytest.raises(SourceError, match="expected EPSG:32611"):
         MapIndex.open(good_map, expected_epsg=32611)
-    no_layer = _edit(good_map, tmp_path / "no_layer.gpkg", "DROP TABLE crosswalks",
+    no_layer = copy_with_sql(good_map, tmp_path / "no_layer.gpkg", "DROP TABLE crosswalks",
                      "DELETE FROM gpkg_contents WHERE table_name = 'crosswalks'",
                      "DELETE FROM gpkg_geometry_columns WHERE table_name = 'crosswalks'")
     with pytest.raises(SourceError, match=r"no_layer\.gpkg: no layer 'crosswalks'"):
         MapIndex.open(no_layer)
-    no_column = _edit(good_map, tmp_path / "no_column.gpkg", "ALTER TABLE lanes_polygons DROP COLUMN lane_index")
+    no_column = copy_with_sql(good_map, tmp_path / "no_column.gpkg", "ALTER TABLE lanes_polygons DROP COLUMN lane_index")
     with pytest.raises(SourceError, match=r"no_column\.gpkg: layer 'lanes_polygons' has no column 'lane_index'"):
         MapIndex.open(no_column)
-    curve = _edit(good_map, tmp_path / "curve.gpkg",
+    curve = copy_with_sql(good_map, tmp_path / "curve.gpkg",
                   "UPDATE gpkg_geometry_columns SET geometry_type_name = 'CURVEPOLYGON' "
                   "WHERE table_name = 'crosswalks'")
     with pytest.raises(SourceError, match=r"curve\.gpkg: layer 'crosswalks'.*CURVEPOLYGON"):
         MapIndex.open(curve)
-    no_meta = _edit(good_map, tmp_path / "no_meta.gpkg", "DELETE FROM meta WHERE key = 'projectedCoordSystem'")
+    no_meta = copy_with_sql(good_map, tmp_path / "no_meta.gpkg", "DELETE FROM meta WHERE key = 'projectedCoordSystem'")
     with pytest.raises(SourceError, match=r"no_meta\.gpkg: layer 'meta' has no 'projectedCoordSystem'"):
         MapIndex.open(no_meta)
-    bad_type = _edit(good_map, tmp_path / "bad_type.gpkg", "UPDATE lanes_polygons SET lane_index = 'left'")
+    bad_type = copy_with_sql(good_map, tmp_path / "bad_type.gpkg", "UPDATE lanes_polygons SET lane_index = 'left'")
     with pytest.raises(SourceError, match=r"bad_type\.gpkg: layer 'lanes_polygons' fid 5 column 'lane_index'"):
         MapIndex.open(bad_type)
     with pytest.raises(SourceError, match="missing.gpkg"):
