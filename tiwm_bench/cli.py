@@ -16,6 +16,7 @@ from typing import Any
 from tiwm_bench.baselines import BASELINES
 from tiwm_bench.mlp_baseline import PLANNER as MLP_BASELINE
 from tiwm_bench.profiles import PROFILE_NAMES
+from tiwm_bench.run_dir import RUN_FILE
 from tiwm_bench.variants import VARIANT_NAMES
 from tiwm_data.console import OneLineParser, report_error
 from tiwm_data.errors import OutputDirError, TiwmError
@@ -156,9 +157,9 @@ def _run_mlp(args: argparse.Namespace) -> int:
 
 def _run_dirs(root: Path) -> list[Path]:
     """`root` if it is a run directory, else every run directory below it (sorted)."""
-    if (root / "run.json").is_file():
+    if (root / RUN_FILE).is_file():
         return [root]
-    found = sorted(path.parent for path in root.rglob("run.json"))
+    found = sorted(path.parent for path in root.rglob(RUN_FILE))
     if not found:
         raise OutputDirError(f"{root}: no run directory (run.json) here or below; "
                              f"train one with `{PROG} run`")

@@ -29,6 +29,7 @@ from tiwm_bench.baselines import get_baseline
 from tiwm_bench.evaluation import baseline_planner, evaluate_planner, lookup_planner, single_plan, split_scenarios
 from tiwm_bench.metrics import PROTOCOL_HORIZONS_S, MetricInputError
 from tiwm_bench.model import ModelConfig
+from tiwm_bench.run_dir import RUN_FILE
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import OutputDirError
 from tiwm_data.samples import SampleSpec, history_poses_in_ego_frame_batch
@@ -53,7 +54,7 @@ def read_run_json(run_dir: str | Path) -> dict[str, Any]:
     Raises:
         OutputDirError: no run.json, or unreadable.
     """
-    path = Path(run_dir) / "run.json"
+    path = Path(run_dir) / RUN_FILE
     try:
         document = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:

@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from tiwm_bench.eval_run import BASELINE_LABELS, EVAL_FILE, EVAL_FORMAT, read_run_json
-from tiwm_bench.run_dir import METRICS_FILE, read_metrics
+from tiwm_bench.run_dir import METRICS_FILE, RUN_FILE, read_metrics
 from tiwm_bench.variants import VARIANT_NAMES
 from tiwm_data.errors import ConfigError, OutputDirError
 from tiwm_data.writer import atomic_write_bytes, atomic_write_json
@@ -179,7 +179,7 @@ def collect_run(run_dir: str | Path) -> PlannerRecord:
     dataset = identity.get("dataset") if isinstance(identity.get("dataset"), dict) else {}
     return PlannerRecord(
         planner=planner, kind=kind, table_label=label, seed=seed if isinstance(seed, int) else None, document=None,
-        history=history, path=run_dir / "run.json", dataset_hash=dataset.get("content_hash"),
+        history=history, path=run_dir / RUN_FILE, dataset_hash=dataset.get("content_hash"),
         profile=identity.get("profile"),
         train_config=_train_config({"train_config": identity.get("train_config")} if "train_config" in identity
                                    else identity.get("config")),
