@@ -1,9 +1,12 @@
 """Benchmark training throughput: samples/s of the real training loop per profile and variant.
 
-Each measurement is one `train_variant` epoch over the first N training samples of the dataset
-(raster cache, shuffled DataLoader, forward + backward + AdamW, the intent target pass where the
-variant has one), so the figure is what `tiwm-bench run` achieves, data loading included. The
-validation pass is not counted (`samples_per_s` covers the training steps only).
+Each measurement is one `train_variant` epoch over N training samples of the dataset (raster
+cache, forward + backward + AdamW, the intent target pass where the variant has one), so the
+figure is what `tiwm-bench run` achieves, data loading included. The validation pass is not
+counted (`samples_per_s` covers the training steps only). Every profile and variant is measured
+with shuffled single samples (anchors_per_group 1, as before grouped batches existed) and with
+grouped batches of consecutive anchors (`--groups`, default 1 and 8), side by side in one run,
+so the ratio is what the grouping buys on this machine.
 
     python scripts/bench_train.py                                    # data/synth, smoke + cpu + paper
     python scripts/bench_train.py --profiles paper --samples paper=2048 --out bench-results/bench_train_gpu.json
@@ -23,6 +26,8 @@ from pathlib import Path
 
 import torch
 
+from dataclasses import replace
+
 from tiwm_bench.profiles import PROFILE_NAMES, get_profile
 from tiwm_bench.train import train_variant
 
@@ -41,18 +46,21 @@ def parse_samples(items: list[str]) -> dict[str, int]:
     return samples
 
 
-def measure(data: Path, profile: str, variant: str, num_samples: int, workers: int) -> dict:
+def measure(data: Path, profile: str, variant: str, num_samples: int, workers: int, anchors_per_group: int) -> dict:
     device = "cuda" if torch.cuda.is_available() else "cpu"
     if device == "cuda":
         torch.cuda.reset_peak_memory_stats()
+    prof = get_profile(profile)
+    prof = replace(prof, train=replace(prof.train, anchors_per_group=anchors_per_group))
     with tempfile.TemporaryDirectory(prefix="bench-train-") as out:
         started = time.perf_counter()
-        result = train_variant(data, variant, profile, Path(out) / "run", epochs=1, progress=False,
+        result = train_variant(data, variant, prof, Path(out) / "run", epochs=1, progress=False,
                                num_workers=workers, max_train_samples=num_samples, max_val_samples=32)
         wall_s = time.perf_counter() - started
     record = {
-        "profile": profile, "variant": variant, "device": device, "train_samples": result.final["train_samples"],
-        "batch_size": get_profile(profile).train.batch_size, "samples_per_s": result.final["samples_per_s"],
+        "profile": profile, "variant": variant, "device": device, "anchors_per_group": anchors_per_group,
+        "train_samples": result.final["train_samples"],
+        "batch_size": prof.train.batch_size, "samples_per_s": result.final["samples_per_s"],
         "train_wall_s": result.final["train_wall_s"], "wall_s_with_setup_and_val": wall_s,
         "num_parameters": result.num_parameters, "workers": workers,
     }
@@ -70,6 +78,8 @@ def main() -> None:
     parser.add_argument("--samples", nargs="*", default=[], metavar="PROFILE=N",
                         help=f"training samples per measurement (defaults {DEFAULT_SAMPLES})")
     parser.add_argument("--workers", type=int, default=0, help="DataLoader workers (default 0, as tiwm-bench run)")
+    parser.add_argument("--groups", nargs="+", type=int, default=[1, 8], metavar="G",
+                        help="anchors_per_group settings to measure side by side (default 1 8)")
     parser.add_argument("--out", type=Path, default=Path("bench-results/bench_train.json"))
     args = parser.parse_args()
     samples = parse_samples(args.samples)
@@ -77,13 +87,15 @@ def main() -> None:
     results = []
     for profile in args.profiles:
         for variant in args.variants:
-            record = measure(args.data, profile, variant, samples[profile], args.workers)
-            results.append(record)
-            memory = f", peak GPU memory {record['peak_gpu_memory_gib']:.2f} GiB" if "peak_gpu_memory_gib" in record \
-                else ""
-            print(f"{profile:<6} {variant:<18} {record['samples_per_s']:8.1f} samples/s on {record['device']} "
-                  f"({record['train_samples']} samples, batch {record['batch_size']}, "
-                  f"{record['num_parameters'] / 1e6:.2f} M parameters{memory})", flush=True)
+            for group in args.groups:
+                record = measure(args.data, profile, variant, samples[profile], args.workers, group)
+                results.append(record)
+                memory = f", peak GPU memory {record['peak_gpu_memory_gib']:.2f} GiB" \
+                    if "peak_gpu_memory_gib" in record else ""
+                print(f"{profile:<6} {variant:<18} G={group:<3} {record['samples_per_s']:8.1f} samples/s on "
+                      f"{record['device']} "
+                      f"({record['train_samples']} samples, batch {record['batch_size']}, "
+                      f"{record['num_parameters'] / 1e6:.2f} M parameters{memory})", flush=True)
     document = {
         "benchmark": "bench_train",
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count(),

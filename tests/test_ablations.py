@@ -17,7 +17,8 @@ from tiwm_bench.eval_run import evaluate_run
 from tiwm_bench.train import train_variant
 from tiwm_bench.variants import VARIANT_NAMES
 
-BASELINE_DIRS = ("constant-velocity", "stationary", "mlp-ego-history")
+BASELINE_DIRS = ("mean-trajectory", "stationary", "constant-velocity", "constant-acceleration", "linear-fit",
+                 "mlp-ego-history")
 REPORT_FILES = ("report.md", "table1.md", "table1.csv", "table1.json", "table2.md", "table2.csv", "table2.json",
                 "fig2.png", "fig3.png")
 
@@ -56,7 +57,12 @@ def test_all_ablations_writes_every_run_and_the_report(ablation: tuple[Path, str
         assert (out / "report" / name).stat().st_size > 0, name
     rows = json.loads((out / "report" / "table1.json").read_text())["rows"]
     assert {row["planner"] for row in rows} == set(VARIANT_NAMES) | set(BASELINE_DIRS)
-    assert "future-intent" in stdout and "constant-velocity" in stdout  # report.md printed
+    # the short terminal table: one line per planner, ADE and FDE, relative to constant velocity
+    table = {line.split()[0]: line for line in stdout.splitlines() if line.split() and line.split()[0] in
+             {row["planner"] for row in rows}}
+    assert set(table) == {row["planner"] for row in rows}
+    assert "vs constant-velocity" in stdout and "+0.0 %" in table["constant-velocity"]
+    assert "report.md" in stdout
 
 
 def test_eval_cli_matches_the_run_and_writes_per_epoch_files(ablation: tuple[Path, str], small_synth: Path) -> None:

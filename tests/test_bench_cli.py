@@ -79,12 +79,38 @@ def test_constant_velocity_is_perfect_on_straight_driving(dataset_dir: Path, spl
     assert err == ""
 
 
+@pytest.mark.parametrize("name", ["constant-acceleration", "linear-fit"])
+def test_history_baselines_are_perfect_on_straight_driving(dataset_dir: Path, name: str,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, err = _run(capsys, "baseline", name, "--data", str(dataset_dir))
+    assert code == 0, err
+    assert f"planner   {name}" in out and "split     val, 2 samples" in out
+    assert _row(out, "FDE  (MAX: L2@3 s)") == ["0.000", "±", "0.000"]
+
+
+def test_mean_trajectory_is_fitted_on_train_and_recorded(dataset_dir: Path, tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    out_json = tmp_path / "mean.json"
+    code, out, err = _run(capsys, "baseline", "mean-trajectory", "--data", str(dataset_dir), "--json", str(out_json))
+    assert code == 0, err
+    # Every sample drives straight at 10 m/s, so the training mean is the val future: 5 m per 0.5 s.
+    assert _row(out, "ADE  (MAX: mean of L2@1,2,3 s)") == ["0.000", "±", "0.000"]
+    report = json.loads(out_json.read_text())
+    assert report["kind"] == "baseline" and report["planner"] == "mean-trajectory"
+    assert report["table_label"] == "Mean training trajectory (no information)"
+    assert report["config"]["fitted_on_split"] == "train" and report["num_parameters"] == 12
+    assert report["config"]["mean_xy_m"] == [[pytest.approx(5.0 * k), pytest.approx(0.0, abs=1e-9)]
+                                             for k in range(1, 7)]
+    assert report["trained_on"] == report["dataset"]["content_hash"]
+
+
 @pytest.mark.parametrize(
     ("argv", "expected"),
     [
         ([], "the following arguments are required: COMMAND"),
         (["baseline", "mlp", "--data", "X"],
-         "argument BASELINE: invalid choice: 'mlp' (choose from constant-velocity, stationary)"),
+         "argument BASELINE: invalid choice: 'mlp' (choose from constant-acceleration, constant-velocity, "
+         "linear-fit, mean-trajectory, stationary)"),
         (["baseline", "stationary"], "the following arguments are required: --data"),
         (["baseline", "stationary", "--data", "X", "--split", "test"], "argument --split: invalid choice: 'test'"),
         (["baseline", "stationary", "--data", "X", "--bogus"], "unrecognized arguments: --bogus"),

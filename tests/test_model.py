@@ -8,10 +8,23 @@ import math
 import pytest
 import torch
 
-from tiwm_bench.losses import PAPER_INTENT_LOSS_WEIGHT, best_mode_by_ade, intent_loss, trajectory_loss
-from tiwm_bench.model import TIWM, ModelConfig, causal_block_mask, format_parameter_counts, prepare_rasters
+from tiwm_bench.losses import (
+    INTENT_REDUCTIONS,
+    PAPER_INTENT_LOSS_WEIGHT,
+    best_mode_by_ade,
+    intent_loss,
+    trajectory_loss,
+)
+from tiwm_bench.model import (
+    TIWM,
+    ModelConfig,
+    causal_block_mask,
+    format_parameter_counts,
+    position_encoding_2d,
+    prepare_rasters,
+)
 from tiwm_bench.profiles import PROFILE_NAMES, TrainConfig, get_profile, parameter_counts
-from tiwm_bench.variants import VARIANT_NAMES, build_model, get_variant
+from tiwm_bench.variants import PAPER_VARIANT_NAMES, VARIANT_NAMES, build_model, get_variant
 from tiwm_data.errors import ConfigError
 
 SMOKE = get_profile("smoke").model
@@ -38,7 +51,7 @@ def smoke_model(variant: str = "future-no-intent", seed: int = 0) -> TIWM:
 def test_forward_shapes_for_every_variant(variant: str) -> None:
     model = smoke_model(variant)
     b, k, n, d = 3, SMOKE.num_modes, SMOKE.num_tokens, SMOKE.d_model
-    out = model(random_frames(b, SMOKE.history_frames))
+    out = model(random_frames(b, SMOKE.history_frames), torch.randn(b, SMOKE.history_frames, 3))
     assert out.trajectories.shape == (b, k, SMOKE.future_steps, 2)
     assert out.mode_logits.shape == (b, k)
     assert out.intent.shape == (b, n, d)
@@ -55,7 +68,7 @@ def test_every_parameter_trains_except_unused_queries(variant: str) -> None:
     spec = get_variant(variant)
     model = smoke_model(variant)
     frames = random_frames(4, SMOKE.history_frames + 1)
-    out = model(frames[:, :-1])
+    out = model(frames[:, :-1], torch.randn(4, SMOKE.history_frames, 3))
     loss = trajectory_loss(out.trajectories, out.mode_logits, torch.randn(4, SMOKE.future_steps, 2)).total
     if spec.uses_intent_loss:
         target = model.encode_frame_tokens(frames[:, -1])
@@ -73,9 +86,41 @@ def test_output_scale_multiplies_the_decoded_points() -> None:
     outputs = []
     for scale_m in (1.0, 5.0):
         torch.manual_seed(3)
-        outputs.append(TIWM(dataclasses.replace(SMOKE, output_scale_m=scale_m)).eval()(frames))
+        config = dataclasses.replace(SMOKE, target_normalization=False, output_scale_m=scale_m)
+        outputs.append(TIWM(config).eval()(frames))
     torch.testing.assert_close(outputs[1].trajectories, 5.0 * outputs[0].trajectories)
     torch.testing.assert_close(outputs[1].mode_logits, outputs[0].mode_logits)
+
+
+def test_target_normalization_round_trip() -> None:
+    """trajectories = mu + sigma * raw: set (mu, sigma), undo it, get the unnormalised output back."""
+    frames = random_frames(2, SMOKE.history_frames)
+    torch.manual_seed(3)
+    model = TIWM(SMOKE).eval()
+    assert SMOKE.target_normalization
+    raw = model(frames)
+    mean = torch.arange(SMOKE.future_steps * 2, dtype=torch.float32).reshape(-1, 2)
+    std = torch.full((SMOKE.future_steps, 2), 2.5)
+    model.set_normalization(mean, std)
+    normalised = model(frames)
+    torch.testing.assert_close(normalised.trajectories, mean + std * raw.trajectories)
+    torch.testing.assert_close((normalised.trajectories - mean) / std, raw.trajectories)
+    torch.testing.assert_close(model.target_std_xy_m, std)
+    # the statistics travel in the state dict, so a loaded model plans the same
+    reloaded = TIWM(SMOKE).eval()
+    reloaded.load_state_dict(model.state_dict())
+    torch.testing.assert_close(reloaded(frames).trajectories, normalised.trajectories)
+    # a fresh model starts near the mean trajectory: |raw| is a small fraction of sigma
+    assert raw.trajectories.abs().max() < 0.5
+
+
+def test_position_encoding_is_distinct_per_cell() -> None:
+    encoding = position_encoding_2d(16, 4, 4)
+    assert encoding.shape == (16, 4, 4)
+    cells = encoding.flatten(1).T  # (16 cells, 16 channels)
+    assert torch.cdist(cells, cells).add(torch.eye(16) * 10).min() > 0.1
+    # rows use the first half of the channels, columns the second
+    assert torch.equal(encoding[:8, 1, 0], encoding[:8, 1, 3]) and torch.equal(encoding[8:, 0, 2], encoding[8:, 3, 2])
 
 
 def test_forward_rejects_wrong_frames() -> None:
@@ -188,7 +233,7 @@ def test_deterministic_on_cpu_with_fixed_seed() -> None:
 def test_paper_profile_has_the_papers_parameter_count() -> None:
     profile = get_profile("paper")
     counts = {}
-    for variant in VARIANT_NAMES:  # Table I: the same 14.2 M for all four
+    for variant in PAPER_VARIANT_NAMES:  # Table I: the same 14.2 M for all four
         with torch.device("meta"):
             counts[variant] = parameter_counts(build_model(profile.model, variant))
     totals = {c["total"] for c in counts.values()}
@@ -255,18 +300,35 @@ def test_trajectory_loss_shape_errors() -> None:
         trajectory_loss(torch.zeros(2, 6, 6, 2), torch.zeros(2, 5), torch.zeros(2, 6, 2))
 
 
-def test_intent_loss_closed_forms() -> None:
-    intent = torch.randn(2, 4, 8)
-    assert intent_loss(intent, intent.clone()).item() == pytest.approx(0.0, abs=1e-5)
-    assert intent_loss(intent, 3.0 * intent).item() == pytest.approx(0.0, abs=1e-5)  # scale-free
-    e = torch.eye(8)
-    unit_a, unit_b = e[0].expand(2, 4, 8), e[1].expand(2, 4, 8)
-    assert intent_loss(unit_a, unit_b).item() == pytest.approx(math.sqrt(2) * PAPER_INTENT_LOSS_WEIGHT, rel=1e-5)
-    assert intent_loss(unit_a, -unit_a, weight=1.0).item() == pytest.approx(2.0, rel=1e-5)
+@pytest.mark.parametrize("reduction", INTENT_REDUCTIONS)
+def test_intent_loss_closed_forms(reduction: str) -> None:
+    d = 8
+    # per-token loss for unit vectors with cosine c: (2 - 2c) / D or sqrt(2 - 2c)
+    per_token = (lambda c: (2 - 2 * c) / d) if reduction == "element_mse" else (lambda c: math.sqrt(2 - 2 * c))
+    intent = torch.randn(2, 4, d)
+    assert intent_loss(intent, intent.clone(), reduction=reduction).item() == pytest.approx(0.0, abs=1e-5)
+    assert intent_loss(intent, 3.0 * intent, reduction=reduction).item() == pytest.approx(0.0, abs=1e-5)  # scale-free
+    e = torch.eye(d)
+    unit_a, unit_b = e[0].expand(2, 4, d), e[1].expand(2, 4, d)
+    assert intent_loss(unit_a, unit_b, reduction=reduction).item() == pytest.approx(
+        per_token(0.0) * PAPER_INTENT_LOSS_WEIGHT, rel=1e-5)
+    assert intent_loss(unit_a, -unit_a, weight=1.0, reduction=reduction).item() == pytest.approx(
+        per_token(-1.0), rel=1e-5)
+    # 60 degrees apart: cosine 0.5
+    sixty = math.cos(math.pi / 3) * e[0] + math.sin(math.pi / 3) * e[1]
+    assert intent_loss(sixty.expand(2, 4, d), unit_a, weight=1.0, reduction=reduction).item() == pytest.approx(
+        per_token(0.5), rel=1e-5)
     # Mean over tokens: half the tokens orthogonal, half identical.
     half = unit_a.clone()
     half[:, :2] = unit_b[:, :2]
-    assert intent_loss(half, unit_a, weight=1.0).item() == pytest.approx(math.sqrt(2) / 2, rel=1e-5)
+    assert intent_loss(half, unit_a, weight=1.0, reduction=reduction).item() == pytest.approx(
+        per_token(0.0) / 2, rel=1e-5)
+
+
+def test_intent_loss_default_is_auxiliary_at_the_papers_weight() -> None:
+    # lambda = 100 at D = 256: orthogonal tokens cost 200 / 256, opposite ones 400 / 256
+    e = torch.eye(256)
+    assert intent_loss(e[0].expand(1, 16, 256), e[1].expand(1, 16, 256)).item() == pytest.approx(200 / 256, rel=1e-5)
 
 
 def test_intent_loss_gradient_detach_and_finite_at_zero() -> None:
@@ -274,23 +336,39 @@ def test_intent_loss_gradient_detach_and_finite_at_zero() -> None:
     target = torch.randn(2, 4, 8, requires_grad=True)
     intent_loss(intent, target).backward()
     assert intent.grad is not None and target.grad is None
-    intent_loss(intent, target, detach_target=False).backward()
-    assert target.grad is not None
-    same = torch.randn(2, 4, 8, requires_grad=True)
-    intent_loss(same, same.detach().clone()).backward()
-    assert torch.isfinite(same.grad).all()
+    for reduction in INTENT_REDUCTIONS:
+        same = torch.randn(2, 4, 8, requires_grad=True)
+        intent_loss(same, same.detach().clone(), reduction=reduction).backward()
+        assert torch.isfinite(same.grad).all()
     with pytest.raises(ValueError, match="same"):
         intent_loss(torch.zeros(2, 4, 8), torch.zeros(2, 5, 8))
+    with pytest.raises(ValueError, match="reduction"):
+        intent_loss(torch.zeros(2, 4, 8), torch.zeros(2, 4, 8), reduction="sum")
+
+
+def test_trajectory_loss_normalised_divides_the_error_by_the_step_spread() -> None:
+    target = torch.zeros(1, 2, 2)
+    modes = torch.tensor([[[[0.5, 0.0], [4.0, 0.0]]]])  # errors 0.5 m at step 1, 4 m at step 2
+    std = torch.tensor([[0.5, 1.0], [4.0, 1.0]])
+    loss = trajectory_loss(modes, torch.zeros(1, 1), target, target_std_xy_m=std)
+    # normalised errors 1 and 1 (x), 0 and 0 (y): SmoothL1(beta 1) = 0.5 each, mean over 4 = 0.25
+    assert loss.regression.item() == pytest.approx(0.25)
+    with pytest.raises(ValueError, match="target_std_xy_m"):
+        trajectory_loss(modes, torch.zeros(1, 1), target, target_std_xy_m=torch.ones(3, 2))
 
 
 # -- registries and configs ------------------------------------------------------------------------
 
 
 def test_variant_registry() -> None:
-    assert VARIANT_NAMES == ("current-no-intent", "current-intent", "future-no-intent", "future-intent")
+    assert PAPER_VARIANT_NAMES == ("current-no-intent", "current-intent", "future-no-intent", "future-intent")
+    assert VARIANT_NAMES == (*PAPER_VARIANT_NAMES, "future-no-intent-ego-status")
     specs = {name: get_variant(name) for name in VARIANT_NAMES}
-    assert [s.uses_intent_in_decoder for s in specs.values()] == [False, False, True, True]
-    assert [s.intent_loss_weight for s in specs.values()] == [0.0, 100.0, 0.0, 100.0]
+    assert [s.uses_intent_in_decoder for s in specs.values()] == [False, False, True, True, True]
+    assert [s.intent_loss_weight for s in specs.values()] == [0.0, 100.0, 0.0, 100.0, 0.0]
+    assert [s.uses_ego_status for s in specs.values()] == [False] * 4 + [True]
+    assert "not in the paper" in specs["future-no-intent-ego-status"].table_label
+    assert build_model(SMOKE, "future-no-intent-ego-status").ego_status is not None
     with pytest.raises(ConfigError) as error:
         get_variant("future-tokens")
     for name in VARIANT_NAMES:
@@ -305,8 +383,11 @@ def test_profile_registry_and_paper_hyperparameters() -> None:
         assert name in str(error.value)
     for name in PROFILE_NAMES:
         train = get_profile(name).train
-        assert (train.batch_size, train.learning_rate, train.weight_decay) == (32, 1e-4, 1e-4)
+        assert (train.batch_size, train.weight_decay) == (32, 1e-4)
         assert train.adam_betas == (0.9, 0.999) and train.lr_schedule == "cosine"
+    # the paper's learning rate and schedule; the reduced profiles' peak rates are ours (docs/results.md)
+    assert (get_profile("paper").train.learning_rate, get_profile("paper").train.warmup_fraction) == (1e-4, 0.0)
+    assert get_profile("paper").model.mode_head == "pooled"
     paper = get_profile("paper")
     config = paper.model
     assert (config.d_model, config.num_tokens, config.num_heads, config.num_layers) == (256, 16, 8, 2)
@@ -325,8 +406,11 @@ def test_profile_registry_and_paper_hyperparameters() -> None:
         ({"dropout": 1.5}, "dropout"),
         ({"token_learner_kernel_px": 2}, "odd"),
         ({"output_scale_m": 0.0}, "output_scale_m"),
+        ({"mode_head": "mlp"}, "mode_head"),
+        ({"d_model": 34, "num_heads": 2, "feature_position_encoding": True}, "divisible by 4"),
+        ({"target_normalization": 1}, "target_normalization"),
     ],
-    ids=["heads", "stride", "stages", "tokens", "dropout", "kernel", "scale"],
+    ids=["heads", "stride", "stages", "tokens", "dropout", "kernel", "scale", "mode-head", "position", "norm"],
 )
 def test_model_config_validation(overrides: dict, message: str) -> None:
     with pytest.raises(ConfigError, match=message):
@@ -340,3 +424,11 @@ def test_train_config_validation() -> None:
         TrainConfig(min_learning_rate=1.0)
     with pytest.raises(ConfigError, match="epochs"):
         TrainConfig(epochs=0)
+    for overrides, message in (({"warmup_fraction": 1.0}, "warmup_fraction"), ({"intent_ema_decay": -0.1}, "decay"),
+                               ({"intent_target": "frozen"}, "intent_target"),
+                               ({"intent_loss_reduction": "sum"}, "intent_loss_reduction"),
+                               ({"anchors_per_group": 0}, "anchors_per_group"),
+                               ({"mode_label_temperature_m": 0.0}, "mode_label_temperature_m"),
+                               ({"top1_loss_weight": -1.0}, "top1_loss_weight")):
+        with pytest.raises(ConfigError, match=message):
+            TrainConfig(**overrides)

@@ -1,4 +1,5 @@
-"""Table I / II, Fig. 2 / 3 and report.md from small hand-written eval.json + metrics.jsonl trees."""
+"""Table I / II, Fig. 2 / 3 and report.md from small hand-written eval.json + metrics.jsonl trees; the
+top-1 vs best-of-K, stopped / moving, significance and claims sections from synthetic per-sample files."""
 
 from __future__ import annotations
 
@@ -13,13 +14,18 @@ import polars as pl
 import pytest
 from PIL import Image
 
+from tiwm_bench.evaluation import SampleScores, samples_parquet_bytes, write_samples
 from tiwm_bench.report import (
     REPORT_FILES,
     collect,
     collect_run,
     default_table2_epochs,
     figure3,
+    mode_table,
     select_long_run,
+    significance_tables,
+    speed_table,
+    summary_lines,
     table1,
     table2,
     write_report,
@@ -147,6 +153,21 @@ def test_table1_aggregates_seeds_by_hand(tree: Path) -> None:
     assert fni["std_over"] == "samples" and fni["metrics"]["fde_m"] == {"mean": 0.71, "std": 0.2}
     assert fni["collision"]["max_2s"] == {"mean": 0.04, "std": None}
     assert rows["constant-velocity"]["seeds"] == [] and rows["constant-velocity"]["num_runs"] == 1
+
+
+def test_summary_lines_give_ade_fde_and_the_ratio_to_constant_velocity(tree: Path) -> None:
+    lines = summary_lines(table1(collect(tree)))
+    assert lines[0].split()[:3] == ["planner", "seeds", "ADE"]
+    rows = {line.split()[0]: line for line in lines[1:]}
+    assert list(rows) == ["constant-velocity", "mlp-ego-history", "future-no-intent", "future-intent"]
+    # one run: mean only; (0.7 / 1.5 - 1) = -53.3 %
+    assert rows["future-no-intent"].split()[1:] == ["1", "0.700", "0.710", "-53.3", "%"]
+    assert rows["constant-velocity"].split()[1:] == ["—", "1.500", "1.510", "+0.0", "%"]
+    # three seeds: mean ± std across seeds
+    mean = sum(FI_ADE_M) / 3
+    std = math.sqrt(sum((a - mean) ** 2 for a in FI_ADE_M) / 2)
+    assert f"{mean:.3f} ± {std:.3f}" in rows["future-intent"]
+    assert f"{100 * (mean / 1.5 - 1):+.1f} %" in rows["future-intent"]
 
 
 @pytest.mark.parametrize(("last_epoch", "expected"), [
@@ -341,3 +362,220 @@ def test_a_seed_without_history_is_shown_not_dropped(tmp_path: Path) -> None:
     assert all(cell["val_ade_m"] is None for cell in rows["future-no-intent"]["cells"])
     with pytest.raises(OutputDirError, match="no metrics.jsonl; Fig. 3"):
         write_report(root, out_dir=tmp_path / "out", long_run=root / "future-no-intent")
+
+
+# --- top-1 vs best-of-K, stopped / moving, significance and claims ------------------------------
+# Per-sample trees: 12 scenarios of 8 samples. Every planner's ADE is a shared per-sample difficulty
+# plus a planner offset, so the paired differences are known in closed form.
+
+NUM_SCENARIOS, PER_SCENARIO = 12, 8
+NUM = NUM_SCENARIOS * PER_SCENARIO
+_RNG = np.random.default_rng(0)
+DIFFICULTY_M = (np.repeat(_RNG.gamma(2.0, 0.5, NUM_SCENARIOS), PER_SCENARIO) + _RNG.uniform(0.0, 0.2, NUM))
+#: +0.1 m in even scenarios, -0.1 m in odd ones: a mean difference of 0 that no interval excludes.
+ALTERNATING_M = np.repeat(np.where(np.arange(NUM_SCENARIOS) % 2 == 0, 0.1, -0.1), PER_SCENARIO)
+
+
+def synthetic_scores(ade_m: np.ndarray, num_modes: int = 6, num_samples: int = NUM) -> SampleScores:
+    """Scores whose top-1 error is ade_m at every waypoint (so MAX ADE = all-step ADE = ade_m), minADE_K
+    0.8 · ade_m, best-of-K mode 1 in every second sample (mode accuracy 1/2 for K > 1) and a stopped
+    ego (speed 0) in every fourth sample (24 stopped, 72 moving)."""
+    index = np.arange(num_samples)
+    ade = np.asarray(ade_m, dtype=np.float64)[:num_samples]
+    return SampleScores(
+        scenario_ids=[f"s-{i // PER_SCENARIO:03d}" for i in index],
+        anchor_frames=30 + 10 * (index % PER_SCENARIO), top1_l2_m=np.repeat(ade[:, None], 6, axis=1),
+        min_ade_m=0.8 * ade, min_fde_m=0.8 * ade, collides=np.zeros((num_samples, 6), dtype=bool),
+        gt_collides=np.zeros((num_samples, 6), dtype=bool), num_modes=num_modes, step_s=0.5,
+        top1_mode=np.zeros(num_samples, dtype=np.int64),
+        best_mode=(index % 2 if num_modes > 1 else np.zeros(num_samples)).astype(np.int64),
+        speed_mps=np.where(index % 4 == 0, 0.0, 8.0))
+
+
+def write_scored_run(directory: Path, planner: str, kind: str, seed: int | None, scores: SampleScores) -> Path:
+    """An eval.json as `tiwm-bench eval` writes it: metrics from the scores, the samples file beside it."""
+    directory.mkdir(parents=True, exist_ok=True)
+    document = eval_doc(planner, kind, seed, 0.0, 0.0, num_modes=scores.num_modes)
+    document.update(metrics=scores.summary(), num_samples=len(scores.scenario_ids),
+                    samples=write_samples(directory / "eval-samples.parquet", scores))
+    return write_run(directory, document)
+
+
+#: The default design: (planner, kind, seed, offset in m, added to DIFFICULTY_M).
+DESIGN: tuple[tuple[str, str, int | None, Any], ...] = (
+    ("constant-velocity", "baseline", None, 1.0),
+    ("current-no-intent", "tiwm", 0, 0.5),
+    ("current-intent", "tiwm", 0, 0.5 + ALTERNATING_M),  # no real change: not significant
+    ("future-no-intent", "tiwm", 0, 0.2),
+    ("future-intent", "tiwm", 0, 0.3),  # seeds average to +0.4: 0.2 above future-no-intent
+    ("future-intent", "tiwm", 1, 0.5),
+    ("future-no-intent-ego-status", "tiwm", 0, 0.1),  # a variant not from the paper: handled like any other
+)
+
+
+def build_scored_tree(root: Path, design: tuple[tuple[str, str, int | None, Any], ...] = DESIGN) -> Path:
+    for planner, kind, seed, offset in design:
+        where = root / planner / ("" if seed is None else f"seed-{seed}")
+        write_scored_run(where, planner, kind, seed, synthetic_scores(DIFFICULTY_M + offset,
+                                                                      num_modes=1 if kind == "baseline" else 6))
+    return root
+
+
+@pytest.fixture(scope="module")
+def scored(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return build_scored_tree(tmp_path_factory.mktemp("scored"))
+
+
+def _pairs(doc: dict[str, Any]) -> dict[tuple[str, str], dict[str, Any]]:
+    return {(row["planner"], row["reference"]): row for row in doc["significance"]["rows"]}
+
+
+def test_mode_and_speed_tables(scored: Path) -> None:
+    records = collect(scored)
+    modes = {row["planner"]: row for row in mode_table(records)["rows"]}
+    fi = modes["future-intent"]
+    mean_ade = float(np.mean(DIFFICULTY_M)) + 0.4  # seeds +0.3 and +0.5
+    assert fi["seeds"] == [0, 1] and fi["num_modes"] == 6
+    assert fi["top1_ade_all_steps_m"]["mean"] == pytest.approx(mean_ade)
+    assert fi["min_ade_m"]["mean"] == pytest.approx(0.8 * mean_ade)
+    assert fi["top1_minus_min_ade_m"] == pytest.approx(0.2 * mean_ade)
+    assert fi["mode_accuracy"] == {"mean": 0.5, "std": 0.0}
+    assert modes["future-no-intent"]["mode_accuracy"] == {"mean": 0.5, "std": None}
+    assert modes["constant-velocity"]["mode_accuracy"] is None and modes["constant-velocity"]["num_modes"] == 1
+    # The old fixtures' eval.json has no mode_accuracy: shown as missing, not as 0.
+    assert all(row["mode_accuracy"] is None for row in mode_table(collect(build_tree(scored.parent / "old")))["rows"])
+
+    doc = speed_table(records)
+    assert doc["stopped_below_mps"] == 0.5
+    for row in doc["rows"]:
+        assert row["stopped"]["num_samples"] == 24 and row["moving"]["num_samples"] == 72
+    cnd = {row["planner"]: row for row in doc["rows"]}["current-no-intent"]
+    stopped = np.arange(NUM) % 4 == 0
+    assert cnd["stopped"]["ade_m"]["mean"] == pytest.approx(float(np.mean(DIFFICULTY_M[stopped])) + 0.5)
+    assert cnd["moving"]["fde_m"]["mean"] == pytest.approx(float(np.mean(DIFFICULTY_M[~stopped])) + 0.5)
+
+
+def test_significance_rows_and_claims(scored: Path) -> None:
+    doc = significance_tables(collect(scored))
+    pairs = _pairs(doc)
+    variants = ["current-no-intent", "current-intent", "future-no-intent", "future-intent",
+                "future-no-intent-ego-status"]
+    assert list(pairs) == [(v, r) for v in variants for r in ("future-no-intent", "constant-velocity")
+                           if v != r]
+    expected_m = {("current-no-intent", "constant-velocity"): -0.5, ("future-no-intent", "constant-velocity"): -0.8,
+                  ("current-no-intent", "future-no-intent"): 0.3, ("future-intent", "future-no-intent"): 0.2,
+                  ("future-no-intent-ego-status", "future-no-intent"): -0.1}
+    for key, value in expected_m.items():
+        row = pairs[key]
+        assert row["status"] == "tested" and row["reason"] is None
+        assert row["mean_difference_m"] == pytest.approx(value, abs=1e-12)
+        assert row["ci_low_m"] == pytest.approx(value, abs=1e-12)
+        assert row["ci_high_m"] == pytest.approx(value, abs=1e-12)
+        assert row["verdict"] == ("lower" if value < 0 else "higher")
+        assert (row["num_samples"], row["num_scenarios"], row["num_resamples"], row["seed"]) == (NUM, 12, 2000, 0)
+    noisy = pairs[("current-intent", "future-no-intent")]
+    assert noisy["ci_low_m"] < noisy["mean_difference_m"] < noisy["ci_high_m"] and noisy["verdict"] == "higher"
+    assert pairs[("future-intent", "constant-velocity")]["seeds"] == [0, 1]
+    assert pairs[("future-intent", "constant-velocity")]["reference_seeds"] == []
+
+    claims = {claim["id"]: claim for claim in doc["claims"]["rows"]}
+    assert [claims[i]["answer"] for i in (1, 2, 3)] == ["yes", "yes", "mixed"]
+    assert claims[2]["parts"][0]["mean_difference_m"] == pytest.approx(-0.3, abs=1e-12)
+    intent = {(p["planner"], p["reference"]): p for p in claims[3]["parts"]}
+    assert intent[("future-intent", "future-no-intent")]["answer"] == "yes"
+    current = intent[("current-intent", "current-no-intent")]
+    assert current["answer"] == "not significant" and current["expected"] == "higher"
+    assert current["ci_low_m"] < 0.0 < current["ci_high_m"]
+    assert current["mean_difference_m"] == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.parametrize(("future_intent", "current_intent", "answer"), [
+    (0.2, 0.2, "yes"), (-0.2, -0.2, "no"), (0.0, 0.0, "not significant"), (0.2, -0.2, "mixed")],
+    ids=["both-higher", "both-lower", "both-zero", "opposite"])
+def test_claim_3_needs_both_pairs(tmp_path: Path, future_intent: float, current_intent: float, answer: str) -> None:
+    design = (("current-no-intent", "tiwm", 0, 0.5), ("current-intent", "tiwm", 0, 0.5 + current_intent),
+              ("future-no-intent", "tiwm", 0, 0.2), ("future-intent", "tiwm", 0, 0.2 + future_intent))
+    claims = significance_tables(collect(build_scored_tree(tmp_path, design)))["claims"]["rows"]
+    assert claims[2]["answer"] == answer
+    assert claims[0]["answer"] == "not run"  # no constant velocity here
+    assert claims[0]["parts"][0]["reason"] == "constant-velocity not run"
+    assert claims[1]["answer"] == "yes"
+
+
+def test_claims_no_when_the_opposite_is_significant(tmp_path: Path) -> None:
+    design = (("constant-velocity", "baseline", None, 0.0), ("current-no-intent", "tiwm", 0, 0.3),
+              ("future-no-intent", "tiwm", 0, 0.3 + ALTERNATING_M))
+    claims = significance_tables(collect(build_scored_tree(tmp_path, design)))["claims"]["rows"]
+    assert [c["answer"] for c in claims] == ["no", "not significant", "not run"]
+    assert claims[2]["parts"][0]["reason"] == "future-intent not run"
+    assert claims[2]["parts"][1]["reason"] == "current-intent not run"
+
+
+def test_missing_stale_and_mismatched_samples_are_skipped_and_said(tmp_path: Path) -> None:
+    root = build_scored_tree(tmp_path / "abl")
+    (root / "future-no-intent" / "seed-0" / "eval-samples.parquet").unlink()
+    stale = root / "current-no-intent" / "seed-0" / "eval-samples.parquet"
+    stale.write_bytes(samples_parquet_bytes(synthetic_scores(DIFFICULTY_M)))  # other bytes than eval.json names
+    write_scored_run(root / "current-intent" / "seed-0", "current-intent", "tiwm", 0,
+                     synthetic_scores(DIFFICULTY_M, num_samples=NUM - 8))  # one scenario fewer
+    doc = significance_tables(collect(root), root=root)
+    pairs = _pairs(doc)
+    missing = pairs[("future-intent", "future-no-intent")]
+    assert missing["status"] == "not tested" and missing["verdict"] is None and missing["mean_difference_m"] is None
+    assert missing["reason"] == ("future-no-intent/seed-0/eval-samples.parquet: no per-sample file; rerun "
+                                 "`tiwm-bench eval` on its run")
+    assert "current-no-intent/seed-0/eval-samples.parquet: not the file its eval.json was written with" in (
+        pairs[("current-no-intent", "constant-velocity")]["reason"])
+    assert pairs[("current-intent", "constant-velocity")]["reason"] == (
+        "current-intent and constant-velocity were scored on different samples (88 and 96)")
+    assert pairs[("future-intent", "constant-velocity")]["status"] == "tested"  # unaffected pairs still run
+    claims = {c["id"]: c for c in doc["claims"]["rows"]}
+    assert claims[1]["answer"] == "not tested" and claims[3]["answer"] == "not tested"
+    out = write_report(root, out_dir=tmp_path / "out")
+    text = (out / "report.md").read_text(encoding="utf-8")
+    assert "not tested: future-no-intent/seed-0/eval-samples.parquet: no per-sample file" in text
+    assert str(tmp_path) not in text.split("## Significance")[1].split("## Table II")[0]  # paths relative to root
+
+
+def test_seeds_scored_on_different_samples_are_not_averaged(tmp_path: Path) -> None:
+    root = build_scored_tree(tmp_path)
+    write_scored_run(root / "future-intent" / "seed-1", "future-intent", "tiwm", 1,
+                     synthetic_scores(DIFFICULTY_M, num_samples=NUM - 8))
+    row = _pairs(significance_tables(collect(root)))[("future-intent", "constant-velocity")]
+    assert row["reason"] == "the seeds of future-intent were scored on different samples"
+
+
+def test_a_different_dataset_is_not_compared(tmp_path: Path) -> None:
+    root = build_scored_tree(tmp_path, DESIGN[:2])
+    document = json.loads((root / "constant-velocity" / "eval.json").read_text())
+    document["dataset"]["content_hash"] = OTHER_HASH
+    (root / "constant-velocity" / "eval.json").write_text(json.dumps(document))
+    row = _pairs(significance_tables(collect(root)))[("current-no-intent", "constant-velocity")]
+    assert row["reason"] == "current-no-intent and constant-velocity were scored on different datasets"
+
+
+def test_report_holds_the_checks_and_is_deterministic(scored: Path, tmp_path: Path) -> None:
+    first, second = write_report(scored, out_dir=tmp_path / "a"), write_report(scored, out_dir=tmp_path / "b")
+    for name in REPORT_FILES:
+        assert (first / name).read_bytes() == (second / name).read_bytes(), name
+    text = (first / "report.md").read_text(encoding="utf-8")
+    order = [text.index(h) for h in ("## Table I", "## Top-1 vs best-of-K", "## Stopped and moving samples",
+                                     "## Significance", "## Claims of the paper", "## Table II")]
+    assert order == sorted(order)
+    assert "| Label of future-intent (`future-intent`) | 6 | 0, 1 |" in text and "| 50.0 ± 0.0 |" in text
+    assert "| Label of constant-velocity (`constant-velocity`) | — | 24 |" in text
+    assert ("| `current-no-intent` | `constant-velocity` | 0 / — | -0.500 | [-0.500, -0.500] | 12 | 96 | lower |"
+            in text)
+    assert "ADE(current-intent) - ADE(current-no-intent) = 0.000 m, 95 % CI [-0.050, +0.050]" in text
+    assert "| `future-no-intent-ego-status` | `future-no-intent` | 0 / 0 | -0.100 |" in text
+    assert "- **(1) Current tokens alone are strong: yes.**" in text
+    assert "lies below 0, no if it lies above 0, not significant if it contains 0" in text
+    assert "- **(2) Future-conditioned decoding helps: yes.**" in text
+    assert "- **(3) The intent loss hurts: mixed.**" in text
+    assert ("  - ADE(future-intent) - ADE(future-no-intent) = +0.200 m, 95 % CI [+0.200, +0.200] "
+            "(12 scenarios, 96 samples): yes") in text
+    doc = json.loads((first / "table1.json").read_text(encoding="utf-8"))
+    assert {"top1_vs_best_of_k", "speed_split", "significance", "claims", "rows"} <= set(doc)
+    assert [c["answer"] for c in doc["claims"]["rows"]] == ["yes", "yes", "mixed"]
+    assert doc["significance"]["references"] == ["future-no-intent", "constant-velocity"]
+    assert doc["speed_split"]["rows"][0]["moving"]["num_samples"] == 72

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -16,6 +17,8 @@ import torch
 from factories import assert_one_line_error, run_cli
 
 from tiwm_bench import cli, train
+from tiwm_bench.profiles import get_profile
+from tiwm_bench.variants import build_model
 from tiwm_bench.losses import TrajectoryLoss
 from tiwm_bench.metrics import MetricInputError
 from tiwm_bench.train import (
@@ -78,7 +81,12 @@ def test_run_directory_layout(straight_run: Path, dataset_dir: Path) -> None:
     run = json.loads((straight_run / "run.json").read_text())
     assert run["variant"]["name"] == VARIANT and run["profile"] == "smoke"
     assert run["epochs"] == 2 and run["seed"] == 0 and run["train_config"]["batch_size"] == 32
-    assert run["train_config"]["learning_rate"] == 1e-4 and run["train_config"]["weight_decay"] == 1e-4
+    smoke = get_profile("smoke").train
+    assert run["train_config"]["learning_rate"] == smoke.learning_rate and run["train_config"]["weight_decay"] == 1e-4
+    assert run["train_config"]["warmup_fraction"] == smoke.warmup_fraction
+    assert run["train_config"]["intent_target"] == "ema" and run["train_config"]["intent_loss_reduction"] == "element_mse"
+    norm = run["normalization"]  # the training-split statistics the model normalizes with
+    assert len(norm["target_mean_xy_m"]) == 6 and all(sx == sy > 0 for sx, sy in norm["target_std_xy_m"])
     assert run["dataset"]["path"] == str(dataset_dir) and len(run["dataset"]["content_hash"]) == 64
 
     checkpoints = sorted(p.name for p in (straight_run / "checkpoints").iterdir())
@@ -87,7 +95,8 @@ def test_run_directory_layout(straight_run: Path, dataset_dir: Path) -> None:
     assert not last.is_symlink()
     assert last.read_bytes() == (straight_run / "checkpoints" / "epoch-002.pt").read_bytes()
     checkpoint = load_checkpoint(last)
-    assert checkpoint["epoch"] == 2 and {"model", "optimizer", "scheduler", "rng"} <= set(checkpoint)
+    assert checkpoint["epoch"] == 2 and {"model", "optimizer", "scheduler", "rng", "intent_target"} <= set(checkpoint)
+    assert checkpoint["intent_target"] is not None  # the EMA weights, for an exact resume
     assert not any(p.name.startswith(".") for p in straight_run.rglob("*"))  # no temp files left
 
 
@@ -100,20 +109,25 @@ def test_same_seed_same_curve_other_seed_other_curve(straight_run: Path, dataset
     assert read_metrics(tmp_path / "seed1")[0]["train_loss"] != read_metrics(straight_run)[0]["train_loss"]
 
 
-def test_resume_after_a_crash_matches_the_uninterrupted_run(straight_run: Path, dataset_dir: Path,
-                                                          tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    out = tmp_path / "crashed"
+def _crash_in_epoch_2(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Make `train._run_epoch` raise in epoch 2 (undo with `monkeypatch.undo()`)."""
     real_epoch = train._run_epoch
 
-    def crash_in_epoch_2(epoch: int, *args: Any, **kwargs: Any) -> dict[str, Any]:
+    def crash(epoch: int, *args: Any, **kwargs: Any) -> dict[str, Any]:
         if epoch == 2:
             raise RuntimeError("simulated crash")
         return real_epoch(epoch, *args, **kwargs)
 
-    monkeypatch.setattr(train, "_run_epoch", crash_in_epoch_2)
+    monkeypatch.setattr(train, "_run_epoch", crash)
+
+
+def test_resume_after_a_crash_matches_the_uninterrupted_run(straight_run: Path, dataset_dir: Path,
+                                                          tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    out = tmp_path / "crashed"
+    _crash_in_epoch_2(monkeypatch)
     with pytest.raises(RuntimeError, match="simulated crash"):
         train_variant(dataset_dir, VARIANT, "smoke", out, epochs=2, seed=0, **LIMITS)
-    monkeypatch.setattr(train, "_run_epoch", real_epoch)
+    monkeypatch.undo()
     assert [line["epoch"] for line in read_metrics(out)] == [1]
     assert load_checkpoint(out / "last.pt")["epoch"] == 1
 
@@ -124,6 +138,38 @@ def test_resume_after_a_crash_matches_the_uninterrupted_run(straight_run: Path, 
     assert result.start_epoch == 1 and result.final["epoch"] == 2
     assert _without_wall_clock(read_metrics(out)) == _without_wall_clock(read_metrics(straight_run))
     _assert_same_weights(straight_run, out)
+
+
+def test_grouped_batches_are_deterministic_resumable_and_share_frames(dataset_dir: Path, tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    smoke = get_profile("smoke")
+    grouped = dataclasses.replace(smoke, train=dataclasses.replace(smoke.train, anchors_per_group=4))
+    train_variant(dataset_dir, VARIANT, grouped, tmp_path / "a", epochs=2, seed=0, **LIMITS)
+    encoded: list[int] = []
+    real_batch_frames = train._batch_frames
+
+    def counting(*args: Any, **kwargs: Any) -> Any:
+        frames, index = real_batch_frames(*args, **kwargs)
+        encoded.append(len(frames))
+        return frames, index
+
+    _crash_in_epoch_2(monkeypatch)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        train_variant(dataset_dir, VARIANT, grouped, tmp_path / "b", epochs=2, seed=0, **LIMITS)
+    monkeypatch.undo()
+    monkeypatch.setattr(train, "_batch_frames", counting)
+    train_variant(dataset_dir, VARIANT, grouped, tmp_path / "b", epochs=2, seed=0, resume=True, **LIMITS)
+    assert _without_wall_clock(read_metrics(tmp_path / "b")) == _without_wall_clock(read_metrics(tmp_path / "a"))
+    _assert_same_weights(tmp_path / "a", tmp_path / "b")
+    # 8 groups of 4 consecutive anchors per batch: at most 8 * (4 + 3 + 1) = 64 distinct frames, not 32 * 5
+    assert encoded and max(encoded) <= 64
+    # the EMA target moved with the steps: it is neither the online weights nor the initial ones
+    checkpoint = load_checkpoint(tmp_path / "b" / "last.pt")
+    ema, online = checkpoint["intent_target"], checkpoint["model"]
+    torch.manual_seed(0)
+    initial = build_model(grouped.model, VARIANT).state_dict()
+    name = "projection.weight"
+    assert not torch.equal(ema[name], online[name]) and not torch.equal(ema[name], initial[name])
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(dataset_dir: Path, tmp_path: Path,

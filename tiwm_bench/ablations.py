@@ -1,12 +1,13 @@
 """`tiwm-bench run all-ablations`: the paper's experiment on the user's data (SPEC §7–8).
 
 Trains the four Table I variants and the MLP baseline for every seed, scores them and the
-training-free baselines on the validation split, and writes the report:
+reference baselines on the validation split, and writes the report:
 
     OUT/<variant>/                      one run per variant (one seed), or
     OUT/<variant>/seed-<s>/             one per seed with --seeds > 1
     OUT/baselines/mlp-ego-history[/seed-<s>]/
-    OUT/baselines/constant-velocity/eval.json, OUT/baselines/stationary/eval.json
+    OUT/baselines/<name>/eval.json      each of REFERENCE_BASELINES (mean-trajectory, stationary,
+                                        constant-velocity, constant-acceleration, linear-fit)
     OUT/report/                         Table I/II (md, csv, json), Fig. 2/3 (png), report.md
 
 Every run directory gets its eval.json (`tiwm_bench.eval_run`). Interrupted? Run the same command
@@ -34,8 +35,10 @@ from tiwm_data.errors import ConfigError
 
 __all__ = ["REFERENCE_BASELINES", "run_all_ablations", "run_directory"]
 
-#: Training-free planners scored beside the variants.
-REFERENCE_BASELINES: tuple[str, ...] = ("constant-velocity", "stationary")
+#: Reference planners scored beside the variants, floor first (mean-trajectory is fitted on the
+#: training split, the others need no training).
+REFERENCE_BASELINES: tuple[str, ...] = (
+    "mean-trajectory", "stationary", "constant-velocity", "constant-acceleration", "linear-fit")
 
 
 def run_directory(out_dir: Path, planner: str, seed: int, num_seeds: int) -> Path:

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from tiwm_bench.baselines import BASELINES
+from tiwm_bench.baselines import BASELINE_NAMES
 from tiwm_bench.mlp_baseline import PLANNER as MLP_BASELINE
 from tiwm_bench.profiles import PROFILE_NAMES
 from tiwm_bench.run_dir import RUN_FILE
@@ -115,8 +115,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
         result = run_all_ablations(args.data, args.profile, args.out, seeds=args.seeds, seed=args.seed,
                                    epochs=args.epochs, resume=args.resume, overwrite=args.overwrite,
                                    progress=not args.no_progress, num_workers=args.workers)
-        print((Path(result["report_dir"]) / "report.md").read_text(encoding="utf-8"))
-        print(f"report    {result['report_dir']}  ({result['wall_s']:.0f} s)")
+        print((Path(result["report_dir"]) / "summary.txt").read_text(encoding="utf-8"), end="")
+        print("MAX protocol on the validation split, highest-weight mode; ± over seeds where there are several.")
+        print(f"report    {Path(result['report_dir']) / 'report.md'}  ({result['wall_s']:.0f} s)")
         return 0
     from tiwm_bench.profiles import get_profile
     from tiwm_bench.run_dir import seed_run_dir
@@ -204,9 +205,10 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="exit status: 0 ok, 2 bad input or error (one line on stderr)",
     )
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    baseline = commands.add_parser("baseline", help="score a reference planner that needs no training")
-    baseline.add_argument("name", choices=sorted(BASELINES), metavar="BASELINE",
-                          help=f"which baseline: {', '.join(sorted(BASELINES))}")
+    baseline = commands.add_parser("baseline", help="score a reference planner that needs no training "
+                                                     "(mean-trajectory: fitted on the training split)")
+    baseline.add_argument("name", choices=BASELINE_NAMES, metavar="BASELINE",
+                          help=f"which baseline: {', '.join(BASELINE_NAMES)}")
     baseline.add_argument("--data", required=True, type=Path, help="dataset directory")
     baseline.add_argument("--split", choices=SPLIT_CHOICES, default="val", help="samples to score (default val)")
     baseline.add_argument("--json", type=Path, default=None, metavar="OUT", help="also write the report as JSON")

@@ -11,10 +11,15 @@ eval.json (format `EVAL_FORMAT`):
     table_label             the row label for Table I
     run_dir, checkpoint_epoch, seed, profile, num_parameters
     dataset                 {path, content_hash} of the data it was scored on; split
-    trained_on              content hash of the training dataset (runs only)
+    trained_on              content hash of the training dataset (runs and fitted baselines)
     config                  the run's model and train configs (runs), or the baseline's parameters
+                            (a fitted baseline's under its `parameters_name`, e.g. mean_xy_m)
     protocol                {step_s, future_steps, horizons_s}
-    metrics                 `SampleScores.summary()`: MAX/AVG L2, ADE/FDE, minADE_K/minFDE_K, collision
+    metrics                 `SampleScores.summary()`: MAX/AVG L2, ADE/FDE, minADE_K/minFDE_K, mode_accuracy,
+                            speed_split (stopped / moving ADE, FDE and counts), collision
+    samples                 {file, format, num_rows, num_bytes, sha256} of the per-sample scores written
+                            beside it (`tiwm_bench.evaluation.samples_path`: eval-samples.parquet); only
+                            in a written eval.json
 """
 
 from __future__ import annotations
@@ -23,10 +28,20 @@ import json
 from pathlib import Path
 from typing import Any, Final
 
+import numpy as np
 import torch
 
-from tiwm_bench.baselines import get_baseline
-from tiwm_bench.evaluation import baseline_planner, evaluate_planner, lookup_planner, single_plan, split_scenarios
+from tiwm_bench.baselines import FITTED_BASELINES, Baseline, FittedBaseline, get_baseline
+from tiwm_bench.evaluation import (
+    SampleScores,
+    baseline_planner,
+    evaluate_planner,
+    lookup_planner,
+    samples_path,
+    single_plan,
+    split_scenarios,
+    write_samples,
+)
 from tiwm_bench.metrics import PROTOCOL_HORIZONS_S, MetricInputError
 from tiwm_bench.model import ModelConfig
 from tiwm_bench.run_dir import RUN_FILE
@@ -41,9 +56,13 @@ EVAL_FORMAT: Final[str] = "tiwm-eval-1"
 EVAL_FILE: Final[str] = "eval.json"
 
 #: Table I labels of the planners that are not TIWM variants.
+#: Their order is Table I's (`tiwm_bench.report.BASELINE_ORDER`).
 BASELINE_LABELS: Final[dict[str, str]] = {
     "constant-velocity": "Constant velocity (last 0.5 s)",
+    "constant-acceleration": "Constant acceleration (last 1 s)",
+    "linear-fit": "Linear fit of past poses (1.5 s)",
     "stationary": "Stationary",
+    "mean-trajectory": "Mean training trajectory (no information)",
     "mlp-ego-history": "MLP on ego past poses",
 }
 
@@ -145,35 +164,66 @@ def evaluate_run(run_dir: str | Path, data: str | Path, *, split: str = "val", c
         config, trained_on = identity["config"], identity["dataset"]["content_hash"]
     else:
         raise OutputDirError(f"{run_dir}/run.json: unknown run format {identity['format']!r}")
-    document = _score(planner, dataset, split, spec, stamp)
+    document, scores = _score(planner, dataset, split, spec, stamp)
     document.update({"run_dir": str(run_dir), "seed": identity["seed"], "trained_on": trained_on, "config": config})
     if write:
         name = EVAL_FILE if checkpoint is None else f"eval-epoch-{checkpoint:03d}.json"
-        atomic_write_json(run_dir / name, document)
+        _write_eval(run_dir / name, document, scores)
     return document
+
+
+def _fit_on_train(fitted: FittedBaseline, data: Path, spec: SampleSpec) -> tuple[Baseline, np.ndarray]:
+    """`fitted`'s baseline and parameters, fitted on the target x_m, y_m of the training split at `data`."""
+    from tiwm_bench.mlp_baseline import load_sample_poses
+
+    targets_xy_m = np.asarray(load_sample_poses(data, "train", spec).target_poses[..., :2], dtype=np.float64)
+    parameters = fitted.fit(targets_xy_m)
+    return fitted.build(parameters), parameters
 
 
 def evaluate_reference(name: str, data: str | Path, *, split: str = "val", out_dir: str | Path | None = None,
                        spec: SampleSpec = SampleSpec()) -> dict[str, Any]:
-    """Score the training-free baseline `name` (`tiwm_bench.baselines`); write `out_dir/eval.json` if given."""
-    planner = baseline_planner(get_baseline(name))
+    """Score the reference planner `name` (`tiwm_bench.baselines`); write `out_dir/eval.json` if given.
+
+    A training-free baseline is scored as is. A fitted one (`FITTED_BASELINES`, e.g. mean-trajectory)
+    is first fitted on the dataset's training split, whatever `split` is scored; its parameters are
+    recorded in the config, their count in num_parameters, and trained_on is the dataset's hash.
+    """
+    fitted = FITTED_BASELINES.get(name)
+    training_free = get_baseline(name) if fitted is None else None  # an unknown name fails before any reading
     dataset = open_dataset(data)
+    config: dict[str, Any] = {"baseline": name, "step_s": float(spec.step_s)}
+    num_parameters, trained_on = 0, None
+    if training_free is not None:
+        baseline = training_free
+    else:
+        baseline, parameters = _fit_on_train(fitted, dataset.path, spec)
+        config.update({"fitted_on_split": "train", fitted.parameters_name: parameters.tolist()})
+        num_parameters, trained_on = int(parameters.size), dataset.content_hash
     stamp = {"kind": "baseline", "planner": name, "table_label": BASELINE_LABELS[name], "checkpoint_epoch": None,
-             "profile": None, "num_parameters": 0}
-    document = _score(planner, dataset, split, spec, stamp)
-    document.update({"run_dir": None if out_dir is None else str(out_dir), "seed": None, "trained_on": None,
-                     "config": {"baseline": name, "step_s": float(spec.step_s)}})
+             "profile": None, "num_parameters": num_parameters}
+    document, scores = _score(baseline_planner(baseline), dataset, split, spec, stamp)
+    document.update({"run_dir": None if out_dir is None else str(out_dir), "seed": None, "trained_on": trained_on,
+                     "config": config})
     if out_dir is not None:
         out = Path(out_dir)
         try:
             out.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise OutputDirError(f"{out}: cannot create ({exc.strerror or exc})") from None
-        atomic_write_json(out / EVAL_FILE, document)
+        _write_eval(out / EVAL_FILE, document, scores)
     return document
 
 
-def _score(planner: Any, dataset: Any, split: str, spec: SampleSpec, stamp: dict[str, Any]) -> dict[str, Any]:
+def _write_eval(path: Path, document: dict[str, Any], scores: SampleScores) -> None:
+    """The per-sample file first, then eval.json naming its digest: each atomic, so an eval.json never
+    names a file that is not there, and a left-over file of an older eval is recognised by its digest."""
+    document["samples"] = write_samples(samples_path(path), scores)
+    atomic_write_json(path, document)
+
+
+def _score(planner: Any, dataset: Any, split: str, spec: SampleSpec,
+           stamp: dict[str, Any]) -> tuple[dict[str, Any], SampleScores]:
     try:
         scores = evaluate_planner(split_scenarios(dataset, split), planner, spec)
     except MetricInputError as exc:
@@ -183,5 +233,5 @@ def _score(planner: Any, dataset: Any, split: str, spec: SampleSpec, stamp: dict
         "dataset": {"path": str(dataset.path), "content_hash": dataset.content_hash},
         "split": split, "num_samples": len(scores.scenario_ids), "protocol": _protocol(spec),
         "metrics": scores.summary(),
-    }
+    }, scores
 

@@ -4,8 +4,10 @@
   entropy of the mode logits towards that mode). The winner is the mode with the smallest ADE
   (mean L2 over the future steps); regressing only the winner lets the K modes specialise instead
   of all collapsing onto the mean future.
-- Intent loss: λ_intent · mean over batch and tokens of ‖normalize(I_{t+1}) − normalize(T^gt_{t+1})‖₂,
-  normalized along D. The paper's λ_intent is 100; its variants switch the term on or off.
+- Intent loss: λ_intent · reduce(normalize(I_{t+1}) − normalize(T^gt_{t+1})), normalized along D.
+  The paper's λ_intent is 100; its variants switch the term on or off. Eq. (6) writes a plain
+  ‖·‖₂ and does not say how it is reduced over batch, tokens and D; `INTENT_REDUCTIONS` names the
+  two readings (see `intent_loss`).
 """
 
 from __future__ import annotations
@@ -17,6 +19,18 @@ import torch.nn.functional as F
 
 #: Paper §IV-C: "L_intent = 100" for the two with-intent-loss variants.
 PAPER_INTENT_LOSS_WEIGHT = 100.0
+
+#: How eq. (6) is reduced to a scalar, for unit vectors u = normalize(I), v = normalize(T^gt)
+#: with cosine c = u·v per token:
+#:   "element_mse"   mean over (B, N, D) of (u − v)²       = mean_{b,n} (2 − 2c) / D
+#:                   (`F.mse_loss` of the normalized tensors, the usual PyTorch "L2 loss")
+#:   "token_l2_mean" mean over (B, N) of ‖u − v‖₂           = mean_{b,n} √(2 − 2c)
+#: With λ = 100, "element_mse" is at most 400 / D (0.78 for orthogonal tokens at D = 256):
+#: an auxiliary term beside a trajectory loss of a few units, as the paper's "auxiliary
+#: reconstruction loss" reads. "token_l2_mean" is √2 · 100 ≈ 141 for orthogonal tokens and
+#: dominates the trajectory loss by ~50× (measured: its gradient on the encoder is 38–88× the
+#: trajectory's), so λ = 100 can only have meant a per-element reduction; it stays selectable.
+INTENT_REDUCTIONS: tuple[str, ...] = ("element_mse", "token_l2_mean")
 
 
 def _check_trajectories(trajectories: torch.Tensor, mode_logits: torch.Tensor, target_xy_m: torch.Tensor) -> None:
@@ -64,7 +78,9 @@ class TrajectoryLoss:
 
 
 def trajectory_loss(trajectories: torch.Tensor, mode_logits: torch.Tensor, target_xy_m: torch.Tensor,
-                    weight: float = 1.0, smooth_l1_beta_m: float = 1.0) -> TrajectoryLoss:
+                    weight: float = 1.0, smooth_l1_beta_m: float = 1.0,
+                    target_std_xy_m: torch.Tensor | None = None, mode_label_temperature_m: float | None = None,
+                    top1_weight: float = 0.0) -> TrajectoryLoss:
     """Winner-take-all SmoothL1 + mode cross entropy, scaled by λ_traj (paper eq. (4)).
 
     Args:
@@ -72,48 +88,70 @@ def trajectory_loss(trajectories: torch.Tensor, mode_logits: torch.Tensor, targe
         mode_logits: (B, K).
         target_xy_m: (B, T, 2) ground truth x_m, y_m (the loader's `target_poses[..., :2]`).
         weight: λ_traj.
-        smooth_l1_beta_m: SmoothL1's switch from quadratic to linear, in metres.
+        smooth_l1_beta_m: SmoothL1's switch from quadratic to linear, in metres (in units of
+            `target_std_xy_m` when that is given).
+        target_std_xy_m: (T, 2) per-step, per-axis spread of the training targets. When given,
+            the SmoothL1 compares (prediction − μ)/σ with (target − μ)/σ, i.e. the error divided
+            by σ (μ cancels), so the 0.5 s and the 3 s waypoints weigh alike. The winner is
+            still chosen by ADE in metres.
 
     Raises:
         ValueError: shapes disagree.
     """
     _check_trajectories(trajectories, mode_logits, target_xy_m)
+    if target_std_xy_m is not None and tuple(target_std_xy_m.shape) != tuple(target_xy_m.shape[1:]):
+        raise ValueError(f"target_std_xy_m: expected {tuple(target_xy_m.shape[1:])}, got {tuple(target_std_xy_m.shape)}")
+
+    def smooth_l1(plan_xy_m: torch.Tensor) -> torch.Tensor:
+        if target_std_xy_m is None:
+            return F.smooth_l1_loss(plan_xy_m, target_xy_m, beta=smooth_l1_beta_m)
+        return F.smooth_l1_loss(plan_xy_m / target_std_xy_m, target_xy_m / target_std_xy_m, beta=smooth_l1_beta_m)
+
+    rows = torch.arange(len(trajectories), device=trajectories.device)
     # The winner is a discrete choice: no gradient flows through the selection itself.
     best = best_mode_by_ade(trajectories.detach(), target_xy_m)
-    chosen = trajectories[torch.arange(len(best), device=best.device), best]  # (B, T, 2)
-    regression = F.smooth_l1_loss(chosen, target_xy_m, beta=smooth_l1_beta_m)
-    classification = F.cross_entropy(mode_logits, best)
+    regression = smooth_l1(trajectories[rows, best])
+    if mode_label_temperature_m is None:
+        classification = F.cross_entropy(mode_logits, best)
+    else:
+        ade_m = torch.linalg.vector_norm(trajectories.detach() - target_xy_m[:, None], dim=-1).mean(dim=-1)
+        classification = F.cross_entropy(mode_logits, torch.softmax(-ade_m / mode_label_temperature_m, dim=1))
+    if top1_weight > 0:
+        regression = regression + top1_weight * smooth_l1(trajectories[rows, mode_logits.detach().argmax(dim=1)])
     return TrajectoryLoss(weight * (regression + classification), regression, classification, best)
 
 
 def intent_loss(intent: torch.Tensor, target_tokens: torch.Tensor, weight: float = PAPER_INTENT_LOSS_WEIGHT,
-                detach_target: bool = True) -> torch.Tensor:
-    """λ_intent · mean_{b,n} ‖normalize(I_{t+1}[b, n]) − normalize(T^gt_{t+1}[b, n])‖₂ (paper eq. (6)).
+                reduction: str = "element_mse") -> torch.Tensor:
+    """λ_intent · reduce(normalize(I_{t+1}) − normalize(T^gt_{t+1})) (paper eq. (6)).
 
     Args:
         intent: (B, N, D) I_{t+1}.
-        target_tokens: (B, N, D) the token learner's output on the real frame t+1.
+        target_tokens: (B, N, D) tokens of the real frame t+1. Always detached here: the loss
+            moves the intent towards the target and never the target towards the intent (which
+            would let both collapse onto a constant); where the target comes from (an EMA
+            encoder or the online one) is the training loop's choice.
         weight: λ_intent.
-        detach_target: stop the gradient into the target, so the loss moves the intent towards the
-            tokens and not the token learner towards whatever the intent predicts (which would let
-            both collapse onto a constant).
+        reduction: one of `INTENT_REDUCTIONS` (see there for both closed forms).
 
     Returns:
-        scalar. 0 for identical directions, √2 · weight for orthogonal ones, 2 · weight for
-        opposite ones.
+        scalar. For identical directions 0; for orthogonal ones 2·weight/D ("element_mse") or
+        √2·weight ("token_l2_mean"); for opposite ones 4·weight/D or 2·weight.
 
     Raises:
-        ValueError: shapes differ.
+        ValueError: shapes differ or an unknown reduction.
     """
     if intent.ndim != 3 or intent.shape != target_tokens.shape:
         raise ValueError(
             f"intent {tuple(intent.shape)} and target_tokens {tuple(target_tokens.shape)}: expected the same (B, N, D)"
         )
-    if detach_target:
-        target_tokens = target_tokens.detach()
-    difference = F.normalize(intent, dim=-1) - F.normalize(target_tokens, dim=-1)
-    # sqrt(x + eps²) - eps instead of a plain norm: the norm's gradient is undefined at 0, which a
-    # perfect prediction reaches; the eps shift keeps the value 0 there and the gradient finite.
-    eps = 1e-6
-    distance = torch.sqrt(difference.square().sum(dim=-1) + eps * eps) - eps  # (B, N)
-    return weight * distance.mean()
+    difference = F.normalize(intent, dim=-1) - F.normalize(target_tokens.detach(), dim=-1)
+    if reduction == "element_mse":
+        return weight * difference.square().mean()
+    if reduction == "token_l2_mean":
+        # sqrt(x + eps²) - eps instead of a plain norm: the norm's gradient is undefined at 0,
+        # which a perfect prediction reaches; the shift keeps the value 0 there and the gradient finite.
+        eps = 1e-6
+        distance = torch.sqrt(difference.square().sum(dim=-1) + eps * eps) - eps  # (B, N)
+        return weight * distance.mean()
+    raise ValueError(f"reduction: unknown {reduction!r}; known: {INTENT_REDUCTIONS}")

@@ -41,6 +41,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from tiwm_bench.metrics import MetricInputError, evaluate_planning
+from tiwm_bench.model import history_features
 from tiwm_bench.run_dir import METRICS_FILE, RUN_FILE, plan_run_dir, read_metrics, write_metrics
 from tiwm_bench.train import TrainingError, _deterministic, _epoch_seed
 from tiwm_data.dataset import open_dataset
@@ -177,17 +178,6 @@ class MLPBaselineConfig:
 
 
 # --- model -----------------------------------------------------------------------------------
-
-def history_features(history_poses: torch.Tensor) -> torch.Tensor:
-    """(B, H, 3) ego-frame history poses -> (B, (H-1)·4) features x_m, y_m, sin, cos per frame.
-
-    The last row (the pose at t, the frame's origin) is always zero and is dropped; the heading is
-    given as sin/cos so that a turn through ±pi is continuous.
-    """
-    past = history_poses[:, :-1]
-    heading = past[..., 2]
-    return torch.stack([past[..., 0], past[..., 1], torch.sin(heading), torch.cos(heading)], dim=-1).flatten(1)
-
 
 class EgoHistoryMLP(nn.Module):
     """MLP from the ego's past poses to T future x, y.

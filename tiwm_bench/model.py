@@ -23,11 +23,21 @@ Choices the paper leaves open, made here (all in `ModelConfig`):
 - The predictor's context tokens carry a learned type embedding (belief / intent), so cross
   attention can tell the two halves of [T_t; I_{t+1}] apart.
 - The decoding MLP outputs units of `output_scale_m` (5 m) rather than metres, so that AdamW at
-  the paper's lr 1e-4 reaches the targets' 10-15 m scale quickly (see `ModelConfig`).
+  the paper's lr 1e-4 reaches the targets' 10-15 m scale quickly (see `ModelConfig`); or, with
+  `target_normalization`, units of the training targets' per-step spread around their mean
+  (trajectories = μ + σ · MLP(·), so a fresh model predicts about the mean training trajectory).
+- `feature_position_encoding`: a fixed 2-D sinusoidal encoding added to X before the token
+  learner, so that a token (a weighted mean of X) also says where its features lie.
+- `mode_head`: "pooled" is the paper's w = softmax(W_m · pool(I_{t+1})); "query" scores each
+  mode from its own fused query and its decoded points (as MTR-style heads do), so the weight
+  sees the plan it ranks.
+- `ego_status` (not in the paper, for the labelled shortcut row only): the ego's past poses
+  enter the predictor as one more context token.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 
 import torch
@@ -36,6 +46,10 @@ from torch import nn
 
 from tiwm_bench.resnet import ResNetEncoder
 from tiwm_data.errors import ConfigError
+
+
+#: Mode-weight heads (see `ModelConfig.mode_head`).
+MODE_HEADS: tuple[str, ...] = ("pooled", "query")
 
 
 @dataclass(frozen=True)
@@ -68,7 +82,13 @@ class ModelConfig:
             steps go into merely reaching the targets' scale. A scale of a few metres puts the
             targets at O(1) units without changing what the network can express. Measured on the
             synthetic dataset (`cpu` profile, future-no-intent, 600 steps): training SmoothL1
-            0.28 with 5 m against 1.25 with 1 m.
+            0.28 with 5 m against 1.25 with 1 m. Unused with `target_normalization`.
+        target_normalization: trajectories = μ + σ · MLP(·) with μ, σ (future_steps, 2) the
+            training targets' per-step mean and spread (buffers set by `TIWM.set_normalization`,
+            saved in the state dict).
+        feature_position_encoding: add a fixed 2-D sinusoidal encoding to X before the token learner.
+        mode_head: one of `MODE_HEADS`: "pooled" (the paper's W_m on the pooled intent) or "query".
+        ego_status: the predictor also reads the ego's past poses (not in the paper).
     """
 
     in_channels: int = 6
@@ -90,6 +110,10 @@ class ModelConfig:
     future_steps: int = 6
     predictor_hidden: int = 128
     output_scale_m: float = 5.0
+    target_normalization: bool = False
+    feature_position_encoding: bool = False
+    mode_head: str = "pooled"
+    ego_status: bool = False
 
     def __post_init__(self) -> None:
         for field in fields(self):
@@ -127,6 +151,11 @@ class ModelConfig:
         scale = self.output_scale_m
         if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not 0.0 < scale < float("inf"):
             raise ConfigError(f"ModelConfig.output_scale_m: must be a finite number > 0, got {scale!r}")
+        if self.mode_head not in MODE_HEADS:
+            raise ConfigError(f"ModelConfig.mode_head: unknown {self.mode_head!r}; known: {MODE_HEADS}")
+        if self.feature_position_encoding and self.d_model % 4:
+            raise ConfigError(f"ModelConfig: feature_position_encoding needs d_model divisible by 4, "
+                              f"got {self.d_model}")
 
     @property
     def encoder_stride(self) -> int:
@@ -174,6 +203,37 @@ def prepare_rasters(rasters: torch.Tensor, input_size_px: int) -> torch.Tensor:
     for j in range(1, factor):
         pooled = torch.maximum(pooled, rows[..., j::factor])
     return pooled.float()
+
+
+def position_encoding_2d(d_model: int, height: int, width: int) -> torch.Tensor:
+    """Fixed sinusoidal encoding of feature-map cells: (d_model, height, width).
+
+    The first half of the channels encodes the row, the second the column, each as sin/cos pairs
+    at d_model / 4 frequencies, geometric from half a cycle per map (monotone across it) to n / 2
+    cycles (one per two cells, the finest a map of n cells resolves); DETR's per-axis layout with
+    a ladder sized to the map rather than to 10,000 positions. Positions are cell centres in [0, 1).
+    """
+    quarter = d_model // 4
+
+    def axis(n: int) -> torch.Tensor:  # (2 · quarter, n)
+        exponent = torch.arange(quarter, dtype=torch.float64) / max(quarter - 1, 1)
+        cycles = 0.5 * max(n, 1) ** exponent
+        phase = 2 * math.pi * cycles[:, None] * ((torch.arange(n, dtype=torch.float64) + 0.5) / n)[None]
+        return torch.cat([phase.sin(), phase.cos()])
+
+    rows, cols = axis(height), axis(width)
+    return torch.cat([rows[:, :, None].expand(-1, height, width), cols[:, None, :].expand(-1, height, width)]).float()
+
+
+def history_features(history_poses: torch.Tensor) -> torch.Tensor:
+    """(B, H, 3) ego-frame history poses -> (B, (H-1)·4) features x_m, y_m, sin, cos per frame.
+
+    The last row (the pose at t, the frame's origin) is always zero and is dropped; the heading is
+    given as sin/cos so that a turn through ±pi is continuous.
+    """
+    past = history_poses[:, :-1]
+    heading = past[..., 2]
+    return torch.stack([past[..., 0], past[..., 1], torch.sin(heading), torch.cos(heading)], dim=-1).flatten(1)
 
 
 class SparseTokenLearner(nn.Module):
@@ -246,47 +306,92 @@ class IntentChain(nn.Module):
 
 
 class TrajectoryPredictor(nn.Module):
-    """Paper §III-D: mode weights w = softmax(W_m · pool(I_{t+1})), cross attention of K learned
-    mode queries over the context, an MLP per fused mode query to future_steps × (x, y).
+    """Paper §III-D: mode weights, cross attention of K learned mode queries over the context, an
+    MLP per fused mode query to future_steps × (x, y).
 
     Args:
-        config: model config.
-        uses_intent: context is [T_t; I_{t+1}] and the mode weights pool I_{t+1} ("future"
-            variants); otherwise the context is T_t and the weights pool T_t ("current").
+        config: model config (`mode_head`, `target_normalization`, `ego_status`).
+        uses_intent: context is [T_t; I_{t+1}] and the "pooled" mode weights pool I_{t+1}
+            ("future" variants); otherwise the context is T_t and the weights pool T_t ("current").
 
-    Shapes: belief (B, N, D), intent (B, N, D) -> trajectories (B, K, future_steps, 2) in metres,
-    mode_logits (B, K).
+    Shapes: belief (B, N, D), intent (B, N, D), ego_status (B, D) or None -> trajectories
+    (B, K, future_steps, 2) in metres, mode_logits (B, K).
     """
 
     def __init__(self, config: ModelConfig, uses_intent: bool) -> None:
         super().__init__()
-        d, k = config.d_model, config.num_modes
+        d, k, steps = config.d_model, config.num_modes, config.future_steps
         self.uses_intent = uses_intent
-        self.future_steps = config.future_steps
+        self.future_steps = steps
+        self.mode_head_kind = config.mode_head
         self.output_scale_m = float(config.output_scale_m)
-        self.mode_head = nn.Linear(d, k)  # W_m
+        self.target_normalization = config.target_normalization
+        if config.mode_head == "pooled":
+            self.mode_head: nn.Module = nn.Linear(d, k)  # W_m
+        else:  # one score per mode from its fused query and its own decoded points
+            self.mode_head = nn.Sequential(nn.Linear(d + 2 * steps, config.predictor_hidden), nn.ReLU(inplace=True),
+                                           nn.Linear(config.predictor_hidden, 1))
         self.mode_queries = nn.Parameter(torch.randn(k, d) * 0.02)
-        self.context_type_embedding = nn.Parameter(torch.randn(2, d) * 0.02)  # belief, intent
+        self.context_type_embedding = nn.Parameter(torch.randn(3, d) * 0.02)  # belief, intent, ego status
         self.cross_attention = nn.MultiheadAttention(d, config.num_heads, dropout=config.dropout, batch_first=True)
         self.norm = nn.LayerNorm(d)
         self.decoder = nn.Sequential(
             nn.Linear(d, config.predictor_hidden),
             nn.ReLU(inplace=True),
-            nn.Linear(config.predictor_hidden, config.future_steps * 2),
+            nn.Linear(config.predictor_hidden, steps * 2),
         )
+        if config.target_normalization:
+            # Start near μ: small last-layer weights, zero bias (the modes still differ slightly,
+            # so winner-take-all can tell them apart from the first step).
+            with torch.no_grad():
+                self.decoder[-1].weight.mul_(0.1)
+                self.decoder[-1].bias.zero_()
+            self.register_buffer("target_mean_xy_m", torch.zeros(steps, 2))
+            self.register_buffer("target_std_xy_m", torch.ones(steps, 2))
 
-    def forward(self, belief: torch.Tensor, intent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, N, D), (B, N, D) -> trajectories (B, K, future_steps, 2), mode_logits (B, K)."""
+    def forward(self, belief: torch.Tensor, intent: torch.Tensor,
+                ego_status: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, N, D), (B, N, D)[, (B, D)] -> trajectories (B, K, future_steps, 2), mode_logits (B, K)."""
         b = belief.shape[0]
-        context = belief + self.context_type_embedding[0]
+        parts = [belief + self.context_type_embedding[0]]
         if self.uses_intent:
-            context = torch.cat([context, intent + self.context_type_embedding[1]], dim=1)  # (B, 2N, D)
-        mode_logits = self.mode_head((intent if self.uses_intent else belief).mean(dim=1))
+            parts.append(intent + self.context_type_embedding[1])
+        if ego_status is not None:
+            parts.append((ego_status + self.context_type_embedding[2])[:, None])
+        context = torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]  # (B, N | 2N [+1], D)
         queries = self.mode_queries.expand(b, -1, -1)  # (B, K, D)
         fused, _ = self.cross_attention(queries, context, context, need_weights=False)
         fused = self.norm(queries + fused)
-        trajectories = self.output_scale_m * self.decoder(fused).reshape(b, -1, self.future_steps, 2)
+        raw = self.decoder(fused).reshape(b, -1, self.future_steps, 2)  # model units
+        if self.target_normalization:
+            trajectories = self.target_mean_xy_m + self.target_std_xy_m * raw
+        else:
+            trajectories = self.output_scale_m * raw
+        if self.mode_head_kind == "pooled":
+            mode_logits = self.mode_head((intent if self.uses_intent else belief).mean(dim=1))
+        else:
+            mode_logits = self.mode_head(torch.cat([fused, raw.flatten(2)], dim=-1)).squeeze(-1)
         return trajectories, mode_logits
+
+
+class EgoStatusEncoder(nn.Module):
+    """The ego's past poses (t-1.5 … t-0.5 s in the ego frame at t) as one D-wide token, for the
+    "ego status" shortcut row (not in the paper). Features are z-scored with training-split
+    statistics (buffers set by `TIWM.set_normalization`).
+
+    Shapes: history_poses (B, H, 3) -> (B, D).
+    """
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        features = (config.history_frames - 1) * 4
+        self.register_buffer("feature_mean", torch.zeros(features))
+        self.register_buffer("feature_std", torch.ones(features))
+        self.mlp = nn.Sequential(nn.Linear(features, config.d_model), nn.ReLU(inplace=True),
+                                 nn.Linear(config.d_model, config.d_model))
+
+    def forward(self, history_poses: torch.Tensor) -> torch.Tensor:
+        return self.mlp((history_features(history_poses) - self.feature_mean) / self.feature_std)
 
 
 @dataclass
@@ -336,6 +441,32 @@ class TIWM(nn.Module):
             config.d_model, config.num_tokens, config.token_learner_hidden, config.token_learner_kernel_px)
         self.intent_chain = IntentChain(config)
         self.predictor = TrajectoryPredictor(config, uses_intent_in_decoder)
+        self.ego_status = EgoStatusEncoder(config) if config.ego_status else None
+        if config.feature_position_encoding:
+            h = config.feature_map_px
+            self.register_buffer("feature_position", position_encoding_2d(config.d_model, h, h), persistent=False)
+        else:
+            self.feature_position = None
+
+    @torch.no_grad()
+    def set_normalization(self, target_mean_xy_m: torch.Tensor, target_std_xy_m: torch.Tensor,
+                          ego_feature_mean: torch.Tensor | None = None,
+                          ego_feature_std: torch.Tensor | None = None) -> None:
+        """Set the training-split statistics: target μ, σ (future_steps, 2) and, with
+        `ego_status`, the mean and std of `history_features` ((history_frames - 1) · 4,)."""
+        if self.config.target_normalization:
+            self.predictor.target_mean_xy_m.copy_(target_mean_xy_m)
+            self.predictor.target_std_xy_m.copy_(target_std_xy_m)
+        if self.ego_status is not None:
+            if ego_feature_mean is None or ego_feature_std is None:
+                raise ValueError("set_normalization: a model with ego_status needs the ego feature statistics")
+            self.ego_status.feature_mean.copy_(ego_feature_mean)
+            self.ego_status.feature_std.copy_(ego_feature_std)
+
+    @property
+    def target_std_xy_m(self) -> torch.Tensor | None:
+        """(future_steps, 2) σ of the targets with `target_normalization`, else None."""
+        return self.predictor.target_std_xy_m if self.config.target_normalization else None
 
     def _check_frames(self, frames: torch.Tensor, num_frames: int | None) -> None:
         c, s = self.config.in_channels, self.config.input_size_px
@@ -356,17 +487,45 @@ class TIWM(nn.Module):
         return self._tokens(frames)
 
     def _tokens(self, frames: torch.Tensor) -> torch.Tensor:
-        return self.token_learner(self.projection(self.encoder(frames)))
+        features = self.projection(self.encoder(frames))
+        if self.feature_position is not None:
+            features = features + self.feature_position
+        return self.token_learner(features)
 
-    def forward(self, history_frames: torch.Tensor) -> TIWMOutput:
-        """(B, F, C, H, W) float history frames, oldest first -> `TIWMOutput`."""
-        self._check_frames(history_frames, self.config.history_frames)
-        b, frames = history_frames.shape[:2]
-        # All frames of all samples go through the encoder as one batch (shared weights).
-        tokens = self._tokens(history_frames.flatten(0, 1)).reshape(b, frames, self.config.num_tokens, -1)
+    def forward(self, history_frames: torch.Tensor, history_poses: torch.Tensor | None = None,
+                frame_index: torch.Tensor | None = None) -> TIWMOutput:
+        """Plan from history frames, oldest first.
+
+        Args:
+            history_frames: float (B, F, C, H, W); or, with `frame_index`, the batch's distinct
+                frames (U, C, H, W), each encoded once (`tiwm_bench.batching`).
+            history_poses: (B, F, 3) ego-frame history poses, read only with `ego_status`.
+            frame_index: int64 (B, F) position of each sample's history frame in
+                `history_frames` (None: `history_frames` is (B, F, C, H, W)).
+
+        Returns:
+            `TIWMOutput`.
+        """
+        if frame_index is None:
+            self._check_frames(history_frames, self.config.history_frames)
+            b, frames = history_frames.shape[:2]
+            # All frames of all samples go through the encoder as one batch (shared weights).
+            tokens = self._tokens(history_frames.flatten(0, 1)).reshape(b, frames, self.config.num_tokens, -1)
+        else:
+            self._check_frames(history_frames, None)
+            b, frames = frame_index.shape
+            if frames != self.config.history_frames:
+                raise ValueError(f"frame_index: expected (B, {self.config.history_frames}), got "
+                                 f"{tuple(frame_index.shape)}")
+            tokens = self._tokens(history_frames)[frame_index]  # (U, N, D) -> (B, F, N, D)
         slots = self.intent_chain(tokens)
         belief, intent = slots[:, frames - 1], slots[:, frames]
-        trajectories, mode_logits = self.predictor(belief, intent)
+        ego = None
+        if self.ego_status is not None:
+            if history_poses is None:
+                raise ValueError("history_poses: a model with ego_status needs the ego's past poses (B, F, 3)")
+            ego = self.ego_status(history_poses)
+        trajectories, mode_logits = self.predictor(belief, intent, ego)
         return TIWMOutput(trajectories=trajectories, mode_logits=mode_logits, intent=intent, belief=belief)
 
 

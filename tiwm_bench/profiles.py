@@ -29,18 +29,24 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Final
 
+from tiwm_bench.losses import INTENT_REDUCTIONS
 from tiwm_bench.model import ModelConfig, format_parameter_counts, parameter_counts
 from tiwm_bench.registry import lookup
 from tiwm_data.errors import ConfigError
 
 __all__ = [
-    "PROFILES", "PROFILE_NAMES", "LR_SCHEDULES", "Profile", "TrainConfig", "get_profile",
+    "PROFILES", "PROFILE_NAMES", "LR_SCHEDULES", "INTENT_TARGETS", "Profile", "TrainConfig", "get_profile",
     "parameter_counts", "format_parameter_counts",
 ]
 
 #: Learning-rate schedules a `TrainConfig` may name. "cosine" decays from `learning_rate` to
-#: `min_learning_rate` over all optimizer steps of the run (paper: "cosine decay").
+#: `min_learning_rate` over the optimizer steps after the warmup (paper: "cosine decay").
 LR_SCHEDULES: Final[tuple[str, ...]] = ("cosine", "constant")
+
+#: Where the intent loss's target tokens T^gt_{t+1} come from: "ema", an exponential moving
+#: average of the online tokenizer (BYOL / JEPA style), or "online", the online tokenizer itself;
+#: both run in eval mode (BatchNorm running statistics, untouched) under no_grad.
+INTENT_TARGETS: Final[tuple[str, ...]] = ("ema", "online")
 
 
 def _check_positive(owner: str, name: str, value: object, integer: bool = False) -> None:
@@ -57,15 +63,27 @@ class TrainConfig:
         epochs: passes over the training split.
         batch_size: samples per optimizer step (per process under DDP: the global batch is
             batch_size · world_size).
+        anchors_per_group: G > 1 makes each batch of batch_size / G groups of G consecutive
+            anchors of one scenario, shuffled per epoch, so that shared frames are encoded once
+            (`tiwm_bench.batching`); 1 shuffles single samples (the paper's setting).
+        mode_label_temperature_m: None trains the mode weights towards the winner-take-all
+            mode (cross entropy with a hard label); τ > 0 towards softmax(−ADE_k / τ) instead.
+        top1_loss_weight: weight of an extra SmoothL1 on the highest-weight mode (0: none).
         learning_rate: AdamW's peak learning rate.
         min_learning_rate: where the cosine schedule ends.
         lr_schedule: one of `LR_SCHEDULES`.
         weight_decay: AdamW's decoupled weight decay.
         adam_betas: AdamW (β₁, β₂).
         adam_eps: AdamW ε.
+        warmup_fraction: share of the run's optimizer steps over which the learning rate rises
+            linearly from 0 to `learning_rate` before the schedule (0: none, as the paper).
         trajectory_loss_weight: λ_traj of the trajectory loss.
-        smooth_l1_beta_m: SmoothL1's quadratic-to-linear switch, metres.
-        detach_intent_target: stop the intent loss's gradient into T^gt_{t+1}.
+        smooth_l1_beta_m: SmoothL1's quadratic-to-linear switch, metres (in units of the targets'
+            spread when the model normalizes its targets).
+        intent_loss_reduction: how eq. (6) is reduced (`tiwm_bench.losses.INTENT_REDUCTIONS`).
+        intent_target: one of `INTENT_TARGETS`.
+        intent_ema_decay: τ of the EMA target, θ_target ← τ·θ_target + (1 − τ)·θ_online after
+            every optimizer step.
         grad_clip_norm: clip the global gradient norm to this (None: no clipping, as the paper).
         seed: seed of weights, shuffling and dropout.
     """
@@ -78,14 +96,20 @@ class TrainConfig:
     weight_decay: float = 1e-4
     adam_betas: tuple[float, float] = (0.9, 0.999)
     adam_eps: float = 1e-8
+    warmup_fraction: float = 0.0
     trajectory_loss_weight: float = 1.0
     smooth_l1_beta_m: float = 1.0
-    detach_intent_target: bool = True
+    anchors_per_group: int = 1
+    mode_label_temperature_m: float | None = None
+    top1_loss_weight: float = 0.0
+    intent_loss_reduction: str = "element_mse"
+    intent_target: str = "ema"
+    intent_ema_decay: float = 0.99
     grad_clip_norm: float | None = None
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size"):
+        for name in ("epochs", "batch_size", "anchors_per_group"):
             _check_positive("TrainConfig", name, getattr(self, name), integer=True)
         for name in ("learning_rate", "adam_eps", "trajectory_loss_weight", "smooth_l1_beta_m"):
             _check_positive("TrainConfig", name, getattr(self, name))
@@ -103,10 +127,23 @@ class TrainConfig:
         if not isinstance(betas, tuple) or len(betas) != 2 or not all(
                 isinstance(b, (int, float)) and not isinstance(b, bool) and 0.0 <= b < 1.0 for b in betas):
             raise ConfigError(f"TrainConfig.adam_betas: must be a tuple of two numbers in [0, 1), got {betas!r}")
+        temperature = self.mode_label_temperature_m
+        if temperature is not None:
+            _check_positive("TrainConfig", "mode_label_temperature_m", temperature)
+        if isinstance(self.top1_loss_weight, bool) or not isinstance(self.top1_loss_weight, (int, float)) \
+                or not 0.0 <= self.top1_loss_weight < float("inf"):
+            raise ConfigError(f"TrainConfig.top1_loss_weight: must be a finite number >= 0, got {self.top1_loss_weight!r}")
         if self.grad_clip_norm is not None:
             _check_positive("TrainConfig", "grad_clip_norm", self.grad_clip_norm)
-        if not isinstance(self.detach_intent_target, bool):
-            raise ConfigError(f"TrainConfig.detach_intent_target: must be a bool, got {self.detach_intent_target!r}")
+        for name in ("warmup_fraction", "intent_ema_decay"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value < 1.0:
+                raise ConfigError(f"TrainConfig.{name}: must be a number in [0, 1), got {value!r}")
+        if self.intent_loss_reduction not in INTENT_REDUCTIONS:
+            raise ConfigError(f"TrainConfig.intent_loss_reduction: unknown {self.intent_loss_reduction!r}; "
+                              f"known: {INTENT_REDUCTIONS}")
+        if self.intent_target not in INTENT_TARGETS:
+            raise ConfigError(f"TrainConfig.intent_target: unknown {self.intent_target!r}; known: {INTENT_TARGETS}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ConfigError(f"TrainConfig.seed: must be an integer >= 0, got {self.seed!r}")
 
@@ -123,8 +160,9 @@ class Profile:
         raster_size_px: size of the loader's rasters this profile expects (the tiwm6 raster
             config's size_px); `prepare_rasters(rasters, input_size_px)` max-pools them by
             `downsample_factor`.
-        max_train_samples, max_val_samples: train / validate on the first this many samples of
-            each split only (None: all); `smoke` sets them so that a whole ablation takes seconds.
+        max_train_samples, max_val_samples: train / validate on this many samples of each split
+            only, drawn with an even stride over the split so that every scenario contributes
+            (None: all); `smoke` sets them so that a whole ablation takes a few minutes.
     """
 
     name: str
@@ -157,13 +195,17 @@ class Profile:
         return self.raster_size_px // self.model.input_size_px
 
 
+#: The model choices every profile makes that the paper does not fix (see `ModelConfig`).
+RECIPE: Final[dict[str, object]] = {"target_normalization": True, "feature_position_encoding": True,
+                                    "mode_head": "query"}
+
 PROFILES: Final[dict[str, Profile]] = {
     profile.name: profile
     for profile in (
         Profile(
             name="paper",
             description="the paper's model: 256² input, ResNet-18, D=256, ~14.3 M parameters (GPU job)",
-            model=ModelConfig(),
+            model=ModelConfig(**{**RECIPE, "mode_head": "pooled"}),  # W_m · pool(I_{t+1}), as eq. (7)
             train=TrainConfig(epochs=100),
         ),
         Profile(
@@ -172,9 +214,10 @@ PROFILES: Final[dict[str, Profile]] = {
                         "the four variants in about an hour on 2 CPU cores",
             model=ModelConfig(
                 input_size_px=128, encoder_widths=(16, 32, 64, 128), d_model=128, feedforward_dim=512,
-                token_learner_hidden=32, predictor_hidden=64,
+                token_learner_hidden=32, predictor_hidden=64, **RECIPE,
             ),
-            train=TrainConfig(epochs=5),
+            train=TrainConfig(epochs=5, learning_rate=3e-4, warmup_fraction=0.05, anchors_per_group=8,
+                              top1_loss_weight=1.0),
         ),
         Profile(
             name="smoke",
@@ -182,8 +225,9 @@ PROFILES: Final[dict[str, Profile]] = {
             model=ModelConfig(
                 input_size_px=64, encoder_widths=(8, 16, 32), encoder_blocks=(1, 1, 1), d_model=32,
                 num_tokens=8, token_learner_hidden=16, num_heads=4, feedforward_dim=64, predictor_hidden=32,
+                **RECIPE,
             ),
-            train=TrainConfig(epochs=2),
+            train=TrainConfig(epochs=4, learning_rate=3e-3, warmup_fraction=0.1, top1_loss_weight=1.0),
             max_train_samples=2048,
             max_val_samples=512,
         ),

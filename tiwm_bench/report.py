@@ -8,11 +8,19 @@ it when there is one (a training run's per-epoch history, `tiwm_bench.train.EPOC
 planner may appear once per seed. Outputs, each written atomically, each stamped with the dataset
 content hash(es), profile(s), train config and seeds:
 
-    table1.md / .csv / .json    every metric of every planner (rows: baselines, then TIWM variants)
+    table1.md / .csv / .json    every metric of every planner (rows: baselines, then TIWM variants);
+                                table1.json also holds top1_vs_best_of_k, speed_split, significance
+                                and claims (below)
     table2.md / .csv / .json    val ADE / FDE (MAX) at chosen epochs, from the histories
     fig2.png                    val ADE and training loss vs epoch, every planner with a history
     fig3.png                    the long run of one planner: val ADE, FDE and training loss vs epoch
-    report.md                   the stamp, both tables and links to both figures
+    report.md                   the stamp, both tables, the checks below and links to both figures
+
+Checks a reviewer asks for, next to Table I: top-1 ADE vs minADE_K and the mode accuracy
+(`mode_table`); ADE / FDE of stopped and moving samples (`speed_table`); for every TIWM variant the
+ADE difference to `future-no-intent` and to `constant-velocity` with a 95 % scenario-bootstrap
+interval, and the paper's three claims answered from such intervals (`significance_tables`, from
+the eval-samples.parquet beside each eval.json; a pair without them is listed as not tested).
 
 Aggregation: one run (one seed) gives mean ± std over validation samples (population std, as in
 `tiwm_bench.metrics`). Several seeds give the mean over seeds of each seed's sample mean ± the
@@ -35,16 +43,26 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
 
+import numpy as np
+
 from tiwm_bench.eval_run import BASELINE_LABELS, EVAL_FILE, EVAL_FORMAT, read_run_json
+from tiwm_bench.evaluation import STOPPED_SPEED_MPS, read_samples
 from tiwm_bench.run_dir import METRICS_FILE, RUN_FILE, read_metrics
+from tiwm_bench.significance import (
+    DEFAULT_CONFIDENCE,
+    DEFAULT_NUM_RESAMPLES,
+    DEFAULT_SEED,
+    mean_over_seeds,
+    paired_bootstrap,
+)
 from tiwm_bench.variants import VARIANT_NAMES
 from tiwm_data.errors import ConfigError, OutputDirError
 from tiwm_data.writer import atomic_write_bytes, atomic_write_json
 
 __all__ = [
-    "COLLISION_KEYS", "METRIC_KEYS_M", "REPORT_FILES", "PlannerRecord", "collect", "collect_run",
-    "default_table2_epochs", "figure2", "figure3", "select_long_run", "stamp", "table1", "table2",
-    "write_report",
+    "COLLISION_KEYS", "METRIC_KEYS_M", "PAPER_CLAIMS", "REPORT_FILES", "SIGNIFICANCE_REFERENCES", "PlannerRecord",
+    "collect", "collect_run", "default_table2_epochs", "figure2", "figure3", "mode_table", "select_long_run", "summary_lines",
+    "significance_tables", "speed_table", "stamp", "table1", "table2", "write_report",
 ]
 
 #: Per-sample metrics of eval.json's "metrics" (metres, {"mean", "std"}), in Table I column order.
@@ -56,7 +74,7 @@ METRIC_KEYS_M: Final[tuple[str, ...]] = (
 COLLISION_KEYS: Final[tuple[str, ...]] = ("max_1s", "max_2s", "max_3s", "avg_1s", "avg_2s", "avg_3s")
 REPORT_FILES: Final[tuple[str, ...]] = (
     "table1.md", "table1.csv", "table1.json", "table2.md", "table2.csv", "table2.json", "fig2.png", "fig3.png",
-    "report.md",
+    "report.md", "summary.txt",
 )
 TRAIN_CONFIG_KEYS: Final[tuple[str, ...]] = ("epochs", "learning_rate", "batch_size", "weight_decay")
 #: Baselines in Table I order; any other baseline follows them by name.
@@ -66,6 +84,32 @@ TABLE2_MAX_COLUMNS: Final[int] = 8
 LOG_EPOCH_AXIS_ABOVE: Final[int] = 50
 FIGURE_DPI: Final[int] = 100
 DASH: Final[str] = "—"
+#: The planners every TIWM variant is compared with in the significance table.
+SIGNIFICANCE_REFERENCES: Final[tuple[str, ...]] = ("future-no-intent", "constant-velocity")
+#: The paper's three principles (abstract) as paired tests: (id, claim, the paper's words, the test,
+#: ((planner, reference, expected sign of ADE(planner) - ADE(reference)), ...)).
+PAPER_CLAIMS: Final[tuple[tuple[int, str, str, str, tuple[tuple[str, str, str], ...]], ...]] = (
+    (1, "Current tokens alone are strong",
+     "(1) sparse intent tokens alone achieve 0.487 m ADE, demonstrating strong performance without future "
+     "prediction",
+     "current-no-intent (the decoder reads the current tokens T_t only, no intent loss) has a lower mean ADE "
+     "than constant velocity on the same samples: yes if the 95 % interval of ADE(current-no-intent) - "
+     "ADE(constant-velocity) lies below 0, no if it lies above 0, not significant if it contains 0.",
+     (("current-no-intent", "constant-velocity", "lower"),)),
+    (2, "Future-conditioned decoding helps",
+     "(2) conditioning trajectory decoding on predicted future tokens reduces ADE to 0.382 m, a 21.6% improvement",
+     "future-no-intent (the decoder also reads the predicted future tokens I_{t+1}) has a lower mean ADE than "
+     "current-no-intent: yes if the 95 % interval of ADE(future-no-intent) - ADE(current-no-intent) lies below "
+     "0, no if above 0, not significant if it contains 0.",
+     (("future-no-intent", "current-no-intent", "lower"),)),
+    (3, "The intent loss hurts",
+     "(3) explicit reconstruction loss degrades performance",
+     "adding the intent loss (λ = 100) raises the mean ADE, with future tokens and with current tokens: "
+     "ADE(future-intent) - ADE(future-no-intent) > 0 and ADE(current-intent) - ADE(current-no-intent) > 0. "
+     "Each pair is answered like the claims above; the claim is yes only if both intervals lie above 0, no if "
+     "both lie below, not significant if both contain 0, and mixed otherwise.",
+     (("future-intent", "future-no-intent", "higher"), ("current-intent", "current-no-intent", "higher"))),
+)
 
 _TOP1_NOTE: Final[str] = (
     "MAX / AVG L2, ADE, FDE and collision columns score the highest-weight mode (top-1 by weight); "
@@ -75,6 +119,31 @@ _STD_NOTE: Final[str] = (
     "± is the std over validation samples (population, ddof = 0) for one run; for n ≥ 2 seeds the value is "
     "the mean over seeds of each seed's sample mean ± the sample std (ddof = 1) across seeds.")
 _COLLISION_STD_NOTE: Final[str] = "A collision rate of one run has no ± (eval.json keeps no per-sample spread)."
+_MODE_NOTE: Final[str] = (
+    "Both ADEs are over all waypoints (0.5 … 3 s): top-1 is the highest-weight mode, minADE_K the best of the K "
+    "modes per sample (an oracle). Mode accuracy is the fraction of samples whose highest-weight mode is the "
+    "best-of-K mode (smallest all-step ADE); — for K = 1, where it means nothing.")
+_SPEED_NOTE: Final[str] = (
+    f"Stopped: ego speed at the anchor t below {STOPPED_SPEED_MPS} m/s (tiwm_bench.evaluation.STOPPED_SPEED_MPS), "
+    "taken from the logged rear-axle displacement between t - 0.5 s and t; moving: all others. n is the number "
+    "of validation samples in each group. ADE and FDE are the MAX protocol's, of the highest-weight mode.")
+_SIGNIFICANCE_NOTES: Final[tuple[str, ...]] = (
+    "Δ ADE = mean over the same validation samples of ADE(planner) - ADE(reference); ADE is Table I's (MAX "
+    "protocol, highest-weight mode). Negative: the planner is better.",
+    f"95 % interval: percentile interval of a paired bootstrap that resamples whole scenarios with replacement "
+    f"(samples of one scenario are correlated), {DEFAULT_NUM_RESAMPLES} resamples, numpy seed {DEFAULT_SEED}; "
+    "each scenario weighs its number of samples, as the mean over samples does (tiwm_bench.significance).",
+    "Several seeds: each sample's ADE is averaged over the planner's seeds first; the interval then shows the "
+    "scenario-to-scenario variation of the seed-averaged model, not the spread between seeds (Table I's ± "
+    "across seeds).",
+    "lower / higher: the interval lies below / above 0; not significant: it contains 0. Each interval is 95 % "
+    "on its own (no correction for the number of comparisons).",
+    "not run: a planner has no eval.json here; not tested: a per-sample file (eval-samples.parquet) is missing "
+    "or stale, or the two planners were scored on different samples.",
+)
+_CLAIM_NOTE: Final[str] = (
+    "yes / no: the interval lies on the claimed / the opposite side of 0; not significant: it contains 0; "
+    "not run: a planner the claim needs has no eval.json here; not tested: its per-sample files are missing.")
 
 
 @dataclass(frozen=True)
@@ -402,6 +471,190 @@ def table2(records: Sequence[PlannerRecord], epochs: Sequence[int] | None = None
     }
 
 
+# --- top-1 vs best-of-K, stopped / moving, significance and the paper's claims ------------------
+
+def mode_table(records: Sequence[PlannerRecord]) -> dict[str, Any]:
+    """Top-1 vs best-of-K per planner: all-step ADE of the highest-weight mode, minADE_K and the mode accuracy.
+
+    Returns:
+        {"caption", "notes", "rows"}; each row has the Table I head (planner, label, kind, seeds, ...),
+        num_modes, top1_ade_all_steps_m, min_ade_m ({mean, std} | None, metres), top1_minus_min_ade_m
+        (difference of the means | None) and mode_accuracy ({mean, std} fraction | None; None for K = 1
+        and for an eval.json written before the field existed).
+    """
+    rows = []
+    for group in _groups(records):
+        metrics = [(r.document or {}).get("metrics") or {} for r in group]
+        top1 = _aggregate([_mean_std(m.get("ade_all_steps_m")) for m in metrics])
+        best = _aggregate([_mean_std(m.get("min_ade_m")) for m in metrics])
+        rows.append({
+            **_row_head(group), "num_modes": _unique([m.get("num_modes") for m in metrics]),
+            "top1_ade_all_steps_m": top1, "min_ade_m": best,
+            "top1_minus_min_ade_m": None if top1 is None or best is None else top1["mean"] - best["mean"],
+            "mode_accuracy": _aggregate([(m.get("mode_accuracy"), None) for m in metrics]),
+        })
+    return {"caption": "Top-1 vs best-of-K: what choosing a mode by its weight costs against the oracle.",
+            "notes": [_MODE_NOTE, _STD_NOTE], "rows": rows}
+
+
+def speed_table(records: Sequence[PlannerRecord]) -> dict[str, Any]:
+    """ADE / FDE (MAX, top-1) of the stopped and the moving samples per planner (eval.json speed_split).
+
+    Returns:
+        {"caption", "notes", "stopped_below_mps", "rows"}; each row has the Table I head and "stopped" /
+        "moving": {num_samples (int, a list if the seeds differ, None if unknown), ade_m, fde_m ({mean, std} | None)}.
+    """
+    rows = []
+    for group in _groups(records):
+        splits = [((r.document or {}).get("metrics") or {}).get("speed_split") or {} for r in group]
+        row: dict[str, Any] = _row_head(group)
+        for name in ("stopped", "moving"):
+            parts = [s.get(name) if isinstance(s.get(name), dict) else {} for s in splits]
+            row[name] = {"num_samples": _unique([p.get("num_samples") for p in parts]),
+                         **{key: _aggregate([_mean_std(p.get(key)) for p in parts]) for key in ("ade_m", "fde_m")}}
+        rows.append(row)
+    return {"caption": f"ADE / FDE (m, MAX protocol, top-1) of stopped (ego speed at t < {STOPPED_SPEED_MPS} m/s) "
+                       "and moving samples.",
+            "notes": [_SPEED_NOTE, _STD_NOTE], "stopped_below_mps": STOPPED_SPEED_MPS, "rows": rows}
+
+
+@dataclass(frozen=True)
+class _PlannerSamples:
+    """One planner's per-sample ADE (MAX, m), averaged over its seeds, sorted by (scenario, anchor frame)."""
+
+    scenario_ids: np.ndarray
+    anchor_frames: np.ndarray
+    ade_m: np.ndarray
+    dataset_hashes: tuple[str, ...]
+
+
+def _shown(path: Path, root: Path | None) -> str:
+    """`path` relative to the report's root when it lies below it (reports do not depend on where root is)."""
+    if root is not None:
+        try:
+            return str(path.relative_to(root))
+        except ValueError:
+            pass
+    return str(path)
+
+
+def _load_samples(group: Sequence[PlannerRecord], root: Path | None) -> _PlannerSamples | str:
+    """The group's per-sample files, checked against their eval.json, seed-averaged; or why not."""
+    keys, values = None, []
+    for record in group:
+        reference = (record.document or {}).get("samples")
+        if not isinstance(reference, dict) or not isinstance(reference.get("file"), str):
+            return (f"{_shown(record.path, root)} names no per-sample file (scored before they existed: "
+                    "rerun `tiwm-bench eval`)")
+        path = record.path.parent / Path(reference["file"]).name
+        try:
+            scores = read_samples(path, reference.get("sha256"))
+        except OutputDirError as exc:
+            return str(exc).replace(str(path), _shown(path, root), 1)
+        ids, anchors = np.array(scores.scenario_ids, dtype=str), np.asarray(scores.anchor_frames, dtype=np.int64)
+        order = np.lexsort((anchors, ids))
+        if keys is None:
+            keys = (ids[order], anchors[order])
+        elif not (np.array_equal(keys[0], ids[order]) and np.array_equal(keys[1], anchors[order])):
+            return f"the seeds of {record.planner} were scored on different samples"
+        values.append(scores.ade_m[order])
+    assert keys is not None  # a group holds at least one record
+    return _PlannerSamples(keys[0], keys[1], mean_over_seeds(values),
+                           tuple(sorted({r.dataset_hash or "unknown" for r in group})))
+
+
+class _PairedTests:
+    """Paired bootstraps between the planners of `records`, each planner's samples loaded once."""
+
+    def __init__(self, records: Sequence[PlannerRecord], num_resamples: int, seed: int, root: Path | None) -> None:
+        self.groups = {g[0].planner: g for g in _groups(records)}
+        self.num_resamples, self.seed, self.root = num_resamples, seed, root
+        self._samples: dict[str, _PlannerSamples | str] = {}
+
+    def samples(self, planner: str) -> _PlannerSamples | str:
+        if planner not in self._samples:
+            self._samples[planner] = _load_samples(self.groups[planner], self.root)
+        return self._samples[planner]
+
+    def pair(self, planner: str, reference: str) -> dict[str, Any]:
+        """ADE(planner) - ADE(reference) on their common samples: status "tested", "not run" or "not tested"."""
+        row: dict[str, Any] = {
+            "planner": planner, "reference": reference,
+            "seeds": _seeds(self.groups.get(planner, [])), "reference_seeds": _seeds(self.groups.get(reference, [])),
+            "status": "tested", "reason": None, "mean_difference_m": None, "ci_low_m": None, "ci_high_m": None,
+            "confidence": DEFAULT_CONFIDENCE, "num_resamples": self.num_resamples, "seed": self.seed,
+            "num_samples": None, "num_scenarios": None, "verdict": None}
+        missing = [name for name in (planner, reference) if name not in self.groups]
+        if missing:
+            return {**row, "status": "not run", "reason": f"{' and '.join(missing)} not run"}
+        a, b = self.samples(planner), self.samples(reference)
+        reason = a if isinstance(a, str) else b if isinstance(b, str) else None
+        if reason is None and a.dataset_hashes != b.dataset_hashes:
+            reason = f"{planner} and {reference} were scored on different datasets"
+        elif reason is None and not (np.array_equal(a.scenario_ids, b.scenario_ids)
+                                     and np.array_equal(a.anchor_frames, b.anchor_frames)):
+            reason = (f"{planner} and {reference} were scored on different samples "
+                      f"({a.ade_m.size} and {b.ade_m.size})")
+        if reason is not None:
+            return {**row, "status": "not tested", "reason": reason}
+        result = paired_bootstrap(a.ade_m, b.ade_m, a.scenario_ids, num_resamples=self.num_resamples,
+                                  seed=self.seed)
+        return {**row, "mean_difference_m": result.mean_difference, "ci_low_m": result.ci_low,
+                "ci_high_m": result.ci_high, "confidence": result.confidence, "num_samples": result.num_samples,
+                "num_scenarios": result.num_scenarios, "verdict": result.verdict()}
+
+
+def _answer(pair: dict[str, Any], expected: str) -> str:
+    """yes: the interval lies on the `expected` side of 0 ("lower" or "higher"); no: on the other side."""
+    if pair["status"] != "tested":
+        return pair["status"]
+    return "not significant" if pair["verdict"] == "not significant" else "yes" if pair["verdict"] == expected else "no"
+
+
+def _claim_answer(answers: Sequence[str]) -> str:
+    if len(answers) == 1:
+        return answers[0]
+    for missing in ("not run", "not tested"):
+        if missing in answers:
+            return missing
+    return answers[0] if len(set(answers)) == 1 else "mixed"
+
+
+def significance_tables(records: Sequence[PlannerRecord], num_resamples: int = DEFAULT_NUM_RESAMPLES,
+                        seed: int = DEFAULT_SEED, root: str | Path | None = None) -> dict[str, Any]:
+    """The significance table and the paper's claims, from the per-sample files beside each eval.json.
+
+    `root` (optional): paths in the reasons are shown relative to it.
+
+    Returns:
+        {"significance": {"caption", "notes", "references", "rows"}, "claims": {"caption", "notes", "rows"}}.
+        A significance row compares one TIWM variant (any kind "tiwm" planner) with a reference
+        (`SIGNIFICANCE_REFERENCES`): planner, reference, seeds, reference_seeds, status ("tested",
+        "not run", "not tested"), reason, mean_difference_m, ci_low_m, ci_high_m, confidence,
+        num_resamples, seed, num_samples, num_scenarios, verdict ("lower", "higher", "not significant").
+        A claim row: id, claim, paper, test, parts (the pairs it reads, each with expected and answer)
+        and answer ("yes", "no", "not significant", "mixed", "not run" or "not tested").
+    """
+    tests = _PairedTests(records, num_resamples, seed, None if root is None else Path(root))
+    rows = [tests.pair(group[0].planner, reference) for group in _groups(records) if group[0].kind == "tiwm"
+            for reference in SIGNIFICANCE_REFERENCES if reference != group[0].planner]
+    claims = []
+    for number, claim, paper, test, pairs in PAPER_CLAIMS:
+        parts = [{**tests.pair(a, b), "expected": expected} for a, b, expected in pairs]
+        for part in parts:
+            part["answer"] = _answer(part, part["expected"])
+        claims.append({"id": number, "claim": claim, "paper": paper, "test": test, "parts": parts,
+                       "answer": _claim_answer([part["answer"] for part in parts])})
+    return {
+        "significance": {"caption": "Significance: ADE difference of every TIWM variant to "
+                                    + " and to ".join(f"`{r}`" for r in SIGNIFICANCE_REFERENCES) + ".",
+                         "notes": list(_SIGNIFICANCE_NOTES), "references": list(SIGNIFICANCE_REFERENCES),
+                         "rows": rows},
+        "claims": {"caption": "Claims of the paper, answered from the 95 % intervals above.",
+                   "notes": [_CLAIM_NOTE], "rows": claims},
+    }
+
+
 # --- Markdown and CSV ------------------------------------------------------------------------
 
 def _fmt(value: float | None, scale: float, decimals: int) -> str:
@@ -505,6 +758,82 @@ def _table2_md_body(doc: dict[str, Any]) -> list[str]:
             body.append(cells)
         lines += [f"**{title}**", ""] + _md_table(header, body) + [""]
     return lines
+
+
+def _label(row: dict[str, Any]) -> str:
+    return f"{row['label']} (`{row['planner']}`)"
+
+
+def _fmt_count(value: Any) -> str:
+    if isinstance(value, list):
+        return " / ".join(_fmt_count(v) for v in value)
+    return DASH if value is None else str(value)
+
+
+def _fmt_diff(value: float | None) -> str:
+    """A signed difference in metres, 3 decimals; one that rounds to zero is 0.000 (no sign, no -0.000)."""
+    if value is None:
+        return DASH
+    text = f"{value:+.3f}"
+    return "0.000" if text in ("+0.000", "-0.000") else text
+
+
+def _seeds_text(seeds: Sequence[int]) -> str:
+    return ", ".join(map(str, seeds)) or DASH
+
+
+def _modes_md_body(doc: dict[str, Any]) -> list[str]:
+    body = [[_label(r), _fmt_count(r["num_modes"]), _seeds_text(r["seeds"]), _fmt_cell(r["top1_ade_all_steps_m"]),
+             _fmt_cell(r["min_ade_m"]), _fmt(r["top1_minus_min_ade_m"], 1, 3), _fmt_cell(r["mode_accuracy"], 100, 1)]
+            for r in doc["rows"]]
+    lines = [f"*{doc['caption']}* " + " ".join(doc["notes"]), ""]
+    return lines + _md_table(["Planner", "K", "Seeds", "ADE all steps, top-1 (m)", "minADE_K (m, best-of-K)",
+                              "top-1 - minADE_K (m)", "Mode accuracy (%)"], body) + [""]
+
+
+def _speed_md_body(doc: dict[str, Any]) -> list[str]:
+    body = [[_label(r), _seeds_text(r["seeds"])]
+            + [text for name in ("stopped", "moving") for text in (
+                _fmt_count(r[name]["num_samples"]), _fmt_cell(r[name]["ade_m"]), _fmt_cell(r[name]["fde_m"]))]
+            for r in doc["rows"]]
+    lines = [f"*{doc['caption']}* " + " ".join(doc["notes"]), ""]
+    return lines + _md_table(["Planner", "Seeds", "n stopped", "ADE stopped (m)", "FDE stopped (m)", "n moving",
+                              "ADE moving (m)", "FDE moving (m)"], body) + [""]
+
+
+def _interval_text(pair: dict[str, Any]) -> str:
+    return f"[{_fmt_diff(pair['ci_low_m'])}, {_fmt_diff(pair['ci_high_m'])}]"
+
+
+def _significance_md_body(doc: dict[str, Any]) -> list[str]:
+    lines = [f"*{doc['caption']}* " + " ".join(doc["notes"]), ""]
+    if not doc["rows"]:
+        return lines + ["No TIWM variant here: nothing to compare.", ""]
+    body = []
+    for r in doc["rows"]:
+        tested = r["status"] == "tested"
+        body.append([f"`{r['planner']}`", f"`{r['reference']}`",
+                     f"{_seeds_text(r['seeds'])} / {_seeds_text(r['reference_seeds'])}",
+                     _fmt_diff(r["mean_difference_m"]), _interval_text(r) if tested else DASH,
+                     _fmt_count(r["num_scenarios"]), _fmt_count(r["num_samples"]),
+                     r["verdict"] if tested else f"{r['status']}: {r['reason']}"])
+    return lines + _md_table(["Planner", "Reference", "Seeds (planner / reference)", "Δ ADE (m)", "95 % CI (m)",
+                              "Scenarios", "Samples", "Result"], body) + [""]
+
+
+def _claims_md_body(doc: dict[str, Any]) -> list[str]:
+    lines = [f"*{doc['caption']}* " + " ".join(doc["notes"]), ""]
+    for claim in doc["rows"]:
+        lines.append(f"- **({claim['id']}) {claim['claim']}: {claim['answer']}.** Paper: “{claim['paper']}”. "
+                     f"Tested as: {claim['test']}")
+        for part in claim["parts"]:
+            what = f"ADE({part['planner']}) - ADE({part['reference']})"
+            if part["status"] == "tested":
+                lines.append(f"  - {what} = {_fmt_diff(part['mean_difference_m'])} m, 95 % CI {_interval_text(part)} "
+                             f"({part['num_scenarios']} scenarios, {part['num_samples']} samples): {part['answer']}")
+            else:
+                lines.append(f"  - {what}: {part['answer']} ({part['reason']})")
+    return lines + [""]
 
 
 def _csv_text(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
@@ -724,6 +1053,29 @@ def _md_bytes(lines: Sequence[str]) -> bytes:
     return ("\n".join(lines).rstrip("\n") + "\n").encode("utf-8")
 
 
+def summary_lines(table1_doc: dict[str, Any], reference: str = "constant-velocity") -> list[str]:
+    """A short terminal table of Table I: planner, seeds, MAX ADE and FDE, and ADE relative to
+    `reference` (negative = better), in Table I order."""
+    rows = table1_doc["rows"]
+    ref = next((r["metrics"]["ade_m"] for r in rows if r["planner"] == reference and r["metrics"]["ade_m"]), None)
+    width = max([len(r["planner"]) for r in rows] + [len("planner")])
+    lines = [f"{'planner':<{width}}  {'seeds':>5}  {'ADE (m)':>15}  {'FDE (m)':>15}  {'vs ' + reference:>22}"]
+    for row in rows:
+        ade, fde = row["metrics"]["ade_m"], row["metrics"]["fde_m"]
+        spread = row["std_over"] == "seeds"
+
+        def cell(value: dict[str, Any] | None) -> str:
+            if value is None or value["mean"] is None:
+                return DASH
+            return f"{value['mean']:.3f} ± {value['std']:.3f}" if spread and value["std"] is not None \
+                else f"{value['mean']:.3f}"
+
+        relative = f"{100.0 * (ade['mean'] / ref['mean'] - 1.0):+.1f} %" if ade and ref and ref["mean"] else DASH
+        lines.append(f"{row['planner']:<{width}}  {len(row['seeds']) or '—':>5}  {cell(ade):>15}  {cell(fde):>15}  "
+                     f"{relative:>22}")
+    return lines
+
+
 def write_report(root: str | Path, out_dir: str | Path | None = None, long_run: str | Path | None = None,
                  table2_epochs: Sequence[int] | None = None) -> Path:
     """Write Table I, Table II (md, csv, json), Fig. 2, Fig. 3 (png) and report.md for the runs under `root`.
@@ -753,10 +1105,11 @@ def write_report(root: str | Path, out_dir: str | Path | None = None, long_run: 
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise OutputDirError(f"{out}: cannot create ({exc.strerror or exc})") from None
+    modes, speeds, tests = mode_table(records), speed_table(records), significance_tables(records, root=root)
     stamp_md = _stamp_md(t1["stamp"])
     atomic_write_bytes(out / "table1.md", _md_bytes(["# Table I", "", *stamp_md, *_table1_md_body(t1)]))
     atomic_write_bytes(out / "table1.csv", _table1_csv(t1).encode("utf-8"))
-    atomic_write_json(out / "table1.json", t1)
+    atomic_write_json(out / "table1.json", {**t1, "top1_vs_best_of_k": modes, "speed_split": speeds, **tests})
     atomic_write_bytes(out / "table2.md", _md_bytes(["# Table II", "", *stamp_md, *_table2_md_body(t2)]))
     atomic_write_bytes(out / "table2.csv", _table2_csv(t2).encode("utf-8"))
     atomic_write_json(out / "table2.json", t2)
@@ -765,10 +1118,15 @@ def write_report(root: str | Path, out_dir: str | Path | None = None, long_run: 
     fig3_what = (f"{fig3_records[0].table_label} (`{fig3_records[0].planner}`)"
                  + (f", from {long_run}" if long_run is not None else "")) if fig3_records else "no training history"
     report = ["# TIWM benchmark report", "", *stamp_md, "## Table I", "", *_table1_md_body(t1),
+              "## Top-1 vs best-of-K", "", *_modes_md_body(modes),
+              "## Stopped and moving samples", "", *_speed_md_body(speeds),
+              "## Significance", "", *_significance_md_body(tests["significance"]),
+              "## Claims of the paper", "", *_claims_md_body(tests["claims"]),
               "## Table II", "", *_table2_md_body(t2),
               "## Fig. 2", "", "Validation ADE (MAX, m) and training loss vs epoch, every trained planner.", "",
               "![Fig. 2: validation ADE and training loss vs epoch](fig2.png)", "",
               "## Fig. 3", "", f"Long run: {fig3_what}. Stamp: {_footer(fig3_records)}.", "",
               "![Fig. 3: training dynamics of the long run](fig3.png)"]
     atomic_write_bytes(out / "report.md", _md_bytes(report))
+    atomic_write_bytes(out / "summary.txt", _md_bytes(summary_lines(t1)))
     return out

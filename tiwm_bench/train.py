@@ -1,4 +1,4 @@
-"""Train one TIWM variant (paper §IV-A, SPEC §7): AdamW, cosine decay, a checkpoint every epoch.
+"""Train one TIWM variant (paper §IV-A, SPEC §7): AdamW, warmup + cosine decay, a checkpoint every epoch.
 
     from tiwm_bench.train import train_variant
     result = train_variant("data/synth", "future-no-intent", "cpu", "runs/fni")
@@ -7,13 +7,15 @@
 Run directory (everything written atomically, by rank 0 only):
 
     OUT/run.json                    what defines the run: variant, profile, model + train configs,
-                                    dataset path + content hash, seed, epochs, sample limits
+                                    dataset path + content hash, seed, epochs, sample limits, the
+                                    training-split statistics the model normalizes with
     OUT/metrics.jsonl               one JSON line per finished epoch (see `EPOCH_FIELDS`)
     OUT/checkpoints/epoch-NNN.pt    model, optimizer, scheduler, RNG states, epoch, metrics so far
     OUT/last.pt                     a plain copy of the newest epoch checkpoint (no symlink)
 
 Determinism and resume: the weights are initialised from `seed`; every epoch reseeds the Python,
-numpy and torch generators from (seed, epoch) and shuffles with `DistributedSampler(seed, epoch)`,
+numpy and torch generators from (seed, epoch) and shuffles with `DistributedSampler(seed, epoch)` (or,
+with `anchors_per_group` > 1, `tiwm_bench.batching.GroupedBatchSampler(seed, epoch)`),
 so epoch e consumes the same samples and dropout masks whether it follows epoch e-1 in the same
 process or in a resumed one. On CPU `torch.use_deterministic_algorithms(True)` is on during the run,
 so the same seed gives the same loss curve bit for bit, and `resume=True` after an interruption
@@ -37,7 +39,7 @@ import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Final
 
@@ -48,16 +50,20 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Subset
 from tqdm import tqdm
 
+from tiwm_bench.batching import GroupedBatchSampler, dedupe_frames, sample_frame_keys, scenario_groups
+from tiwm_bench.diagnostics import effective_rank, ego_speed_mps, mean_pairwise_cosine, ridge_probe_r2
 from tiwm_bench.inference import predict_loader
+from tiwm_bench.intent_target import IntentTarget
 from tiwm_bench.losses import intent_loss, trajectory_loss
 from tiwm_bench.metrics import MetricInputError, evaluate_planning
-from tiwm_bench.model import TIWM, prepare_rasters
+from tiwm_bench.model import TIWM, history_features, prepare_rasters
 from tiwm_bench.profiles import Profile, TrainConfig, get_profile
 from tiwm_bench.run_dir import METRICS_FILE, RUN_FILE, plan_run_dir, read_metrics, write_metrics
-from tiwm_bench.variants import VariantSpec, build_model, get_variant
+from tiwm_bench.variants import VariantSpec, build_model, get_variant, variant_model_config
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import ConfigError, OutputDirError, TiwmError
 from tiwm_data.loaders import RasterSampleDataset
+from tiwm_data.samples import input_frame_indices
 from tiwm_data.writer import atomic_write_bytes, atomic_write_json
 
 __all__ = [
@@ -81,11 +87,24 @@ LAST_CHECKPOINT: Final[str] = "last.pt"
 
 #: Keys of every metrics.jsonl line. val_* are the MAX protocol on the highest-weight mode
 #: (means over validation samples, metres); "val" holds every protocol's mean and std.
+#: Diagnostics (see `tiwm_bench.diagnostics`): train_intent_share = intent / total loss;
+#: intent_grad_ratio = ‖∇ intent term‖ / ‖∇ trajectory term‖ on the tokenizer's parameters
+#: (encoder, projection, token learner), mean over `GRAD_PROBE_STEPS` steps of the epoch (None
+#: without intent loss or under DDP); token_* and speed_probe_r2 on the validation samples' T_t
+#: flattened to (S, N·D); val_mode_accuracy = share of samples whose highest-weight mode is the
+#: best-of-K mode.
 EPOCH_FIELDS: Final[tuple[str, ...]] = (
     "epoch", "steps", "learning_rate", "train_loss", "train_traj_loss", "train_intent_loss",
-    "val_ade_m", "val_fde_m", "val_l2_1s_m", "val_l2_2s_m", "val_l2_3s_m", "val",
+    "train_intent_share", "intent_grad_ratio",
+    "val_ade_m", "val_fde_m", "val_l2_1s_m", "val_l2_2s_m", "val_l2_3s_m", "val", "val_min_ade_m",
+    "val_mode_accuracy", "token_mean_cosine", "token_effective_rank", "speed_probe_r2",
     "train_samples", "samples_per_s", "train_wall_s", "wall_s",
 )
+#: Steps per epoch (evenly spaced) at which the gradient-norm ratio is measured.
+GRAD_PROBE_STEPS: Final[int] = 4
+#: Floor of the per-step target spread σ (metres): the lateral offset at 0.5 s spreads by a few
+#: centimetres on straight roads; dividing errors by that would make them dominate the loss.
+MIN_TARGET_STD_M: Final[float] = 0.1
 #: The fields that depend on the machine's speed, not on the computation.
 WALL_CLOCK_FIELDS: Final[frozenset[str]] = frozenset({"samples_per_s", "train_wall_s", "wall_s"})
 
@@ -123,7 +142,8 @@ def checkpoint_name(epoch: int) -> str:
 
 
 def run_identity(variant: VariantSpec, profile: Profile, train: TrainConfig, dataset_path: Path,
-                 content_hash: str, max_train_samples: int | None, max_val_samples: int | None) -> dict[str, Any]:
+                 content_hash: str, max_train_samples: int | None, max_val_samples: int | None,
+                 normalization: dict[str, Any] | None = None) -> dict[str, Any]:
     """The run.json document: everything that decides the run's result (JSON-ready)."""
     return {
         "format": RUN_FORMAT,
@@ -138,7 +158,63 @@ def run_identity(variant: VariantSpec, profile: Profile, train: TrainConfig, dat
         "epochs": train.epochs,
         "max_train_samples": max_train_samples,
         "max_val_samples": max_val_samples,
+        "normalization": normalization,
     }
+
+
+def _base_and_indices(dataset: Dataset) -> tuple[RasterSampleDataset, np.ndarray]:
+    """The `RasterSampleDataset` under `dataset` (itself or a `Subset` of it) and the indices into it."""
+    if isinstance(dataset, Subset):
+        return dataset.dataset, np.asarray(dataset.indices, dtype=np.int64)
+    return dataset, np.arange(len(dataset))
+
+
+def training_statistics(dataset: Dataset) -> dict[str, list]:
+    """Per-step mean and spread of the training targets (x_m, y_m) and of the ego history
+    features, over the samples of `dataset` (a `RasterSampleDataset` or a `Subset` of one).
+
+    Returns JSON-ready lists: target_mean_xy_m (future_steps × 2), target_std_xy_m (future_steps
+    × 2, one σ per step for both axes: √((σ_x² + σ_y²) / 2), floored at `MIN_TARGET_STD_M`),
+    ego_feature_mean, ego_feature_std ((history_frames - 1) · 4; floored at the same value).
+
+    One σ per step, not per axis: the lateral spread is 20-50× smaller than the longitudinal
+    one, and dividing each axis by its own σ made lateral centimetres outweigh longitudinal
+    metres in the loss (measured on the cpu profile: val ADE 3.68 m after 2 epochs), while the
+    ADE weighs both alike.
+    """
+    base, indices = _base_and_indices(dataset)
+    targets = base.target_poses[indices, :, :2].astype(np.float64)
+    features = history_features(torch.from_numpy(base.history_poses[indices]).double()).numpy()
+    return {
+        "target_mean_xy_m": targets.mean(axis=0).tolist(),
+        "target_std_xy_m": np.repeat(np.maximum(np.sqrt(targets.var(axis=0).mean(axis=1)), MIN_TARGET_STD_M)[:, None],
+                                     2, axis=1).tolist(),
+        "ego_feature_mean": features.mean(axis=0).tolist(),
+        "ego_feature_std": np.maximum(features.std(axis=0), MIN_TARGET_STD_M).tolist(),
+    }
+
+
+def apply_normalization(model: TIWM, normalization: dict[str, Any] | None) -> None:
+    """Load `training_statistics` into the model's normalization buffers (no-op for None)."""
+    if normalization is None:
+        return
+    t = {k: torch.tensor(v, dtype=torch.float32) for k, v in normalization.items()}
+    model.set_normalization(t["target_mean_xy_m"], t["target_std_xy_m"], t["ego_feature_mean"],
+                            t["ego_feature_std"])
+
+
+def lr_factor(step: int, total_steps: int, warmup_steps: int, schedule: str, min_ratio: float) -> float:
+    """Learning rate at optimizer step `step` (0-based) as a fraction of the peak.
+
+    Linear warmup from 1/(warmup_steps) to 1 over the first `warmup_steps` steps, then "cosine"
+    from 1 down to `min_ratio` at `total_steps` (or "constant" 1).
+    """
+    if step < warmup_steps:
+        return (step + 1) / warmup_steps
+    if schedule == "constant":
+        return 1.0
+    progress = min(1.0, (step - warmup_steps) / max(1, total_steps - warmup_steps))
+    return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
@@ -254,38 +330,42 @@ def _deterministic(enabled: bool) -> Iterator[None]:
 # --- the model step --------------------------------------------------------------------------
 
 class _TrainStep(nn.Module):
-    """One forward pass of the training loss's inputs, as a module so that DDP sees all of it.
+    """The model's forward pass as a module that returns a tuple, so that DDP sees all of it.
 
-    forward(rasters (B, F + 1, C, S, S) float) -> (trajectories, mode_logits, intent, target tokens
-    of frame t+1 or an empty tensor when the variant has no intent loss). The target pass runs in
-    the same (train) mode as the history frames, so its BatchNorm uses batch statistics too; with
-    `detach_target` it runs under no_grad and costs no activation memory.
+    forward(distinct frames (U, C, S, S) float, frame index (B, F), history poses (B, F, 3)) ->
+    (trajectories, mode_logits, intent, belief).
     """
 
-    def __init__(self, model: TIWM, with_intent_target: bool, detach_target: bool) -> None:
+    def __init__(self, model: TIWM) -> None:
         super().__init__()
         self.model = model
-        self.with_intent_target = with_intent_target
-        self.detach_target = detach_target
 
-    def forward(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        history, next_frame = frames[:, :-1], frames[:, -1]
-        out = self.model(history)
-        if not self.with_intent_target:
-            target = out.intent.new_zeros(0)
-        elif self.detach_target:
-            with torch.no_grad():
-                target = self.model.encode_frame_tokens(next_frame)
-        else:
-            target = self.model.encode_frame_tokens(next_frame)
-        return out.trajectories, out.mode_logits, out.intent, target
+    def forward(self, frames: torch.Tensor, frame_index: torch.Tensor, history_poses: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        out = self.model(frames, history_poses, frame_index=frame_index)
+        return out.trajectories, out.mode_logits, out.intent, out.belief
 
 
-def _limit(dataset: Dataset, max_samples: int | None) -> Dataset:
-    """The first `max_samples` samples (all if None)."""
+def strided_indices(num_samples: int, max_samples: int) -> list[int]:
+    """`max_samples` indices spread evenly over [0, num_samples): floor(i · num_samples / max_samples).
+
+    Samples are ordered by scenario, so an even stride takes a few samples of every scenario
+    (the first N would take all samples of the first few scenarios only).
+    """
+    count = min(num_samples, max_samples)
+    return [i * num_samples // count for i in range(count)]
+
+
+def _limit(dataset: RasterSampleDataset, max_samples: int | None, anchors_per_group: int = 1) -> Dataset:
+    """`max_samples` samples drawn with an even stride (all if None); with anchors_per_group G > 1
+    the stride runs over groups of G consecutive anchors, so the subset keeps frames to share."""
     if max_samples is None or max_samples >= len(dataset):
         return dataset
-    return Subset(dataset, range(max_samples))
+    if anchors_per_group == 1:
+        return Subset(dataset, strided_indices(len(dataset), max_samples))
+    groups = scenario_groups(dataset.scenario_ids, anchors_per_group)
+    picked = [groups[i] for i in strided_indices(len(groups), -(-max_samples // anchors_per_group))]
+    return Subset(dataset, np.concatenate(picked)[:max_samples].tolist())
 
 
 def _check_limit(name: str, value: int | None) -> None:
@@ -294,9 +374,25 @@ def _check_limit(name: str, value: int | None) -> None:
 
 
 def _validate(model: TIWM, loader: DataLoader, input_size_px: int, device: torch.device) -> dict[str, Any]:
-    """MAX/AVG metrics of the highest-weight mode over the loader's samples."""
-    predictions = predict_loader(model, loader, input_size_px, device)
-    return evaluate_planning(predictions.best_mode_xy_m(), predictions.target_xy_m).to_dict()
+    """MAX/AVG metrics of the highest-weight mode over the loader's samples, best-of-K, mode
+    accuracy and the token diagnostics."""
+    predictions = predict_loader(model, loader, input_size_px, device, with_tokens=True)
+    metrics = evaluate_planning(predictions.best_mode_xy_m(), predictions.target_xy_m).to_dict()
+    per_mode_ade = np.linalg.norm(predictions.modes_xy_m - predictions.target_xy_m[:, None], axis=-1).mean(axis=-1)
+    tokens = predictions.belief_tokens
+    base, _ = _base_and_indices(loader.dataset)
+    scenario_ids = np.array([base.scenario_ids[i] for i in predictions.index])  # "index" is the base dataset's
+    return {
+        "val": metrics,
+        "val_min_ade_m": float(per_mode_ade.min(axis=1).mean()),
+        "val_mode_accuracy": float((per_mode_ade.argmin(axis=1) == predictions.mode_weights.argmax(axis=1)).mean()),
+        "token_mean_cosine": mean_pairwise_cosine(tokens),
+        "token_effective_rank": effective_rank(tokens),
+        # penalty = number of features: with N·D features and ~600 fitting samples, a weaker
+        # penalty interpolates the fitting half and the held-out R² says nothing
+        "speed_probe_r2": ridge_probe_r2(tokens, ego_speed_mps(predictions.history_poses, base.spec.step_s),
+                                         scenario_ids, alpha=float(tokens.shape[1])),
+    }
 
 
 def _checkpoint_bytes(document: dict[str, Any]) -> bytes:
@@ -321,14 +417,20 @@ def _clear_run(run_dir: Path) -> None:
 
 
 def _epoch_loader(dataset: Dataset, train: TrainConfig, ctx: _Dist, shuffle: bool, num_workers: int,
-                  device: torch.device) -> tuple[DataLoader, DistributedSampler | None, torch.Generator]:
-    sampler = DistributedSampler(dataset, num_replicas=ctx.world_size, rank=ctx.rank, shuffle=True,
-                                 seed=train.seed, drop_last=False) if shuffle else None
+                  device: torch.device
+                  ) -> tuple[DataLoader, DistributedSampler | GroupedBatchSampler | None, torch.Generator]:
     generator = torch.Generator()
     generator.manual_seed(train.seed)
-    loader = DataLoader(dataset, batch_size=train.batch_size, sampler=sampler, shuffle=False,
-                        num_workers=num_workers, generator=generator, pin_memory=device.type == "cuda",
-                        persistent_workers=num_workers > 0)
+    common = {"num_workers": num_workers, "pin_memory": device.type == "cuda", "persistent_workers": num_workers > 0}
+    if shuffle and train.anchors_per_group > 1:
+        base, indices = _base_and_indices(dataset)
+        batches = GroupedBatchSampler(scenario_groups([base.scenario_ids[i] for i in indices], train.anchors_per_group),
+                                      train.batch_size, train.seed, ctx.rank, ctx.world_size)
+        return DataLoader(dataset, batch_sampler=batches, **common), batches, generator
+    sampler = DistributedSampler(dataset, num_replicas=ctx.world_size, rank=ctx.rank, shuffle=True,
+                                 seed=train.seed, drop_last=False) if shuffle else None
+    loader = DataLoader(dataset, batch_size=train.batch_size, sampler=sampler, shuffle=False, generator=generator,
+                        **common)
     return loader, sampler, generator
 
 
@@ -370,6 +472,7 @@ def train_variant(data: str | Path, variant: str | VariantSpec, profile: str | P
     if seed is not None:
         overrides["seed"] = seed
     train = TrainConfig(**{**asdict(prof.train), **overrides}) if overrides else prof.train
+    prof = replace(prof, model=variant_model_config(prof.model, spec))  # the model this variant builds
     if resume and overwrite:
         raise ConfigError("resume and overwrite: pass one of them, not both")
     _check_limit("max_train_samples", max_train_samples)
@@ -380,8 +483,12 @@ def train_variant(data: str | Path, variant: str | VariantSpec, profile: str | P
         raise ConfigError(f"num_workers: must be an integer >= 0, got {num_workers!r}")
     run_dir = Path(out_dir)
     dataset = open_dataset(data)
+    train_set = _limit(RasterSampleDataset(data, split="train"), max_train_samples, train.anchors_per_group)
+    val_set = _limit(RasterSampleDataset(data, split="val"), max_val_samples)
+    normalization = training_statistics(train_set) if prof.model.target_normalization or prof.model.ego_status \
+        else None
     identity = run_identity(spec, prof, train, dataset.path, dataset.content_hash, max_train_samples,
-                            max_val_samples)
+                            max_val_samples, normalization)
 
     ctx, dev = _setup_distributed(torch.device(device) if device is not None else None)
     try:
@@ -399,36 +506,37 @@ def train_variant(data: str | Path, variant: str | VariantSpec, profile: str | P
             atomic_write_json(run_dir / RUN_FILE, identity)
         _barrier(ctx)
         with _deterministic(dev.type == "cpu"):
-            return _train(data, spec, prof, train, run_dir, plan == "resume", ctx, dev, progress, num_workers,
-                          max_train_samples, max_val_samples)
+            return _train(train_set, val_set, normalization, spec, prof, train, run_dir, plan == "resume", ctx, dev,
+                          progress, num_workers)
     finally:
         if ctx.initialised_here:
             dist.destroy_process_group()
 
 
-def _train(data: str | Path, spec: VariantSpec, prof: Profile, train: TrainConfig, run_dir: Path, resume: bool,
-           ctx: _Dist, device: torch.device, progress: bool, num_workers: int,
-           max_train_samples: int | None, max_val_samples: int | None) -> RunResult:
-    train_set = _limit(RasterSampleDataset(data, split="train"), max_train_samples)
-    val_set = _limit(RasterSampleDataset(data, split="val"), max_val_samples)
+def _train(train_set: Dataset, val_set: Dataset, normalization: dict[str, Any] | None, spec: VariantSpec,
+           prof: Profile, train: TrainConfig, run_dir: Path, resume: bool, ctx: _Dist, device: torch.device,
+           progress: bool, num_workers: int) -> RunResult:
     train_loader, sampler, generator = _epoch_loader(train_set, train, ctx, True, num_workers, device)
+    base, _ = _base_and_indices(train_set)
+    frame_keys = sample_frame_keys(base.scenario_ids, input_frame_indices(base.anchor_frames, base.spec))
     val_loader, _, _ = _epoch_loader(val_set, train, ctx, False, num_workers, device)
 
     _seed_everything(train.seed)
-    model = build_model(prof.model, spec).to(device)
-    step_module: nn.Module = _TrainStep(model, spec.uses_intent_loss, train.detach_intent_target)
+    model = build_model(prof.model, spec)
+    apply_normalization(model, normalization)
+    model = model.to(device)
+    target = IntentTarget(model, train.intent_target, train.intent_ema_decay) if spec.uses_intent_loss else None
+    step_module: nn.Module = _TrainStep(model)
     if ctx.enabled:
         step_module = nn.parallel.DistributedDataParallel(
             step_module, device_ids=[device.index] if device.type == "cuda" else None)
     optimizer = torch.optim.AdamW(model.parameters(), lr=train.learning_rate, betas=train.adam_betas,
                                   eps=train.adam_eps, weight_decay=train.weight_decay)
-    steps_per_epoch = len(train_loader)
-    total_steps = steps_per_epoch * train.epochs
-    if train.lr_schedule == "cosine":
-        scheduler: torch.optim.lr_scheduler.LRScheduler = torch.optim.lr_scheduler.CosineAnnealingLR(
-            optimizer, T_max=total_steps, eta_min=train.min_learning_rate)
-    else:
-        scheduler = torch.optim.lr_scheduler.ConstantLR(optimizer, factor=1.0, total_iters=0)
+    total_steps = len(train_loader) * train.epochs
+    warmup_steps = round(train.warmup_fraction * total_steps)
+    min_ratio = train.min_learning_rate / train.learning_rate
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda step: lr_factor(step, total_steps, warmup_steps, train.lr_schedule, min_ratio))
 
     history: list[dict[str, Any]] = []
     start_epoch = 0
@@ -437,6 +545,8 @@ def _train(data: str | Path, spec: VariantSpec, prof: Profile, train: TrainConfi
         model.load_state_dict(checkpoint["model"])
         optimizer.load_state_dict(checkpoint["optimizer"])
         scheduler.load_state_dict(checkpoint["scheduler"])
+        if target is not None:
+            target.load_state_dict(checkpoint.get("intent_target"))
         _restore_rng_states(checkpoint["rng"])
         history = list(checkpoint["metrics"])
         start_epoch = int(checkpoint["epoch"])
@@ -445,13 +555,14 @@ def _train(data: str | Path, spec: VariantSpec, prof: Profile, train: TrainConfi
 
     num_parameters = sum(p.numel() for p in model.parameters() if p.requires_grad)
     for epoch in range(start_epoch + 1, train.epochs + 1):
-        record = _run_epoch(epoch, step_module, model, optimizer, scheduler, train_loader, sampler, generator,
-                            val_loader, spec, prof, train, ctx, device, progress)
+        record = _run_epoch(epoch, step_module, model, target, frame_keys, optimizer, scheduler, train_loader,
+                            sampler, generator, val_loader, spec, prof, train, ctx, device, progress)
         history.append(record)
         if ctx.is_main:
             checkpoint = {
                 "format": CHECKPOINT_FORMAT, "epoch": epoch, "model": model.state_dict(),
                 "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "rng": _rng_states(),
+                "intent_target": None if target is None else target.state_dict(),
                 "metrics": history, "variant": spec.name, "profile": prof.name,
                 "model_config": asdict(prof.model), "train_config": asdict(train),
             }
@@ -466,9 +577,31 @@ def _train(data: str | Path, spec: VariantSpec, prof: Profile, train: TrainConfi
                      start_epoch=start_epoch, final=history[-1], num_parameters=num_parameters)
 
 
-def _run_epoch(epoch: int, step_module: nn.Module, model: TIWM, optimizer: torch.optim.Optimizer,
+def _tokenizer_parameters(model: TIWM) -> list[nn.Parameter]:
+    """The parameters both loss terms reach: encoder, projection, token learner."""
+    return [p for module in (model.encoder, model.projection, model.token_learner) for p in module.parameters()]
+
+
+def _gradient_norm(term: torch.Tensor, parameters: list[nn.Parameter]) -> float:
+    grads = torch.autograd.grad(term, parameters, retain_graph=True, allow_unused=True)
+    return math.sqrt(sum(float(g.double().square().sum()) for g in grads if g is not None))
+
+
+def _batch_frames(batch: dict[str, torch.Tensor], frame_keys: np.ndarray, input_size_px: int,
+                  device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The batch's distinct frames, encoder-ready (U, C, S, S), and the index (B, F + 1) of each
+    sample's frames among them (history frames, then t+0.5 s)."""
+    positions, inverse = dedupe_frames(frame_keys[batch["index"].numpy()])
+    flat = batch["rasters"].flatten(0, 1)
+    frames = prepare_rasters(flat[torch.from_numpy(positions)].to(device, non_blocking=True), input_size_px)
+    return frames, torch.from_numpy(inverse).to(device)
+
+
+def _run_epoch(epoch: int, step_module: nn.Module, model: TIWM, target: IntentTarget | None,
+               frame_keys: np.ndarray, optimizer: torch.optim.Optimizer,
                scheduler: torch.optim.lr_scheduler.LRScheduler, loader: DataLoader,
-               sampler: DistributedSampler | None, generator: torch.Generator, val_loader: DataLoader,
+               sampler: DistributedSampler | GroupedBatchSampler | None, generator: torch.Generator,
+               val_loader: DataLoader,
                spec: VariantSpec, prof: Profile, train: TrainConfig, ctx: _Dist, device: torch.device,
                progress: bool) -> dict[str, Any]:
     """Train one epoch, validate on rank 0, return its metrics line."""
@@ -480,19 +613,35 @@ def _run_epoch(epoch: int, step_module: nn.Module, model: TIWM, optimizer: torch
     step_module.train()
     # Per-process sums (loss · samples) in float64; all-reduced at the end under DDP.
     sums = torch.zeros(4, dtype=torch.float64, device=device)  # total, traj, intent, samples
-    bar = tqdm(total=len(loader.dataset) if sampler is None else len(sampler) * ctx.world_size,
+    probe_steps = set(strided_indices(len(loader), GRAD_PROBE_STEPS)) \
+        if spec.uses_intent_loss and not ctx.enabled else set()
+    grad_ratios: list[float] = []
+    target_std = model.target_std_xy_m
+    samples_per_rank = sampler.num_samples if isinstance(sampler, GroupedBatchSampler) else \
+        len(loader.dataset) if sampler is None else len(sampler)
+    bar = tqdm(total=samples_per_rank * ctx.world_size,
                desc=f"{spec.name} epoch {epoch}/{train.epochs}", unit="sample", file=sys.stderr,
                disable=not progress or not ctx.is_main, leave=False, dynamic_ncols=True)
     try:
         for step, batch in enumerate(loader, start=1):
-            frames = prepare_rasters(batch["rasters"].to(device, non_blocking=True), prof.input_size_px)
+            frames, frame_index = _batch_frames(batch, frame_keys, prof.input_size_px, device)
             target_xy_m = batch["target_poses"][..., :2].to(device, non_blocking=True)
-            trajectories, mode_logits, intent, target_tokens = step_module(frames)
+            history_poses = batch["history_poses"].to(device, non_blocking=True)
+            trajectories, mode_logits, intent, _ = step_module(frames, frame_index[:, :-1], history_poses)
             traj = trajectory_loss(trajectories, mode_logits, target_xy_m, weight=train.trajectory_loss_weight,
-                                   smooth_l1_beta_m=train.smooth_l1_beta_m).total
-            if spec.uses_intent_loss:
+                                   smooth_l1_beta_m=train.smooth_l1_beta_m, target_std_xy_m=target_std,
+                                   mode_label_temperature_m=train.mode_label_temperature_m,
+                                   top1_weight=train.top1_loss_weight).total
+            if target is not None:
+                next_frames, next_index = torch.unique(frame_index[:, -1], return_inverse=True)
+                target_tokens = target.tokens(frames[next_frames])[next_index]
                 intent_term = intent_loss(intent, target_tokens, weight=spec.intent_loss_weight,
-                                          detach_target=train.detach_intent_target)
+                                          reduction=train.intent_loss_reduction)
+                if step - 1 in probe_steps:
+                    parameters = _tokenizer_parameters(model)
+                    traj_norm = _gradient_norm(traj, parameters)
+                    grad_ratios.append(_gradient_norm(intent_term, parameters) / traj_norm if traj_norm > 0
+                                       else math.inf)
             else:
                 intent_term = torch.zeros((), device=device)
             loss = traj + intent_term
@@ -516,6 +665,8 @@ def _run_epoch(epoch: int, step_module: nn.Module, model: TIWM, optimizer: torch
                 nn.utils.clip_grad_norm_(model.parameters(), train.grad_clip_norm)
             optimizer.step()
             scheduler.step()
+            if target is not None:
+                target.update(model)
             sums += torch.cat([observed * batch_size, observed.new_tensor([batch_size])])
             elapsed = time.perf_counter() - started
             seen = bar.n + batch_size * ctx.world_size
@@ -535,16 +686,20 @@ def _run_epoch(epoch: int, step_module: nn.Module, model: TIWM, optimizer: torch
         "train_loss": total / samples,
         "train_traj_loss": traj_sum / samples,
         "train_intent_loss": intent_sum / samples if spec.uses_intent_loss else None,
+        "train_intent_share": intent_sum / total if spec.uses_intent_loss and total > 0 else None,
+        "intent_grad_ratio": float(np.mean(grad_ratios)) if grad_ratios else None,
         "train_samples": int(samples),
         "samples_per_s": samples / train_wall_s if train_wall_s > 0 else math.inf,
         "train_wall_s": train_wall_s,
     }
     if ctx.is_main:
         try:
-            val = _validate(model, val_loader, prof.input_size_px, device)
+            validation = _validate(model, val_loader, prof.input_size_px, device)
         except MetricInputError as exc:  # non-finite predictions: the weights diverged in the last step
             raise TrainingError(f"validation after epoch {epoch}: {exc}; stopped, the last good checkpoint is "
                                 f"epoch {epoch - 1}") from None
+        val = validation.pop("val")
+        record.update(validation)
         record.update({
             "val_ade_m": val["ade_m"]["mean"], "val_fde_m": val["fde_m"]["mean"],
             "val_l2_1s_m": val["l2_1s_m"]["mean"], "val_l2_2s_m": val["l2_2s_m"]["mean"],

@@ -5,14 +5,18 @@
     current-intent       T_t                  λ = 100        Current token with intent loss
     future-no-intent     T_t and I_{t+1}      off            Future token without intent loss
     future-intent        T_t and I_{t+1}      λ = 100        Future token with intent loss
+    future-no-intent-ego-status  T_t, I_{t+1} and the ego's past poses   off   (not in the paper)
 
-All four build the same network (same parameter count, as in Table I); they differ only in what
-the trajectory predictor reads and in whether the intent loss is added.
+The paper's four build the same network (same parameter count, as in Table I); they differ only
+in what the trajectory predictor reads and in whether the intent loss is added. The fifth is the
+"ego status" shortcut known from open-loop planning (BEV-Planner, AD-MLP): the ego's past poses
+as one more context token. It is labelled as not from the paper and shows how much of the
+benchmark a planner can get without reading the raster for its own motion.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Final
 
 from tiwm_bench.losses import PAPER_INTENT_LOSS_WEIGHT
@@ -30,12 +34,15 @@ class VariantSpec:
         uses_intent_in_decoder: the predictor reads [T_t; I_{t+1}] (True) or T_t only (False).
         intent_loss_weight: λ_intent; 0 means the intent loss is not computed at all.
         table_label: the row's label in the paper's Table I.
+        uses_ego_status: the predictor also reads the ego's past poses (`ModelConfig.ego_status`;
+            not in the paper).
     """
 
     name: str
     uses_intent_in_decoder: bool
     intent_loss_weight: float
     table_label: str
+    uses_ego_status: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.uses_intent_in_decoder, bool):
@@ -44,6 +51,8 @@ class VariantSpec:
         weight = self.intent_loss_weight
         if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not 0.0 <= weight < float("inf"):
             raise ConfigError(f"VariantSpec.intent_loss_weight: must be a finite number >= 0, got {weight!r}")
+        if not isinstance(self.uses_ego_status, bool):
+            raise ConfigError(f"VariantSpec.uses_ego_status: must be a bool, got {self.uses_ego_status!r}")
 
     @property
     def uses_intent_loss(self) -> bool:
@@ -58,11 +67,15 @@ VARIANTS: Final[dict[str, VariantSpec]] = {
         VariantSpec("current-intent", False, PAPER_INTENT_LOSS_WEIGHT, "Current token with intent loss"),
         VariantSpec("future-no-intent", True, 0.0, "Future token without intent loss"),
         VariantSpec("future-intent", True, PAPER_INTENT_LOSS_WEIGHT, "Future token with intent loss"),
+        VariantSpec("future-no-intent-ego-status", True, 0.0,
+                    "Future token + ego status (not in the paper: ego-status shortcut)", uses_ego_status=True),
     )
 }
 
-#: Registry keys in Table I order.
+#: Registry keys in Table I order, the labelled shortcut row last.
 VARIANT_NAMES: Final[tuple[str, ...]] = tuple(VARIANTS)
+#: The paper's four.
+PAPER_VARIANT_NAMES: Final[tuple[str, ...]] = VARIANT_NAMES[:4]
 
 
 def get_variant(name: str) -> VariantSpec:
@@ -74,7 +87,12 @@ def get_variant(name: str) -> VariantSpec:
     return lookup(VARIANTS, name, "variant")
 
 
+def variant_model_config(config: ModelConfig, variant: VariantSpec) -> ModelConfig:
+    """`config` as `variant` builds it (ego status switched on for the shortcut row)."""
+    return replace(config, ego_status=True) if variant.uses_ego_status and not config.ego_status else config
+
+
 def build_model(config: ModelConfig, variant: VariantSpec | str) -> TIWM:
     """A freshly initialised TIWM for `variant` (a spec or a registry name)."""
     spec = get_variant(variant) if isinstance(variant, str) else variant
-    return TIWM(config, uses_intent_in_decoder=spec.uses_intent_in_decoder)
+    return TIWM(variant_model_config(config, spec), uses_intent_in_decoder=spec.uses_intent_in_decoder)

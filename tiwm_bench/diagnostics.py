@@ -1,0 +1,92 @@
+"""What the tokens have learned, as pure functions of arrays: logged per epoch by the trainer.
+
+    effective_rank(features)             (S, D) -> exp(entropy of the normalized singular values)
+    mean_pairwise_cosine(features)       (S, D) -> mean cosine between different samples
+    ridge_probe_r2(features, y, groups)  how much of y a linear read-out of the features explains
+    ego_speed_mps(history_poses, step_s) (S, H, 3) -> speed over the last history step
+
+A collapsed representation (every sample the same token) has effective rank 1 and mean cosine 1;
+a tokenizer that does not see the ego's speed has a speed-probe R² near 0.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["effective_rank", "ego_speed_mps", "mean_pairwise_cosine", "ridge_probe_r2"]
+
+
+def _matrix(features: np.ndarray) -> np.ndarray:
+    x = np.asarray(features, dtype=np.float64)
+    if x.ndim != 2 or x.shape[0] < 2:
+        raise ValueError(f"features: expected (S >= 2, D), got {x.shape}")
+    return x
+
+
+def effective_rank(features: np.ndarray) -> float:
+    """Roy & Vetterli's effective rank of the centred (S, D) matrix: exp(H(σ / Σσ)).
+
+    d orthogonal directions of equal spread give d; a rank-1 matrix gives 1; all rows equal
+    (nothing left after centring) gives 0.
+    """
+    x = _matrix(features)
+    singular = np.linalg.svd(x - x.mean(axis=0), compute_uv=False)
+    total = singular.sum()
+    if total <= 1e-12 * max(1.0, np.abs(x).max()):
+        return 0.0
+    p = singular[singular > 0] / total
+    return float(np.exp(-(p * np.log(p)).sum()))
+
+
+def mean_pairwise_cosine(features: np.ndarray) -> float:
+    """Mean cosine similarity over all pairs of different rows of (S, D) (rows of norm 0 count as 0)."""
+    x = _matrix(features)
+    norms = np.linalg.norm(x, axis=1, keepdims=True)
+    unit = np.divide(x, norms, out=np.zeros_like(x), where=norms > 0)
+    s = len(unit)
+    total = unit.sum(axis=0)
+    # Σ_{i≠j} u_i·u_j = ‖Σ u‖² − Σ ‖u_i‖²
+    off_diagonal = total @ total - (unit * unit).sum()
+    return float(off_diagonal / (s * (s - 1)))
+
+
+def ridge_probe_r2(features: np.ndarray, target: np.ndarray, groups: np.ndarray, alpha: float = 1.0) -> float:
+    """Held-out R² of a ridge regression from z-scored features to `target`.
+
+    The samples are split by group (e.g. scenario): groups in an even position of their sorted
+    order fit the probe, the others score it, so correlated samples of one scenario never sit on
+    both sides. R² = 1 − SS_res / SS_tot on the held-out half (can be negative).
+
+    Args:
+        features: (S, D).
+        target: (S,).
+        groups: (S,) group label of each sample (two groups at least).
+        alpha: ridge penalty on the z-scored features (the intercept is not penalized).
+    """
+    x = _matrix(features)
+    y = np.asarray(target, dtype=np.float64).reshape(-1)
+    labels = np.asarray(groups)
+    if y.shape[0] != x.shape[0] or labels.shape[0] != x.shape[0]:
+        raise ValueError(f"features {x.shape}, target {y.shape} and groups {labels.shape}: need one row each")
+    unique, inverse = np.unique(labels, return_inverse=True)
+    if unique.size < 2:
+        raise ValueError("groups: need at least two groups to hold one half out")
+    fit = inverse % 2 == 0
+    mean, std = x[fit].mean(axis=0), x[fit].std(axis=0)
+    std[std < 1e-12] = 1.0
+    z_fit, z_test = (x[fit] - mean) / std, (x[~fit] - mean) / std
+    y_mean = y[fit].mean()
+    gram = z_fit.T @ z_fit + alpha * np.eye(z_fit.shape[1])
+    weights = np.linalg.solve(gram, z_fit.T @ (y[fit] - y_mean))
+    residual = y[~fit] - (y_mean + z_test @ weights)
+    total = ((y[~fit] - y[~fit].mean()) ** 2).sum()
+    if total <= 0:
+        return float("nan")
+    return float(1.0 - (residual ** 2).sum() / total)
+
+
+def ego_speed_mps(history_poses: np.ndarray, step_s: float) -> np.ndarray:
+    """(S, H, 3) rear-axle poses in the ego frame at t (the last row is the origin) -> (S,) the
+    speed over the last history step, ‖p_{t−step}‖ / step_s."""
+    poses = np.asarray(history_poses, dtype=np.float64)
+    return np.linalg.norm(poses[:, -2, :2], axis=1) / float(step_s)
