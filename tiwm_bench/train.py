@@ -55,7 +55,7 @@ from tiwm_bench.diagnostics import effective_rank, ego_speed_mps, mean_pairwise_
 from tiwm_bench.inference import predict_loader
 from tiwm_bench.intent_target import IntentTarget
 from tiwm_bench.losses import intent_loss, trajectory_loss
-from tiwm_bench.metrics import MetricInputError, evaluate_planning
+from tiwm_bench.metrics import MetricInputError, evaluate_planning, per_mode_l2_m
 from tiwm_bench.model import TIWM, history_features, prepare_rasters
 from tiwm_bench.profiles import Profile, TrainConfig, get_profile
 from tiwm_bench.run_dir import METRICS_FILE, RUN_FILE, plan_run_dir, read_metrics, write_metrics
@@ -378,7 +378,7 @@ def _validate(model: TIWM, loader: DataLoader, input_size_px: int, device: torch
     accuracy and the token diagnostics."""
     predictions = predict_loader(model, loader, input_size_px, device, with_tokens=True)
     metrics = evaluate_planning(predictions.best_mode_xy_m(), predictions.target_xy_m).to_dict()
-    per_mode_ade = np.linalg.norm(predictions.modes_xy_m - predictions.target_xy_m[:, None], axis=-1).mean(axis=-1)
+    per_mode_ade = per_mode_l2_m(predictions.modes_xy_m, predictions.target_xy_m).mean(axis=2)  # (S, K)
     tokens = predictions.belief_tokens
     base, _ = _base_and_indices(loader.dataset)
     scenario_ids = np.array([base.scenario_ids[i] for i in predictions.index])  # "index" is the base dataset's
