@@ -259,3 +259,37 @@ def copy_with_sql(src: Path, dst: Path, *statements: str) -> Path:
     finally:
         connection.close()
     return dst
+
+
+def synthetic_nuplan_scenario(seed: int = 0) -> Scenario:
+    """One synthetic scenario (241 frames): hex-token ids and integer map ids, as the nuPlan writers need."""
+    from tiwm_data.synthetic.source import SyntheticSource
+
+    source = SyntheticSource(SyntheticConfig(num_scenarios=1, logs_per_part=1, seed=seed))
+    return next(iter(source.part_scenarios(0)))
+
+
+def write_nuplan_root(root: Path, scenario: Scenario, split_dir: str = "mini") -> tuple[Path, Path]:
+    """A nuPlan tree holding `scenario` as real nuPlan data would: root/splits/<split_dir>/<logfile>.db and
+    root/maps/ (nuplan-maps-v1.0.json, <map>/<version>/map.gpkg), with no export markers. Returns (db, gpkg)."""
+    import json
+
+    from tiwm_data.nuplan.logs import log_file_name, write_scenario_log
+    from tiwm_data.nuplan.maps import write_map_gpkg
+
+    meta = scenario.meta
+    logs = root / "splits" / split_dir
+    gpkg = root / "maps" / meta.map_name / meta.map_version / "map.gpkg"
+    logs.mkdir(parents=True, exist_ok=True)
+    gpkg.parent.mkdir(parents=True, exist_ok=True)
+    db = write_scenario_log(logs / f"{log_file_name(scenario)}.db", scenario)
+    write_map_gpkg(gpkg, scenario.map_features)
+    (root / "maps" / "nuplan-maps-v1.0.json").write_text(
+        json.dumps({meta.map_name: {"version": meta.map_version, "layers": {}}}), encoding="utf-8")
+    return db, gpkg
+
+
+def tree_snapshot(root: Path) -> dict[str, bytes | None]:
+    """Every path under `root` (relative, sorted) with a file's bytes (None for a directory): to assert that
+    a command changed nothing, or wrote nothing outside its output."""
+    return {str(p.relative_to(root)): (None if p.is_dir() else p.read_bytes()) for p in sorted(root.rglob("*"))}

@@ -81,7 +81,7 @@ def test_eval_cli_matches_the_run_and_writes_per_epoch_files(ablation: tuple[Pat
     assert code == 0, err
     assert (run_dir / "eval-epoch-001.json").is_file()
     code, _, err = _run_main("eval", str(run_dir), "--data", str(small_synth), "--checkpoint", "7")
-    assert_one_line_error(code, err, "tiwm-bench", "epoch-007.pt: cannot read checkpoint")
+    assert_one_line_error(code, err, "tiwm-bench", "epoch-007.pt: cannot read tiwm training checkpoint (No such file")
 
 
 def test_eval_without_raster_cache_rasterizes_on_the_fly(ablation: tuple[Path, str], small_synth: Path,

@@ -17,6 +17,7 @@ from tiwm_data.build import build_dataset
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import ConfigError, DatasetError, OutputDirError, SchemaError
 from tiwm_data.executors import LocalProcessExecutor, SequentialExecutor, get_executor
+from tiwm_data.locking import LOCK_FILE, directory_entries
 from tiwm_data.schema import TABLE_NAMES
 
 
@@ -26,8 +27,9 @@ def _build(source: FakeSource, out: Path, **kwargs):
 
 
 def _tree(root: Path) -> dict[str, bytes]:
-    """Every file under root, relative path -> bytes."""
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+    """Every file under root but the lock file (it records who ran last), relative path -> bytes."""
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file() and p.name != LOCK_FILE}
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +41,7 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_layout_and_manifest(reference: Path) -> None:
-    assert sorted(p.name for p in reference.iterdir()) == sorted([*TABLE_NAMES, "manifest.json"])
+    assert sorted(p.name for p in directory_entries(reference)) == sorted([*TABLE_NAMES, "manifest.json"])
     manifest = json.loads((reference / "manifest.json").read_text())
     assert manifest["format"] == "tiwm-dataset" and manifest["schema_version"] == "1.0.0"
     assert manifest["build_config"] == FakeSource().config_dict()

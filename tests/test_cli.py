@@ -121,7 +121,10 @@ def test_damaged_dataset(built: Path, capsys: pytest.CaptureFixture[str], comman
     else:
         manifest.unlink()
     code, _, err = _run(capsys, command, str(built))
-    _assert_one_line_error(code, err, expected)
+    if command == "validate" and damage == "truncated":  # a damaged part is a finding, not bad input
+        assert code == cli.EXIT_INVALID and expected in err and "INVALID (1 problems)" in err
+    else:
+        _assert_one_line_error(code, err, expected)
 
 
 def test_validate_failure_exit_code(built: Path, capsys: pytest.CaptureFixture[str]) -> None:

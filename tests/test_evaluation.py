@@ -34,6 +34,7 @@ from tiwm_bench.evaluation import (
 from tiwm_bench.metrics import MetricInputError
 from tiwm_data.build import build_dataset
 from tiwm_data.errors import OutputDirError
+from tiwm_data.locking import directory_entries
 from tiwm_data.scenario import AgentTracks
 from tiwm_data.synthetic.config import SyntheticConfig
 from tiwm_data.synthetic.source import SyntheticSource
@@ -291,7 +292,7 @@ def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_evaluate_reference_writes_the_samples_beside_eval_json(tiny_dataset: Path, tmp_path: Path) -> None:
     document = evaluate_reference("constant-velocity", tiny_dataset, split="all", out_dir=tmp_path / "cv")
-    assert sorted(p.name for p in (tmp_path / "cv").iterdir()) == ["eval-samples.parquet", "eval.json"]
+    assert [p.name for p in directory_entries(tmp_path / "cv")] == ["eval-samples.parquet", "eval.json"]
     on_disk = json.loads((tmp_path / "cv" / "eval.json").read_text())
     assert on_disk == json.loads(json.dumps(document))
     data = (tmp_path / "cv" / "eval-samples.parquet").read_bytes()

@@ -25,6 +25,7 @@ from tiwm_bench.mlp_baseline import (
 from tiwm_bench.run_dir import read_metrics
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import ConfigError, OutputDirError
+from tiwm_data.locking import directory_entries
 from tiwm_data.samples import (
     SampleSpec,
     future_poses_in_ego_frame_batch,
@@ -97,7 +98,7 @@ def test_config_is_validated(field: str, value: object) -> None:
 
 def test_run_files_and_the_loss_drops(trained: tuple[Path, dict], dataset_dir: Path) -> None:
     run_dir, result = trained
-    assert sorted(p.name for p in run_dir.iterdir()) == ["metrics.jsonl", "model.pt", "run.json"]
+    assert [p.name for p in directory_entries(run_dir)] == ["metrics.jsonl", "model.pt", "run.json"]
     run = json.loads((run_dir / "run.json").read_text())
     assert run["format"] == RUN_FORMAT and run["planner"] == PLANNER and run["seed"] == 0
     assert run["config"]["hidden_widths"] == [32, 32]

@@ -26,7 +26,7 @@ def export_dir(small_synth: Path, tmp_path_factory: pytest.TempPathFactory) -> P
 
 def test_layout_and_index(export_dir: Path, small_synth: Path) -> None:
     scenarios = list(open_dataset(small_synth).iter_scenarios())
-    dbs = sorted(p.name for p in (export_dir / "splits" / "mini").iterdir())
+    dbs = sorted(p.name for p in (export_dir / "splits" / "mini").glob("*.db"))
     assert dbs == sorted(f"{log_file_name(s)}.db" for s in scenarios)
     index = json.loads((export_dir / "maps" / "nuplan-maps-v1.0.json").read_text())
     assert set(index) == {s.meta.map_name for s in scenarios}

@@ -31,6 +31,16 @@ TIWM6 = RasterConfig()
 SMALL4 = RasterConfig(layout="nuplan4", size_px=64)
 
 
+class StopAfterFirst:
+    """An executor that runs the first task, then is interrupted as by Ctrl-C."""
+
+    name, workers = "sequential", 1
+
+    def map_unordered(self, fn, tasks, *, label=None):
+        yield fn(*next(iter(tasks)))
+        raise KeyboardInterrupt
+
+
 @pytest.fixture(scope="module")
 def dataset_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     # 10 scenarios: log 0 (8, train) and log 1 cut to 2 (val), as two parts so the loaders cross parts
@@ -68,14 +78,15 @@ def test_cache_layout_manifest_and_resume(dataset_dir: Path) -> None:
     assert manifest["frame_shape"] == [6, 256, 256] and manifest["encoding"] == "packbits"
     assert sum(p["num_rows"] for p in manifest["parts"]) == 10 * 20
     reference = {p.name: p.read_bytes() for p in root.glob("part-*.parquet")}
-    # an interrupted run: one part and the manifest are gone, plus a stray temp file
-    (root / "cache.json").unlink()
-    (root / "part-00001.parquet").unlink()
+    # an interrupted run (Ctrl-C after the first part), plus a stray temp file
+    with pytest.raises(KeyboardInterrupt):
+        build_raster_cache(dataset_dir, TIWM6, executor=StopAfterFirst(), progress=False, overwrite=True)
+    assert not (root / "cache.json").exists() and not (root / "part-00001.parquet").exists()
     (root / ".part-00001.parquet.tmp-123").write_bytes(b"junk")
     result = build_raster_cache(dataset_dir, TIWM6, executor="sequential", progress=False)
     assert (result.parts_built, result.parts_reused) == (1, 1)
     assert {p.name: p.read_bytes() for p in root.glob("part-*.parquet")} == reference
-    assert not list(root.glob(".*"))
+    assert not list(root.glob(".*")) and not (root / "_parts").exists()
     again = build_raster_cache(dataset_dir, TIWM6, executor="sequential", progress=False)
     assert again.parts_built == 0
     report = validate_dataset(dataset_dir)

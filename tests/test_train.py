@@ -31,6 +31,7 @@ from tiwm_bench.train import (
     train_variant,
 )
 from tiwm_data.errors import ConfigError, OutputDirError
+from tiwm_data.locking import LOCK_FILE
 
 # Small enough for seconds per run: 2 steps of 32 per epoch, 16 validation samples.
 LIMITS: dict[str, Any] = {"max_train_samples": 64, "max_val_samples": 16, "progress": False}
@@ -97,7 +98,8 @@ def test_run_directory_layout(straight_run: Path, dataset_dir: Path) -> None:
     checkpoint = load_checkpoint(last)
     assert checkpoint["epoch"] == 2 and {"model", "optimizer", "scheduler", "rng", "intent_target"} <= set(checkpoint)
     assert checkpoint["intent_target"] is not None  # the EMA weights, for an exact resume
-    assert not any(p.name.startswith(".") for p in straight_run.rglob("*"))  # no temp files left
+    # no temp files left; the lock file stays (the kernel releases the lock, the file names the last holder)
+    assert [p.name for p in straight_run.rglob("*") if p.name.startswith(".")] == [LOCK_FILE]
 
 
 def test_same_seed_same_curve_other_seed_other_curve(straight_run: Path, dataset_dir: Path, tmp_path: Path) -> None:
@@ -289,7 +291,7 @@ def test_non_finite_predictions_in_validation_stop_the_run(dataset_dir: Path, tm
     monkeypatch.setattr(train, "evaluate_planning", diverged)
     with pytest.raises(TrainingError, match=r"validation after epoch 1: pred_xy_m: not finite"):
         train_variant(dataset_dir, VARIANT, "smoke", tmp_path / "diverged", epochs=1, **LIMITS)
-    assert not (tmp_path / "diverged" / "last.pt").exists()
+    assert not (tmp_path / "diverged").exists()  # failed before its first checkpoint: nothing left behind
 
 
 @pytest.mark.slow

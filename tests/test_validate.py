@@ -128,7 +128,12 @@ def test_content_hash_mismatch(copy: Path) -> None:
     assert any("field content_hash" in p for p in report.problems)
 
 
-def test_unopenable_dataset_raises(copy: Path) -> None:
+def test_missing_part_is_a_problem_and_no_manifest_raises(copy: Path) -> None:
+    # A damaged dataset is a report (exit 1); a directory with no manifest to check is an error (exit 2).
     (copy / "map_features" / "part-00001.parquet").unlink()
-    with pytest.raises(DatasetError, match="part file missing"):
+    report = validate_dataset(copy)
+    assert [p for p in report.problems if "part file missing" in p] == [
+        f"{copy}/map_features/part-00001.parquet: part file missing (listed in manifest.json)"]
+    (copy / "manifest.json").unlink()
+    with pytest.raises(DatasetError, match="not a tiwm dataset"):
         validate_dataset(copy)

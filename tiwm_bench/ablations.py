@@ -12,6 +12,11 @@ reference baselines on the validation split, and writes the report:
 
 Every run directory gets its eval.json (`tiwm_bench.eval_run`). Interrupted? Run the same command
 with `--resume`: finished runs are kept, the interrupted one continues from its last checkpoint.
+
+The whole experiment holds OUT's lock (`tiwm_bench.run_dir.owned_output_dir`), and each run its own
+directory's, so a second all-ablations into OUT, or a run or eval into one of its directories, is
+refused with one line while this one works. The dataset is opened before anything is written; if
+nothing was trained, OUT is removed again when this call created it.
 """
 
 from __future__ import annotations
@@ -28,9 +33,10 @@ from tiwm_bench.mlp_baseline import PLANNER as MLP_BASELINE
 from tiwm_bench.mlp_baseline import MLPBaselineConfig, train_mlp_baseline
 from tiwm_bench.profiles import Profile, get_profile
 from tiwm_bench.report import write_report
-from tiwm_bench.run_dir import seed_run_dir
+from tiwm_bench.run_dir import owned_output_dir, seed_run_dir
 from tiwm_bench.train import train_variant
-from tiwm_bench.variants import VARIANT_NAMES, get_variant
+from tiwm_bench.variants import VARIANT_NAMES, VariantSpec, get_variant
+from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import ConfigError
 
 __all__ = ["REFERENCE_BASELINES", "run_all_ablations", "run_directory"]
@@ -68,7 +74,9 @@ def run_all_ablations(data: str | Path, profile: str | Profile, out_dir: str | P
 
     Raises:
         ConfigError: unknown profile or variant, seeds < 1 (before anything is trained).
-        OutputDirError, TrainingError, DatasetError: from the runs.
+        DatasetError: the dataset cannot be opened (before anything is written).
+        OutputDirError: another process holds OUT or one of its run directories; from the runs.
+        TrainingError: from the runs.
     """
     prof = get_profile(profile) if isinstance(profile, str) else profile
     specs = [get_variant(name) for name in variants]  # unknown names fail before any training
@@ -77,6 +85,15 @@ def run_all_ablations(data: str | Path, profile: str | Profile, out_dir: str | P
     first_seed = prof.train.seed if seed is None else seed
     seed_list = [first_seed + i for i in range(seeds)]
     out = Path(out_dir)
+    open_dataset(data)  # a missing or foreign dataset fails here, before OUT exists
+    with owned_output_dir(out):
+        return _run_all(data, prof, out, specs, seed_list, seeds, epochs, resume, overwrite, progress, num_workers,
+                        log)
+
+
+def _run_all(data: str | Path, prof: Profile, out: Path, specs: list[VariantSpec], seed_list: list[int], seeds: int,
+             epochs: int | None, resume: bool, overwrite: bool, progress: bool, num_workers: int,
+             log: Callable[[str], None]) -> dict[str, Any]:
     started = time.perf_counter()
     runs: list[dict[str, Any]] = []
     for s in seed_list:

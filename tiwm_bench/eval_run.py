@@ -20,11 +20,17 @@ eval.json (format `EVAL_FORMAT`):
     samples                 {file, format, num_rows, num_bytes, sha256} of the per-sample scores written
                             beside it (`tiwm_bench.evaluation.samples_path`: eval-samples.parquet); only
                             in a written eval.json
+
+A scoring that writes holds the directory's lock (`tiwm_bench.run_dir.owned_output_dir`) from
+before it reads the checkpoint, so it never runs beside a training run or another eval of the
+same directory. Checkpoints are read safely (`tiwm_bench.train.load_checkpoint`): a file that is
+not a tiwm checkpoint is refused with one line, and nothing in it runs.
 """
 
 from __future__ import annotations
 
 import json
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Any, Final
 
@@ -44,7 +50,8 @@ from tiwm_bench.evaluation import (
 )
 from tiwm_bench.metrics import PROTOCOL_HORIZONS_S, MetricInputError
 from tiwm_bench.model import ModelConfig
-from tiwm_bench.run_dir import RUN_FILE
+from tiwm_bench.checkpoint import one_line
+from tiwm_bench.run_dir import RUN_FILE, OwnedWrites, owned_output_dir
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import OutputDirError
 from tiwm_data.samples import SampleSpec, history_poses_in_ego_frame_batch
@@ -99,10 +106,19 @@ def _tiwm_planner(run_dir: Path, identity: dict[str, Any], data: Path, split: st
     from tiwm_data.loaders import RasterSampleDataset
 
     path = run_dir / (LAST_CHECKPOINT if checkpoint is None else f"{CHECKPOINT_DIR}/{checkpoint_name(checkpoint)}")
+    try:
+        config = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                for k, v in identity["model_config"].items()})
+        variant = VariantSpec(**identity["variant"])
+        model = build_model(config, variant)
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:  # ConfigError is a ValueError
+        raise OutputDirError(f"{run_dir / RUN_FILE}: not a usable tiwm run file ({one_line(exc)})") from None
     state = load_checkpoint(path, map_location=device)
-    config = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in identity["model_config"].items()})
-    model = build_model(config, VariantSpec(**identity["variant"])).to(device)
-    model.load_state_dict(state["model"])
+    try:
+        model.load_state_dict(state["model"])
+    except RuntimeError as exc:
+        raise OutputDirError(f"{path}: does not fit the run's model ({one_line(exc)})") from None
+    model = model.to(device)
     dataset = RasterSampleDataset(data, split=split)
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers)
     predictions = predict_loader(model, loader, config.input_size_px, device)
@@ -147,29 +163,60 @@ def evaluate_run(run_dir: str | Path, data: str | Path, *, split: str = "val", c
             goes to eval-epoch-NNN.json).
 
     Raises:
-        OutputDirError: not a run directory, missing or unreadable checkpoint.
+        OutputDirError: not a run directory, an unusable run.json, a missing checkpoint or a file
+            that is not a tiwm checkpoint; with `write`, another process holds the directory.
         MetricInputError: the split has no samples.
     """
     run_dir = Path(run_dir)
-    identity = read_run_json(run_dir)
+    read_run_json(run_dir)  # before the lock: a directory that is not a run gets no lock file
     dataset = open_dataset(data)
     dev = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if identity["format"] == "tiwm-run-1":
-        planner, stamp = _tiwm_planner(run_dir, identity, dataset.path, split, checkpoint, dev, batch_size,
-                                       num_workers)
-        config = {"model_config": identity["model_config"], "train_config": identity["train_config"]}
-        trained_on = identity["dataset"]["content_hash"]
-    elif identity["format"] == "tiwm-mlp-run-1":
-        planner, stamp = _mlp_planner(run_dir, identity)
-        config, trained_on = identity["config"], identity["dataset"]["content_hash"]
-    else:
-        raise OutputDirError(f"{run_dir}/run.json: unknown run format {identity['format']!r}")
-    document, scores = _score(planner, dataset, split, spec, stamp)
-    document.update({"run_dir": str(run_dir), "seed": identity["seed"], "trained_on": trained_on, "config": config})
-    if write:
-        name = EVAL_FILE if checkpoint is None else f"eval-epoch-{checkpoint:03d}.json"
-        _write_eval(run_dir / name, document, scores)
+    with owned_output_dir(run_dir) if write else nullcontext() as owned:
+        identity = _checked_identity(run_dir, read_run_json(run_dir))  # again, under the lock
+        if identity["format"] == "tiwm-run-1":
+            planner, stamp = _tiwm_planner(run_dir, identity, dataset.path, split, checkpoint, dev, batch_size,
+                                           num_workers)
+            config = {"model_config": identity["model_config"], "train_config": identity["train_config"]}
+        else:
+            planner, stamp = _mlp_planner(run_dir, identity)
+            config = identity["config"]
+        document, scores = _score(planner, dataset, split, spec, stamp)
+        document.update({"run_dir": str(run_dir), "seed": identity["seed"],
+                         "trained_on": identity["dataset"]["content_hash"], "config": config})
+        if owned is not None:
+            name = EVAL_FILE if checkpoint is None else f"eval-epoch-{checkpoint:03d}.json"
+            _write_eval(run_dir / name, document, scores, owned)
     return document
+
+
+#: The run.json fields that scoring reads, by run format, and their types.
+_RUN_FIELDS: Final[dict[str, dict[str, type]]] = {
+    "tiwm-run-1": {"variant": dict, "profile": str, "model_config": dict, "train_config": dict, "dataset": dict},
+    "tiwm-mlp-run-1": {"planner": str, "config": dict, "dataset": dict},
+}
+
+
+def _checked_identity(run_dir: Path, identity: dict[str, Any]) -> dict[str, Any]:
+    """`identity` if it has the fields scoring reads (`_RUN_FIELDS`), else a one-line OutputDirError."""
+    path = run_dir / RUN_FILE
+    fields = _RUN_FIELDS.get(identity["format"]) if isinstance(identity["format"], str) else None
+    if fields is None:
+        raise OutputDirError(f"{path}: unknown run format {identity['format']!r}")
+    for name, kind in fields.items():
+        if not isinstance(identity.get(name), kind):
+            raise OutputDirError(f"{path}: not a usable tiwm run file (field {name!r} missing or not a "
+                                 f"{kind.__name__})")
+    seed = identity.get("seed")
+    if not isinstance(identity["dataset"].get("content_hash"), str) or not (
+            seed is None or isinstance(seed, int) and not isinstance(seed, bool)):
+        raise OutputDirError(f"{path}: not a usable tiwm run file (dataset.content_hash or seed)")
+    if identity["format"] == "tiwm-mlp-run-1" and (identity["planner"] not in BASELINE_LABELS
+                                                   or not isinstance(identity["config"].get("epochs"), int)):
+        raise OutputDirError(f"{path}: not a usable tiwm run file (planner or config.epochs)")
+    if identity["format"] == "tiwm-run-1" and not all(
+            isinstance(identity["variant"].get(key), str) for key in ("name", "table_label")):
+        raise OutputDirError(f"{path}: not a usable tiwm run file (variant.name or variant.table_label)")
+    return identity
 
 
 def _fit_on_train(fitted: FittedBaseline, data: Path, spec: SampleSpec) -> tuple[Baseline, np.ndarray]:
@@ -206,18 +253,17 @@ def evaluate_reference(name: str, data: str | Path, *, split: str = "val", out_d
     document.update({"run_dir": None if out_dir is None else str(out_dir), "seed": None, "trained_on": trained_on,
                      "config": config})
     if out_dir is not None:
-        out = Path(out_dir)
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise OutputDirError(f"{out}: cannot create ({exc.strerror or exc})") from None
-        _write_eval(out / EVAL_FILE, document, scores)
+        with owned_output_dir(out_dir) as owned:  # after scoring: a failed scoring creates nothing
+            _write_eval(Path(out_dir) / EVAL_FILE, document, scores, owned)
     return document
 
 
-def _write_eval(path: Path, document: dict[str, Any], scores: SampleScores) -> None:
+def _write_eval(path: Path, document: dict[str, Any], scores: SampleScores, owned: OwnedWrites) -> None:
     """The per-sample file first, then eval.json naming its digest: each atomic, so an eval.json never
-    names a file that is not there, and a left-over file of an older eval is recognised by its digest."""
+    names a file that is not there, and a left-over file of an older eval is recognised by its digest.
+    A file that did not exist is removed again if the other cannot be written."""
+    owned.creating(samples_path(path))
+    owned.creating(path)
     document["samples"] = write_samples(samples_path(path), scores)
     atomic_write_json(path, document)
 

@@ -67,8 +67,8 @@ class IntentTarget:
             target.copy_(online)
 
     def state_dict(self) -> dict[str, Any] | None:
-        """The EMA weights for a checkpoint (None for "online")."""
-        return None if self._ema is None else self._ema.state_dict()
+        """The EMA weights for a checkpoint, a plain dict of tensors (None for "online")."""
+        return None if self._ema is None else dict(self._ema.state_dict())
 
     def load_state_dict(self, state: dict[str, Any] | None) -> None:
         if self._ema is not None:

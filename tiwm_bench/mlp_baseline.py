@@ -17,7 +17,12 @@ Run directory (every file written atomically):
     OUT/run.json        what defines the run: format, planner, config, sample spec, dataset path +
                         content hash, seed
     OUT/metrics.jsonl   one JSON line per epoch (see `EPOCH_FIELDS`), rewritten after every epoch
-    OUT/model.pt        written last: state_dict (normalisation buffers included), config, shapes
+    OUT/model.pt        written last: state_dict (normalisation buffers included), config, shapes;
+                        tensors and plain data only, read with the weights-only unpickler
+                        (`tiwm_bench.checkpoint`), anything else refused with one line
+
+The run holds the directory's lock (`tiwm_bench.run_dir.owned_output_dir`) from before its first
+write; a run refused or failed before its first epoch is logged leaves nothing behind.
 
 The whole split lives in memory as tensors (10 k samples of 12 floats) and is batched by index,
 with no DataLoader: the default 30 epochs take seconds on a CPU. On CPU the run is deterministic
@@ -27,7 +32,6 @@ seeded from (seed, e)): the same seed gives the same metrics.jsonl except `wall_
 
 from __future__ import annotations
 
-import io
 import itertools
 import math
 import time
@@ -40,9 +44,11 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from tiwm_bench.checkpoint import checkpoint_bytes, load_plain_file, one_line, plain_state
 from tiwm_bench.metrics import MetricInputError, evaluate_planning
 from tiwm_bench.model import history_features
-from tiwm_bench.run_dir import METRICS_FILE, RUN_FILE, plan_run_dir, read_metrics, write_metrics
+from tiwm_bench.run_dir import METRICS_FILE, RUN_FILE, OwnedWrites, owned_output_dir, plan_run_dir, read_metrics, \
+    write_metrics
 from tiwm_bench.train import TrainingError, _deterministic, _epoch_seed
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import ConfigError, OutputDirError
@@ -308,30 +314,30 @@ def train_mlp_baseline(data: str | Path, out_dir: str | Path, config: MLPBaselin
     run_dir = Path(out_dir)
     dataset = open_dataset(data)
     identity = _identity(config, spec, dataset.path, dataset.content_hash)
-    plan = plan_run_dir(run_dir, identity, resume, overwrite, lambda path: _epochs_done(path, config.epochs))
-    if plan == "resume":
-        # A partial run is retrained from epoch 1: it takes seconds and, being deterministic, ends
-        # where the interrupted run would have.
-        plan = "done" if _epochs_done(run_dir, config.epochs) >= config.epochs else "clear"
     result = {"run_dir": str(run_dir), "planner": PLANNER, "epochs": config.epochs,
               "num_parameters": num_parameters(spec.history_frames, spec.future_steps, config.hidden_widths)}
-    if plan == "done":
-        return {**result, "trained": False, "final": read_metrics(run_dir)[config.epochs - 1]}
-    try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise OutputDirError(f"{run_dir}: cannot create ({exc.strerror or exc})") from None
-    if plan == "clear":
-        for name in (RUN_FILE, METRICS_FILE, MODEL_FILE):
-            (run_dir / name).unlink(missing_ok=True)
-    atomic_write_json(run_dir / RUN_FILE, identity)
-    with _deterministic(True):  # always on CPU: this run never leaves it
-        history = _train(data, run_dir, config, spec)
+    with owned_output_dir(run_dir) as owned:
+        plan = plan_run_dir(run_dir, identity, resume, overwrite, lambda path: _epochs_done(path, config.epochs))
+        if plan == "resume":
+            # A partial run is retrained from epoch 1: it takes seconds and, being deterministic, ends
+            # where the interrupted run would have.
+            plan = "done" if _epochs_done(run_dir, config.epochs) >= config.epochs else "clear"
+        if plan == "done":
+            return {**result, "trained": False, "final": read_metrics(run_dir)[config.epochs - 1]}
+        # every sample is read before anything is written: a dataset error leaves the directory as it was
+        train_set, val_set = load_sample_poses(data, "train", spec), load_sample_poses(data, "val", spec)
+        if plan == "clear":
+            for name in (RUN_FILE, METRICS_FILE, MODEL_FILE):
+                (run_dir / name).unlink(missing_ok=True)
+        owned.creating(run_dir / RUN_FILE)
+        atomic_write_json(run_dir / RUN_FILE, identity)
+        with _deterministic(True):  # always on CPU: this run never leaves it
+            history = _train(train_set, val_set, run_dir, config, spec, owned)
     return {**result, "trained": True, "final": history[-1]}
 
 
-def _train(data: str | Path, run_dir: Path, config: MLPBaselineConfig, spec: SampleSpec) -> list[dict[str, Any]]:
-    train_set, val_set = load_sample_poses(data, "train", spec), load_sample_poses(data, "val", spec)
+def _train(train_set: SamplePoses, val_set: SamplePoses, run_dir: Path, config: MLPBaselineConfig,
+           spec: SampleSpec, owned: OwnedWrites) -> list[dict[str, Any]]:
     train_history = torch.from_numpy(train_set.history_poses)
     train_target = torch.from_numpy(np.ascontiguousarray(train_set.target_poses[..., :2]))
     val_history = torch.from_numpy(val_set.history_poses)
@@ -370,14 +376,15 @@ def _train(data: str | Path, run_dir: Path, config: MLPBaselineConfig, spec: Sam
             "epoch": epoch, "train_loss": loss_sum / num_samples, "val_ade_m": val["ade_m"]["mean"],
             "val_fde_m": val["fde_m"]["mean"], "val": val, "wall_s": time.perf_counter() - started,
         })
+        owned.creating(run_dir / METRICS_FILE)
         write_metrics(run_dir, history)
+        owned.keep()  # a partial run on record (retrained from scratch on resume)
     document = {
-        "format": MODEL_FORMAT, "planner": PLANNER, "state_dict": model.state_dict(), "config": asdict(config),
-        "history_frames": spec.history_frames, "future_steps": spec.future_steps,
+        "format": MODEL_FORMAT, "planner": PLANNER, "state_dict": plain_state(model.state_dict()),
+        "config": asdict(config), "history_frames": spec.history_frames, "future_steps": spec.future_steps,
     }
-    buffer = io.BytesIO()
-    torch.save(document, buffer)
-    atomic_write_bytes(run_dir / MODEL_FILE, buffer.getvalue())  # last: its presence marks a complete run
+    # last: its presence marks a complete run
+    atomic_write_bytes(run_dir / MODEL_FILE, checkpoint_bytes(document))
     return history
 
 
@@ -390,16 +397,23 @@ def load_mlp(out_dir: str | Path) -> EgoHistoryMLP:
         OutputDirError: OUT/model.pt is missing, unreadable or not an MLP baseline model.
     """
     path = Path(out_dir) / MODEL_FILE
+    what = f"{PLANNER} model (format {MODEL_FORMAT})"
+    document = load_plain_file(path, what)
+    if document.get("format") != MODEL_FORMAT:
+        raise OutputDirError(f"{path}: not a {what}: format {document.get('format')!r}")
+    state, config_fields = document.get("state_dict"), document.get("config")
+    frames, steps = document.get("history_frames"), document.get("future_steps")
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()) or \
+            not isinstance(config_fields, dict) or not all(
+                isinstance(n, int) and not isinstance(n, bool) and 1 <= n <= 10_000 for n in (frames, steps)):
+        raise OutputDirError(f"{path}: not a {what}: state_dict, config, history_frames or future_steps "
+                             "missing or of the wrong type")
     try:
-        # tensors, dicts and numbers only: the safe loader suffices
-        document = torch.load(path, map_location="cpu", weights_only=True)
-    except (OSError, RuntimeError, EOFError, ValueError) as exc:
-        raise OutputDirError(f"{path}: cannot read model ({exc})") from None
-    if not isinstance(document, dict) or document.get("format") != MODEL_FORMAT:
-        raise OutputDirError(f"{path}: not a {PLANNER} model (format {MODEL_FORMAT})")
-    config = MLPBaselineConfig.from_dict(document["config"])
-    model = EgoHistoryMLP(int(document["history_frames"]), int(document["future_steps"]), config.hidden_widths)
-    model.load_state_dict(document["state_dict"])
+        config = MLPBaselineConfig.from_dict(config_fields)
+        model = EgoHistoryMLP(frames, steps, config.hidden_widths)
+        model.load_state_dict(state)
+    except (ConfigError, RuntimeError, ValueError, TypeError) as exc:
+        raise OutputDirError(f"{path}: not a usable {what} ({one_line(exc)})") from None
     return model.eval()
 
 

@@ -1,17 +1,29 @@
-"""Run directories shared by every trainer (TIWM variants, the MLP baseline): run.json decides
-whether a directory may be reused, metrics.jsonl holds one JSON line per finished epoch."""
+"""Run directories shared by every trainer (TIWM variants, the MLP baseline) and by `eval`: run.json
+decides whether a directory may be reused, metrics.jsonl holds one JSON line per finished epoch.
+
+Every command that writes a directory holds its lock (`owned_output_dir`, on
+`tiwm_data.locking.exclusive_lock`) from before its first write to its end, so a second process
+is refused with one line naming the directory and the holder. Until the writer calls
+`OwnedWrites.keep()` (a TIWM run after its first checkpoint, an MLP run after its first epoch), a
+failure removes exactly what it registered as written by this process, then the directories it
+created if they are empty: a run refused or failed before it has anything to resume leaves
+nothing behind, and nothing that this process did not write is ever removed.
+"""
 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Any, Final
 
 from tiwm_data.errors import OutputDirError
+from tiwm_data.locking import LOCK_FILE, directory_entries, exclusive_lock
 from tiwm_data.writer import atomic_write_bytes
 
-__all__ = ["METRICS_FILE", "RUN_FILE", "plan_run_dir", "read_metrics", "seed_run_dir", "write_metrics"]
+__all__ = ["METRICS_FILE", "RUN_FILE", "OwnedWrites", "owned_output_dir", "plan_run_dir", "read_metrics",
+           "seed_run_dir", "write_metrics"]
 
 RUN_FILE: Final[str] = "run.json"
 METRICS_FILE: Final[str] = "metrics.jsonl"
@@ -61,7 +73,7 @@ def plan_run_dir(run_dir: Path, identity: dict[str, Any], resume: bool, overwrit
     """
     if run_dir.exists() and not run_dir.is_dir():
         raise OutputDirError(f"{run_dir}: exists and is not a directory")
-    if not run_dir.is_dir() or not any(run_dir.iterdir()):
+    if not directory_entries(run_dir):  # missing, empty, or only our lock file
         return "fresh"
     if overwrite:
         return "clear"
@@ -86,3 +98,101 @@ def plan_run_dir(run_dir: Path, identity: dict[str, Any], resume: bool, overwrit
         raise OutputDirError(f"{run_dir}: already holds {state} of this config; "
                              "pass --resume to continue it or --overwrite to start over")
     return "resume"
+
+
+class OwnedWrites:
+    """What this process wrote into the output directory it holds (see `owned_output_dir`).
+
+    Args:
+        directory: the locked directory.
+        created: the directories that did not exist before this process took the lock: `directory`
+            and its missing parents, deepest first.
+    """
+
+    def __init__(self, directory: Path, created: list[Path]) -> None:
+        self.directory = directory
+        self.created = created
+        self.kept = False
+        self._written: list[Path] = []
+
+    def creating(self, path: Path) -> None:
+        """Call before writing `path` (a file or a directory): if it does not exist yet, this process
+        creates it, and a failure before `keep()` removes it. A path that exists is not registered:
+        what this process did not create is never removed."""
+        if not self.kept and not path.exists() and not path.is_symlink():
+            self._written.append(path)
+
+    def keep(self) -> None:
+        """From now on a failure removes nothing (the directory holds something worth resuming)."""
+        self.kept = True
+
+    def undo(self) -> None:
+        """Remove the registered paths (newest first; a directory only if empty), then the created
+        directories that hold nothing but the lock file. Errors are ignored: this runs while
+        another error propagates, and what cannot be removed stays."""
+        for path in reversed(self._written):
+            try:
+                if path.is_dir() and not path.is_symlink():
+                    path.rmdir()
+                else:
+                    path.unlink(missing_ok=True)
+            except OSError:
+                pass
+        self._written.clear()
+        for directory in self.created:  # deepest first
+            try:
+                if directory == self.directory:
+                    if directory_entries(directory):
+                        return
+                    (directory / LOCK_FILE).unlink(missing_ok=True)  # still held: the fd stays open
+                directory.rmdir()
+            except OSError:
+                return
+
+
+def _missing_directories(directory: Path) -> list[Path]:
+    """`directory` and its parents that do not exist, deepest first."""
+    missing: list[Path] = []
+    current = directory
+    while not current.exists() and current.parent != current:
+        missing.append(current)
+        current = current.parent
+    return missing
+
+
+def _remove_empty(directories: list[Path]) -> None:
+    """rmdir each of `directories` (deepest first) until one is not empty or cannot be removed."""
+    for directory in directories:
+        try:
+            directory.rmdir()
+        except OSError:
+            return
+
+
+@contextmanager
+def owned_output_dir(directory: str | Path) -> Iterator[OwnedWrites]:
+    """Hold `directory`'s lock (creating it) for the block; on an error before `keep()`, undo this
+    process's writes (`OwnedWrites.undo`) while still holding the lock, then re-raise.
+
+    Raises:
+        OutputDirError: `directory` is a file, cannot be created, or another process holds its lock
+            (the message names the directory and the holder).
+    """
+    directory = Path(directory)
+    if directory.exists() and not directory.is_dir():
+        raise OutputDirError(f"{directory}: exists and is not a directory")
+    created = _missing_directories(directory)
+    lock = ExitStack()
+    try:
+        lock.enter_context(exclusive_lock(directory))
+    except OutputDirError:
+        _remove_empty(created)  # created before the lock file could be: nothing of ours is in them
+        raise
+    with lock:
+        writes = OwnedWrites(directory, created)
+        try:
+            yield writes
+        except BaseException:
+            if not writes.kept:
+                writes.undo()
+            raise

@@ -13,6 +13,14 @@ Run directory (everything written atomically, by rank 0 only):
     OUT/checkpoints/epoch-NNN.pt    model, optimizer, scheduler, RNG states, epoch, metrics so far
     OUT/last.pt                     a plain copy of the newest epoch checkpoint (no symlink)
 
+Checkpoints (format `CHECKPOINT_FORMAT`) hold tensors and plain data only and are read with the
+weights-only unpickler (`tiwm_bench.checkpoint`): a file from elsewhere cannot run code, and any
+file that is not such a checkpoint is refused with one line naming it. Rank 0 holds the run
+directory's lock (`tiwm_bench.run_dir.owned_output_dir`) from before its first write to the end;
+everything that can refuse the run (options, dataset, directory, the checkpoint to resume) is
+checked before run.json is written, and a run that fails before its first checkpoint removes
+what it wrote (and the directory, if it created it), so it leaves nothing behind.
+
 Determinism and resume: the weights are initialised from `seed`; every epoch reseeds the Python,
 numpy and torch generators from (seed, epoch) and shuffles with `DistributedSampler(seed, epoch)` (or,
 with `anchors_per_group` > 1, `tiwm_bench.batching.GroupedBatchSampler(seed, epoch)`),
@@ -30,15 +38,14 @@ the profile's batch size is per process. Validation runs on rank 0 over the whol
 
 from __future__ import annotations
 
-import io
 import math
 import os
 import random
-import shutil
+import re
 import sys
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Final
@@ -51,6 +58,14 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Subset
 from tqdm import tqdm
 
 from tiwm_bench.batching import GroupedBatchSampler, dedupe_frames, sample_frame_keys, scenario_groups
+from tiwm_bench.checkpoint import (
+    checkpoint_bytes,
+    load_plain_file,
+    one_line,
+    plain_state,
+    restore_rng_states,
+    rng_states,
+)
 from tiwm_bench.diagnostics import effective_rank, ego_speed_mps, mean_pairwise_cosine, ridge_probe_r2
 from tiwm_bench.inference import predict_loader
 from tiwm_bench.intent_target import IntentTarget
@@ -58,7 +73,8 @@ from tiwm_bench.losses import intent_loss, trajectory_loss
 from tiwm_bench.metrics import MetricInputError, evaluate_planning, per_mode_l2_m
 from tiwm_bench.model import TIWM, history_features, prepare_rasters
 from tiwm_bench.profiles import Profile, TrainConfig, get_profile
-from tiwm_bench.run_dir import METRICS_FILE, RUN_FILE, plan_run_dir, read_metrics, write_metrics
+from tiwm_bench.run_dir import METRICS_FILE, RUN_FILE, OwnedWrites, owned_output_dir, plan_run_dir, read_metrics, \
+    write_metrics
 from tiwm_bench.variants import VariantSpec, build_model, get_variant, variant_model_config
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import ConfigError, OutputDirError, TiwmError
@@ -81,9 +97,19 @@ __all__ = [
 ]
 
 RUN_FORMAT: Final[str] = "tiwm-run-1"
-CHECKPOINT_FORMAT: Final[str] = "tiwm-checkpoint-1"
+#: 2: tensors and plain data only (RNG states included), read with weights_only=True.
+CHECKPOINT_FORMAT: Final[str] = "tiwm-checkpoint-2"
+#: Formats this version refuses with a message to retrain (1 held numpy objects: unpickled unsafely).
+OLD_CHECKPOINT_FORMATS: Final[frozenset[str]] = frozenset({"tiwm-checkpoint-1"})
 CHECKPOINT_DIR: Final[str] = "checkpoints"
 LAST_CHECKPOINT: Final[str] = "last.pt"
+_CHECKPOINT_FILE: Final[re.Pattern[str]] = re.compile(r"epoch-\d{3,}\.pt")
+#: Every field of a checkpoint and its type (checked on load).
+_CHECKPOINT_FIELDS: Final[dict[str, type | tuple[type, ...]]] = {
+    "format": str, "epoch": int, "model": dict, "optimizer": dict, "scheduler": dict, "rng": dict,
+    "intent_target": (dict, type(None)), "metrics": list, "variant": str, "profile": str, "model_config": dict,
+    "train_config": dict,
+}
 
 #: Keys of every metrics.jsonl line. val_* are the MAX protocol on the highest-weight mode
 #: (means over validation samples, metres); "val" holds every protocol's mean and std.
@@ -218,18 +244,37 @@ def lr_factor(step: int, total_steps: int, warmup_steps: int, schedule: str, min
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Read a checkpoint written by `train_variant` (a pickle: load only checkpoints you trust).
+    """Read a checkpoint written by `train_variant`, safely (weights-only; see `tiwm_bench.checkpoint`).
+
+    Returns:
+        The checkpoint: every field of `_CHECKPOINT_FIELDS`, of its type; "model" maps names to
+        tensors and "metrics" holds one dict per epoch up to "epoch".
 
     Raises:
-        OutputDirError: missing, unreadable or not a tiwm checkpoint.
+        OutputDirError: missing, unreadable, not a tiwm checkpoint of `CHECKPOINT_FORMAT` (random
+            bytes, truncated, a foreign pickle, an older format); one line naming the file.
     """
     path = Path(path)
-    try:
-        checkpoint = torch.load(path, map_location=map_location, weights_only=False)
-    except (OSError, RuntimeError, EOFError, ValueError) as exc:
-        raise OutputDirError(f"{path}: cannot read checkpoint ({exc})") from None
-    if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
-        raise OutputDirError(f"{path}: not a tiwm training checkpoint")
+    what = "tiwm training checkpoint"
+    checkpoint = load_plain_file(path, what, map_location)
+    found = checkpoint.get("format")
+    if found in OLD_CHECKPOINT_FORMATS:
+        raise OutputDirError(f"{path}: a checkpoint of the older, unsafe format {found}, which this version does "
+                             f"not load (it reads {CHECKPOINT_FORMAT}); retrain the run (--overwrite)")
+    if found != CHECKPOINT_FORMAT:
+        raise OutputDirError(f"{path}: not a {what} (format {found!r}, expected {CHECKPOINT_FORMAT!r})")
+    for name, kind in _CHECKPOINT_FIELDS.items():
+        value = checkpoint.get(name)
+        if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+            raise OutputDirError(f"{path}: not a {what} (field {name!r} is missing or not a "
+                                 f"{getattr(kind, '__name__', 'dict or None')})")
+    epoch, metrics = checkpoint["epoch"], checkpoint["metrics"]
+    if epoch < 1 or len(metrics) != epoch or not all(isinstance(line, dict) for line in metrics):
+        raise OutputDirError(f"{path}: not a {what} (epoch {epoch} with {len(metrics)} metrics lines)")
+    for name in ("model", "intent_target"):
+        state = checkpoint[name] or {}
+        if not all(isinstance(value, torch.Tensor) for value in state.values()):
+            raise OutputDirError(f"{path}: not a {what} (field {name!r} holds more than tensors)")
     return checkpoint
 
 
@@ -299,20 +344,19 @@ def _seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def _rng_states() -> dict[str, Any]:
-    states: dict[str, Any] = {"python": random.getstate(), "numpy": np.random.get_state(),
-                              "torch": torch.get_rng_state()}
-    if torch.cuda.is_available():
-        states["cuda"] = torch.cuda.get_rng_state_all()
-    return states
-
-
-def _restore_rng_states(states: dict[str, Any]) -> None:
-    random.setstate(states["python"])
-    np.random.set_state(states["numpy"])
-    torch.set_rng_state(states["torch"])
-    if "cuda" in states and torch.cuda.is_available() and len(states["cuda"]) == torch.cuda.device_count():
-        torch.cuda.set_rng_state_all(states["cuda"])
+def _all_ranks_agree(ctx: _Dist, device: torch.device, failure: TiwmError | None, run_dir: Path) -> None:
+    """Raise `failure` if this rank failed, and an OutputDirError on the other ranks if any failed
+    (under torchrun: instead of leaving them waiting at the next collective). A sync point."""
+    ok = failure is None
+    if ctx.enabled:
+        flag = torch.tensor([0 if ok else 1], dtype=torch.int64, device=device)
+        dist.all_reduce(flag)
+        ok = ok and int(flag.item()) == 0
+    if failure is not None:
+        raise failure
+    if not ok:
+        raise OutputDirError(f"{run_dir}: another process of this torchrun job could not start the run "
+                             "(its error says why)")
 
 
 @contextmanager
@@ -395,12 +439,6 @@ def _validate(model: TIWM, loader: DataLoader, input_size_px: int, device: torch
     }
 
 
-def _checkpoint_bytes(document: dict[str, Any]) -> bytes:
-    buffer = io.BytesIO()
-    torch.save(document, buffer)
-    return buffer.getvalue()
-
-
 def _existing_epochs(run_dir: Path) -> int:
     """Epoch of last.pt (0 if there is none)."""
     last = run_dir / LAST_CHECKPOINT
@@ -410,10 +448,80 @@ def _existing_epochs(run_dir: Path) -> int:
 
 
 def _clear_run(run_dir: Path) -> None:
-    """Delete the files a run writes (and nothing else) from `run_dir`."""
+    """Delete the files a run writes (and nothing else) from `run_dir` (--overwrite): run.json,
+    metrics.jsonl, last.pt and checkpoints/epoch-NNN.pt (checkpoints/ itself once empty)."""
     for name in (RUN_FILE, METRICS_FILE, LAST_CHECKPOINT):
         (run_dir / name).unlink(missing_ok=True)
-    shutil.rmtree(run_dir / CHECKPOINT_DIR, ignore_errors=True)
+    checkpoints = run_dir / CHECKPOINT_DIR
+    if checkpoints.is_dir() and not checkpoints.is_symlink():
+        for path in checkpoints.iterdir():
+            if _CHECKPOINT_FILE.fullmatch(path.name) and path.is_file() and not path.is_symlink():
+                path.unlink()
+        try:
+            checkpoints.rmdir()
+        except OSError:
+            pass  # it holds files of someone else: they stay
+
+
+def _start_run(run_dir: Path, identity: dict[str, Any], plan: str, owned: OwnedWrites,
+               history: list[dict[str, Any]]) -> None:
+    """Rank 0, once every check has passed: clear the old run (plan "clear"), write run.json, make
+    checkpoints/ and, on resume, bring metrics.jsonl up to the checkpoint (it may lag if the last
+    run died in between). What did not exist is registered with `owned`."""
+    if plan == "clear":
+        _clear_run(run_dir)
+    owned.creating(run_dir / RUN_FILE)
+    atomic_write_json(run_dir / RUN_FILE, identity)
+    checkpoints = run_dir / CHECKPOINT_DIR
+    owned.creating(checkpoints)
+    try:
+        checkpoints.mkdir(exist_ok=True)
+    except OSError as exc:
+        raise OutputDirError(f"{checkpoints}: cannot create ({exc.strerror or exc})") from None
+    if history:
+        write_metrics(run_dir, history)
+
+
+def _check_state_keys(name: str, saved: dict[str, Any], current: dict[str, Any]) -> None:
+    """Raise ValueError unless `saved` has the keys of `current` (a fresh object's state_dict)."""
+    if set(saved) != set(current):
+        raise ValueError(f"{name} state has keys {sorted(map(str, saved))}, expected {sorted(map(str, current))}")
+
+
+def _resume_from(path: Path, checkpoint: dict[str, Any], model: TIWM, optimizer: torch.optim.Optimizer,
+                 scheduler: torch.optim.lr_scheduler.LRScheduler, target: IntentTarget | None) -> None:
+    """Load a checkpoint (`load_checkpoint`) into the run's objects and restore the generators.
+
+    Raises:
+        OutputDirError: the checkpoint does not fit this run's model, optimizer or scheduler.
+    """
+    try:
+        model.load_state_dict(checkpoint["model"])
+        saved_optimizer, current_optimizer = checkpoint["optimizer"], optimizer.state_dict()
+        _check_state_keys("optimizer", saved_optimizer, current_optimizer)
+        groups = saved_optimizer["param_groups"]
+        if not isinstance(groups, list) or len(groups) != len(current_optimizer["param_groups"]) or not all(
+                isinstance(group, dict) for group in groups):
+            raise ValueError("optimizer param_groups do not match the run's")
+        for group, current in zip(groups, current_optimizer["param_groups"]):
+            _check_state_keys("optimizer param group", group, current)
+        states = saved_optimizer["state"]
+        if not isinstance(states, dict) or not all(
+                isinstance(state, dict) and all(isinstance(v, torch.Tensor) for v in state.values())
+                for state in states.values()):
+            raise ValueError("optimizer state holds more than tensors")
+        optimizer.load_state_dict(saved_optimizer)
+        saved_scheduler = checkpoint["scheduler"]
+        _check_state_keys("scheduler", saved_scheduler, scheduler.state_dict())
+        if any(fn is not None for fn in saved_scheduler.get("lr_lambdas") or ()):
+            raise ValueError("scheduler lr_lambdas must be None")
+        scheduler.load_state_dict(saved_scheduler)
+        if target is not None:
+            target.load_state_dict(checkpoint["intent_target"])
+        restore_rng_states(checkpoint["rng"])
+    except (RuntimeError, ValueError, KeyError, TypeError, IndexError) as exc:
+        raise OutputDirError(f"{path}: does not fit this run ({one_line(exc)}); pass --overwrite to start over") \
+            from None
 
 
 def _epoch_loader(dataset: Dataset, train: TrainConfig, ctx: _Dist, shuffle: bool, num_workers: int,
@@ -460,7 +568,8 @@ def train_variant(data: str | Path, variant: str | VariantSpec, profile: str | P
 
     Raises:
         ConfigError: unknown variant/profile or a bad option.
-        OutputDirError: `out_dir` holds another run or this run without `resume`/`overwrite`.
+        OutputDirError: `out_dir` holds another run or this run without `resume`/`overwrite`,
+            another process holds its lock, or its last.pt is not a tiwm checkpoint of this run.
         TrainingError: the loss became NaN or infinite (the last good checkpoint stays).
         DatasetError: the dataset cannot be read.
     """
@@ -492,30 +601,28 @@ def train_variant(data: str | Path, variant: str | VariantSpec, profile: str | P
 
     ctx, dev = _setup_distributed(torch.device(device) if device is not None else None)
     try:
-        plan = plan_run_dir(run_dir, identity, resume, overwrite, _existing_epochs)
-        _barrier(ctx)  # every rank has looked before rank 0 changes anything
-        if ctx.is_main:
+        with ExitStack() as stack:
+            failure: TiwmError | None = None
+            owned = OwnedWrites(run_dir, [])  # other ranks write nothing
+            plan = "fresh"
             try:
-                run_dir.mkdir(parents=True, exist_ok=True)
-                (run_dir / CHECKPOINT_DIR).mkdir(exist_ok=True)
-            except OSError as exc:
-                raise OutputDirError(f"{run_dir}: cannot create ({exc.strerror or exc})") from None
-            if plan == "clear":
-                _clear_run(run_dir)
-                (run_dir / CHECKPOINT_DIR).mkdir(exist_ok=True)
-            atomic_write_json(run_dir / RUN_FILE, identity)
-        _barrier(ctx)
-        with _deterministic(dev.type == "cpu"):
-            return _train(train_set, val_set, normalization, spec, prof, train, run_dir, plan == "resume", ctx, dev,
-                          progress, num_workers)
+                if ctx.is_main:  # the one writer holds the lock from here to the end of the run
+                    owned = stack.enter_context(owned_output_dir(run_dir))
+                plan = plan_run_dir(run_dir, identity, resume, overwrite, _existing_epochs)
+            except TiwmError as exc:
+                failure = exc
+            _all_ranks_agree(ctx, dev, failure, run_dir)  # every rank has looked before rank 0 writes
+            with _deterministic(dev.type == "cpu"):
+                return _train(train_set, val_set, normalization, spec, prof, train, run_dir, identity, plan, owned,
+                              ctx, dev, progress, num_workers)
     finally:
         if ctx.initialised_here:
             dist.destroy_process_group()
 
 
 def _train(train_set: Dataset, val_set: Dataset, normalization: dict[str, Any] | None, spec: VariantSpec,
-           prof: Profile, train: TrainConfig, run_dir: Path, resume: bool, ctx: _Dist, device: torch.device,
-           progress: bool, num_workers: int) -> RunResult:
+           prof: Profile, train: TrainConfig, run_dir: Path, identity: dict[str, Any], plan: str,
+           owned: OwnedWrites, ctx: _Dist, device: torch.device, progress: bool, num_workers: int) -> RunResult:
     train_loader, sampler, generator = _epoch_loader(train_set, train, ctx, True, num_workers, device)
     base, _ = _base_and_indices(train_set)
     frame_keys = sample_frame_keys(base.scenario_ids, input_frame_indices(base.anchor_frames, base.spec))
@@ -540,18 +647,19 @@ def _train(train_set: Dataset, val_set: Dataset, normalization: dict[str, Any] |
 
     history: list[dict[str, Any]] = []
     start_epoch = 0
-    if resume and (run_dir / LAST_CHECKPOINT).is_file():
-        checkpoint = load_checkpoint(run_dir / LAST_CHECKPOINT, map_location=device)
-        model.load_state_dict(checkpoint["model"])
-        optimizer.load_state_dict(checkpoint["optimizer"])
-        scheduler.load_state_dict(checkpoint["scheduler"])
-        if target is not None:
-            target.load_state_dict(checkpoint.get("intent_target"))
-        _restore_rng_states(checkpoint["rng"])
+    last = run_dir / LAST_CHECKPOINT
+    if plan == "resume" and last.is_file():
+        checkpoint = load_checkpoint(last, map_location=device)
+        _resume_from(last, checkpoint, model, optimizer, scheduler, target)
         history = list(checkpoint["metrics"])
-        start_epoch = int(checkpoint["epoch"])
-        if ctx.is_main:  # metrics.jsonl may lag the checkpoint if the last run died in between
-            write_metrics(run_dir, history)
+        start_epoch = checkpoint["epoch"]
+    failure: TiwmError | None = None
+    if ctx.is_main:  # nothing was written before this point (but the lock)
+        try:
+            _start_run(run_dir, identity, plan, owned, history)
+        except TiwmError as exc:
+            failure = exc
+    _all_ranks_agree(ctx, device, failure, run_dir)
 
     num_parameters = sum(p.numel() for p in model.parameters() if p.requires_grad)
     for epoch in range(start_epoch + 1, train.epochs + 1):
@@ -560,16 +668,19 @@ def _train(train_set: Dataset, val_set: Dataset, normalization: dict[str, Any] |
         history.append(record)
         if ctx.is_main:
             checkpoint = {
-                "format": CHECKPOINT_FORMAT, "epoch": epoch, "model": model.state_dict(),
-                "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "rng": _rng_states(),
-                "intent_target": None if target is None else target.state_dict(),
+                "format": CHECKPOINT_FORMAT, "epoch": epoch, "model": plain_state(model.state_dict()),
+                "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "rng": rng_states(),
+                "intent_target": None if target is None else target.state_dict(),  # plain (or None: "online")
                 "metrics": history, "variant": spec.name, "profile": prof.name,
                 "model_config": asdict(prof.model), "train_config": asdict(train),
             }
-            data_bytes = _checkpoint_bytes(checkpoint)
+            data_bytes = checkpoint_bytes(checkpoint)
+            for path in (run_dir / CHECKPOINT_DIR / checkpoint_name(epoch), last, run_dir / METRICS_FILE):
+                owned.creating(path)  # a no-op once kept, or for files that exist
             atomic_write_bytes(run_dir / CHECKPOINT_DIR / checkpoint_name(epoch), data_bytes)
-            atomic_write_bytes(run_dir / LAST_CHECKPOINT, data_bytes)
+            atomic_write_bytes(last, data_bytes)
             write_metrics(run_dir, history)
+            owned.keep()  # the run can now be resumed: a later failure removes nothing
         _barrier(ctx)
     if not history:
         raise OutputDirError(f"{run_dir}: the run has no finished epoch")

@@ -1,10 +1,12 @@
 """Build a dataset from a source: parts in parallel, atomic files, resumable, byte-reproducible.
 
-While a build runs, `DIR/_build/` holds `config.json` (what is being built) and one
-`parts/part-NNNNN.json` per completed part, written by the worker after that part's five table files
-are in place. A re-run of the same build verifies those parts' checksums, keeps them, deletes any
-other part or temp file, and builds the rest; `manifest.json` is written last and `_build/` removed.
-Every byte depends only on the config, so an interrupted-then-resumed build equals an uninterrupted one.
+While a build runs, it holds the lock of DIR (locking.py: a second build, raster or export into DIR
+is refused), `DIR/_build/` holds `config.json` (what is being built) and one `parts/part-NNNNN.json`
+per completed part, written by the worker after that part's five table files are in place. A re-run
+of the same build verifies those parts' checksums, keeps them, deletes any other part or temp file,
+and builds the rest; `manifest.json` is written last and `_build/` removed. A build that fails
+deletes only the unfinished files of the parts it was building. Every byte depends only on the
+config, so an interrupted-then-resumed build equals an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -19,17 +21,31 @@ from typing import Any, Final
 
 from tqdm import tqdm
 
-from tiwm_data.dataset import BUILD_DIR_NAME, DATASET_FORMAT, MANIFEST_NAME, make_manifest, open_dataset
+from tiwm_data.dataset import (
+    BUILD_DIR_NAME,
+    DATASET_FORMAT,
+    MANIFEST_NAME,
+    MARKER_FILE_PATTERN,
+    PART_FILE_PATTERN,
+    RASTERS_DIR_NAME,
+    RASTERS_TREE,
+    make_manifest,
+    open_dataset,
+)
 from tiwm_data.errors import ConfigError, OutputDirError, TiwmError
 from tiwm_data.executors import Executor, get_executor
+from tiwm_data.locking import directory_entries, exclusive_lock
 from tiwm_data.schema import SCHEMA_VERSION, TABLE_NAMES
 from tiwm_data.sources import ScenarioSource
 from tiwm_data.tables import scenarios_to_tables
 from tiwm_data.writer import (
     FileRecord,
+    OwnedTree,
     atomic_write_json,
+    discard_unfinished,
     is_temp_name,
     json_bytes,
+    part_file_name,
     sha256_file,
     write_parquet_part,
 )
@@ -37,8 +53,14 @@ from tiwm_data.writer import (
 BUILD_FORMAT: Final[str] = "tiwm-build"
 _STATE_NAME: Final[str] = "config.json"
 _PARTS_DIR: Final[str] = "parts"
-_PART_FILE = re.compile(r"part-(\d{5})\.parquet")
-_MARKER_FILE = re.compile(r"part-(\d{5})\.json")
+_BUILD_TREE: Final[OwnedTree] = OwnedTree(re.compile(re.escape(_STATE_NAME)),
+                                          {re.compile(_PARTS_DIR): OwnedTree(MARKER_FILE_PATTERN)})
+#: Everything a build (and the raster cache) writes in a dataset directory: --overwrite deletes only this.
+_DATASET_TREE: Final[OwnedTree] = OwnedTree(re.compile(re.escape(MANIFEST_NAME)), {
+    re.compile("|".join(TABLE_NAMES)): OwnedTree(PART_FILE_PATTERN),
+    re.compile(re.escape(BUILD_DIR_NAME)): _BUILD_TREE,
+    re.compile(RASTERS_DIR_NAME): RASTERS_TREE,
+})
 
 
 #: What a build does with a part whose input is bad: stop, or write it empty and list it.
@@ -147,30 +169,11 @@ def _read_json(path: Path) -> Any:
         return None
 
 
-def _is_tiwm_owned(root: Path) -> bool:
-    """Whether every entry under root is one tiwm writes (so --overwrite may delete it)."""
-    known = {MANIFEST_NAME, BUILD_DIR_NAME, *TABLE_NAMES}
-    for entry in root.iterdir():
-        if is_temp_name(entry.name):
-            continue
-        if entry.name not in known or (entry.name == BUILD_DIR_NAME and not entry.is_dir()):
-            return False
-        if entry.name in TABLE_NAMES:
-            if not entry.is_dir():
-                return False
-            for item in entry.iterdir():
-                if not (item.is_file() and (_PART_FILE.fullmatch(item.name) or is_temp_name(item.name))):
-                    return False
-    return True
-
-
-def _wipe(root: Path) -> None:
-    """Delete what a tiwm build wrote under root (callers check `_is_tiwm_owned` first)."""
-    for entry in root.iterdir():
-        if entry.is_dir() and not entry.is_symlink():
-            shutil.rmtree(entry)
-        else:
-            entry.unlink()
+def _remove_build_dir(root: Path) -> None:
+    """Delete `_build/` once the manifest is written, unless it holds something we did not write."""
+    build_dir = root / BUILD_DIR_NAME
+    if build_dir.is_dir() and not build_dir.is_symlink() and _BUILD_TREE.foreign_entry(build_dir) is None:
+        shutil.rmtree(build_dir, ignore_errors=True)
 
 
 def _inspect_out_dir(root: Path, state: dict[str, Any]) -> tuple[str, str]:
@@ -213,24 +216,20 @@ def _inspect_out_dir(root: Path, state: dict[str, Any]) -> tuple[str, str]:
     return "foreign", "it is not a tiwm dataset or build"
 
 
-def _prepare_out_dir(root: Path, state: dict[str, Any], overwrite: bool) -> str:
-    """Make the output directory ready: returns "fresh", "resume" or "complete".
-
-    Raises OutputDirError for a directory we must not write into, or (with overwrite) must not
-    delete: --overwrite removes only what tiwm wrote, never a foreign manifest or files.
-    """
+def _out_dir_kind(root: Path, state: dict[str, Any]) -> tuple[str, str]:
+    """`_inspect_out_dir`, plus "fresh" for a missing or empty directory; reads only."""
     if root.exists() and not root.is_dir():
         raise OutputDirError(f"{root}: exists and is not a directory")
     try:
-        root.mkdir(parents=True, exist_ok=True)
-        empty = not any(root.iterdir())
+        empty = not directory_entries(root)
     except OSError as exc:
-        raise OutputDirError(f"{root}: cannot create or read the output directory ({exc.strerror or exc})") from None
-    if empty:
-        return "fresh"
-    kind, description = _inspect_out_dir(root, state)
-    if kind in ("complete", "resume"):
-        return kind
+        raise OutputDirError(f"{root}: cannot read the output directory ({exc.strerror or exc})") from None
+    return ("fresh", "is empty") if empty else _inspect_out_dir(root, state)
+
+
+def _refuse(root: Path, kind: str, description: str, overwrite: bool) -> None:
+    """Raise OutputDirError unless a directory of this kind may be replaced (with --overwrite, and
+    only if it holds nothing but what tiwm writes: never a foreign manifest or files)."""
     if not overwrite:
         hint = {
             "foreign": "choose an empty or new --out",
@@ -239,18 +238,29 @@ def _prepare_out_dir(root: Path, state: dict[str, Any], overwrite: bool) -> str:
         raise OutputDirError(f"{root}: directory is not empty and {description}; {hint}")
     if kind == "foreign":
         raise OutputDirError(f"{root}: {description}; refusing to delete it even with --overwrite")
-    if not _is_tiwm_owned(root):
+    foreign = _DATASET_TREE.foreign_entry(root)
+    if foreign is not None:
         raise OutputDirError(
-            f"{root}: holds files tiwm did not write; refusing to delete them even with --overwrite"
+            f"{root}: holds {foreign.relative_to(root)}, which tiwm did not write; refusing to delete the "
+            "directory even with --overwrite"
         )
+
+
+def _prepare_out_dir(root: Path, state: dict[str, Any], overwrite: bool) -> str:
+    """Make the locked output directory ready: returns "fresh", "resume" or "complete"."""
+    kind, description = _out_dir_kind(root, state)
+    if kind in ("fresh", "complete", "resume"):
+        return kind
+    _refuse(root, kind, description, overwrite)
     try:
-        _wipe(root)
+        _DATASET_TREE.delete_contents(root)
     except OSError as exc:
         raise OutputDirError(f"{root}: cannot delete the old dataset ({exc.strerror or exc})") from None
     return "fresh"
 
 
 def _verified_marker(root: Path, path: Path, part_index: int) -> PartResult | None:
+    """The marker's result if its five files are the ones of our layout, with the recorded bytes."""
     data = _read_json(path)
     try:
         result = PartResult.from_dict(data)
@@ -258,23 +268,30 @@ def _verified_marker(root: Path, path: Path, part_index: int) -> PartResult | No
         return None
     if result.part_index != part_index:
         return None
-    for record in result.files.values():
-        file = root / record.path
-        if not file.is_file() or file.stat().st_size != record.num_bytes or sha256_file(file) != record.sha256:
+    for name, record in result.files.items():
+        file = root / name / part_file_name(part_index)
+        if record.path != f"{name}/{file.name}" or file.is_symlink() or not file.is_file():
+            return None  # a marker can only vouch for the part file of its own position
+        if file.stat().st_size != record.num_bytes or sha256_file(file) != record.sha256:
             return None
     return result
 
 
 def _collect_completed(root: Path, num_parts: int) -> dict[int, PartResult]:
-    """Verified completed parts; deletes every other part file, marker and temp file tiwm wrote."""
+    """Verified completed parts of an interrupted build of this config (the directory is locked);
+    deletes that build's other part files, markers and temp files."""
     markers_dir = root / BUILD_DIR_NAME / _PARTS_DIR
     done: dict[int, PartResult] = {}
     if markers_dir.is_dir():
         for marker in sorted(markers_dir.iterdir()):
-            match = _MARKER_FILE.fullmatch(marker.name)
-            result = None
-            if match and int(match.group(1)) < num_parts:
-                result = _verified_marker(root, marker, int(match.group(1)))
+            if marker.is_symlink() or not marker.is_file():
+                continue
+            if not MARKER_FILE_PATTERN.fullmatch(marker.name):
+                if is_temp_name(marker.name):
+                    marker.unlink()
+                continue  # not ours: left alone (and then _build/ is left in place too)
+            part_index = int(marker.name[5:10])
+            result = _verified_marker(root, marker, part_index) if part_index < num_parts else None
             if result is None:
                 marker.unlink()
             else:
@@ -285,7 +302,7 @@ def _collect_completed(root: Path, num_parts: int) -> dict[int, PartResult]:
         if not table_dir.is_dir():
             continue
         for item in table_dir.iterdir():
-            owned = _PART_FILE.fullmatch(item.name) or is_temp_name(item.name)
+            owned = PART_FILE_PATTERN.fullmatch(item.name) or is_temp_name(item.name)
             if owned and item.is_file() and f"{name}/{item.name}" not in keep:
                 item.unlink()
     for directory in (root, root / BUILD_DIR_NAME):
@@ -336,9 +353,22 @@ def build_dataset(
             "on_error": on_error,
         }
     )
+    # A first, read-only look: a foreign directory is refused before a lock file is put in it. The
+    # rest is decided under the lock (a running build's directory must give "in use", not its state).
+    kind, description = _out_dir_kind(root, state)
+    if kind == "foreign":
+        _refuse(root, kind, description, overwrite)
+    with exclusive_lock(root):
+        return _build_locked(source, root, state, runner, overwrite, progress, on_error)
+
+
+def _build_locked(source: ScenarioSource, root: Path, state: dict[str, Any], runner: Executor, overwrite: bool,
+                  progress: bool, on_error: str) -> BuildResult:
+    """`build_dataset` once this process holds the lock of `root`."""
+    num_parts = state["num_parts"]
     status = _prepare_out_dir(root, state, overwrite)
     if status == "complete":
-        shutil.rmtree(root / BUILD_DIR_NAME, ignore_errors=True)
+        _remove_build_dir(root)
         dataset = open_dataset(root)
         return BuildResult(root, dataset.manifest, 0, dataset.num_parts, True)
     try:
@@ -356,7 +386,8 @@ def build_dataset(
         total=num_parts, initial=reused, unit="part", desc="build", file=sys.stderr,
         disable=not progress, dynamic_ncols=True,
     )
-    results = runner.map_unordered(build_part, ((source, k, str(root), on_error) for k in todo))
+    results = runner.map_unordered(build_part, ((source, k, str(root), on_error) for k in todo),
+                                   label=lambda args: f"part {args[1]}")
     try:
         for result in results:
             done[result.part_index] = result
@@ -366,7 +397,11 @@ def build_dataset(
         close = getattr(results, "close", None)
         if close is not None:
             close()  # waits for running workers, so nothing writes while we clean up
-        completed = len(_collect_completed(root, num_parts))
+        completed = reused + discard_unfinished(
+            todo,
+            lambda k: [*(root / name / part_file_name(k) for name in TABLE_NAMES), _marker_path(root, k)],
+            lambda k: _verified_marker(root, _marker_path(root, k), k) is not None,
+        )
         if isinstance(exc, TiwmError):
             raise type(exc)(
                 f"{exc} (build stopped; {completed} of {num_parts} parts complete in {root}; "
@@ -386,5 +421,5 @@ def build_dataset(
     if skipped:
         manifest["skipped_parts"] = skipped
     atomic_write_json(root / MANIFEST_NAME, manifest)
-    shutil.rmtree(root / BUILD_DIR_NAME)
+    _remove_build_dir(root)
     return BuildResult(root, manifest, len(todo), reused, False)

@@ -1,7 +1,9 @@
 """`tiwm-data`: build, describe, validate, rasterize and draw datasets. A thin layer over library functions.
 
-Exit codes: 0 success; 1 `validate` found problems; 2 bad input (any TiwmError or bad option),
-printed as one line `tiwm-data: error: <message>` on stderr.
+Exit codes: 0 success; 1 `validate` ran and found problems in the dataset (missing, truncated or
+modified parts, unsafe paths, stray files, broken invariants), one line each; 2 bad input or a
+command that cannot run (any TiwmError or bad option: no dataset or manifest to check, a directory
+in use by another command, a dead worker), printed as one line `tiwm-data: error: <message>` on stderr.
 """
 
 from __future__ import annotations
@@ -178,7 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(
         prog=PROG,
         description="Build, describe, validate, rasterize and draw tiwm datasets.",
-        epilog="exit status: 0 ok, 1 validate found problems, 2 bad input or error (one line on stderr)",
+        epilog="exit status: 0 ok, 1 validate found problems in the dataset, 2 bad input or cannot run "
+               "(one line on stderr)",
     )
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 

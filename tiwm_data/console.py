@@ -22,5 +22,8 @@ class OneLineParser(argparse.ArgumentParser):
 def report_error(program: str, exc: TiwmError) -> int:
     """Print a user error as one line on stderr and return the exit code for it."""
     message = " ".join(str(exc).split())
-    print(f"{program}: error: {message}", file=sys.stderr)
+    # one write with its newline: ranks of one torchrun job share stderr, and print() would
+    # write the text and the newline separately (unbuffered stderr), interleaving two messages
+    sys.stderr.write(f"{program}: error: {message}\n")
+    sys.stderr.flush()
     return EXIT_ERROR

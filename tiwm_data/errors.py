@@ -32,3 +32,7 @@ class OutputDirError(TiwmError):
 
 class SourceError(TiwmError):
     """A source file (nuPlan log, map) cannot be read."""
+
+
+class WorkerDiedError(TiwmError):
+    """A worker process died abruptly (a signal such as the OOM killer's SIGKILL), not by an error of ours."""

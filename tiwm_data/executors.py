@@ -14,9 +14,10 @@ import signal
 import sys
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Final, Protocol, TypeVar
 
-from tiwm_data.errors import ConfigError
+from tiwm_data.errors import ConfigError, WorkerDiedError
 
 R = TypeVar("R")
 
@@ -29,13 +30,16 @@ class Executor(Protocol):
     """Runs `fn(*args)` for every args tuple and yields the results in completion order.
 
     If a task raises, the exception propagates from the iterator; closing the iterator (or leaving
-    the loop) cancels tasks not yet started and waits for running ones, so no task outlives it.
+    the loop) cancels tasks not yet started and waits for running ones, so no task outlives it. A
+    worker that dies (a signal, the OOM killer) is a WorkerDiedError naming the tasks it may have
+    been running, each described by `label(args)`.
     """
 
     name: str
     workers: int
 
-    def map_unordered(self, fn: Callable[..., R], tasks: Iterable[tuple[Any, ...]]) -> Iterator[R]:
+    def map_unordered(self, fn: Callable[..., R], tasks: Iterable[tuple[Any, ...]], *,
+                      label: Callable[[tuple[Any, ...]], str] | None = None) -> Iterator[R]:
         ...
 
 
@@ -45,7 +49,8 @@ class SequentialExecutor:
     name = "sequential"
     workers = 1
 
-    def map_unordered(self, fn: Callable[..., R], tasks: Iterable[tuple[Any, ...]]) -> Iterator[R]:
+    def map_unordered(self, fn: Callable[..., R], tasks: Iterable[tuple[Any, ...]], *,
+                      label: Callable[[tuple[Any, ...]], str] | None = None) -> Iterator[R]:
         for args in tasks:
             yield fn(*args)
 
@@ -84,33 +89,51 @@ class LocalProcessExecutor:
     def __init__(self, workers: int | None = None) -> None:
         self.workers = validate_workers(workers)
 
-    def map_unordered(self, fn: Callable[..., R], tasks: Iterable[tuple[Any, ...]]) -> Iterator[R]:
+    def map_unordered(self, fn: Callable[..., R], tasks: Iterable[tuple[Any, ...]], *,
+                      label: Callable[[tuple[Any, ...]], str] | None = None) -> Iterator[R]:
         pending_args = iter(tasks)
         context = multiprocessing.get_context("spawn")
         pool = ProcessPoolExecutor(
             max_workers=self.workers, mp_context=context, initializer=_init_worker,
             initargs=(os.getpid(),),
         )
-        in_flight: set[Future[R]] = set()
+        in_flight: dict[Future[R], tuple[Any, ...]] = {}
         try:
             def refill() -> None:
                 while len(in_flight) < self.workers:
                     args = next(pending_args, None)
                     if args is None:
                         return
-                    in_flight.add(pool.submit(fn, *args))
+                    in_flight[pool.submit(fn, *args)] = args
 
             refill()
             while in_flight:
                 done, _ = wait(in_flight, return_when=FIRST_COMPLETED)
                 for future in done:
-                    in_flight.discard(future)
-                    yield future.result()
+                    try:
+                        result = future.result()
+                    except BrokenProcessPool:
+                        raise _worker_died(fn, list(in_flight.values()), label) from None
+                    del in_flight[future]
+                    yield result
                 refill()
         finally:
             for future in in_flight:
                 future.cancel()
             pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _worker_died(fn: Callable[..., Any], running: list[tuple[Any, ...]],
+                 label: Callable[[tuple[Any, ...]], str] | None) -> WorkerDiedError:
+    # The pool cannot say which worker died, nor why: every task that was running is named.
+    def describe(args: tuple[Any, ...]) -> str:
+        return label(args) if label is not None else f"{getattr(fn, '__name__', 'task')}{args!r}"[:120]
+
+    names = ", ".join(describe(args) for args in running)
+    return WorkerDiedError(
+        f"a worker process died while running {names} (killed by a signal, e.g. by the OOM killer when "
+        "memory ran out); re-run to resume, with fewer --workers if memory is short"
+    )
 
 
 def validate_workers(workers: int | None) -> int:

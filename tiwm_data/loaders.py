@@ -78,12 +78,19 @@ class RasterSampleDataset(TorchDataset):
         self.config = config if config is not None else RasterConfig()
         self.spec = spec
         dataset = open_dataset(self.path)
-        cache = open_raster_cache(dataset, self.config) if source != "onthefly" else None
+        cache = open_raster_cache(dataset, self.config, spec) if source != "onthefly" else None
         if source == "cache" and cache is None:
             raise DatasetError(f"{self.path}: no raster cache for layout {self.config.layout} "
                                f"(config {self.config.config_hash()[:12]}); run `tiwm-data raster {self.path}`")
         self.source = "cache" if cache is not None else "onthefly"
         self._cache = cache
+        # Every file a worker will read is checked here, in the main process: a corrupt part is one
+        # clean error before training starts, not an exception inside a DataLoader worker (workers
+        # forked from this process do not hash again).
+        if cache is not None:
+            cache.verify()
+        else:
+            dataset.verify()
         self._parts_in_memory = parts_in_memory
         self._float = float_rasters or self.config.layout != "tiwm6"
         if packed and (self._float or self.config.shape[-1] % 8):
@@ -135,12 +142,29 @@ class RasterSampleDataset(TorchDataset):
         frames = self.input_frames(index)
         sid = self.scenario_ids[index]
         if self.source == "cache":
-            blobs = [state["blobs"][state["index"][(sid, int(f))]] for f in frames]
-            if self._packed:
-                return packed_frames(blobs, self._cache.frame_shape)
-            return decode_frames(blobs, self._cache.encoding, self._cache.frame_shape)
+            return self._cached_rasters(state, sid, frames)
         rasters = self._rasterizer(state, int(self.parts[index]), sid).frames(frames)
         return np.packbits(rasters, axis=-1) if self._packed else rasters
+
+    def _cached_rasters(self, state: dict[str, Any], scenario_id: str, frames: np.ndarray) -> np.ndarray:
+        cache = self._cache
+        positions = []
+        for frame in frames:
+            position = state["index"].get((scenario_id, int(frame)))
+            if position is None:
+                raise DatasetError(f"{cache.path}: raster cache has no frame {int(frame)} of scenario "
+                                   f"{scenario_id!r}; re-run `tiwm-data raster --overwrite`")
+            positions.append(position)
+        blobs = [state["blobs"][p] for p in positions]
+        try:
+            if self._packed:
+                return packed_frames(blobs, cache.frame_shape)
+            return decode_frames(blobs, cache.encoding, cache.frame_shape)
+        except (OSError, ValueError) as exc:  # zstd: corrupt or wrong-size frame (its checksum matched)
+            file = cache.part_of_blob(positions[0])  # one scenario: all its frames are in one part
+            raise DatasetError(f"{file}: a raster of scenario {scenario_id!r} (frames {frames.tolist()}) does "
+                               f"not decode ({' '.join(str(exc).split())}); re-run `tiwm-data raster "
+                               "--overwrite`") from None
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         if not 0 <= index < len(self):

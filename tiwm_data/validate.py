@@ -13,7 +13,6 @@ from typing import Any, Final
 
 import polars as pl
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from tiwm_data.constants import (
     AGENT_CATEGORIES,
@@ -26,10 +25,11 @@ from tiwm_data.constants import (
     TRAFFIC_LIGHT_STATUSES,
     TURN_TYPES,
 )
-from tiwm_data.dataset import Dataset, content_hash, open_dataset
-from tiwm_data.errors import SchemaError
+from tiwm_data.dataset import MANIFEST_NAME, Dataset, load_dataset
+from tiwm_data.errors import DatasetError, SchemaError
+from tiwm_data.locking import directory_entries
 from tiwm_data.schema import SCHEMA_VERSION, TABLE_NAMES, load_schema, validate_table
-from tiwm_data.writer import META_TABLE_KEY, META_VERSION_KEY, FileRecord, sha256_file
+from tiwm_data.writer import META_TABLE_KEY, META_VERSION_KEY
 
 #: Stop listing problems after this many; the count of the rest is still reported.
 MAX_PROBLEMS: Final[int] = 100
@@ -222,26 +222,21 @@ class _PartChecker:
                       file, column, "not finite")
 
 
-def _read_part_file(report: ValidationReport, dataset: Dataset, table: str, record: FileRecord) -> pa.Table | None:
+def _read_part_file(report: ValidationReport, dataset: Dataset, table: str, part_index: int) -> pa.Table | None:
     """Read and check one part file (checksum, footer, rows, schema); None if it cannot be trusted."""
-    file = dataset.path / record.path
+    file = dataset.path / dataset.part_records(table)[part_index].path
     report.num_files += 1
-    if sha256_file(file) != record.sha256:
-        report.add(f"{file}: sha256 differs from manifest.json (file modified or corrupted)")
-        return None
     try:
-        table_data = pq.read_table(file)
-    except (pa.ArrowException, OSError) as exc:
-        report.add(f"{file}: not a readable Parquet file ({exc})")
+        table_data = dataset.read_file(table, part_index, recheck=True)
+    except DatasetError as exc:
+        report.add(str(exc))
         return None
     metadata = table_data.schema.metadata or {}
     if metadata.get(META_TABLE_KEY) != table.encode():
         report.add(f"{file}: footer key tiwm.table is {metadata.get(META_TABLE_KEY)!r}, expected {table!r}")
-    version = (metadata.get(META_VERSION_KEY) or b"").decode()
+    version = (metadata.get(META_VERSION_KEY) or b"").decode(errors="replace")
     if version.split(".")[:1] != SCHEMA_VERSION.split(".")[:1]:
         report.add(f"{file}: footer key tiwm.schema_version is {version!r}, expected {SCHEMA_VERSION}")
-    if table_data.num_rows != record.num_rows:
-        report.add(f"{file}: {table_data.num_rows} rows, manifest.json records {record.num_rows}")
     try:
         validate_table(table, table_data, str(file))
     except SchemaError as exc:
@@ -250,35 +245,47 @@ def _read_part_file(report: ValidationReport, dataset: Dataset, table: str, reco
     return table_data
 
 
+def _check_stray_files(report: ValidationReport, dataset: Dataset) -> None:
+    """Files in a table directory that the manifest does not list: `*.parquet` globs would read them."""
+    for name in TABLE_NAMES:
+        listed = {dataset.path / record.path for record in dataset.part_records(name)}
+        table_dir = dataset.path / name
+        if table_dir.is_symlink():
+            continue  # where it leads is not ours to list; its part paths were checked already
+        for entry in directory_entries(table_dir):
+            if entry not in listed:
+                report.add(f"{entry}: not listed in {MANIFEST_NAME} (a stray file; readers that glob "
+                           f"{name}/*.parquet would read it): delete it")
+
+
 def validate_dataset(path: str | Path) -> ValidationReport:
     """Check everything a reader relies on; returns a report listing every problem found.
 
-    Raises DatasetError / SchemaError if the directory cannot be opened as a dataset at all
-    (no or foreign manifest, incompatible schema version, missing or truncated part file).
+    Raises DatasetError / SchemaError only if there is no manifest to check against (no directory, no
+    or a foreign or unparsable manifest, incompatible schema version): `tiwm-data validate` exits 2
+    for those and 1 for a report with problems (missing, truncated or modified parts, unsafe paths,
+    stray files, broken invariants).
     """
-    dataset = open_dataset(path)
+    dataset, manifest_problems = load_dataset(path)
     report = ValidationReport(dataset.path, content_hash=dataset.content_hash)
-    manifest = dataset.manifest
-    records = {name: dataset.part_records(name) for name in TABLE_NAMES}
-    ordered = [record for name in TABLE_NAMES for record in records[name]]
-    if content_hash(ordered) != dataset.content_hash:
-        report.add(f"{dataset.path / 'manifest.json'}: field content_hash does not match the part checksums")
+    unreadable: set[int] = set()
+    for problem in manifest_problems:
+        report.add(problem.message)
+        if problem.part_index is not None:
+            unreadable.add(problem.part_index)
     for name in TABLE_NAMES:
-        total = sum(r.num_rows for r in records[name])
-        report.num_rows[name] = total
-        if total != manifest["tables"][name].get("num_rows"):
-            report.add(f"{dataset.path / 'manifest.json'}: field tables.{name}.num_rows is not the sum of its parts")
-    if report.num_rows["scenarios"] != dataset.num_scenarios:
-        report.add(f"{dataset.path / 'manifest.json'}: field num_scenarios differs from the scenarios rows")
+        report.num_rows[name] = sum(r.num_rows for r in dataset.part_records(name))
+    _check_stray_files(report, dataset)
 
     checker = _PartChecker(report)
     for part_index in range(dataset.num_parts):
+        if part_index in unreadable:
+            continue  # never opened: its path is unsafe or its file is missing or of another size
         tables: dict[str, pa.Table] = {}
         files: dict[str, str] = {}
         for name in TABLE_NAMES:
-            record = records[name][part_index]
-            files[name] = str(dataset.path / record.path)
-            table = _read_part_file(report, dataset, name, record)
+            files[name] = str(dataset.path / dataset.part_records(name)[part_index].path)
+            table = _read_part_file(report, dataset, name, part_index)
             if table is not None:
                 tables[name] = table
         if len(tables) == len(TABLE_NAMES):
@@ -289,12 +296,9 @@ def validate_dataset(path: str | Path) -> ValidationReport:
 
 def _check_raster_caches(report: ValidationReport, dataset: Dataset) -> None:
     """Raster caches inside the dataset: intact parts, matching config hash, made from this dataset."""
-    from tiwm_data.raster_cache import CACHE_MANIFEST, find_raster_caches  # rasterizer only when needed
+    from tiwm_data.raster_cache import validate_raster_caches  # rasterizer only when needed
 
-    for cache in find_raster_caches(dataset):
-        for problem in cache.validate():
-            report.add(problem)
-        if cache.manifest["dataset_content_hash"] != dataset.content_hash:
-            report.add(f"{cache.path / CACHE_MANIFEST}: field dataset_content_hash is not this dataset's "
-                       "(stale cache: re-run `tiwm-data raster --overwrite`)")
-        report.raster_caches.append(cache.path.name)
+    names, problems = validate_raster_caches(dataset)
+    for problem in problems:
+        report.add(problem)
+    report.raster_caches.extend(names)

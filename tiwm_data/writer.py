@@ -10,10 +10,12 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
+import shutil
 import sqlite3
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
@@ -21,6 +23,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from tiwm_data.errors import OutputDirError
+from tiwm_data.locking import LOCK_FILE
 from tiwm_data.schema import SCHEMA_VERSION, validate_table
 
 #: Temp files are `.<final name>.tmp-<pid>`; a resumed build deletes leftovers.
@@ -53,6 +56,75 @@ class FileRecord:
 
 def is_temp_name(name: str) -> bool:
     return name.startswith(".") and TEMP_MARKER in name
+
+
+@dataclass(frozen=True)
+class OwnedTree:
+    """The names tiwm writes in a directory, so that deleting it can be limited to what we wrote.
+
+    Attributes:
+        files: pattern of the file names written there (temp files and the lock file always count).
+        dirs: pattern of a subdirectory's name -> what is written in it.
+    """
+
+    files: re.Pattern[str] = re.compile(r"(?!)")  # matches nothing
+    dirs: Mapping[re.Pattern[str], OwnedTree] = field(default_factory=dict)
+
+    def foreign_entry(self, directory: Path) -> Path | None:
+        """The first entry under `directory` that tiwm does not write there (None: all are ours).
+
+        A symlink is never ours: deleting through it could reach anything.
+        """
+        for entry in sorted(directory.iterdir()):
+            name = entry.name
+            if entry.is_symlink():
+                return entry
+            if entry.is_dir():
+                subtree = next((tree for pattern, tree in self.dirs.items() if pattern.fullmatch(name)), None)
+                found = entry if subtree is None else subtree.foreign_entry(entry)
+            else:
+                ours = entry.is_file() and (self.files.fullmatch(name) or is_temp_name(name) or name == LOCK_FILE)
+                found = None if ours else entry
+            if found is not None:
+                return found
+        return None
+
+    def delete_contents(self, directory: Path) -> None:
+        """Delete every entry of `directory` but its lock file (callers check `foreign_entry` first)."""
+        for entry in directory.iterdir():
+            if entry.name == LOCK_FILE:
+                continue  # held by this process: deleting it would let a second holder in
+            if entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
+
+
+def discard_unfinished(parts: list[int], files_of: Callable[[int], list[Path]],
+                       is_complete: Callable[[int], bool]) -> int:
+    """After a failed run: for each of `parts` (those this run was writing) that `is_complete` does
+    not vouch for, delete `files_of(part)` (its files and its marker) and their temp files.
+
+    Returns how many of `parts` did complete. Nothing else is touched: parts reused from an earlier
+    run and every other name stay, so a failing run never deletes what it did not write.
+    """
+    completed = 0
+    for part in parts:
+        if is_complete(part):
+            completed += 1
+            continue
+        for file in files_of(part):
+            for path in [file, *temp_files(file)]:
+                if path.is_file() and not path.is_symlink():
+                    path.unlink()
+    return completed
+
+
+def temp_files(path: Path) -> list[Path]:
+    """The temp files of `path` (one of our part or marker names) left by any writer: `.<name>.tmp-<pid>`."""
+    if not path.parent.is_dir():
+        return []
+    return sorted(path.parent.glob(f".{path.name}{TEMP_MARKER}*"))
 
 
 def temp_path(path: Path) -> Path:

@@ -13,7 +13,8 @@ from typing import Final
 
 from tiwm_data.errors import SourceError
 
-__all__ = ["TABLES", "READ_COLUMNS", "TOKEN_BYTES", "check_schema", "create_tables"]
+__all__ = ["NULLABLE_COLUMNS", "TABLES", "READ_COLUMNS", "TOKEN_BYTES", "check_schema", "check_values",
+           "create_tables"]
 
 #: nuPlan tokens are 8 random bytes; in Python they appear as 16 hex characters.
 TOKEN_BYTES: Final[int] = 8
@@ -81,6 +82,18 @@ READ_COLUMNS: Final[dict[str, tuple[str, ...]]] = {
     "traffic_light_status": ("lidar_pc_token", "lane_connector_id", "status"),
 }
 
+#: The columns of READ_COLUMNS that may be NULL (a lidar_pc outside every scene, a scene without a
+#: name); every other read column must hold a value of its declared type (`check_values`).
+NULLABLE_COLUMNS: Final[frozenset[tuple[str, str]]] = frozenset({("lidar_pc", "scene_token"), ("scene", "name")})
+
+#: SQLite storage classes (`typeof`) a column may hold, by the first word of its type in TABLES.
+_STORAGE_CLASSES: Final[dict[str, tuple[str, ...]]] = {
+    "BLOB": ("blob",), "INTEGER": ("integer",), "FLOAT": ("real", "integer"), "VARCHAR": ("text",), "TEXT": ("text",),
+}
+_DECLARED: Final[dict[tuple[str, str], str]] = {
+    (table, name): sql_type.split("(")[0].split()[0] for table, columns in TABLES.items() for name, sql_type in columns
+}
+
 
 def create_tables(connection: sqlite3.Connection) -> None:
     """Create every table of `TABLES` (empty) in `connection`."""
@@ -100,3 +113,34 @@ def check_schema(connection: sqlite3.Connection, where: str) -> None:
         if missing:
             raise SourceError(f"{where}: table {table!r} lacks column {missing[0]!r} "
                               f"(has {', '.join(sorted(columns))})")
+
+
+def check_values(connection: sqlite3.Connection, where: str, tables: tuple[str, ...] | None = None) -> None:
+    """Raise SourceError naming `where` (the file), the table, column and row (token, or rowid) of the first
+    value in a read column of `tables` (default: all of READ_COLUMNS) that is NULL (outside NULLABLE_COLUMNS),
+    not of its declared type, or an infinite float (SQLite stores NaN as NULL).
+
+    One scan per table; the values are tested with `typeof` in SQL, so no text is decoded here.
+    """
+    for table in READ_COLUMNS if tables is None else tables:
+        columns = READ_COLUMNS[table]
+        allowed = [_STORAGE_CLASSES[_DECLARED[(table, c)]] + (("null",) if (table, c) in NULLABLE_COLUMNS else ())
+                   for c in columns]
+        infinite = [f'"{c}" IN (9e999, -9e999)' if _DECLARED[(table, c)] == "FLOAT" else "0" for c in columns]
+        wrong = [f'typeof("{c}") NOT IN ({", ".join(repr(k) for k in kinds)})' for c, kinds in zip(columns, allowed)]
+        has_token = any(info[1] == "token" for info in connection.execute(f'PRAGMA table_info("{table}")'))
+        token = """CASE typeof("token") WHEN 'blob' THEN lower(hex("token")) END""" if has_token else "NULL"
+        row = connection.execute(
+            f"""SELECT rowid, {token}, {", ".join(f'typeof("{c}")' for c in columns)}, {", ".join(infinite)}
+                FROM "{table}" WHERE {" OR ".join(wrong + infinite)} LIMIT 1""").fetchone()
+        if row is None:
+            continue
+        at = f"in the row with token {row[1]}" if row[1] is not None else f"in rowid {row[0]}"
+        kinds, infinities = row[2:2 + len(columns)], row[2 + len(columns):]
+        for column, kind, ok, is_infinite in zip(columns, kinds, allowed, infinities):
+            field = f"{where}: table {table!r} column {column!r}"
+            if kind not in ok:
+                raise SourceError(f"{field} is NULL {at}" if kind == "null" else
+                                  f"{field} holds a {kind} {at}, expected {' or '.join(k for k in ok if k != 'null')}")
+            if is_infinite:
+                raise SourceError(f"{field} is infinite {at}")

@@ -6,30 +6,42 @@
     OUT/tiwm-export.json                        what nuPlan's files cannot hold: the source dataset's
                                                 content hash, each log's train/val split, each map's
                                                 frame rotation (see `synthetic.log.city_frame_rotation_rad`)
+    OUT/maps/.tiwm-nuplan-export, OUT/splits/<split_dir>/.tiwm-nuplan-export
+                                                markers: these directories were made by an export
 
 The scenarios stream through (one in memory at a time); the map features of each map are merged as
-they come (bounded by the maps, not the dataset). Every file is written atomically, and the export
-refuses a non-empty directory unless `overwrite`, which replaces only the files an export writes.
+they come (bounded by the maps, not the dataset). Every file is written atomically, under the
+exclusive lock of OUT (`tiwm_data.locking`). The export refuses a non-empty directory unless
+`overwrite`, which replaces only what an export wrote: maps/ and splits/<split_dir>/ are deleted only
+when they carry the marker, so a real nuPlan root (or any other tree) is refused, never emptied. Every
+name that becomes a path (split_dir, log and map names, map versions, scenario ids) must be a safe
+file name (`tiwm_data.safe_paths`) and stay inside OUT.
 """
 
 from __future__ import annotations
 
+import json
 import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Final
 
-from tiwm_data.dataset import open_dataset
-from tiwm_data.errors import OutputDirError
+from tiwm_data.dataset import Dataset, open_dataset
+from tiwm_data.errors import ConfigError, DatasetError, OutputDirError
+from tiwm_data.locking import directory_entries, exclusive_lock
 from tiwm_data.nuplan.logs import log_file_name, write_scenario_log
 from tiwm_data.nuplan.maps import write_map_gpkg
-from tiwm_data.scenario import MapFeature
+from tiwm_data.safe_paths import check_name, inside
+from tiwm_data.scenario import MapFeature, Scenario
 from tiwm_data.writer import atomic_write_json
 
-__all__ = ["EXPORT_FILE", "EXPORT_FORMAT", "MAPS_INDEX_FILE", "export_nuplan"]
+__all__ = ["EXPORT_FILE", "EXPORT_FORMAT", "EXPORT_MARKER", "MAPS_INDEX_FILE", "export_nuplan"]
 
 EXPORT_FORMAT: Final[str] = "tiwm-nuplan-export-1"
 EXPORT_FILE: Final[str] = "tiwm-export.json"
+#: Written into maps/ and splits/<split_dir>/ before anything else: `overwrite` deletes only directories
+#: that carry it.
+EXPORT_MARKER: Final[str] = ".tiwm-nuplan-export"
 #: nuPlan's map index (`GPKGMapsDB(map_version="nuplan-maps-v1.0", map_root=...)` reads it).
 MAPS_INDEX_FILE: Final[str] = "nuplan-maps-v1.0.json"
 #: The projected CRS written into every exported map and log (synthetic cities sit at UTM-like
@@ -37,20 +49,52 @@ MAPS_INDEX_FILE: Final[str] = "nuplan-maps-v1.0.json"
 SYNTHETIC_EPSG: Final[int] = 32611
 
 
-def _prepare(out: Path, overwrite: bool, split_dir: str) -> None:
-    if out.exists() and not out.is_dir():
-        raise OutputDirError(f"{out}: exists and is not a directory")
-    if out.is_dir() and any(out.iterdir()):
+def _is_ours(directory: Path) -> bool:
+    marker = directory / EXPORT_MARKER
+    return not directory.is_symlink() and marker.is_file() and not marker.is_symlink()
+
+
+def _refuse_foreign(out: Path, directories: tuple[Path, ...]) -> None:
+    """OutputDirError unless every export directory and document that exists in `out` is an export's."""
+    for directory in directories:
+        if directory.exists() or directory.is_symlink():
+            if not _is_ours(directory):
+                raise OutputDirError(f"{directory}: not written by export-nuplan (no {EXPORT_MARKER}); --overwrite "
+                                     "replaces only an earlier export, so choose another --out")
+    document = out / EXPORT_FILE
+    if document.exists() or document.is_symlink():
+        try:
+            ours = json.loads(document.read_text(encoding="utf-8")).get("format") == EXPORT_FORMAT
+        except (OSError, ValueError, AttributeError):
+            ours = False
+        if document.is_symlink() or not ours:
+            raise OutputDirError(f"{document}: not written by export-nuplan (format is not {EXPORT_FORMAT}); "
+                                 "--overwrite replaces only an earlier export, so choose another --out")
+
+
+def _prepare(out: Path, overwrite: bool, split_dir: str) -> tuple[Path, Path]:
+    """The (logs, maps) directories of the export, created empty with their markers. Call under the lock."""
+    where = f"{out}: export directory"
+    logs_dir = inside(out, f"splits/{split_dir}", where, OutputDirError)  # a symlink out of OUT is refused
+    maps_dir = inside(out, "maps", where, OutputDirError)
+    if directory_entries(out):
         if not overwrite:
             raise OutputDirError(f"{out}: not empty; choose another --out or pass --overwrite")
-        shutil.rmtree(out / "splits" / split_dir, ignore_errors=True)
-        shutil.rmtree(out / "maps", ignore_errors=True)
-        (out / EXPORT_FILE).unlink(missing_ok=True)
-    try:
-        (out / "splits" / split_dir).mkdir(parents=True, exist_ok=True)
-        (out / "maps").mkdir(exist_ok=True)
-    except OSError as exc:
-        raise OutputDirError(f"{out}: cannot create ({exc.strerror or exc})") from None
+        _refuse_foreign(out, (logs_dir, maps_dir))  # all checked before anything is deleted
+        try:
+            for directory in (logs_dir, maps_dir):
+                if directory.exists():
+                    shutil.rmtree(directory)
+            (out / EXPORT_FILE).unlink(missing_ok=True)
+        except OSError as exc:
+            raise OutputDirError(f"{out}: cannot remove the earlier export ({exc.strerror or exc})") from None
+    for directory in (logs_dir, maps_dir):
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputDirError(f"{directory}: cannot create ({exc.strerror or exc})") from None
+        atomic_write_json(directory / EXPORT_MARKER, {"format": EXPORT_FORMAT})
+    return logs_dir, maps_dir
 
 
 def export_nuplan(data: str | Path, out_dir: str | Path, *, split_dir: str = "mini", overwrite: bool = False,
@@ -61,34 +105,59 @@ def export_nuplan(data: str | Path, out_dir: str | Path, *, split_dir: str = "mi
         data: a tiwm dataset directory.
         out_dir: the export root (created).
         split_dir: the directory under OUT/splits the logs go to (nuPlan: mini, trainval, test).
-        overwrite: replace an earlier export in `out_dir`.
+        overwrite: replace an earlier export in `out_dir` (one whose directories carry EXPORT_MARKER).
         on_scenario: called with each scenario id once its log is written (progress).
 
     Returns:
         the tiwm-export.json document.
 
     Raises:
-        OutputDirError: `out_dir` is not empty (and not `overwrite`) or cannot be written.
-        DatasetError: the dataset cannot be read. SourceError / ScenarioError: a scenario or map
-            feature nuPlan's format cannot hold (the message names it).
+        ConfigError: `split_dir` is not a safe directory name.
+        OutputDirError: `out_dir` is not empty (and not `overwrite`), holds directories an export did not
+            write, is locked by another process, or cannot be written.
+        DatasetError: the dataset cannot be read, or a log name, map name, map version or scenario id in
+            it is not a safe file name. SourceError / ScenarioError: a scenario or map feature nuPlan's
+            format cannot hold (the message names it).
     """
+    check_name(split_dir, "--split-dir", ConfigError)
     dataset = open_dataset(data)
     out = Path(out_dir)
-    _prepare(out, overwrite, split_dir)
+    if out.exists() and not out.is_dir():
+        raise OutputDirError(f"{out}: exists and is not a directory")
+    with exclusive_lock(out):
+        logs_dir, maps_dir = _prepare(out, overwrite, split_dir)
+        return _export(dataset, out, logs_dir, maps_dir, split_dir, on_scenario)
+
+
+def _scenario_paths(dataset: Dataset, scenario: Scenario, logs_dir: Path, maps_dir: Path) -> tuple[Path, Path]:
+    """Where a scenario's log and its map go; DatasetError naming the field if a name is not a safe file name."""
+    meta = scenario.meta
+    where = f"{dataset.path}: scenario {meta.scenario_id!r}"
+    for name in ("scenario_id", "log_name", "map_name", "map_version"):
+        check_name(getattr(meta, name), f"{where}: {name}", DatasetError)
+    log_path = inside(logs_dir, f"{log_file_name(scenario)}.db", f"{where}: log file", DatasetError)
+    map_path = inside(maps_dir, f"{meta.map_name}/{meta.map_version}/map.gpkg", f"{where}: map file", DatasetError)
+    return log_path, map_path
+
+
+def _export(dataset: Dataset, out: Path, logs_dir: Path, maps_dir: Path, split_dir: str,
+            on_scenario: Callable[[str], None] | None) -> dict[str, Any]:
     config = dataset.build_config
     synthetic = config.get("source") == "synthetic"
     features: dict[str, dict[tuple[str, str], MapFeature]] = {}
     maps: dict[str, dict[str, Any]] = {}
+    map_paths: dict[str, Path] = {}
     logs: dict[str, dict[str, str]] = {}
     for scenario in dataset.iter_scenarios():
         meta = scenario.meta
-        logfile = log_file_name(scenario)
-        write_scenario_log(out / "splits" / split_dir / f"{logfile}.db", scenario, epsg=SYNTHETIC_EPSG)
-        logs[logfile] = {"scenario_id": meta.scenario_id, "split": meta.split, "map_name": meta.map_name}
+        log_path, map_path = _scenario_paths(dataset, scenario, logs_dir, maps_dir)
+        write_scenario_log(log_path, scenario, epsg=SYNTHETIC_EPSG)
+        logs[log_path.stem] = {"scenario_id": meta.scenario_id, "split": meta.split, "map_name": meta.map_name}
         merged = features.setdefault(meta.map_name, {})
         for feature in scenario.map_features:
             merged.setdefault((feature.layer, feature.feature_id), feature)  # write_map_gpkg checks copies agree
         maps.setdefault(meta.map_name, {"version": meta.map_version, "location": meta.location})
+        map_paths.setdefault(meta.map_name, map_path)
         if on_scenario is not None:
             on_scenario(meta.scenario_id)
     if synthetic:
@@ -98,15 +167,14 @@ def export_nuplan(data: str | Path, out_dir: str | Path, *, split_dir: str = "mi
         synthetic_config = SyntheticConfig.from_dict(config)
         for name, entry in maps.items():
             entry["frame_rotation_rad"] = city_frame_rotation_rad(synthetic_config, name)
-    for name, entry in maps.items():
-        path = out / "maps" / name / entry["version"] / "map.gpkg"
+    for name, path in map_paths.items():
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise OutputDirError(f"{path.parent}: cannot create ({exc.strerror or exc})") from None
         write_map_gpkg(path, features[name].values(), utm_epsg=SYNTHETIC_EPSG)
     # Vector layers only: nuPlan reads "layers" for raster layers, which an export has none of.
-    atomic_write_json(out / "maps" / MAPS_INDEX_FILE,
+    atomic_write_json(maps_dir / MAPS_INDEX_FILE,
                       {name: {"version": entry["version"], "layers": {}} for name, entry in sorted(maps.items())})
     document = {
         "format": EXPORT_FORMAT, "source_dataset": {"path": str(dataset.path), "content_hash": dataset.content_hash},

@@ -37,6 +37,7 @@ import shapely.errors
 from shapely.geometry.base import BaseGeometry
 
 from tiwm_data.errors import SourceError
+from tiwm_data.nuplan.sqlite_ro import READ_ERRORS, connect_read_only
 from tiwm_data.writer import atomic_sqlite_file
 
 #: PRAGMA application_id of a GeoPackage: the ASCII bytes "GPKG".
@@ -254,8 +255,7 @@ class GeoPackage:
         path = Path(path)
         _check_sqlite_header(path)
         try:
-            # A URI so that mode=ro holds (never create or modify); as_uri percent-encodes odd characters.
-            connection = sqlite3.connect(path.absolute().as_uri() + "?mode=ro", uri=True)
+            connection = connect_read_only(path)
         except sqlite3.Error as exc:
             raise SourceError(f"{path}: cannot open as SQLite ({exc})") from None
         gpkg = cls(path, connection)
@@ -366,7 +366,7 @@ class GeoPackage:
             raise ValueError(f"{self.path}: GeoPackage is closed")
         try:
             return self._connection.execute(sql, params).fetchall()
-        except sqlite3.Error as exc:
+        except READ_ERRORS as exc:
             # Truncated or corrupt pages surface here as "database disk image is malformed".
             raise SourceError(f"{self.path}: cannot read {what} ({exc})") from None
 
@@ -380,23 +380,29 @@ class GeoPackage:
                 "SELECT table_name, column_name, geometry_type_name, srs_id FROM gpkg_geometry_columns",
                 (), "gpkg_geometry_columns",
             ):
-                geometry_columns[row[0]] = row[1:]
+                where = f"{self.path}: gpkg_geometry_columns row {row[0]!r}"
+                geometry_columns[row[0]] = (_typed(row[1], str, f"{where} column 'column_name'"),
+                                            _typed(row[2], str, f"{where} column 'geometry_type_name'"),
+                                            _typed(row[3], int, f"{where} column 'srs_id'"))
         layers: dict[str, LayerInfo] = {}
         for table_name, data_type, min_x, min_y, max_x, max_y, srs_id in self._query(
             "SELECT table_name, data_type, min_x, min_y, max_x, max_y, srs_id FROM gpkg_contents", (), "gpkg_contents"
         ):
             if data_type not in _LAYER_DATA_TYPES:
                 continue
-            bounds = None
-            if None not in (min_x, min_y, max_x, max_y):
-                bounds = (float(min_x), float(min_y), float(max_x), float(max_y))
+            where = f"{self.path}: gpkg_contents row {table_name!r}"
+            if not isinstance(table_name, str):
+                raise SourceError(f"{where} column 'table_name': not a text")
+            corners = [_typed(value, (int, float), f"{where} column {name!r}")
+                       for name, value in zip(("min_x", "min_y", "max_x", "max_y"), (min_x, min_y, max_x, max_y))]
+            bounds = None if None in corners else tuple(float(c) for c in corners)
             column, type_name, srs = geometry_columns.get(table_name, (None, None, srs_id))
             if data_type != "features":  # GDAL records srs_id 0 for attributes tables; they have no SRS
                 column, type_name, srs = None, None, None
-            layers[str(table_name)] = LayerInfo(
-                str(table_name), "features" if data_type == "features" else "attributes",
-                None if srs is None else int(srs), column, None if type_name is None else str(type_name).upper(),
-                bounds,
+            layers[table_name] = LayerInfo(
+                table_name, "features" if data_type == "features" else "attributes",
+                _typed(srs, int, f"{where} column 'srs_id'"), column,
+                None if type_name is None else type_name.upper(), bounds,
             )
         return layers
 
@@ -440,6 +446,14 @@ def _check_sqlite_header(path: Path) -> None:
         raise SourceError(
             f"{path}: truncated GeoPackage (header says {num_pages * page_size_bytes} bytes, file has {size_bytes})"
         )
+
+
+def _typed(value: Any, kind: type | tuple[type, ...], where: str) -> Any:
+    """`value` if it is NULL or a `kind` (a value of the GeoPackage's own tables); SourceError naming `where` else."""
+    if value is None or isinstance(value, kind):
+        return value
+    names = " or ".join(k.__name__ for k in (kind if isinstance(kind, tuple) else (kind,)))
+    raise SourceError(f"{where}: {value!r} is not of type {names}")
 
 
 def _quote(identifier: str) -> str:

@@ -34,7 +34,9 @@ import numpy as np
 
 from tiwm_data.constants import AGENT_CATEGORIES
 from tiwm_data.errors import SourceError
-from tiwm_data.nuplan.db_schema import TOKEN_BYTES, check_schema, create_tables
+from tiwm_data.nuplan.db_schema import TOKEN_BYTES, check_schema, check_values, create_tables
+from tiwm_data.nuplan.sqlite_ro import READ_ERRORS, connect_read_only
+from tiwm_data.safe_paths import check_name
 from tiwm_data.samples import wrap_angle_rad
 from tiwm_data.scenario import AgentTracks, EgoTrack, Scenario, TrafficLights
 from tiwm_data.writer import atomic_sqlite_file
@@ -196,26 +198,36 @@ class LogContents:
 def _connect_read_only(path: Path) -> sqlite3.Connection:
     if not path.is_file():
         raise SourceError(f"{path}: no such log database")
-    with open(path, "rb") as handle:
-        header = handle.read(16)
+    try:
+        with open(path, "rb") as handle:
+            header = handle.read(16)
+    except OSError as exc:
+        raise SourceError(f"{path}: cannot read ({exc.strerror or exc})") from None
     if header != b"SQLite format 3\x00":
         raise SourceError(f"{path}: not an SQLite database")
+    connection = None
     try:
-        connection = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
-        connection.execute("PRAGMA quick_check").fetchall()
-    except sqlite3.DatabaseError as exc:
-        raise SourceError(f"{path}: unreadable SQLite database ({exc})") from None
+        connection = connect_read_only(path)
+        problems = [str(row[0]) for row in connection.execute("PRAGMA quick_check")]
+    except READ_ERRORS as exc:
+        problems = [str(exc)]
+    if problems != ["ok"]:
+        if connection is not None:
+            connection.close()
+        raise SourceError(f"{path}: unreadable SQLite database ({problems[0] if problems else 'no quick_check'})")
     return connection
 
 
-def _with_log(path: str | Path, read):
-    """`read(connection, path)` on one read-only connection; SQLite errors name the file."""
+def _with_log(path: str | Path, read, tables: tuple[str, ...] | None = None):
+    """`read(connection, path)` on one read-only connection, after the schema and the values of `tables`
+    (default: all) are checked; SQLite errors name the file."""
     path = Path(path)
     connection = _connect_read_only(path)
     try:
         check_schema(connection, str(path))
+        check_values(connection, str(path), tables)
         return read(connection, path)
-    except sqlite3.DatabaseError as exc:
+    except READ_ERRORS as exc:
         raise SourceError(f"{path}: unreadable SQLite database ({exc})") from None
     finally:
         connection.close()
@@ -225,7 +237,9 @@ def read_log(path: str | Path) -> LogContents:
     """Read a nuPlan log database (one read-only connection).
 
     Raises:
-        SourceError: not SQLite, truncated or corrupt, a table or column missing, no merged lidar,
+        SourceError: not SQLite, truncated or corrupt, a table or column missing, a NULL, mistyped or
+            infinite value in a read column (named with its table, column and row), a logfile or
+            map_version that is not a safe file name, no merged lidar, two frames at one timestamp,
             a box of an unknown category (the message names the file).
     """
     return _with_log(path, _read)
@@ -240,11 +254,12 @@ def read_log_tags(path: str | Path) -> tuple[np.ndarray, list[tuple[int, str]]]:
         index_of = {bytes(r[0]): i for i, r in enumerate(frames)}
         return np.array([r[1] for r in frames], dtype=np.int64), _read_tags(connection, index_of)
 
-    return _with_log(path, read)
+    return _with_log(path, read, ("lidar_pc", "lidar", "scenario_tag"))
 
 
 def _merged_lidar_frames(connection: sqlite3.Connection, path: Path, columns: str, joins: str) -> list:
-    """The merged-lidar lidar_pc rows in timestamp order (SourceError if there are none)."""
+    """The merged-lidar lidar_pc rows in timestamp order; `columns` start with lp.token, lp.timestamp.
+    SourceError if there are none or two share a timestamp."""
     frames = connection.execute(
         f"""SELECT {columns}
             FROM lidar_pc AS lp
@@ -254,6 +269,10 @@ def _merged_lidar_frames(connection: sqlite3.Connection, path: Path, columns: st
             ORDER BY lp.timestamp""", (LIDAR_CHANNEL,)).fetchall()
     if not frames:
         raise SourceError(f"{path}: no lidar_pc of the {LIDAR_CHANNEL} sensor")
+    for previous, frame in zip(frames, frames[1:]):
+        if frame[1] <= previous[1]:  # frames are cut into windows by time
+            raise SourceError(f"{path}: table 'lidar_pc' column 'timestamp': {frame[1]} is repeated in the row "
+                              f"with token {bytes(frame[0]).hex()}")
     return frames
 
 
@@ -267,6 +286,9 @@ def _read(connection: sqlite3.Connection, path: Path) -> LogContents:
     if row is None:
         raise SourceError(f"{path}: table 'log' is empty")
     logfile, location, map_name = row
+    # Both become path components: the exported <logfile>_<scenario>.db, <map root>/<map_version>/.
+    check_name(logfile, f"{path}: table 'log' column 'logfile'", SourceError)
+    check_name(map_name, f"{path}: table 'log' column 'map_version'", SourceError)
     frames = _merged_lidar_frames(
         connection, path,
         """lp.token, lp.timestamp, s.name, ep.x, ep.y, ep.qw, ep.qx, ep.qy, ep.qz, ep.vx, ep.vy,

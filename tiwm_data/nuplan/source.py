@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from functools import lru_cache
@@ -25,6 +26,7 @@ from tiwm_data.nuplan.export import EXPORT_FILE, MAPS_INDEX_FILE
 from tiwm_data.nuplan.logs import read_log, read_log_tags
 from tiwm_data.nuplan.maps import load_map_index
 from tiwm_data.nuplan.scenarios import WindowSpec, cut_windows, scenario_from_window
+from tiwm_data.safe_paths import check_name, inside
 from tiwm_data.scenario import Scenario
 
 __all__ = ["NuPlanConfig", "NuPlanSource"]
@@ -110,22 +112,45 @@ class NuPlanSource:
             windows = windows[:max(0, self.config.limit - before)]
         if not windows:
             return
-        export = _export_document(str(Path(self.config.db_root).resolve().parent.parent / EXPORT_FILE))
-        maps_index = _maps_index(str(Path(self.config.map_root) / MAPS_INDEX_FILE))
-        if log.map_name not in maps_index:
-            raise SourceError(f"{path}: map {log.map_name!r} (log.map_version) is not in "
-                              f"{Path(self.config.map_root) / MAPS_INDEX_FILE}")
-        version = str(maps_index[log.map_name]["version"])
-        gpkg = Path(self.config.map_root) / log.map_name / version / "map.gpkg"
-        if not gpkg.is_file():
-            raise SourceError(f"{path}: its map {gpkg} does not exist")
+        gpkg, version = _map_file(Path(self.config.map_root), log.map_name, path)
         map_index = load_map_index(gpkg)
-        logs_info = export.get("logs", {})
-        split = logs_info.get(log.logfile, {}).get("split") or _hashed_split(log.logfile)
-        rotation = float(export.get("maps", {}).get(log.map_name, {}).get("frame_rotation_rad", 0.0))
+        export_path = Path(self.config.db_root).resolve().parent.parent / EXPORT_FILE
+        export = _export_document(str(export_path))
+        split = _export_entry(export, export_path, "logs", log.logfile).get("split") or _hashed_split(log.logfile)
+        rotation = _export_entry(export, export_path, "maps", log.map_name).get("frame_rotation_rad", 0.0)
+        if isinstance(rotation, bool) or not isinstance(rotation, (int, float)) or not math.isfinite(rotation):
+            raise SourceError(f"{export_path}: maps.{log.map_name}.frame_rotation_rad: {rotation!r} is not a "
+                              "finite number")
         scenarios = [scenario_from_window(log, window, map_index, split=split, map_version=version, spec=spec,
-                                          frame_rotation_rad=rotation) for window in windows]
+                                          frame_rotation_rad=float(rotation)) for window in windows]
         yield from sorted(scenarios, key=lambda s: s.meta.scenario_id)
+
+
+def _map_file(map_root: Path, map_name: str, log_path: Path) -> tuple[Path, str]:
+    """The map.gpkg of `map_name` (the log's map_version, a name read_log checked) and its version,
+    from nuPlan's map index; the version becomes a directory name, so it is checked too."""
+    index_path = map_root / MAPS_INDEX_FILE
+    maps_index = _maps_index(str(index_path))
+    if map_name not in maps_index:
+        raise SourceError(f"{log_path}: map {map_name!r} (log.map_version) is not in {index_path}")
+    entry = maps_index[map_name]
+    if not isinstance(entry, dict) or "version" not in entry:
+        raise SourceError(f"{index_path}: map {map_name!r} has no \"version\"")
+    where = f"{index_path}: map {map_name!r} \"version\""
+    version = check_name(entry["version"], where, SourceError)
+    gpkg = inside(map_root, f"{map_name}/{version}/map.gpkg", where, SourceError)
+    if not gpkg.is_file():
+        raise SourceError(f"{log_path}: its map {gpkg} does not exist")
+    return gpkg, version
+
+
+def _export_entry(document: dict[str, Any], path: Path, section: str, name: str) -> dict[str, Any]:
+    """`document[section][name]` of tiwm-export.json, {} when absent; SourceError if it is not an object."""
+    entries = document.get(section, {})
+    entry = entries.get(name, {}) if isinstance(entries, dict) else None
+    if not isinstance(entry, dict):
+        raise SourceError(f"{path}: {section}.{name} is not an object")
+    return entry
 
 
 def _hashed_split(logfile: str) -> str:
