@@ -227,7 +227,7 @@ PROFILES: Final[dict[str, Profile]] = {
                 num_tokens=8, token_learner_hidden=16, num_heads=4, feedforward_dim=64, predictor_hidden=32,
                 **RECIPE,
             ),
-            train=TrainConfig(epochs=4, learning_rate=3e-3, warmup_fraction=0.1, top1_loss_weight=1.0),
+            train=TrainConfig(epochs=3, learning_rate=3e-3, warmup_fraction=0.1, top1_loss_weight=1.0),
             max_train_samples=2048,
             max_val_samples=512,
         ),
