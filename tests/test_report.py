@@ -579,3 +579,18 @@ def test_report_holds_the_checks_and_is_deterministic(scored: Path, tmp_path: Pa
     assert [c["answer"] for c in doc["claims"]["rows"]] == ["yes", "yes", "mixed"]
     assert doc["significance"]["references"] == ["future-no-intent", "constant-velocity"]
     assert doc["speed_split"]["rows"][0]["moving"]["num_samples"] == 72
+
+
+def test_summary_ends_with_the_tiwm_variants_below_the_no_information_floor() -> None:
+    def row(planner: str, kind: str, ade: float) -> dict:
+        return {"planner": planner, "kind": kind, "seeds": [0], "std_over": "samples",
+                "metrics": {"ade_m": {"mean": ade, "std": 0.0}, "fde_m": {"mean": ade, "std": 0.0}}}
+
+    doc = {"rows": [row("constant-velocity", "baseline", 2.0), row("mean-trajectory", "baseline", 6.5),
+                    row("future-intent", "tiwm", 2.5), row("current-intent", "tiwm", 7.0)]}
+    assert summary_lines(doc)[-1] == ("TIWM variants below the no-information floor (mean-trajectory, ADE 6.500 m): "
+                                      "1 of 2 (future-intent)")
+    doc["rows"][3]["metrics"]["ade_m"]["mean"] = 3.0
+    assert summary_lines(doc)[-1].endswith(": 2 of 2")
+    doc["rows"].pop(1)  # no floor scored: no line
+    assert summary_lines(doc)[-1].startswith("current-intent")

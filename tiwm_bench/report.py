@@ -1053,9 +1053,10 @@ def _md_bytes(lines: Sequence[str]) -> bytes:
     return ("\n".join(lines).rstrip("\n") + "\n").encode("utf-8")
 
 
-def summary_lines(table1_doc: dict[str, Any], reference: str = "constant-velocity") -> list[str]:
+def summary_lines(table1_doc: dict[str, Any], reference: str = "constant-velocity",
+                  floor: str = "mean-trajectory") -> list[str]:
     """A short terminal table of Table I: planner, seeds, MAX ADE and FDE, and ADE relative to
-    `reference` (negative = better), in Table I order."""
+    `reference` (negative = better), in Table I order; then how many TIWM variants are below `floor`."""
     rows = table1_doc["rows"]
     ref = next((r["metrics"]["ade_m"] for r in rows if r["planner"] == reference and r["metrics"]["ade_m"]), None)
     width = max([len(r["planner"]) for r in rows] + [len("planner")])
@@ -1073,7 +1074,19 @@ def summary_lines(table1_doc: dict[str, Any], reference: str = "constant-velocit
         relative = f"{100.0 * (ade['mean'] / ref['mean'] - 1.0):+.1f} %" if ade and ref and ref["mean"] else DASH
         lines.append(f"{row['planner']:<{width}}  {len(row['seeds']) or '—':>5}  {cell(ade):>15}  {cell(fde):>15}  "
                      f"{relative:>22}")
-    return lines
+    return lines + _floor_line(rows, floor)
+
+
+def _floor_line(rows: list[dict[str, Any]], floor: str) -> list[str]:
+    """One line saying which TIWM variants score below `floor` (the no-information baseline), so a
+    reader sees at a glance whether the variants learned anything; [] when `floor` was not scored."""
+    floor_ade = next((r["metrics"]["ade_m"] for r in rows if r["planner"] == floor and r["metrics"]["ade_m"]), None)
+    variants = [r for r in rows if r["kind"] == "tiwm" and r["metrics"]["ade_m"]]
+    if floor_ade is None or floor_ade["mean"] is None or not variants:
+        return []
+    below = [r["planner"] for r in variants if r["metrics"]["ade_m"]["mean"] < floor_ade["mean"]]
+    return [f"TIWM variants below the no-information floor ({floor}, ADE {floor_ade['mean']:.3f} m): "
+            f"{len(below)} of {len(variants)}" + (f" ({', '.join(below)})" if 0 < len(below) < len(variants) else "")]
 
 
 def write_report(root: str | Path, out_dir: str | Path | None = None, long_run: str | Path | None = None,
