@@ -6,9 +6,11 @@ figure is what `tiwm-bench run` achieves, data loading included. The validation 
 counted (`samples_per_s` covers the training steps only). Every profile and variant is measured
 with shuffled single samples (anchors_per_group 1, as before grouped batches existed) and with
 grouped batches of consecutive anchors (`--groups`, default 1 and 8), side by side in one run,
-so the ratio is what the grouping buys on this machine.
+so the ratio is what the grouping buys on this machine. `--models` adds model-config variants
+measured the same way (e.g. the settings before a throughput change, beside the current ones).
 
     python scripts/bench_train.py                                    # data/synth, smoke + cpu + paper
+    python scripts/bench_train.py --profiles cpu --groups 8 --models profile "before:input_crop_px=None,dropout=0.1"
     python scripts/bench_train.py --profiles paper --samples paper=2048 --out bench-results/bench_train_gpu.json
 
 On a GPU machine the JSON also has the peak GPU memory per run.
@@ -17,6 +19,8 @@ On a GPU machine the JSON also has the peak GPU memory per run.
 from __future__ import annotations
 
 import argparse
+import ast
+import itertools
 import json
 import os
 import platform
@@ -46,12 +50,27 @@ def parse_samples(items: list[str]) -> dict[str, int]:
     return samples
 
 
-def measure(data: Path, profile: str, variant: str, num_samples: int, workers: int, anchors_per_group: int) -> dict:
+def parse_model(item: str) -> tuple[str, dict[str, object]]:
+    """"LABEL" or "LABEL:FIELD=VALUE,..." -> (label, ModelConfig overrides); values are Python literals."""
+    label, _, assignments = item.partition(":")
+    overrides: dict[str, object] = {}
+    for assignment in filter(None, assignments.split(",")):
+        name, _, value = assignment.partition("=")
+        try:
+            overrides[name] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            raise SystemExit(f"--models: {assignment!r} in {item!r} is not FIELD=<Python literal>") from None
+    return label, overrides
+
+
+def measure(data: Path, profile: str, variant: str, num_samples: int, workers: int, anchors_per_group: int,
+            model: dict[str, object]) -> dict:
     device = "cuda" if torch.cuda.is_available() else "cpu"
     if device == "cuda":
         torch.cuda.reset_peak_memory_stats()
     prof = get_profile(profile)
-    prof = replace(prof, train=replace(prof.train, anchors_per_group=anchors_per_group))
+    prof = replace(prof, model=replace(prof.model, **model),
+                   train=replace(prof.train, anchors_per_group=anchors_per_group))
     with tempfile.TemporaryDirectory(prefix="bench-train-") as out:
         started = time.perf_counter()
         result = train_variant(data, variant, prof, Path(out) / "run", epochs=1, progress=False,
@@ -59,6 +78,7 @@ def measure(data: Path, profile: str, variant: str, num_samples: int, workers: i
         wall_s = time.perf_counter() - started
     record = {
         "profile": profile, "variant": variant, "device": device, "anchors_per_group": anchors_per_group,
+        "model_overrides": {k: repr(v) for k, v in model.items()},
         "train_samples": result.final["train_samples"],
         "batch_size": prof.train.batch_size, "samples_per_s": result.final["samples_per_s"],
         "train_wall_s": result.final["train_wall_s"], "wall_s_with_setup_and_val": wall_s,
@@ -80,19 +100,23 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=0, help="DataLoader workers (default 0, as tiwm-bench run)")
     parser.add_argument("--groups", nargs="+", type=int, default=[1, 8], metavar="G",
                         help="anchors_per_group settings to measure side by side (default 1 8)")
+    parser.add_argument("--models", nargs="+", default=["profile"], metavar="LABEL[:FIELD=VALUE,...]",
+                        help="model-config variants to measure side by side (default: the profile's own)")
     parser.add_argument("--out", type=Path, default=Path("bench-results/bench_train.json"))
     args = parser.parse_args()
     samples = parse_samples(args.samples)
+    models = [parse_model(item) for item in args.models]
 
     results = []
     for profile in args.profiles:
         for variant in args.variants:
-            for group in args.groups:
-                record = measure(args.data, profile, variant, samples[profile], args.workers, group)
+            for (label, model), group in itertools.product(models, args.groups):
+                record = measure(args.data, profile, variant, samples[profile], args.workers, group, model)
+                record["model"] = label
                 results.append(record)
                 memory = f", peak GPU memory {record['peak_gpu_memory_gib']:.2f} GiB" \
                     if "peak_gpu_memory_gib" in record else ""
-                print(f"{profile:<6} {variant:<18} G={group:<3} {record['samples_per_s']:8.1f} samples/s on "
+                print(f"{profile:<6} {variant:<18} {label:<8} G={group:<3} {record['samples_per_s']:8.1f} samples/s on "
                       f"{record['device']} "
                       f"({record['train_samples']} samples, batch {record['batch_size']}, "
                       f"{record['num_parameters'] / 1e6:.2f} M parameters{memory})", flush=True)

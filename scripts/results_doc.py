@@ -46,13 +46,26 @@ weight decay 1e-4, batch 32, λ_intent = 100 and the MAX protocol. Everything be
 - **Top-1 regression term** (`TrainConfig.top1_loss_weight`): besides the winner-take-all
   SmoothL1, the highest-weight mode is also regressed towards the target, so that the mode the
   MAX protocol scores is trained on every sample.
-- **Learning rate per profile**: linear warmup over the first 5 % (cpu) / 10 % (smoke) of the
-  steps, then cosine to 0, peak 3e-4 (cpu) / 3e-3 (smoke), measured on this machine (the paper's
-  1e-4 without warmup reached 2.6 m here in 5 epochs).
+- **Learning rate and length per profile**: linear warmup over the first 5 % (cpu) / 10 % (smoke)
+  of the steps, then cosine to 0, peak 3e-4 (cpu) / 3e-3 (smoke), measured on this machine (the
+  paper's 1e-4 without warmup reached 2.6 m here in 5 epochs); 6 epochs (cpu) and 3 (smoke), what
+  fits the profile's time budget on 2 cores.
 - **Grouped batches** (`TrainConfig.anchors_per_group`, cpu profile 8): each batch holds 4 groups
   of 8 consecutive anchors of one scenario, shuffled per epoch, and each distinct frame is encoded
   once (44 frames per batch instead of 128): about 2× the samples/s on 2 cores
   ([benchmarks.md](benchmarks.md)).
+- **Input window of the cpu profile** (`ModelConfig.input_crop_px`, 128): the encoder sees the
+  central 128 × 128 px of the 256 px raster at its 0.5 m per pixel (±32 m around the ego) instead of
+  the whole raster max-pooled to 1 m per pixel. Frames are ego-centred, so the ego's speed can be
+  read only from how far the map shifts between frames; at 0.5 m per pixel that shift is twice as
+  many pixels. Measured (future-no-intent, 2 epochs, seed 0, same machine): validation ADE 2.57 m
+  against 2.95 m pooled, speed-probe R² 0.80 against 0.72; a window 48 m ahead / 16 m behind gave
+  2.87 m. The `paper` profile reads the whole 256 px raster, as the paper does.
+- **No dropout in the cpu profile** (`ModelConfig.dropout` 0; the paper says nothing, PyTorch's
+  default is 0.1): in 6 epochs the model underfits rather than overfits, and on 2 CPU cores the
+  Bernoulli draws of dropout took 16 % of forward + backward (torch.profiler). 2 epochs: 2.72 m
+  against 2.57 m with dropout (one seed; within the seed-to-seed spread of such short runs) at
+  1.16× the samples/s, which bought the sixth epoch.
 - **Ego-status row** (`future-no-intent-ego-status`): the same model with the ego's past poses as
   one more context token. Not from the paper; it shows the open-loop "ego status" shortcut.
 """

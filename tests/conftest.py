@@ -6,9 +6,12 @@ from pathlib import Path
 
 import pytest
 
+from factories import synthetic_nuplan_scenario, write_nuplan_root
+
 from tiwm_data.build import build_dataset
 from tiwm_data.raster import RasterConfig
 from tiwm_data.raster_cache import build_raster_cache
+from tiwm_data.scenario import Scenario
 from tiwm_data.synthetic.config import SyntheticConfig
 from tiwm_data.synthetic.source import SyntheticSource
 
@@ -21,3 +24,17 @@ def small_synth(tmp_path_factory: pytest.TempPathFactory) -> Path:
     build_dataset(SyntheticSource(config), out, executor="sequential", progress=False)
     build_raster_cache(out, RasterConfig(), executor="sequential", progress=False)
     return out
+
+
+@pytest.fixture(scope="session")
+def nuplan_scenario() -> Scenario:
+    """The synthetic scenario the nuPlan fixtures are written from."""
+    return synthetic_nuplan_scenario()
+
+
+@pytest.fixture(scope="session")
+def nuplan_root(nuplan_scenario: Scenario, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A nuPlan tree (no export markers) with one log and its map. Read only: tests that change it copy it."""
+    root = tmp_path_factory.mktemp("nuplan") / "nuplan-v1.1"
+    write_nuplan_root(root, nuplan_scenario)
+    return root

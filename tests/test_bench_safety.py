@@ -54,22 +54,17 @@ class _WritesMarker:
 
 
 @pytest.fixture(scope="module")
-def dataset_dir(small_synth: Path) -> Path:
-    return small_synth
-
-
-@pytest.fixture(scope="module")
-def trained_run(dataset_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+def trained_run(small_synth: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """One smoke epoch of `VARIANT`, seed 0 (read only: tests copy it)."""
     out = tmp_path_factory.mktemp("safety") / "run"
-    train_variant(dataset_dir, VARIANT, "smoke", out, epochs=1, seed=0, progress=False)
+    train_variant(small_synth, VARIANT, "smoke", out, epochs=1, seed=0, progress=False)
     return out
 
 
 @pytest.fixture(scope="module")
-def mlp_run(dataset_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+def mlp_run(small_synth: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("safety-mlp") / "mlp"
-    train_mlp_baseline(dataset_dir, out, SMALL_MLP)
+    train_mlp_baseline(small_synth, out, SMALL_MLP)
     return out
 
 
@@ -157,10 +152,10 @@ def test_checkpoint_holds_only_tensors_and_plain_data(trained_run: Path) -> None
     assert load_checkpoint(trained_run / "last.pt")["epoch"] == 1
 
 
-def test_online_intent_target_checkpoints_no_ema(dataset_dir: Path, tmp_path: Path) -> None:
+def test_online_intent_target_checkpoints_no_ema(small_synth: Path, tmp_path: Path) -> None:
     smoke = get_profile("smoke")
     online = dataclasses.replace(smoke, train=dataclasses.replace(smoke.train, intent_target="online"))
-    train_variant(dataset_dir, "future-intent", online, tmp_path / "run", epochs=1, max_train_samples=32,
+    train_variant(small_synth, "future-intent", online, tmp_path / "run", epochs=1, max_train_samples=32,
                   max_val_samples=8, progress=False)
     checkpoint = load_checkpoint(tmp_path / "run" / "last.pt")
     assert checkpoint["intent_target"] is None and checkpoint["epoch"] == 1
@@ -214,7 +209,7 @@ def test_load_checkpoint_refuses_what_is_not_a_checkpoint(case: str, trained_run
 
 @pytest.mark.parametrize("case", ["foreign-object-zip", "random-bytes", "truncated-half", "flipped-byte",
                                   "old-format-numpy-objects"])
-def test_eval_refuses_a_foreign_checkpoint(case: str, trained_run: Path, dataset_dir: Path, tmp_path: Path,
+def test_eval_refuses_a_foreign_checkpoint(case: str, trained_run: Path, small_synth: Path, tmp_path: Path,
                                            capsys: pytest.CaptureFixture[str]) -> None:
     run = _copy(trained_run, tmp_path)
     marker = tmp_path / "marker"
@@ -222,7 +217,7 @@ def test_eval_refuses_a_foreign_checkpoint(case: str, trained_run: Path, dataset
     (run / "last.pt").write_bytes(bad)
     (run / "checkpoints" / "epoch-001.pt").write_bytes(bad)
     for extra in ((), ("--checkpoint", "1")):
-        code, out, err = run_cli(cli.main, capsys, "eval", str(run), "--data", str(dataset_dir), *extra)
+        code, out, err = run_cli(cli.main, capsys, "eval", str(run), "--data", str(small_synth), *extra)
         name = "last.pt" if not extra else "checkpoints/epoch-001.pt"
         assert_one_line_error(code, err, "tiwm-bench", f"{run / name}: ")
         assert out == "" and not marker.exists()
@@ -231,31 +226,31 @@ def test_eval_refuses_a_foreign_checkpoint(case: str, trained_run: Path, dataset
 
 @pytest.mark.parametrize("case", ["foreign-object-zip", "foreign-object-bare-pickle", "truncated-tail",
                                   "old-format-numpy-objects", "old-format-tag"])
-def test_run_resume_refuses_a_foreign_checkpoint(case: str, trained_run: Path, dataset_dir: Path, tmp_path: Path,
+def test_run_resume_refuses_a_foreign_checkpoint(case: str, trained_run: Path, small_synth: Path, tmp_path: Path,
                                                  capsys: pytest.CaptureFixture[str]) -> None:
     run = _copy(trained_run, tmp_path)
     marker = tmp_path / "marker"
     (run / "last.pt").write_bytes(_bad_files(trained_run, marker)[case])
     before = _snapshot(run)
-    code, _, err = run_cli(cli.main, capsys, "run", VARIANT, "--data", str(dataset_dir), "--out", str(run),
+    code, _, err = run_cli(cli.main, capsys, "run", VARIANT, "--data", str(small_synth), "--out", str(run),
                            *RUN_ARGS, "--resume")
     assert_one_line_error(code, err, "tiwm-bench", f"{run / 'last.pt'}: ")
     assert EXPECTED[case] in err
     assert not marker.exists() and _snapshot(run) == before  # refused before anything was written
 
 
-def test_resume_refuses_a_checkpoint_of_another_model(trained_run: Path, dataset_dir: Path, tmp_path: Path) -> None:
+def test_resume_refuses_a_checkpoint_of_another_model(trained_run: Path, small_synth: Path, tmp_path: Path) -> None:
     run = _copy(trained_run, tmp_path)
     checkpoint = load_checkpoint(run / "last.pt")
     checkpoint["model"] = {"bogus.weight": torch.zeros(2)}
     (run / "last.pt").write_bytes(checkpoint_bytes(checkpoint))
     before = _snapshot(run)
     with pytest.raises(OutputDirError, match=r"last.pt: does not fit this run \(Error\(s\) in loading state_dict"):
-        train_variant(dataset_dir, VARIANT, "smoke", run, epochs=1, seed=0, resume=True, progress=False)
+        train_variant(small_synth, VARIANT, "smoke", run, epochs=1, seed=0, resume=True, progress=False)
     assert _snapshot(run) == before
 
 
-def test_mlp_model_refusals(mlp_run: Path, dataset_dir: Path, tmp_path: Path,
+def test_mlp_model_refusals(mlp_run: Path, small_synth: Path, tmp_path: Path,
                             capsys: pytest.CaptureFixture[str]) -> None:
     run = _copy(mlp_run, tmp_path)
     check_plain(torch.load(run / "model.pt", weights_only=True))
@@ -266,12 +261,12 @@ def test_mlp_model_refusals(mlp_run: Path, dataset_dir: Path, tmp_path: Path,
                               (_zip_pickle({"format": mlp_baseline.MODEL_FORMAT, "state_dict": {}, "config": {},
                                             "history_frames": 4, "future_steps": 6}), "not a usable")):
         (run / "model.pt").write_bytes(payload)
-        code, _, err = run_cli(cli.main, capsys, "eval", str(run), "--data", str(dataset_dir))
+        code, _, err = run_cli(cli.main, capsys, "eval", str(run), "--data", str(small_synth))
         assert_one_line_error(code, err, "tiwm-bench", f"{run / 'model.pt'}: ")
         assert expected in err and not marker.exists()
 
 
-def test_eval_refuses_an_unusable_run_json(trained_run: Path, dataset_dir: Path, tmp_path: Path,
+def test_eval_refuses_an_unusable_run_json(trained_run: Path, small_synth: Path, tmp_path: Path,
                                            capsys: pytest.CaptureFixture[str]) -> None:
     run = _copy(trained_run, tmp_path)
     identity = json.loads((run / "run.json").read_text())
@@ -279,7 +274,7 @@ def test_eval_refuses_an_unusable_run_json(trained_run: Path, dataset_dir: Path,
                              ({"variant": None}, "field 'variant' missing or not a dict"),
                              ({"format": ["x"]}, "unknown run format")):
         (run / "run.json").write_text(json.dumps({**identity, **change}))
-        code, _, err = run_cli(cli.main, capsys, "eval", str(run), "--data", str(dataset_dir))
+        code, _, err = run_cli(cli.main, capsys, "eval", str(run), "--data", str(small_synth))
         assert_one_line_error(code, err, "tiwm-bench", f"{run / 'run.json'}: ")
         assert expected in err
 
@@ -311,50 +306,50 @@ def _assert_refused_by_holder(code: int, err: str, directory: Path, pid: int) ->
     assert_one_line_error(code, err, "tiwm-bench", f"{directory}: in use by pid {pid}")
 
 
-def test_run_is_refused_while_another_process_holds_the_directory(dataset_dir: Path, tmp_path: Path,
+def test_run_is_refused_while_another_process_holds_the_directory(small_synth: Path, tmp_path: Path,
                                                                   capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "run"
     with _held(out) as pid:
-        code, _, err = run_cli(cli.main, capsys, "run", VARIANT, "--data", str(dataset_dir), "--out", str(out),
+        code, _, err = run_cli(cli.main, capsys, "run", VARIANT, "--data", str(small_synth), "--out", str(out),
                                *RUN_ARGS)
         _assert_refused_by_holder(code, err, out, pid)
         assert directory_entries(out) == []  # nothing written
 
 
-def test_resume_and_eval_are_refused_while_the_run_is_held(trained_run: Path, dataset_dir: Path, tmp_path: Path,
+def test_resume_and_eval_are_refused_while_the_run_is_held(trained_run: Path, small_synth: Path, tmp_path: Path,
                                                           capsys: pytest.CaptureFixture[str]) -> None:
     run = _copy(trained_run, tmp_path)
     before = _snapshot(run)
     with _held(run) as pid:
-        code, _, err = run_cli(cli.main, capsys, "run", VARIANT, "--data", str(dataset_dir), "--out", str(run),
+        code, _, err = run_cli(cli.main, capsys, "run", VARIANT, "--data", str(small_synth), "--out", str(run),
                                *RUN_ARGS, "--resume")
         _assert_refused_by_holder(code, err, run, pid)
-        code, _, err = run_cli(cli.main, capsys, "eval", str(run), "--data", str(dataset_dir))
+        code, _, err = run_cli(cli.main, capsys, "eval", str(run), "--data", str(small_synth))
         _assert_refused_by_holder(code, err, run, pid)
     assert _snapshot(run) == before and not (run / "eval.json").exists()
-    code, _, err = run_cli(cli.main, capsys, "eval", str(run), "--data", str(dataset_dir))  # released
+    code, _, err = run_cli(cli.main, capsys, "eval", str(run), "--data", str(small_synth))  # released
     assert code == 0, err
     assert (run / "eval.json").is_file()
 
 
-def test_mlp_and_all_ablations_are_refused_while_held(dataset_dir: Path, tmp_path: Path,
+def test_mlp_and_all_ablations_are_refused_while_held(small_synth: Path, tmp_path: Path,
                                                       capsys: pytest.CaptureFixture[str]) -> None:
     mlp = tmp_path / "mlp"
     with _held(mlp) as pid:
-        code, _, err = run_cli(cli.main, capsys, "run", "mlp-ego-history", "--data", str(dataset_dir),
+        code, _, err = run_cli(cli.main, capsys, "run", "mlp-ego-history", "--data", str(small_synth),
                                "--out", str(mlp), "--epochs", "1")
         _assert_refused_by_holder(code, err, mlp, pid)
     assert directory_entries(mlp) == []
     ablation = tmp_path / "abl"
     with _held(ablation) as pid:
-        code, _, err = run_cli(cli.main, capsys, "run", "all-ablations", "--data", str(dataset_dir),
+        code, _, err = run_cli(cli.main, capsys, "run", "all-ablations", "--data", str(small_synth),
                                "--out", str(ablation), *RUN_ARGS)
         _assert_refused_by_holder(code, err, ablation, pid)
     assert directory_entries(ablation) == []
     # a run directory inside the ablation that another process writes: refused when the ablation gets there
     inner = tmp_path / "abl2" / "current-no-intent"
     with _held(inner) as pid:
-        code, _, err = run_cli(cli.main, capsys, "run", "all-ablations", "--data", str(dataset_dir),
+        code, _, err = run_cli(cli.main, capsys, "run", "all-ablations", "--data", str(small_synth),
                                "--out", str(tmp_path / "abl2"), *RUN_ARGS)
         progress, error = err.strip().splitlines()  # all-ablations says which run it starts
         assert progress.startswith("[all-ablations] train current-no-intent")
@@ -362,12 +357,12 @@ def test_mlp_and_all_ablations_are_refused_while_held(dataset_dir: Path, tmp_pat
     assert [p.name for p in directory_entries(tmp_path / "abl2")] == ["current-no-intent"]  # the holder's
 
 
-def test_eval_reference_into_a_held_directory_is_refused(dataset_dir: Path, tmp_path: Path) -> None:
+def test_eval_reference_into_a_held_directory_is_refused(small_synth: Path, tmp_path: Path) -> None:
     from tiwm_bench.eval_run import evaluate_reference
 
     out = tmp_path / "cv"
     with _held(out) as pid, pytest.raises(OutputDirError, match=f"in use by pid {pid}"):
-        evaluate_reference("constant-velocity", dataset_dir, out_dir=out)
+        evaluate_reference("constant-velocity", small_synth, out_dir=out)
     assert directory_entries(out) == []
 
 
@@ -380,7 +375,7 @@ def _fail_building_the_model(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(train, "build_model", refuse)
 
 
-def test_refused_before_training_leaves_nothing(dataset_dir: Path, tmp_path: Path,
+def test_refused_before_training_leaves_nothing(small_synth: Path, tmp_path: Path,
                                                 monkeypatch: pytest.MonkeyPatch,
                                                 capsys: pytest.CaptureFixture[str]) -> None:
     # a missing dataset: refused before any directory exists
@@ -395,42 +390,42 @@ def test_refused_before_training_leaves_nothing(dataset_dir: Path, tmp_path: Pat
     # refused after the lock was taken (here: the model): the directories this call created are gone
     _fail_building_the_model(monkeypatch)
     with pytest.raises(ConfigError, match="simulated"):
-        train_variant(dataset_dir, VARIANT, "smoke", tmp_path / "a" / "b" / "run", epochs=1, progress=False)
+        train_variant(small_synth, VARIANT, "smoke", tmp_path / "a" / "b" / "run", epochs=1, progress=False)
     assert not (tmp_path / "a").exists()
     existing = tmp_path / "existing"
     existing.mkdir()
     with pytest.raises(ConfigError, match="simulated"):
-        train_variant(dataset_dir, VARIANT, "smoke", existing, epochs=1, progress=False)
+        train_variant(small_synth, VARIANT, "smoke", existing, epochs=1, progress=False)
     assert existing.is_dir() and directory_entries(existing) == []  # it stays, empty (but for the lock file)
-    code, _, err = run_cli(cli.main, capsys, "run", "all-ablations", "--data", str(dataset_dir),
+    code, _, err = run_cli(cli.main, capsys, "run", "all-ablations", "--data", str(small_synth),
                            "--out", str(tmp_path / "abl"), *RUN_ARGS)
     assert_one_line_error(code, err.strip().splitlines()[-1], "tiwm-bench", "simulated")  # after its progress line
     assert not (tmp_path / "abl").exists()
 
 
-def test_failure_in_the_first_epoch_leaves_nothing(dataset_dir: Path, tmp_path: Path,
+def test_failure_in_the_first_epoch_leaves_nothing(small_synth: Path, tmp_path: Path,
                                                    monkeypatch: pytest.MonkeyPatch) -> None:
     def fail(epoch: int, *args: Any, **kwargs: Any) -> dict[str, Any]:
         raise TrainingError(f"simulated: non-finite loss at epoch {epoch}")
 
     monkeypatch.setattr(train, "_run_epoch", fail)
     with pytest.raises(TrainingError, match="simulated"):
-        train_variant(dataset_dir, VARIANT, "smoke", tmp_path / "run", epochs=1, progress=False)
+        train_variant(small_synth, VARIANT, "smoke", tmp_path / "run", epochs=1, progress=False)
     assert not (tmp_path / "run").exists()
 
 
-def test_refused_overwrite_keeps_the_old_run(trained_run: Path, dataset_dir: Path, tmp_path: Path,
+def test_refused_overwrite_keeps_the_old_run(trained_run: Path, small_synth: Path, tmp_path: Path,
                                              monkeypatch: pytest.MonkeyPatch) -> None:
     run = _copy(trained_run, tmp_path)
     before = _snapshot(run)
     _fail_building_the_model(monkeypatch)
     with pytest.raises(ConfigError, match="simulated"):
-        train_variant(dataset_dir, "future-intent", "smoke", run, epochs=1, overwrite=True, progress=False)
+        train_variant(small_synth, "future-intent", "smoke", run, epochs=1, overwrite=True, progress=False)
     assert _snapshot(run) == before  # the old run is replaced only once the new one can start
     # a directory of another config is still refused, and left as it was
     monkeypatch.undo()
     with pytest.raises(OutputDirError, match="another config or dataset .differs in epochs"):
-        train_variant(dataset_dir, VARIANT, "smoke", run, epochs=3, seed=0, resume=True, progress=False)
+        train_variant(small_synth, VARIANT, "smoke", run, epochs=3, seed=0, resume=True, progress=False)
     assert _snapshot(run) == before
 
 
@@ -471,14 +466,14 @@ def test_undo_removes_only_what_this_process_created(tmp_path: Path) -> None:
         pass
 
 
-def test_mlp_refused_or_failed_before_its_first_epoch_leaves_nothing(dataset_dir: Path, tmp_path: Path,
+def test_mlp_refused_or_failed_before_its_first_epoch_leaves_nothing(small_synth: Path, tmp_path: Path,
                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
     def unreadable(*args: Any, **kwargs: Any) -> Any:
         raise DatasetError("simulated: a corrupt part")
 
     monkeypatch.setattr(mlp_baseline, "load_sample_poses", unreadable)
     with pytest.raises(DatasetError, match="simulated"):
-        train_mlp_baseline(dataset_dir, tmp_path / "a" / "mlp", SMALL_MLP)
+        train_mlp_baseline(small_synth, tmp_path / "a" / "mlp", SMALL_MLP)
     assert not (tmp_path / "a").exists()
     monkeypatch.undo()
 
@@ -487,28 +482,28 @@ def test_mlp_refused_or_failed_before_its_first_epoch_leaves_nothing(dataset_dir
 
     monkeypatch.setattr(mlp_baseline, "_validate", diverged)
     with pytest.raises(TrainingError, match="simulated"):
-        train_mlp_baseline(dataset_dir, tmp_path / "b", SMALL_MLP)
+        train_mlp_baseline(small_synth, tmp_path / "b", SMALL_MLP)
     assert not (tmp_path / "b").exists()
 
 
-def test_resume_still_matches_after_a_refused_attempt(trained_run: Path, dataset_dir: Path, tmp_path: Path) -> None:
+def test_resume_still_matches_after_a_refused_attempt(trained_run: Path, small_synth: Path, tmp_path: Path) -> None:
     """A refused resume changes nothing: the run then resumes to the same result as a straight one."""
     run = _copy(trained_run, tmp_path)
     with pytest.raises(OutputDirError, match="another config"):
-        train_variant(dataset_dir, VARIANT, "smoke", run, epochs=1, seed=5, resume=True, progress=False)
-    result = train_variant(dataset_dir, VARIANT, "smoke", run, epochs=1, seed=0, resume=True, progress=False)
+        train_variant(small_synth, VARIANT, "smoke", run, epochs=1, seed=5, resume=True, progress=False)
+    result = train_variant(small_synth, VARIANT, "smoke", run, epochs=1, seed=0, resume=True, progress=False)
     assert result.start_epoch == 1 and read_metrics(run) == read_metrics(trained_run)
     assert os.listdir(run / "checkpoints") == ["epoch-001.pt"]
 
 
 @pytest.mark.slow
-def test_torchrun_with_a_held_directory_stops_every_rank(dataset_dir: Path, tmp_path: Path) -> None:
+def test_torchrun_with_a_held_directory_stops_every_rank(small_synth: Path, tmp_path: Path) -> None:
     """Rank 0 is refused the lock; rank 1 must stop too (one line each) instead of waiting at a collective."""
     out = tmp_path / "ddp"
     with _held(out) as pid:
         done = subprocess.run(
             [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m",
-             "tiwm_bench.cli", "run", VARIANT, "--data", str(dataset_dir), "--out", str(out), *RUN_ARGS],
+             "tiwm_bench.cli", "run", VARIANT, "--data", str(small_synth), "--out", str(out), *RUN_ARGS],
             capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=300,
         )
     assert done.returncode != 0

@@ -21,8 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pytest
-from factories import synthetic_nuplan_scenario, tree_snapshot, write_nuplan_root
+from factories import tree_snapshot
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
@@ -42,19 +41,6 @@ _FUZZ = settings(max_examples=_EXAMPLES, deadline=None, database=None,
 _INT64 = st.integers(min_value=-(2**63), max_value=2**63 - 1)
 _VALUES = st.one_of(st.none(), _INT64, st.floats(allow_nan=True, allow_infinity=True),
                     st.text(st.characters(blacklist_categories=("Cs",)), max_size=12), st.binary(max_size=12))
-
-
-@pytest.fixture(scope="module")
-def scenario() -> Scenario:
-    return synthetic_nuplan_scenario()
-
-
-@pytest.fixture(scope="module")
-def pristine(scenario: Scenario, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A nuPlan tree with one valid log and its map; each example corrupts a copy."""
-    root = tmp_path_factory.mktemp("fuzz") / "nuplan"
-    write_nuplan_root(root, scenario)
-    return root
 
 
 @contextmanager
@@ -162,8 +148,8 @@ def _check_log_contents(db: Path) -> None:
 
 @_FUZZ
 @given(mutations=st.lists(_LOG_MUTATIONS, min_size=1, max_size=3))
-def test_fuzzed_logs_give_a_clean_error_or_valid_scenarios(pristine: Path, mutations: list[tuple[Any, ...]]) -> None:
-    with _copy(pristine) as root:
+def test_fuzzed_logs_give_a_clean_error_or_valid_scenarios(nuplan_root: Path, mutations: list[tuple[Any, ...]]) -> None:
+    with _copy(nuplan_root) as root:
         (db,) = (root / "splits" / "mini").glob("*.db")
         for mutation in mutations:
             _corrupt_log(db, mutation)
@@ -184,9 +170,9 @@ _EGO_FLOATS = {"x": "x_world_m", "y": "y_world_m", "vx": "vx_body_mps", "vy": "v
 @_FUZZ
 @given(column=st.sampled_from(sorted(_EGO_FLOATS)), n=st.integers(0, 10_000),
        value=st.floats(allow_nan=False, allow_infinity=False))
-def test_a_changed_value_reads_back_exactly(pristine: Path, column: str, n: int, value: float) -> None:
+def test_a_changed_value_reads_back_exactly(nuplan_root: Path, column: str, n: int, value: float) -> None:
     """The correct-result half of the property: any finite value stored in a read column comes back as is."""
-    with _copy(pristine) as root:
+    with _copy(nuplan_root) as root:
         (db,) = (root / "splits" / "mini").glob("*.db")
         original = read_log(db)
         token: list[bytes] = []
@@ -295,17 +281,17 @@ def _read_map(gpkg: Path, scenario: Scenario) -> None:
 
 @_FUZZ
 @given(mutations=st.lists(_MAP_MUTATIONS, min_size=1, max_size=3))
-def test_fuzzed_maps_give_a_clean_error_or_valid_features(pristine: Path, scenario: Scenario,
+def test_fuzzed_maps_give_a_clean_error_or_valid_features(nuplan_root: Path, nuplan_scenario: Scenario,
                                                           mutations: list[tuple[Any, ...]]) -> None:
-    with _copy(pristine) as root:
+    with _copy(nuplan_root) as root:
         (gpkg,) = (root / "maps").glob("*/*/map.gpkg")
         for mutation in mutations:
             _corrupt_map(gpkg, mutation)
-        _unchanged(root, lambda: _read_map(gpkg, scenario))
+        _unchanged(root, lambda: _read_map(gpkg, nuplan_scenario))
         if all(m[0] == "srs" for m in mutations):  # the SRS rows do not change the features
             try:
                 features = MapIndex.open(gpkg).features
             except TiwmError:
                 return
-            original = MapIndex.open(next((pristine / "maps").glob("*/*/map.gpkg"))).features
+            original = MapIndex.open(next((nuplan_root / "maps").glob("*/*/map.gpkg"))).features
             assert [(f.layer, f.feature_id) for f in features] == [(f.layer, f.feature_id) for f in original]

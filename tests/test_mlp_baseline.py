@@ -38,26 +38,21 @@ SMALL = MLPBaselineConfig(hidden_widths=(32, 32), epochs=20, learning_rate=3e-3)
 
 
 @pytest.fixture(scope="module")
-def dataset_dir(small_synth: Path) -> Path:
-    return small_synth
-
-
-@pytest.fixture(scope="module")
-def trained(dataset_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+def trained(small_synth: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     run_dir = tmp_path_factory.mktemp("mlp-runs") / "a"
-    return run_dir, train_mlp_baseline(dataset_dir, run_dir, SMALL)
+    return run_dir, train_mlp_baseline(small_synth, run_dir, SMALL)
 
 
 def _without_wall_clock(lines: list[dict]) -> list[dict]:
     return [{k: v for k, v in line.items() if k != "wall_s"} for line in lines]
 
 
-def test_sample_poses_match_the_scenarios_in_loader_order(dataset_dir: Path) -> None:
+def test_sample_poses_match_the_scenarios_in_loader_order(small_synth: Path) -> None:
     spec = SampleSpec()
     for split in ("train", "val"):
-        poses = load_sample_poses(dataset_dir, split)
+        poses = load_sample_poses(small_synth, split)
         ids, anchors, history, targets = [], [], [], []
-        for scenario in open_dataset(dataset_dir).iter_scenarios():  # independent of the loader's index
+        for scenario in open_dataset(small_synth).iter_scenarios():  # independent of the loader's index
             a = sample_anchor_frames(len(scenario.ego), spec)
             if scenario.meta.split != split or a.size == 0:
                 continue
@@ -96,13 +91,13 @@ def test_config_is_validated(field: str, value: object) -> None:
         MLPBaselineConfig(**{field: value})
 
 
-def test_run_files_and_the_loss_drops(trained: tuple[Path, dict], dataset_dir: Path) -> None:
+def test_run_files_and_the_loss_drops(trained: tuple[Path, dict], small_synth: Path) -> None:
     run_dir, result = trained
     assert [p.name for p in directory_entries(run_dir)] == ["metrics.jsonl", "model.pt", "run.json"]
     run = json.loads((run_dir / "run.json").read_text())
     assert run["format"] == RUN_FORMAT and run["planner"] == PLANNER and run["seed"] == 0
     assert run["config"]["hidden_widths"] == [32, 32]
-    assert run["dataset"]["content_hash"] == open_dataset(dataset_dir).content_hash
+    assert run["dataset"]["content_hash"] == open_dataset(small_synth).content_hash
     lines = read_metrics(run_dir)
     assert [line["epoch"] for line in lines] == list(range(1, SMALL.epochs + 1))
     assert all(tuple(line) == tuple(sorted(EPOCH_FIELDS)) for line in lines)
@@ -112,43 +107,43 @@ def test_run_files_and_the_loss_drops(trained: tuple[Path, dict], dataset_dir: P
     assert result["num_parameters"] == num_parameters(4, 6, (32, 32))
 
 
-def test_same_seed_same_metrics(trained: tuple[Path, dict], dataset_dir: Path, tmp_path: Path) -> None:
+def test_same_seed_same_metrics(trained: tuple[Path, dict], small_synth: Path, tmp_path: Path) -> None:
     run_dir, _ = trained
-    train_mlp_baseline(dataset_dir, tmp_path / "b", SMALL)
+    train_mlp_baseline(small_synth, tmp_path / "b", SMALL)
     assert _without_wall_clock(read_metrics(tmp_path / "b")) == _without_wall_clock(read_metrics(run_dir))
 
 
-def test_refusals_resume_and_overwrite(trained: tuple[Path, dict], dataset_dir: Path, tmp_path: Path) -> None:
+def test_refusals_resume_and_overwrite(trained: tuple[Path, dict], small_synth: Path, tmp_path: Path) -> None:
     run_dir = tmp_path / "c"
-    first = train_mlp_baseline(dataset_dir, run_dir, SMALL)
+    first = train_mlp_baseline(small_synth, run_dir, SMALL)
     other = MLPBaselineConfig(hidden_widths=(32, 32), epochs=2, learning_rate=3e-3)
     with pytest.raises(OutputDirError, match="another config or dataset .differs in config"):
-        train_mlp_baseline(dataset_dir, run_dir, other)
+        train_mlp_baseline(small_synth, run_dir, other)
     with pytest.raises(OutputDirError, match="already holds a complete run of this config"):
-        train_mlp_baseline(dataset_dir, run_dir, SMALL)
+        train_mlp_baseline(small_synth, run_dir, SMALL)
     with pytest.raises(ConfigError, match="resume and overwrite"):
-        train_mlp_baseline(dataset_dir, run_dir, SMALL, overwrite=True, resume=True)
+        train_mlp_baseline(small_synth, run_dir, SMALL, overwrite=True, resume=True)
     model_bytes = (run_dir / "model.pt").read_bytes()
-    again = train_mlp_baseline(dataset_dir, run_dir, SMALL, resume=True)
+    again = train_mlp_baseline(small_synth, run_dir, SMALL, resume=True)
     assert not again["trained"] and again["final"] == first["final"]
     assert (run_dir / "model.pt").read_bytes() == model_bytes  # not retrained
     # a run interrupted before model.pt is a partial run, retrained from scratch on resume
     (run_dir / "model.pt").unlink()
     with pytest.raises(OutputDirError, match=r"a partial run \(19 of 20 epochs\)"):
-        train_mlp_baseline(dataset_dir, run_dir, SMALL)
-    assert train_mlp_baseline(dataset_dir, run_dir, SMALL, resume=True)["trained"]
+        train_mlp_baseline(small_synth, run_dir, SMALL)
+    assert train_mlp_baseline(small_synth, run_dir, SMALL, resume=True)["trained"]
     assert _without_wall_clock(read_metrics(run_dir)) == _without_wall_clock([*read_metrics(trained[0])])
-    replaced = train_mlp_baseline(dataset_dir, run_dir, other, overwrite=True)
+    replaced = train_mlp_baseline(small_synth, run_dir, other, overwrite=True)
     assert replaced["trained"] and len(read_metrics(run_dir)) == 2
     (tmp_path / "foreign").mkdir()
     (tmp_path / "foreign" / "notes.txt").write_text("mine")
     with pytest.raises(OutputDirError, match="not a tiwm run directory"):
-        train_mlp_baseline(dataset_dir, tmp_path / "foreign", SMALL)
+        train_mlp_baseline(small_synth, tmp_path / "foreign", SMALL)
 
 
-def test_predict_reproduces_the_logged_val_metrics(trained: tuple[Path, dict], dataset_dir: Path) -> None:
+def test_predict_reproduces_the_logged_val_metrics(trained: tuple[Path, dict], small_synth: Path) -> None:
     run_dir, result = trained
-    val = load_sample_poses(dataset_dir, "val")
+    val = load_sample_poses(small_synth, "val")
     pred = predict_mlp(run_dir, val.history_poses)
     assert pred.dtype == np.float64 and pred.shape == (32, 6, 2)
     metrics = evaluate_planning(pred, val.target_poses[..., :2].astype(np.float64)).to_dict()

@@ -23,7 +23,7 @@ from tiwm_bench.model import (
     position_encoding_2d,
     prepare_rasters,
 )
-from tiwm_bench.profiles import PROFILE_NAMES, TrainConfig, get_profile, parameter_counts
+from tiwm_bench.profiles import PROFILE_NAMES, Profile, TrainConfig, get_profile, parameter_counts
 from tiwm_bench.variants import PAPER_VARIANT_NAMES, VARIANT_NAMES, build_model, get_variant
 from tiwm_data.errors import ConfigError
 
@@ -129,6 +129,20 @@ def test_forward_rejects_wrong_frames() -> None:
         model(random_frames(2, SMOKE.history_frames + 1))  # five frames, not four
     with pytest.raises(ValueError, match="float"):
         model(random_frames(2, SMOKE.history_frames).to(torch.uint8))
+
+
+def test_prepare_rasters_crops_around_the_centre_then_pools() -> None:
+    raw = torch.arange(8 * 8, dtype=torch.float32).reshape(1, 8, 8)
+    assert torch.equal(prepare_rasters(raw, 4, crop_px=4), raw[:, 2:6, 2:6])
+    assert torch.equal(prepare_rasters(raw, 2, crop_px=4), torch.tensor([[[27.0, 29.0], [43.0, 45.0]]]))
+    assert torch.equal(prepare_rasters(raw, 4, crop_px=8), prepare_rasters(raw, 4))
+    for crop in (5, 10):  # off-centre by half a pixel; larger than the raster
+        with pytest.raises(ConfigError, match="cropped around the centre"):
+            prepare_rasters(raw, 1, crop_px=crop)
+    with pytest.raises(ConfigError, match="input_crop_px"):
+        ModelConfig(input_size_px=128, input_crop_px=192)
+    with pytest.raises(ConfigError, match="does not fit evenly"):
+        Profile(name="x", description="", model=ModelConfig(input_size_px=64, input_crop_px=320))
 
 
 def test_prepare_rasters_max_pools_and_keeps_thin_features() -> None:
@@ -393,7 +407,8 @@ def test_profile_registry_and_paper_hyperparameters() -> None:
     assert (config.d_model, config.num_tokens, config.num_heads, config.num_layers) == (256, 16, 8, 2)
     assert (config.encoder_widths, config.encoder_blocks, config.in_channels) == ((64, 128, 256, 512), (2, 2, 2, 2), 6)
     assert paper.input_size_px == 256 and paper.downsample_factor == 1
-    assert get_profile("cpu").downsample_factor == 2
+    cpu = get_profile("cpu")  # the central 128 px of the 256 px raster, not pooled: 0.5 m per pixel
+    assert (cpu.model.input_crop_px, cpu.downsample_factor) == (128, 1)
 
 
 @pytest.mark.parametrize(

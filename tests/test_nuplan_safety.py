@@ -18,9 +18,7 @@ from factories import (
     assert_one_line_error,
     copy_with_sql,
     run_cli,
-    synthetic_nuplan_scenario,
     tree_snapshot,
-    write_nuplan_root,
 )
 
 from tiwm_data import cli
@@ -38,16 +36,8 @@ from tiwm_data.scenario import Scenario
 
 
 @pytest.fixture(scope="module")
-def scenario() -> Scenario:
-    return synthetic_nuplan_scenario()
-
-
-@pytest.fixture(scope="module")
-def nuplan_root(scenario: Scenario, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A nuPlan tree (no export markers) with one log and its map. Read only."""
-    root = tmp_path_factory.mktemp("nuplan") / "nuplan-v1.1"
-    write_nuplan_root(root, scenario)
-    return root
+def scenario(nuplan_scenario: Scenario) -> Scenario:
+    return nuplan_scenario
 
 
 @pytest.fixture(scope="module")

@@ -39,15 +39,10 @@ VARIANT = "future-intent"  # both loss terms
 
 
 @pytest.fixture(scope="module")
-def dataset_dir(small_synth: Path) -> Path:
-    return small_synth
-
-
-@pytest.fixture(scope="module")
-def straight_run(dataset_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+def straight_run(small_synth: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """2 uninterrupted epochs of the smoke profile, seed 0."""
     out = tmp_path_factory.mktemp("runs") / "straight"
-    result = train_variant(dataset_dir, VARIANT, "smoke", out, epochs=2, seed=0, **LIMITS)
+    result = train_variant(small_synth, VARIANT, "smoke", out, epochs=2, seed=0, **LIMITS)
     assert result.start_epoch == 0 and result.epochs == 2 and result.final["epoch"] == 2
     return out
 
@@ -64,7 +59,7 @@ def _assert_same_weights(run_a: Path, run_b: Path) -> None:
         assert torch.equal(a[name], b[name]), name
 
 
-def test_run_directory_layout(straight_run: Path, dataset_dir: Path) -> None:
+def test_run_directory_layout(straight_run: Path, small_synth: Path) -> None:
     lines = read_metrics(straight_run)
     assert [line["epoch"] for line in lines] == [1, 2]
     for line in lines:
@@ -88,7 +83,7 @@ def test_run_directory_layout(straight_run: Path, dataset_dir: Path) -> None:
     assert run["train_config"]["intent_target"] == "ema" and run["train_config"]["intent_loss_reduction"] == "element_mse"
     norm = run["normalization"]  # the training-split statistics the model normalizes with
     assert len(norm["target_mean_xy_m"]) == 6 and all(sx == sy > 0 for sx, sy in norm["target_std_xy_m"])
-    assert run["dataset"]["path"] == str(dataset_dir) and len(run["dataset"]["content_hash"]) == 64
+    assert run["dataset"]["path"] == str(small_synth) and len(run["dataset"]["content_hash"]) == 64
 
     checkpoints = sorted(p.name for p in (straight_run / "checkpoints").iterdir())
     assert checkpoints == [checkpoint_name(1), checkpoint_name(2)] == ["epoch-001.pt", "epoch-002.pt"]
@@ -102,12 +97,12 @@ def test_run_directory_layout(straight_run: Path, dataset_dir: Path) -> None:
     assert [p.name for p in straight_run.rglob("*") if p.name.startswith(".")] == [LOCK_FILE]
 
 
-def test_same_seed_same_curve_other_seed_other_curve(straight_run: Path, dataset_dir: Path, tmp_path: Path) -> None:
-    train_variant(dataset_dir, VARIANT, "smoke", tmp_path / "again", epochs=2, seed=0, **LIMITS)
+def test_same_seed_same_curve_other_seed_other_curve(straight_run: Path, small_synth: Path, tmp_path: Path) -> None:
+    train_variant(small_synth, VARIANT, "smoke", tmp_path / "again", epochs=2, seed=0, **LIMITS)
     assert _without_wall_clock(read_metrics(tmp_path / "again")) == _without_wall_clock(read_metrics(straight_run))
     _assert_same_weights(straight_run, tmp_path / "again")
 
-    train_variant(dataset_dir, VARIANT, "smoke", tmp_path / "seed1", epochs=2, seed=1, **LIMITS)
+    train_variant(small_synth, VARIANT, "smoke", tmp_path / "seed1", epochs=2, seed=1, **LIMITS)
     assert read_metrics(tmp_path / "seed1")[0]["train_loss"] != read_metrics(straight_run)[0]["train_loss"]
 
 
@@ -123,30 +118,30 @@ def _crash_in_epoch_2(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(train, "_run_epoch", crash)
 
 
-def test_resume_after_a_crash_matches_the_uninterrupted_run(straight_run: Path, dataset_dir: Path,
+def test_resume_after_a_crash_matches_the_uninterrupted_run(straight_run: Path, small_synth: Path,
                                                           tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     out = tmp_path / "crashed"
     _crash_in_epoch_2(monkeypatch)
     with pytest.raises(RuntimeError, match="simulated crash"):
-        train_variant(dataset_dir, VARIANT, "smoke", out, epochs=2, seed=0, **LIMITS)
+        train_variant(small_synth, VARIANT, "smoke", out, epochs=2, seed=0, **LIMITS)
     monkeypatch.undo()
     assert [line["epoch"] for line in read_metrics(out)] == [1]
     assert load_checkpoint(out / "last.pt")["epoch"] == 1
 
     with pytest.raises(OutputDirError, match=r"partial run \(1 of 2 epochs\).*--resume.*--overwrite"):
-        train_variant(dataset_dir, VARIANT, "smoke", out, epochs=2, seed=0, **LIMITS)
+        train_variant(small_synth, VARIANT, "smoke", out, epochs=2, seed=0, **LIMITS)
 
-    result = train_variant(dataset_dir, VARIANT, "smoke", out, epochs=2, seed=0, resume=True, **LIMITS)
+    result = train_variant(small_synth, VARIANT, "smoke", out, epochs=2, seed=0, resume=True, **LIMITS)
     assert result.start_epoch == 1 and result.final["epoch"] == 2
     assert _without_wall_clock(read_metrics(out)) == _without_wall_clock(read_metrics(straight_run))
     _assert_same_weights(straight_run, out)
 
 
-def test_grouped_batches_are_deterministic_resumable_and_share_frames(dataset_dir: Path, tmp_path: Path,
+def test_grouped_batches_are_deterministic_resumable_and_share_frames(small_synth: Path, tmp_path: Path,
                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
     smoke = get_profile("smoke")
     grouped = dataclasses.replace(smoke, train=dataclasses.replace(smoke.train, anchors_per_group=4))
-    train_variant(dataset_dir, VARIANT, grouped, tmp_path / "a", epochs=2, seed=0, **LIMITS)
+    train_variant(small_synth, VARIANT, grouped, tmp_path / "a", epochs=2, seed=0, **LIMITS)
     encoded: list[int] = []
     real_batch_frames = train._batch_frames
 
@@ -157,10 +152,10 @@ def test_grouped_batches_are_deterministic_resumable_and_share_frames(dataset_di
 
     _crash_in_epoch_2(monkeypatch)
     with pytest.raises(RuntimeError, match="simulated crash"):
-        train_variant(dataset_dir, VARIANT, grouped, tmp_path / "b", epochs=2, seed=0, **LIMITS)
+        train_variant(small_synth, VARIANT, grouped, tmp_path / "b", epochs=2, seed=0, **LIMITS)
     monkeypatch.undo()
     monkeypatch.setattr(train, "_batch_frames", counting)
-    train_variant(dataset_dir, VARIANT, grouped, tmp_path / "b", epochs=2, seed=0, resume=True, **LIMITS)
+    train_variant(small_synth, VARIANT, grouped, tmp_path / "b", epochs=2, seed=0, resume=True, **LIMITS)
     assert _without_wall_clock(read_metrics(tmp_path / "b")) == _without_wall_clock(read_metrics(tmp_path / "a"))
     _assert_same_weights(tmp_path / "a", tmp_path / "b")
     # 8 groups of 4 consecutive anchors per batch: at most 8 * (4 + 3 + 1) = 64 distinct frames, not 32 * 5
@@ -174,7 +169,7 @@ def test_grouped_batches_are_deterministic_resumable_and_share_frames(dataset_di
     assert not torch.equal(ema[name], online[name]) and not torch.equal(ema[name], initial[name])
 
 
-def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(dataset_dir: Path, tmp_path: Path,
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(small_synth: Path, tmp_path: Path,
                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
     out = tmp_path / "nan"
     real_loss = train.trajectory_loss
@@ -189,18 +184,18 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(dataset_dir: P
 
     monkeypatch.setattr(train, "trajectory_loss", poisoned)
     with pytest.raises(TrainingError, match=r"non-finite loss at epoch 2, step 2/2.*last good checkpoint is epoch 1"):
-        train_variant(dataset_dir, VARIANT, "smoke", out, epochs=2, seed=0, **LIMITS)
+        train_variant(small_synth, VARIANT, "smoke", out, epochs=2, seed=0, **LIMITS)
     assert load_checkpoint(out / "last.pt")["epoch"] == 1
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["epoch-001.pt"]
     assert [line["epoch"] for line in read_metrics(out)] == [1]
 
 
-def test_refusals_and_overwrite(straight_run: Path, dataset_dir: Path, tmp_path: Path) -> None:
+def test_refusals_and_overwrite(straight_run: Path, small_synth: Path, tmp_path: Path) -> None:
     # A complete run of this config: refused without --resume; with it, nothing is retrained.
     with pytest.raises(OutputDirError, match=r"complete run of this config.*--resume.*--overwrite"):
-        train_variant(dataset_dir, VARIANT, "smoke", straight_run, epochs=2, seed=0, **LIMITS)
+        train_variant(small_synth, VARIANT, "smoke", straight_run, epochs=2, seed=0, **LIMITS)
     before = (straight_run / "last.pt").read_bytes()
-    result = train_variant(dataset_dir, VARIANT, "smoke", straight_run, epochs=2, seed=0, resume=True, **LIMITS)
+    result = train_variant(small_synth, VARIANT, "smoke", straight_run, epochs=2, seed=0, resume=True, **LIMITS)
     assert result.start_epoch == 2 and result.final == read_metrics(straight_run)[-1]
     assert (straight_run / "last.pt").read_bytes() == before
 
@@ -209,13 +204,13 @@ def test_refusals_and_overwrite(straight_run: Path, dataset_dir: Path, tmp_path:
     shutil.copytree(straight_run, copy)
     for kwargs, field in (({"seed": 3}, "seed"), ({"epochs": 3}, "epochs")):
         with pytest.raises(OutputDirError, match=f"another config or dataset.*{field}.*--overwrite"):
-            train_variant(dataset_dir, VARIANT, "smoke", copy, **{"epochs": 2, "seed": 0, **kwargs},
+            train_variant(small_synth, VARIANT, "smoke", copy, **{"epochs": 2, "seed": 0, **kwargs},
                           resume=True, **LIMITS)
     with pytest.raises(OutputDirError, match="variant"):
-        train_variant(dataset_dir, "current-no-intent", "smoke", copy, epochs=2, seed=0, **LIMITS)
+        train_variant(small_synth, "current-no-intent", "smoke", copy, epochs=2, seed=0, **LIMITS)
 
     # --overwrite replaces it.
-    result = train_variant(dataset_dir, "current-no-intent", "smoke", copy, epochs=1, seed=0, overwrite=True, **LIMITS)
+    result = train_variant(small_synth, "current-no-intent", "smoke", copy, epochs=1, seed=0, overwrite=True, **LIMITS)
     assert result.final["epoch"] == 1 and result.final["train_intent_loss"] is None
     assert [line["epoch"] for line in read_metrics(copy)] == [1]
     assert sorted(p.name for p in (copy / "checkpoints").iterdir()) == ["epoch-001.pt"]
@@ -226,26 +221,26 @@ def test_refusals_and_overwrite(straight_run: Path, dataset_dir: Path, tmp_path:
     other.mkdir()
     (other / "notes.txt").write_text("mine")
     with pytest.raises(OutputDirError, match="not a tiwm run directory"):
-        train_variant(dataset_dir, VARIANT, "smoke", other, epochs=1, **LIMITS)
+        train_variant(small_synth, VARIANT, "smoke", other, epochs=1, **LIMITS)
 
 
-def test_bad_options(dataset_dir: Path, tmp_path: Path) -> None:
+def test_bad_options(small_synth: Path, tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="known variants are current-no-intent"):
-        train_variant(dataset_dir, "no-such-variant", "smoke", tmp_path / "a")
+        train_variant(small_synth, "no-such-variant", "smoke", tmp_path / "a")
     with pytest.raises(ConfigError, match="known profiles are paper, cpu, smoke"):
-        train_variant(dataset_dir, VARIANT, "laptop", tmp_path / "a")
+        train_variant(small_synth, VARIANT, "laptop", tmp_path / "a")
     with pytest.raises(ConfigError, match="epochs"):
-        train_variant(dataset_dir, VARIANT, "smoke", tmp_path / "a", epochs=0)
+        train_variant(small_synth, VARIANT, "smoke", tmp_path / "a", epochs=0)
     with pytest.raises(ConfigError, match="not both"):
-        train_variant(dataset_dir, VARIANT, "smoke", tmp_path / "a", resume=True, overwrite=True)
+        train_variant(small_synth, VARIANT, "smoke", tmp_path / "a", resume=True, overwrite=True)
     with pytest.raises(ConfigError, match="max_train_samples"):
-        train_variant(dataset_dir, VARIANT, "smoke", tmp_path / "a", max_train_samples=0)
+        train_variant(small_synth, VARIANT, "smoke", tmp_path / "a", max_train_samples=0)
     assert not (tmp_path / "a").exists()
 
 
-def test_cli_run(dataset_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_run(small_synth: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "cli"
-    argv = ("run", "current-no-intent", "--data", str(dataset_dir), "--profile", "smoke", "--out", str(out),
+    argv = ("run", "current-no-intent", "--data", str(small_synth), "--profile", "smoke", "--out", str(out),
             "--epochs", "1", "--seed", "2", "--no-progress")
     code, stdout, err = run_cli(cli.main, capsys, *argv)
     assert code == 0, err
@@ -283,25 +278,25 @@ def test_cli_missing_dataset_is_one_line(tmp_path: Path, capsys: pytest.CaptureF
     assert_one_line_error(code, err, "tiwm-bench", "no such dataset directory")
 
 
-def test_non_finite_predictions_in_validation_stop_the_run(dataset_dir: Path, tmp_path: Path,
+def test_non_finite_predictions_in_validation_stop_the_run(small_synth: Path, tmp_path: Path,
                                                            monkeypatch: pytest.MonkeyPatch) -> None:
     def diverged(*args: Any, **kwargs: Any) -> None:
         raise MetricInputError("pred_xy_m: not finite (NaN or inf) at index (0, 0, 0)")
 
     monkeypatch.setattr(train, "evaluate_planning", diverged)
     with pytest.raises(TrainingError, match=r"validation after epoch 1: pred_xy_m: not finite"):
-        train_variant(dataset_dir, VARIANT, "smoke", tmp_path / "diverged", epochs=1, **LIMITS)
+        train_variant(small_synth, VARIANT, "smoke", tmp_path / "diverged", epochs=1, **LIMITS)
     assert not (tmp_path / "diverged").exists()  # failed before its first checkpoint: nothing left behind
 
 
 @pytest.mark.slow
-def test_torchrun_two_processes_shard_every_epoch(dataset_dir: Path, tmp_path: Path) -> None:
+def test_torchrun_two_processes_shard_every_epoch(small_synth: Path, tmp_path: Path) -> None:
     # Two gloo processes on the CPU: each epoch's 128 samples are split between them, so an epoch is
     # 2 steps of 32 per process instead of 4; rank 0 alone writes the run and validates it.
     out = tmp_path / "ddp"
     done = subprocess.run(
         [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m",
-         "tiwm_bench.cli", "run", VARIANT, "--data", str(dataset_dir), "--profile", "smoke", "--epochs", "2",
+         "tiwm_bench.cli", "run", VARIANT, "--data", str(small_synth), "--profile", "smoke", "--epochs", "2",
          "--out", str(out), "--no-progress"],
         capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=300,
     )

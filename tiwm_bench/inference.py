@@ -48,7 +48,8 @@ def predict_loader(model: TIWM, loader: DataLoader, input_size_px: int, device: 
     index, modes, weights, targets, history, tokens = [], [], [], [], [], []
     try:
         for batch in loader:
-            frames = prepare_rasters(batch["rasters"].to(device, non_blocking=True), input_size_px)
+            frames = prepare_rasters(batch["rasters"].to(device, non_blocking=True), input_size_px,
+                                     model.config.input_crop_px)
             out = model(frames[:, :-1], batch["history_poses"].to(device, non_blocking=True))
             index.append(batch["index"].numpy())
             modes.append(out.trajectories.double().cpu().numpy())

@@ -60,6 +60,11 @@ class ModelConfig:
         in_channels: raster channels (6: ego, agents, LANE, INTERSECTION, STOP_LINE, CROSSWALK).
         input_size_px: height = width of the frames the encoder sees (after `prepare_rasters`).
             Must be a multiple of the encoder stride (32 for four stages).
+        input_crop_px: side, in the loader's pixels, of the window around the raster's centre (the
+            ego) that is max-pooled to `input_size_px` (None: the whole raster). A crop keeps the
+            raster's 0.5 m per pixel where pooling would coarsen it; the ego's motion between
+            frames, which the encoder must read from the shift of the map, is then twice as many
+            pixels.
         encoder_widths: ResNet stage widths; (64, 128, 256, 512) is ResNet-18.
         encoder_blocks: BasicBlocks per stage; (2, 2, 2, 2) is ResNet-18.
         d_model: token width D after the 1×1 projection.
@@ -93,6 +98,7 @@ class ModelConfig:
 
     in_channels: int = 6
     input_size_px: int = 256
+    input_crop_px: int | None = None
     encoder_widths: tuple[int, ...] = (64, 128, 256, 512)
     encoder_blocks: tuple[int, ...] = (2, 2, 2, 2)
     d_model: int = 256
@@ -138,6 +144,11 @@ class ModelConfig:
                 f"{self.encoder_stride} ({len(self.encoder_widths)} stages); pick e.g. "
                 f"{max(1, round(self.input_size_px / self.encoder_stride)) * self.encoder_stride}"
             )
+        crop = self.input_crop_px
+        if crop is not None and (isinstance(crop, bool) or not isinstance(crop, int) or crop < self.input_size_px
+                                 or crop % self.input_size_px):
+            raise ConfigError(f"ModelConfig.input_crop_px: must be None or a multiple of input_size_px "
+                              f"{self.input_size_px}, got {crop!r}")
         if self.d_model % self.num_heads:
             raise ConfigError(f"ModelConfig: d_model {self.d_model} is not divisible by num_heads {self.num_heads}")
         if self.token_learner_kernel_px % 2 == 0:
@@ -168,8 +179,9 @@ class ModelConfig:
         return self.input_size_px // self.encoder_stride
 
 
-def prepare_rasters(rasters: torch.Tensor, input_size_px: int) -> torch.Tensor:
-    """Turn loader rasters into encoder input: float32, max-pooled down to `input_size_px`.
+def prepare_rasters(rasters: torch.Tensor, input_size_px: int, crop_px: int | None = None) -> torch.Tensor:
+    """Turn loader rasters into encoder input: float32, cropped around the centre to `crop_px`
+    (None: no crop), then max-pooled down to `input_size_px`.
 
     Max-pooling (not striding or averaging) keeps the {0, 1} rasters binary and keeps one-pixel
     features (stop lines, thin lane slivers, distant agents) that a stride would drop.
@@ -178,14 +190,22 @@ def prepare_rasters(rasters: torch.Tensor, input_size_px: int) -> torch.Tensor:
         rasters: (..., C, H, W) uint8 or float with H = W a multiple of `input_size_px`; for
             example the loader's (B, 5, 6, 256, 256).
         input_size_px: target height = width.
+        crop_px: side of the centred window kept before pooling (`ModelConfig.input_crop_px`).
 
     Returns:
         float32 (..., C, input_size_px, input_size_px) on the same device.
 
     Raises:
-        ConfigError: the raster is not square or its size is not a multiple of `input_size_px`.
+        ConfigError: the raster is not square, cannot be cropped evenly around its centre to
+            `crop_px`, or its (cropped) size is not a multiple of `input_size_px`.
     """
     height, width = rasters.shape[-2:]
+    if crop_px is not None and crop_px != height:
+        if height != width or crop_px > height or (height - crop_px) % 2:
+            raise ConfigError(f"rasters: {height}x{width} px cannot be cropped around the centre to {crop_px} px")
+        start = (height - crop_px) // 2
+        rasters = rasters[..., start:start + crop_px, start:start + crop_px]
+        height = width = crop_px
     if height != width or height % input_size_px:
         raise ConfigError(
             f"rasters: {height}x{width} px cannot be max-pooled to {input_size_px} px "

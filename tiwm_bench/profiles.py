@@ -2,11 +2,13 @@
 
     profile  input      encoder widths        D    N   FFN   params    use
     paper    256² px    64, 128, 256, 512     256  16  2048  14.28 M   the paper's model; a GPU job
-    cpu      128² px    16, 32, 64, 128       128  16  512   1.20 M    four variants in ~1 h, 2 CPU cores
-    smoke    64² px     8, 16, 32 (3 stages)  32   8   64    0.05 M    tests; seconds (2,048 train samples)
+    cpu      128² px*   16, 32, 64, 128       128  16  512   1.20 M    four variants in ~1 h, 2 CPU cores
+    smoke    64² px     8, 16, 32 (3 stages)  32   8   64    0.05 M    tests; seconds (1,536 train samples)
 
 Every profile reads the loader's 256² tiwm6 rasters (the default raster cache) and max-pools them
-to its `input_size_px` with `prepare_rasters`, so one cache serves all profiles.
+to its `input_size_px` with `prepare_rasters`, so one cache serves all profiles. (*) `cpu` crops
+the central 128² px instead (0.5 m per pixel, ±32 m): the ego's motion between ego-centred frames
+is read from the shift of the map, which pooling to 1 m per pixel would halve.
 
 How `paper` lands on the paper's 14.2 M (Table I): the parts the paper fixes — ResNet-18 with a
 6-channel stem (11.19 M), the 1×1 projection to D = 256 (0.13 M), the 2-layer 8-head
@@ -19,8 +21,9 @@ drop 1.05 M and miss the paper's count, which is why the default 2048 is kept.
 The `cpu` sizes were chosen by measured speed: forward + backward + AdamW at batch 32 on the
 2-core development machine (torch 2.13 CPU, 2 threads) runs 57-64 samples/s depending on the
 variant, max-pooling from the 256² uint8 rasters included (the intent-loss variants also encode
-frame t+1). 5 epochs of the default synthetic dataset's 10 368 training samples thus take about
-15 min per variant, an hour for the four. The same measurement gives 430-470 samples/s for
+frame t+1). Grouped batches (`anchors_per_group` 8) and no dropout later raised that to about 100
+samples/s, so that 6 epochs of the default synthetic dataset's 10 368 training samples fit the
+hour for the four variants (docs/benchmarks.md). The same measurement gives 430-470 samples/s for
 `smoke`. A half-width ResNet-18 (32 … 256) at 128² ran only ~9 samples/s there, hence quarter widths.
 """
 
@@ -178,6 +181,12 @@ class Profile:
         for name in ("max_train_samples", "max_val_samples"):
             if getattr(self, name) is not None:
                 _check_positive(f"Profile {self.name!r}", name, getattr(self, name), integer=True)
+        crop = self.model.input_crop_px
+        if crop is not None and (crop > self.raster_size_px or (self.raster_size_px - crop) % 2):
+            raise ConfigError(
+                f"Profile {self.name!r}: the model's input_crop_px {crop} does not fit evenly around the centre "
+                f"of raster_size_px {self.raster_size_px}"
+            )
         if self.raster_size_px % self.model.input_size_px:
             raise ConfigError(
                 f"Profile {self.name!r}: raster_size_px {self.raster_size_px} is not a multiple of the model's "
@@ -191,8 +200,8 @@ class Profile:
 
     @property
     def downsample_factor(self) -> int:
-        """Max-pool factor from loader rasters to encoder input."""
-        return self.raster_size_px // self.model.input_size_px
+        """Max-pool factor from the (cropped) loader rasters to encoder input."""
+        return (self.model.input_crop_px or self.raster_size_px) // self.model.input_size_px
 
 
 #: The model choices every profile makes that the paper does not fix (see `ModelConfig`).
@@ -210,13 +219,13 @@ PROFILES: Final[dict[str, Profile]] = {
         ),
         Profile(
             name="cpu",
-            description="reduced: 128² input (max-pooled 2x), quarter-width ResNet-18, D=128; "
+            description="reduced: the central 128² px (64 m at 0.5 m/px), quarter-width ResNet-18, D=128; "
                         "the four variants in about an hour on 2 CPU cores",
             model=ModelConfig(
-                input_size_px=128, encoder_widths=(16, 32, 64, 128), d_model=128, feedforward_dim=512,
-                token_learner_hidden=32, predictor_hidden=64, **RECIPE,
+                input_size_px=128, input_crop_px=128, encoder_widths=(16, 32, 64, 128), d_model=128,
+                feedforward_dim=512, token_learner_hidden=32, predictor_hidden=64, dropout=0.0, **RECIPE,
             ),
-            train=TrainConfig(epochs=5, learning_rate=3e-4, warmup_fraction=0.05, anchors_per_group=8,
+            train=TrainConfig(epochs=6, learning_rate=3e-4, warmup_fraction=0.05, anchors_per_group=8,
                               top1_loss_weight=1.0),
         ),
         Profile(
@@ -228,7 +237,7 @@ PROFILES: Final[dict[str, Profile]] = {
                 **RECIPE,
             ),
             train=TrainConfig(epochs=3, learning_rate=3e-3, warmup_fraction=0.1, top1_loss_weight=1.0),
-            max_train_samples=2048,
+            max_train_samples=1536,
             max_val_samples=512,
         ),
     )

@@ -699,12 +699,12 @@ def _gradient_norm(term: torch.Tensor, parameters: list[nn.Parameter]) -> float:
 
 
 def _batch_frames(batch: dict[str, torch.Tensor], frame_keys: np.ndarray, input_size_px: int,
-                  device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+                  device: torch.device, crop_px: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The batch's distinct frames, encoder-ready (U, C, S, S), and the index (B, F + 1) of each
     sample's frames among them (history frames, then t+0.5 s)."""
     positions, inverse = dedupe_frames(frame_keys[batch["index"].numpy()])
     flat = batch["rasters"].flatten(0, 1)
-    frames = prepare_rasters(flat[torch.from_numpy(positions)].to(device, non_blocking=True), input_size_px)
+    frames = prepare_rasters(flat[torch.from_numpy(positions)].to(device, non_blocking=True), input_size_px, crop_px)
     return frames, torch.from_numpy(inverse).to(device)
 
 
@@ -735,7 +735,8 @@ def _run_epoch(epoch: int, step_module: nn.Module, model: TIWM, target: IntentTa
                disable=not progress or not ctx.is_main, leave=False, dynamic_ncols=True)
     try:
         for step, batch in enumerate(loader, start=1):
-            frames, frame_index = _batch_frames(batch, frame_keys, prof.input_size_px, device)
+            frames, frame_index = _batch_frames(batch, frame_keys, prof.input_size_px, device,
+                                                  prof.model.input_crop_px)
             target_xy_m = batch["target_poses"][..., :2].to(device, non_blocking=True)
             history_poses = batch["history_poses"].to(device, non_blocking=True)
             trajectories, mode_logits, intent, _ = step_module(frames, frame_index[:, :-1], history_poses)
