@@ -12,7 +12,7 @@ from factories import copy_with_sql
 
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import SourceError
-from tiwm_data.nuplan.logs import log_file_name, read_log, read_log_tags, write_scenario_log
+from tiwm_data.nuplan.logs import log_file_name, quaternion_yaw_rad, read_log, read_log_tags, write_scenario_log
 
 
 @pytest.fixture(scope="module")
@@ -95,3 +95,38 @@ def test_bad_files_are_named(exported: list[Path], tmp_path: Path) -> None:
         read_log(category)
     with pytest.raises(SourceError, match=r"missing\.db: no such log database"):
         read_log(tmp_path / "missing.db")
+
+
+@pytest.mark.parametrize(
+    "q, yaw_rad",
+    [
+        ((np.cos(0.35), 0.0, 0.0, np.sin(0.35)), 0.7),  # pure yaw, as we export
+        ((np.cos(-1.6), 0.0, 0.0, np.sin(-1.6)), 2.0 * np.pi - 3.2),  # -3.2 rad wrapped into (-pi, pi]
+        ((2.0, 0.0, 0.0, 1.0), 2.0 * np.arctan(0.5)),  # not unit: normalised first (unnormalised: 1.816)
+        ((0.5, 0.5, 0.5, 0.5), 0.0),  # pyquaternion's minus on x·y: atan2(0, 0); the textbook formula gives pi/2
+        ((3.0, 4.0, 5.0, 6.0), np.arctan2(-4.0, -36.0)),  # the devkit test generator's pattern
+        ((0.0, 0.0, 0.0, 0.0), 0.0),  # pyquaternion leaves a zero quaternion alone
+        ((np.cos(0.1), np.sin(0.1), 0.0, 0.0), 0.0),  # roll only
+    ],
+)
+def test_ego_yaw_is_pyquaternions(q: tuple[float, ...], yaw_rad: float) -> None:
+    np.testing.assert_allclose(quaternion_yaw_rad(*q), yaw_rad, rtol=0, atol=1e-12)
+
+
+def test_tilted_and_unwrapped_values_read_as_nuplan_reads_them(exported: list[Path], tmp_path: Path) -> None:
+    original = read_log(exported[0])
+    tilted = copy_with_sql(exported[0], tmp_path / "tilted.db",
+                           "UPDATE ego_pose SET qw = 2 * qw, qx = 0.1, qy = 0.2, qz = 2 * qz",
+                           "UPDATE lidar_box SET yaw = yaw + 12.566370614359172")  # + 4 pi
+    log = read_log(tilted)
+    with sqlite3.connect(tilted) as connection:
+        q = np.array(connection.execute("SELECT ep.qw, ep.qx, ep.qy, ep.qz FROM lidar_pc AS lp JOIN ego_pose AS ep "
+                                        "ON ep.token = lp.ego_pose_token ORDER BY lp.timestamp").fetchall())
+    w, x, y, z = (q / np.linalg.norm(q, axis=1, keepdims=True)).T
+    expected = np.arctan2(2 * (w * z - x * y), 1 - 2 * (y * y + z * z))
+    np.testing.assert_allclose(log.ego.heading_world_rad, expected, rtol=0, atol=1e-12)
+    assert np.abs(log.ego.heading_world_rad - original.ego.heading_world_rad).max() > 1e-3  # the tilt shows
+    # box yaws 4 pi off are read back into (-pi, pi], equal to the originals up to rounding
+    heading = log.agents.heading_world_rad
+    assert heading.max() <= np.pi and heading.min() > -np.pi
+    np.testing.assert_allclose(np.cos(heading - original.agents.heading_world_rad), 1.0, atol=1e-12)

@@ -3,6 +3,7 @@ the way nuPlan's GPKGMapsDB does, and bad files get errors naming the file, laye
 
 from __future__ import annotations
 
+import struct
 from collections import defaultdict
 from dataclasses import fields, replace
 from pathlib import Path
@@ -14,6 +15,7 @@ from factories import copy_with_sql, placement_rotation_rad
 
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import ScenarioError, SourceError
+from tiwm_data.nuplan.gpkg import GeoPackage
 from tiwm_data.nuplan.maps import MapIndex, load_map_index, parse_projected_crs, read_map_features, write_map_gpkg
 from tiwm_data.scenario import MapFeature, Scenario
 from tiwm_data.synthetic.log import MAP_MARGIN_M
@@ -37,14 +39,15 @@ def exported(small_synth: Path, tmp_path_factory: pytest.TempPathFactory) -> tup
     return scenarios, paths
 
 
-def _assert_same_features(got: tuple[MapFeature, ...], want: tuple[MapFeature, ...], where: str) -> None:
+def _assert_same_features(got: tuple[MapFeature, ...], want: tuple[MapFeature, ...], where: str,
+                          atol_m: float = 1e-9) -> None:
     assert [(f.layer, f.feature_id) for f in got] == [(f.layer, f.feature_id) for f in want], where
     for g, w in zip(got, want):
         for f in fields(MapFeature):
             a, b = getattr(g, f.name), getattr(w, f.name)
             if f.name == "coords_world_m":
                 assert a.shape == b.shape and a.dtype == np.float64, (where, g.layer, g.feature_id)
-                np.testing.assert_allclose(a, b, rtol=0, atol=1e-9, err_msg=f"{where} {g.layer}/{g.feature_id}")
+                np.testing.assert_allclose(a, b, rtol=0, atol=atol_m, err_msg=f"{where} {g.layer}/{g.feature_id}")
             else:
                 assert a == b, (where, g.layer, g.feature_id, f.name, a, b)
 
@@ -241,3 +244,68 @@ def test_read_errors_name_the_file_layer_and_column(good_map: Path, tmp_path: Pa
         MapIndex.open(bad_type)
     with pytest.raises(SourceError, match="missing.gpkg"):
         read_map_features(tmp_path / "missing.gpkg", np.zeros(1), np.zeros(1))
+
+
+def _stored_in_lonlat(source: Path, target: Path, layers: tuple[str, ...] = NUPLAN_LAYERS) -> Path:
+    """A copy of the UTM map `source` whose feature `layers` are stored in WGS 84 longitude/latitude
+    (EPSG:4326, a GeoPackage's mandatory SRS row) while `meta` still names the UTM zone: how the
+    released nuPlan maps are stored, by third-party accounts."""
+    import pyproj
+
+    to_lonlat = pyproj.Transformer.from_crs(32611, 4326, always_xy=True)
+    statements = []
+    with GeoPackage.open(source) as gpkg:
+        for name in layers:
+            layer = gpkg.read_layer(name, columns=[])
+            for fid, geometry in zip(layer.fids, layer.geometries):
+                lonlat = shapely.transform(geometry, lambda xy: np.column_stack(to_lonlat.transform(xy[:, 0], xy[:, 1])))
+                blob = b"GP" + bytes([0, 1]) + struct.pack("<i", 4326) + shapely.to_wkb(lonlat, byte_order=1)
+                statements.append(f"UPDATE {name} SET geom = X'{blob.hex()}' WHERE fid = {int(fid)}")
+            statements.append(f"UPDATE gpkg_geometry_columns SET srs_id = 4326 WHERE table_name = '{name}'")
+            statements.append(f"UPDATE gpkg_contents SET srs_id = 4326 WHERE table_name = '{name}'")
+    return copy_with_sql(source, target, *statements)
+
+
+def test_layers_stored_in_another_crs_are_reprojected_to_the_maps(exported, tmp_path: Path) -> None:
+    scenarios, paths = exported
+    source = paths[scenarios[0].meta.map_name]
+    lonlat = _stored_in_lonlat(source, tmp_path / "lonlat.gpkg")
+    with GeoPackage.open(lonlat) as gpkg:  # the fixture really stores degrees
+        x, y = gpkg.read_layer("lanes_polygons", columns=[]).geometries[0].exterior.coords[0]
+        assert -180 <= x <= 180 and -90 <= y <= 90 and gpkg.srs(4326).organization == "EPSG"
+    utm, projected = MapIndex.open(source), MapIndex.open(lonlat)
+    assert projected.epsg == 32611
+    assert [(f.layer, f.feature_id) for f in projected.features] == [(f.layer, f.feature_id) for f in utm.features]
+    for f, g in zip(utm.features, projected.features):
+        np.testing.assert_allclose(g.coords_world_m, f.coords_world_m, rtol=0, atol=1e-6)
+    for fid, polygon in utm.roadblock_polygons.items():
+        assert shapely.equals_exact(projected.roadblock_polygons[fid], polygon, tolerance=1e-6)
+    scenario = scenarios[0]
+    near = projected.features_near(scenario.ego.x_world_m, scenario.ego.y_world_m, MAP_MARGIN_M,
+                                   placement_rotation_rad(scenario))
+    _assert_same_features(near, scenario.map_features, "lon/lat map", atol_m=1e-6)  # measured: ~1.4e-9 m
+    # a map already in its own CRS is read without a transform: the round trip stays exact
+    assert all(np.array_equal(f.coords_world_m, g.coords_world_m)
+               for f, g in zip(utm.features, MapIndex.open(source).features))
+
+
+@pytest.mark.parametrize(
+    "sql, message",
+    [
+        ("UPDATE gpkg_geometry_columns SET srs_id = 0 WHERE table_name = 'crosswalks'",
+         "layer 'crosswalks': srs_id 0 is an undefined coordinate system"),
+        ("UPDATE gpkg_geometry_columns SET srs_id = 999 WHERE table_name = 'crosswalks'",
+         "no srs_id 999 in gpkg_spatial_ref_sys (the CRS of layer 'crosswalks')"),
+        ("INSERT INTO gpkg_spatial_ref_sys VALUES ('mystery', 998, 'ACME', 1, 'not a wkt', '')",
+         "layer 'crosswalks': gpkg_spatial_ref_sys row 998 ('mystery') is not a usable CRS"),
+    ],
+    ids=["undefined", "missing-row", "bad-definition"],
+)
+def test_a_layer_whose_crs_cannot_be_resolved_is_named(good_map: Path, tmp_path: Path, sql: str, message: str) -> None:
+    statements = [sql]
+    if "998" in sql:
+        statements.append("UPDATE gpkg_geometry_columns SET srs_id = 998 WHERE table_name = 'crosswalks'")
+    broken = copy_with_sql(good_map, tmp_path / "broken.gpkg", *statements)
+    with pytest.raises(SourceError) as error:
+        MapIndex.open(broken)
+    assert str(broken) in str(error.value) and message in str(error.value)

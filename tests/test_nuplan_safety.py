@@ -13,6 +13,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from factories import (
     assert_one_line_error,
@@ -29,10 +30,10 @@ from tiwm_data.nuplan.db_schema import NULLABLE_COLUMNS, READ_COLUMNS
 from tiwm_data.nuplan.export import EXPORT_FILE, EXPORT_MARKER, export_nuplan
 from tiwm_data.nuplan.gpkg import GeoPackage
 from tiwm_data.nuplan.logs import read_log
-from tiwm_data.nuplan.maps import MapIndex
+from tiwm_data.nuplan.maps import MapIndex, write_map_gpkg
 from tiwm_data.nuplan.source import NuPlanConfig, NuPlanSource
 from tiwm_data.nuplan.sqlite_ro import connect_read_only
-from tiwm_data.scenario import Scenario
+from tiwm_data.scenario import MapFeature, Scenario
 
 
 @pytest.fixture(scope="module")
@@ -320,3 +321,22 @@ def test_mistyped_geopackage_metadata_is_named(nuplan_root: Path, tmp_path: Path
     with pytest.raises(SourceError) as caught:
         MapIndex.open(gpkg)
     assert str(caught.value) == f"{gpkg}: {expected}"
+
+
+@pytest.mark.parametrize("where", ["inside", "outside"])
+def test_an_empty_map_selection_is_an_error(nuplan_root: Path, scenario: Scenario, tmp_path: Path, where: str) -> None:
+    """A map in another CRS, or the wrong map, used to give scenarios without map features and no error."""
+    maps = tmp_path / "maps"
+    shutil.copytree(nuplan_root / "maps", maps)
+    (gpkg,) = maps.glob("*/*/map.gpkg")
+    x_m, y_m = float(scenario.ego.x_world_m.mean()), float(scenario.ego.y_world_m.mean())
+    corners = [(x_m - 5000.0, y_m - 5000.0), (x_m + 5000.0, y_m + 5000.0)] if where == "inside" else [(5.0, 5.0)]
+    lanes = [MapFeature(str(i + 1), "LANE", np.array([[x, y], [x + 10, y], [x + 10, y + 3], [x, y + 3]]),
+                        roadblock_id="1", lane_index=0, speed_limit_mps=10.0) for i, (x, y) in enumerate(corners)]
+    gpkg.unlink()
+    write_map_gpkg(gpkg, lanes, utm_epsg=32611)
+    source = NuPlanSource(NuPlanConfig(str(nuplan_root / "splits" / "mini"), str(maps)))
+    with pytest.raises(SourceError) as error:
+        list(source.part_scenarios(0))
+    message = str(error.value)
+    assert "no map feature within" in message and f"which lies {where} the extent of {gpkg}" in message

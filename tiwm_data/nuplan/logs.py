@@ -41,7 +41,8 @@ from tiwm_data.samples import wrap_angle_rad
 from tiwm_data.scenario import AgentTracks, EgoTrack, Scenario, TrafficLights
 from tiwm_data.writer import atomic_sqlite_file
 
-__all__ = ["LIDAR_CHANNEL", "LogContents", "log_file_name", "read_log", "read_log_tags", "write_scenario_log"]
+__all__ = ["LIDAR_CHANNEL", "LogContents", "log_file_name", "quaternion_yaw_rad", "read_log", "read_log_tags",
+           "write_scenario_log"]
 
 #: nuPlan's merged lidar channel: its scenario queries filter lidar_pc by this sensor.
 LIDAR_CHANNEL: Final[str] = "MergedPointCloud"
@@ -53,6 +54,24 @@ _DEFAULT_HEIGHT_M: Final[float] = 1.0
 def log_file_name(scenario: Scenario) -> str:
     """The logfile (and .db stem) a scenario is exported as."""
     return f"{scenario.meta.log_name}_{scenario.meta.scenario_id}"
+
+
+def quaternion_yaw_rad(qw: np.ndarray, qx: np.ndarray, qy: np.ndarray, qz: np.ndarray) -> np.ndarray:
+    """Yaw of (w, x, y, z) quaternions as nuPlan computes an ego heading, wrapped to (-pi, pi].
+
+    nuPlan takes `Quaternion(qw, qx, qy, qz).yaw_pitch_roll[0]` (pyquaternion): the quaternion is
+    first scaled to unit norm unless its sum of squares is within 1e-14 of 1 (a zero quaternion is
+    left as is: yaw 0), then yaw = atan2(2 (w z - x y), 1 - 2 (y^2 + z^2)). Note the minus on x y,
+    which is pyquaternion's and not the textbook Z-Y-X yaw (+ x y); the two differ by ~1e-4 rad at a
+    few hundredths of a radian of pitch and roll, and agree for the pure-yaw quaternions
+    (cos h/2, 0, 0, sin h/2) our exporter writes.
+    """
+    q = np.stack(np.broadcast_arrays(*(np.asarray(c, dtype=np.float64) for c in (qw, qx, qy, qz))))
+    squares = (q * q).sum(axis=0)
+    norm = np.sqrt(squares)
+    scale = np.where((np.abs(1.0 - squares) >= 1e-14) & (norm > 0), norm, 1.0)
+    w, x, y, z = q / scale
+    return wrap_angle_rad(np.arctan2(2.0 * (w * z - x * y), 1.0 - 2.0 * (y * y + z * z)))
 
 
 def _token(*parts: object) -> bytes:
@@ -298,12 +317,10 @@ def _read(connection: sqlite3.Connection, path: Path) -> LogContents:
     tokens = [bytes(r[0]).hex() for r in frames]
     index_of = {bytes(r[0]): i for i, r in enumerate(frames)}
     numbers = np.array([r[3:] for r in frames], dtype=np.float64)
-    qw, qx, qy, qz = numbers[:, 2], numbers[:, 3], numbers[:, 4], numbers[:, 5]
     ego = EgoTrack(
         timestamp_us=np.array([r[1] for r in frames], dtype=np.int64),
         x_world_m=numbers[:, 0], y_world_m=numbers[:, 1],
-        # yaw of the quaternion (pyquaternion's yaw_pitch_roll[0]); wrapped to (-pi, pi].
-        heading_world_rad=wrap_angle_rad(np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))),
+        heading_world_rad=quaternion_yaw_rad(numbers[:, 2], numbers[:, 3], numbers[:, 4], numbers[:, 5]),
         vx_body_mps=numbers[:, 6], vy_body_mps=numbers[:, 7], ax_body_mps2=numbers[:, 8],
         ay_body_mps2=numbers[:, 9], yaw_rate_radps=numbers[:, 10],
     )
@@ -334,9 +351,16 @@ def _read_agents(connection: sqlite3.Connection, path: Path, index_of: dict[byte
     return AgentTracks(
         frame_index=frame[order], track_token=track[order],
         category=np.array([r[2] for r in rows], dtype=object)[order],
-        x_world_m=numbers[:, 0], y_world_m=numbers[:, 1], heading_world_rad=numbers[:, 2],
+        x_world_m=numbers[:, 0], y_world_m=numbers[:, 1], heading_world_rad=_wrapped(numbers[:, 2]),
         length_m=numbers[:, 3], width_m=numbers[:, 4], vx_world_mps=numbers[:, 5], vy_world_mps=numbers[:, 6],
     )
+
+
+def _wrapped(yaw_rad: np.ndarray) -> np.ndarray:
+    """lidar_box.yaw in (-pi, pi]: nuPlan passes it through unwrapped (its own test logs hold yaws
+    like 9 rad). Values already in range are kept bit for bit (a wrap would move some by an ulp)."""
+    outside = (yaw_rad > np.pi) | (yaw_rad <= -np.pi)
+    return np.where(outside, wrap_angle_rad(yaw_rad), yaw_rad)
 
 
 def _read_lights(connection: sqlite3.Connection, index_of: dict[bytes, int]) -> TrafficLights:

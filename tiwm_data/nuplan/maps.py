@@ -56,14 +56,19 @@ field survives a round trip exactly). fids are `int(feature_id)`; ids must be ca
 (g) nuPlan's StopLineType numbers: PED_CROSSING 0, STOP_SIGN 1, TRAFFIC_LIGHT 2, TURN_STOP 3, YIELD 4, UNKNOWN 5.
 (h) One row per LANE roadblock_id (fid = that id): the union of its lanes; if the lanes do not touch, the union
     closed by 1 cm, and if still in pieces its convex hull. Read back as `MapIndex.roadblock_polygons`.
-(i) projectedCoordSystem = "EPSG:<utm_epsg>" (the layers' SRS is the same WGS 84 / UTM zone); tiwm_map_format = "1".
+(i) projectedCoordSystem = "EPSG:<utm_epsg>" (we store the layers in that WGS 84 / UTM zone too; the released
+    nuPlan maps are said to store longitude/latitude); tiwm_map_format = "1".
 
 A field a layer does not store (e.g. a LANE with a turn_type) is refused on write rather than dropped. nuPlan's
 `boundaries`, `lane_group_connectors`, `left/right_boundary_fid`, walkways, carparks and drivable areas are not
 written (MapFeature has nothing for them). Polygons are written with their exterior ring as given and come back
 without the repeated closing vertex; holes in a read polygon are dropped (MapFeature keeps the exterior only).
 
-Reading a real nuPlan map: the `tiwm_` columns are optional. Without them turn_type, intersection_type and a stop
+Reading a real nuPlan map: every layer is reprojected from the CRS the GeoPackage records for it
+(gpkg_geometry_columns.srs_id, resolved through gpkg_spatial_ref_sys as GDAL does) to meta's projectedCoordSystem,
+as the devkit's `load_vector_layer` does with `to_crs`; a layer whose CRS cannot be resolved is a SourceError
+naming the file and layer, and a layer already in the map's CRS (ours) is not touched. The `tiwm_` columns are
+optional. Without them turn_type, intersection_type and a stop
 line's lane_id are None, and a connector's has_traffic_light is `bool(traffic_light_stop_line_fids)`, as in the
 devkit. The nuPlan columns in `REQUIRED_COLUMNS` are required: a missing layer or column is a SourceError naming
 the file, layer and column.
@@ -79,6 +84,7 @@ Features come back sorted by (layer, feature_id), the order of `Scenario.map_fea
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import os
@@ -337,6 +343,69 @@ def parse_projected_crs(value: str) -> int:
     raise ValueError(f"projectedCoordSystem {value!r} is neither 'EPSG:<code>' nor a WGS 84 '+proj=utm' string")
 
 
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+
+
+class _Reprojection:
+    """Brings a layer from the CRS the GeoPackage records for it to the map's projectedCoordSystem, as
+    nuPlan's map loader does (it reads each layer in its stored CRS and calls `to_crs` with the meta
+    layer's system; the released maps are said to store WGS 84 longitude/latitude).
+
+    A layer's CRS is resolved as GDAL resolves it: `gpkg_geometry_columns.srs_id` names a row of
+    `gpkg_spatial_ref_sys`, read as its EPSG code when the organisation is EPSG and the code equals the
+    srs_id, else from its WKT definition. A layer already in the map's CRS is left bit for bit.
+    """
+
+    def __init__(self, gpkg: GeoPackage, epsg: int) -> None:
+        import pyproj  # only nuPlan maps need it; pyproj loads PROJ's database on import
+
+        self._pyproj = pyproj
+        self._gpkg = gpkg
+        self._target = pyproj.CRS.from_epsg(epsg)
+        self._transformers: dict[int, Any] = {}
+
+    def _source_crs(self, layer: GpkgLayer) -> Any:
+        where = f"{self._gpkg.path}: layer {layer.name!r}"
+        srs_id = layer.srs_id
+        if srs_id is None or srs_id in (0, -1):
+            raise SourceError(f"{where}: srs_id {srs_id} is an undefined coordinate system "
+                              "(gpkg_geometry_columns); cannot place it on the map")
+        try:
+            srs = self._gpkg.srs(srs_id)
+        except SourceError as exc:
+            raise SourceError(f"{exc} (the CRS of layer {layer.name!r})") from None
+        try:
+            if srs.organization.upper() == "EPSG" and srs.organization_coordsys_id == srs_id:
+                return self._pyproj.CRS.from_epsg(srs_id)
+            if srs.definition.strip().lower() == "undefined":
+                raise ValueError("its definition is 'undefined'")
+            return self._pyproj.CRS.from_wkt(srs.definition)
+        except (self._pyproj.exceptions.CRSError, ValueError) as exc:
+            raise SourceError(f"{where}: gpkg_spatial_ref_sys row {srs_id} ({srs.srs_name!r}) is not a usable "
+                              f"CRS ({_first_line(exc)})") from None
+
+    def __call__(self, layer: GpkgLayer) -> GpkgLayer:
+        if layer.srs_id not in self._transformers:
+            source = self._source_crs(layer)
+            self._transformers[layer.srs_id] = None if source == self._target else \
+                self._pyproj.Transformer.from_crs(source, self._target, always_xy=True)
+        transformer = self._transformers[layer.srs_id]
+        if transformer is None or layer.geometries is None:
+            return layer
+
+        def project(xy: np.ndarray) -> np.ndarray:
+            x, y = transformer.transform(xy[:, 0], xy[:, 1], errcheck=True)
+            return np.column_stack([x, y])
+
+        try:
+            geometries = [None if g is None else shapely.transform(g, project) for g in layer.geometries]
+        except self._pyproj.exceptions.ProjError as exc:
+            raise SourceError(f"{self._gpkg.path}: layer {layer.name!r}: coordinates cannot be projected to "
+                              f"EPSG:{self._target.to_epsg()} ({_first_line(exc)})") from None
+        return dataclasses.replace(layer, geometries=geometries)
+
+
 def _text_id(value: Any) -> str | None:
     if value is None:
         return None
@@ -386,6 +455,7 @@ class MapIndex:
                 raise SourceError(f"{path}: layer 'meta': projectedCoordSystem is EPSG:{epsg}, "
                                   f"expected EPSG:{expected_epsg}")
             available = {info.name for info in gpkg.layers()}
+            to_map_crs = _Reprojection(gpkg, epsg)
             layers: dict[str, GpkgLayer] = {}
             for name, required in REQUIRED_COLUMNS.items():
                 if name not in available:
@@ -397,18 +467,24 @@ class MapIndex:
                                           f"(columns: {', '.join(layer.columns) or '(none)'})")
                 if layer.geometries is None:
                     raise SourceError(f"{path}: layer {name!r} is an attributes table, expected a feature layer")
-                layers[name] = layer
+                layers[name] = to_map_crs(layer)
             if LANE_GROUPS not in available:
                 raise SourceError(f"{path}: no layer {LANE_GROUPS!r} (nuPlan's roadblock polygons)")
             roadblocks = gpkg.read_layer(LANE_GROUPS)
             if roadblocks.geometries is None:
                 raise SourceError(f"{path}: layer {LANE_GROUPS!r} is an attributes table, expected a feature layer")
+            roadblocks = to_map_crs(roadblocks)
         built = _Builder(path, layers).build()
         built.sort(key=lambda item: (item[1].layer, item[1].feature_id))
         geometries = tuple(g for g, _ in built)
         tree = shapely.STRtree(np.array(geometries, dtype=object))
         return cls(path, epsg, tuple(f for _, f in built), geometries, tree,
                    {str(int(fid)): geometry for fid, geometry in zip(roadblocks.fids, roadblocks.geometries)})
+
+    @functools.cached_property
+    def bounds_world_m(self) -> tuple[float, float, float, float]:
+        """(min_x, min_y, max_x, max_y) of every feature, in the map's CRS (NaN for a map without any)."""
+        return tuple(float(v) for v in shapely.total_bounds(np.array(self._geometries, dtype=object)))
 
     def features_near(self, x_world_m: np.ndarray, y_world_m: np.ndarray, margin_m: float = MAP_MARGIN_M,
                       frame_rotation_rad: float = 0.0) -> tuple[MapFeature, ...]:

@@ -112,6 +112,16 @@ def scenario_from_window(log: LogContents, window: Window, map_index: MapIndex, 
         scenario_type=window.scenario_type, tags=tags, split=split,
     )
     features = map_index.features_near(ego.x_world_m, ego.y_world_m, spec.map_margin_m, frame_rotation_rad)
+    if not features:  # a real log drives on its map: an empty selection means a wrong map or CRS
+        min_x, min_y, max_x, max_y = map_index.bounds_world_m
+        where = "inside" if (ego.x_world_m.max() >= min_x and ego.x_world_m.min() <= max_x
+                             and ego.y_world_m.max() >= min_y and ego.y_world_m.min() <= max_y) else "outside"
+        raise SourceError(
+            f"{log.path}: window at frame {first}: no map feature within {spec.map_margin_m:g} m of the ego path "
+            f"(x {ego.x_world_m.min():.1f}..{ego.x_world_m.max():.1f}, y {ego.y_world_m.min():.1f}.."
+            f"{ego.y_world_m.max():.1f}), which lies {where} the extent of {map_index.path} "
+            f"(x {min_x:.1f}..{max_x:.1f}, y {min_y:.1f}..{max_y:.1f}, EPSG:{map_index.epsg}); "
+            "is it the log's map, in the log's coordinate system?")
     scenario = Scenario(meta, ego, agents, features, lights)
     try:
         scenario.validate()
