@@ -130,3 +130,8 @@ def test_tilted_and_unwrapped_values_read_as_nuplan_reads_them(exported: list[Pa
     heading = log.agents.heading_world_rad
     assert heading.max() <= np.pi and heading.min() > -np.pi
     np.testing.assert_allclose(np.cos(heading - original.agents.heading_world_rad), 1.0, atol=1e-12)
+
+
+def test_a_map_version_with_the_file_suffix_names_the_same_map(exported: list[Path], tmp_path: Path) -> None:
+    suffixed = copy_with_sql(exported[0], tmp_path / "suffixed.db", "UPDATE log SET map_version = map_version || '.gpkg'")
+    assert read_log(suffixed).map_name == read_log(exported[0]).map_name

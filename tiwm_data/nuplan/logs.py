@@ -308,6 +308,7 @@ def _read(connection: sqlite3.Connection, path: Path) -> LogContents:
     # Both become path components: the exported <logfile>_<scenario>.db, <map root>/<map_version>/.
     check_name(logfile, f"{path}: table 'log' column 'logfile'", SourceError)
     check_name(map_name, f"{path}: table 'log' column 'map_version'", SourceError)
+    map_name = map_name.replace(".gpkg", "")  # as the devkit names the map (map_factory.py, gpkg_mapsdb.py)
     frames = _merged_lidar_frames(
         connection, path,
         """lp.token, lp.timestamp, s.name, ep.x, ep.y, ep.qw, ep.qx, ep.qy, ep.qz, ep.vx, ep.vy,
