@@ -7,8 +7,7 @@
 
 Every profile reads the loader's 256² tiwm6 rasters (the default raster cache) and max-pools them
 to its `input_size_px` with `prepare_rasters`, so one cache serves all profiles. (*) `cpu` crops
-the central 128² px instead (0.5 m per pixel, ±32 m): the ego's motion between ego-centred frames
-is read from the shift of the map, which pooling to 1 m per pixel would halve.
+the central 128² px instead (0.5 m per pixel, ±32 m; why: `ModelConfig.input_crop_px`).
 
 How `paper` lands on the paper's 14.2 M (Table I): the parts the paper fixes — ResNet-18 with a
 6-channel stem (11.19 M), the 1×1 projection to D = 256 (0.13 M), the 2-layer 8-head
