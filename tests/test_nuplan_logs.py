@@ -135,3 +135,12 @@ def test_tilted_and_unwrapped_values_read_as_nuplan_reads_them(exported: list[Pa
 def test_a_map_version_with_the_file_suffix_names_the_same_map(exported: list[Path], tmp_path: Path) -> None:
     suffixed = copy_with_sql(exported[0], tmp_path / "suffixed.db", "UPDATE log SET map_version = map_version || '.gpkg'")
     assert read_log(suffixed).map_name == read_log(exported[0]).map_name
+
+
+def test_the_lidar_pose_is_a_pickled_identity_as_the_devkit_reads_it(exported: list[Path]) -> None:
+    """The devkit's sensor-transform query unpickles lidar.translation / rotation (NULL raised TypeError)."""
+    import pickle
+
+    with sqlite3.connect(exported[0]) as connection:
+        rows = connection.execute("SELECT translation, rotation FROM lidar").fetchall()
+    assert [(pickle.loads(t), pickle.loads(r)) for t, r in rows] == [([0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])]

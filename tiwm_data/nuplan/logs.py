@@ -25,6 +25,7 @@ order) so that a scenario builder can cut windows from them; tokens come back as
 from __future__ import annotations
 
 import hashlib
+import pickle
 import sqlite3
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,6 +47,12 @@ __all__ = ["LIDAR_CHANNEL", "LogContents", "log_file_name", "quaternion_yaw_rad"
 
 #: nuPlan's merged lidar channel: its scenario queries filter lidar_pc by this sensor.
 LIDAR_CHANNEL: Final[str] = "MergedPointCloud"
+
+# The lidar's pose in the ego frame, pickled as the devkit unpickles it (np.array(translation),
+# Quaternion(rotation) in get_sensor_transform_matrix_for_sensor_data_token_from_db): the identity,
+# since an export has no point clouds. Protocol 4 fixed so that exports stay byte-identical.
+_LIDAR_TRANSLATION: Final[bytes] = pickle.dumps([0.0, 0.0, 0.0], protocol=4)
+_LIDAR_ROTATION: Final[bytes] = pickle.dumps([1.0, 0.0, 0.0, 0.0], protocol=4)
 #: Box heights are not in the scenario model; nuPlan needs one per track.
 _HEIGHT_M: Final[dict[str, float]] = {"vehicle": 1.8, "pedestrian": 1.7, "bicycle": 1.5}
 _DEFAULT_HEIGHT_M: Final[float] = 1.0
@@ -141,8 +148,8 @@ def _insert_log(connection: sqlite3.Connection, scenario: Scenario, log_token: b
     connection.execute("INSERT INTO log VALUES (?, ?, ?, ?, ?, ?, ?)",
                        (log_token, "tiwm-synthetic-ego", date, int(meta.start_timestamp_us), log_file_name(scenario),
                         meta.location, meta.map_name))
-    connection.execute("INSERT INTO lidar VALUES (?, ?, ?, ?, NULL, NULL)",
-                       (lidar_token, log_token, LIDAR_CHANNEL, "tiwm"))
+    connection.execute("INSERT INTO lidar VALUES (?, ?, ?, ?, ?, ?)",
+                       (lidar_token, log_token, LIDAR_CHANNEL, "tiwm", _LIDAR_TRANSLATION, _LIDAR_ROTATION))
     half = ego.heading_world_rad / 2.0
     connection.executemany(
         "INSERT INTO ego_pose VALUES (?, ?, ?, ?, 0.0, ?, 0.0, 0.0, ?, ?, ?, 0.0, ?, ?, 0.0, 0.0, 0.0, ?, ?, ?)",
