@@ -33,21 +33,14 @@ from typing import Any, Final
 import numpy as np
 import torch
 
-from tiwm_data.errors import OutputDirError
+from tiwm_data.errors import OutputDirError, one_line
 
 __all__ = ["check_plain", "checkpoint_bytes", "load_plain_file", "one_line", "plain_state", "restore_rng_states",
            "rng_states"]
 
 #: Longest message part quoted from a library error.
-_QUOTE_CHARS: Final[int] = 240
 _UNSUPPORTED_GLOBAL: Final[re.Pattern[str]] = re.compile(r"Unsupported global: GLOBAL (\S+)")
 _PLAIN_SCALARS: Final[tuple[type, ...]] = (str, int, float, bool, type(None))
-
-
-def one_line(exc: BaseException) -> str:
-    """`exc`'s message on one line, at most `_QUOTE_CHARS` characters (its type name if empty)."""
-    text = " ".join(str(exc).split()) or type(exc).__name__
-    return text if len(text) <= _QUOTE_CHARS else text[:_QUOTE_CHARS - 3] + "..."
 
 
 def plain_state(state: Mapping[str, Any]) -> dict[str, Any]:

@@ -5,6 +5,15 @@ The CLI prints `TiwmError` messages on one line and exits non-zero; any other ex
 
 from __future__ import annotations
 
+#: Longest quote of a foreign exception's message inside one of our one-line errors.
+_QUOTE_CHARS = 240
+
+
+def one_line(exc: BaseException) -> str:
+    """`exc`'s message on one line, at most `_QUOTE_CHARS` characters (its type name if empty)."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= _QUOTE_CHARS else text[:_QUOTE_CHARS - 3] + "..."
+
 
 class TiwmError(Exception):
     """Base class of every error a user can cause with bad input."""

@@ -99,7 +99,7 @@ import shapely
 from shapely.geometry.base import BaseGeometry
 
 from tiwm_data.constants import INTERSECTION_TYPES, MAP_LAYERS, STOP_LINE_TYPES, TURN_TYPES
-from tiwm_data.errors import ScenarioError, SourceError
+from tiwm_data.errors import ScenarioError, SourceError, one_line
 from tiwm_data.nuplan.gpkg import GeoPackage, GpkgLayer, LayerSpec, SrsSpec, write_geopackage
 from tiwm_data.scenario import MapFeature
 from tiwm_data.synthetic.log import MAP_MARGIN_M
@@ -343,10 +343,6 @@ def parse_projected_crs(value: str) -> int:
     raise ValueError(f"projectedCoordSystem {value!r} is neither 'EPSG:<code>' nor a WGS 84 '+proj=utm' string")
 
 
-def _first_line(exc: BaseException) -> str:
-    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-
-
 class _Reprojection:
     """Brings a layer from the CRS the GeoPackage records for it to the map's projectedCoordSystem, as
     nuPlan's map loader does (it reads each layer in its stored CRS and calls `to_crs` with the meta
@@ -383,7 +379,7 @@ class _Reprojection:
             return self._pyproj.CRS.from_wkt(srs.definition)
         except (self._pyproj.exceptions.CRSError, ValueError) as exc:
             raise SourceError(f"{where}: gpkg_spatial_ref_sys row {srs_id} ({srs.srs_name!r}) is not a usable "
-                              f"CRS ({_first_line(exc)})") from None
+                              f"CRS ({one_line(exc)})") from None
 
     def __call__(self, layer: GpkgLayer) -> GpkgLayer:
         if layer.srs_id not in self._transformers:
@@ -402,7 +398,7 @@ class _Reprojection:
             geometries = [None if g is None else shapely.transform(g, project) for g in layer.geometries]
         except self._pyproj.exceptions.ProjError as exc:
             raise SourceError(f"{self._gpkg.path}: layer {layer.name!r}: coordinates cannot be projected to "
-                              f"EPSG:{self._target.to_epsg()} ({_first_line(exc)})") from None
+                              f"EPSG:{self._target.to_epsg()} ({one_line(exc)})") from None
         return dataclasses.replace(layer, geometries=geometries)
 
 
