@@ -107,7 +107,7 @@ def make_scenario(
                    speed_limit_mps=13.4),
         MapFeature(
             "lc-1", "LANE_CONNECTOR", box(120.0, 0.0, 140.0, 3.0), roadblock_id="rbc-1",
-            entry_lane_id="lane-1", exit_lane_id="lane-3", intersection_id="ix-1", turn_type="STRAIGHT",
+            exit_lane_id="lane-1", entry_lane_id="lane-3", intersection_id="ix-1", turn_type="STRAIGHT",
             speed_limit_mps=13.4, has_traffic_light=True,
         ),
         MapFeature("sl-1", "STOP_LINE", box(118.0, 0.0, 119.0, 3.0), lane_id="lane-1", stop_line_type="TRAFFIC_LIGHT"),

@@ -43,7 +43,7 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_layout_and_manifest(reference: Path) -> None:
     assert sorted(p.name for p in directory_entries(reference)) == sorted([*TABLE_NAMES, "manifest.json"])
     manifest = json.loads((reference / "manifest.json").read_text())
-    assert manifest["format"] == "tiwm-dataset" and manifest["schema_version"] == "1.0.0"
+    assert manifest["format"] == "tiwm-dataset" and manifest["schema_version"] == "2.0.0"
     assert manifest["build_config"] == FakeSource().config_dict()
     assert manifest["num_parts"] == 3 and manifest["num_scenarios"] == 6
     for name in TABLE_NAMES:
@@ -221,12 +221,12 @@ def test_open_dataset_errors(reference: Path, tmp_path: Path) -> None:
     with pytest.raises(DatasetError, match="not a tiwm dataset manifest"):
         open_dataset(out)
     document = json.loads(good)
-    document["schema_version"] = "2.0.0"
+    document["schema_version"] = "1.0.0"  # before lane connectors took nuPlan's direction
     manifest_path.write_text(json.dumps(document))
-    with pytest.raises(SchemaError, match=r"2\.0\.0 is incompatible with this tiwm's schema version 1\.0\.0"):
+    with pytest.raises(SchemaError, match=r"1\.0\.0 is incompatible with this tiwm's schema version 2\.0\.0"):
         open_dataset(out)
     del document["tables"]
-    document["schema_version"] = "1.0.0"
+    document["schema_version"] = "2.0.0"
     manifest_path.write_text(json.dumps(document))
     with pytest.raises(DatasetError, match="missing field 'tables'"):
         open_dataset(out)

@@ -145,7 +145,7 @@ def test_info(built: Path, capsys: pytest.CaptureFixture[str]) -> None:
     info = json.loads(out)
     assert info["counts"]["scenarios"] == 6 and info["counts"]["logs"] == 3
     assert info["counts"]["frames"] == 48 and info["splits"] == {"train": 6}
-    assert info["schema_version"] == "1.0.0" and len(info["content_hash"]) == 64
+    assert info["schema_version"] == "2.0.0" and len(info["content_hash"]) == 64
     assert isinstance(info["statistics"], dict)
     code, out, _ = _run(capsys, "info", str(built))
     assert code == 0 and "content hash" in out and "samples" in out

@@ -126,6 +126,7 @@ def test_gdal_reads_the_map_as_nuplan_does(exported) -> None:
         frames[layer] = frame.to_crs(crs)
     index = MapIndex.open(path)
     by_key = {(f.layer, f.feature_id): f for f in index.features}
+    baselines_of = {f.baseline_owner(): f for f in index.features if f.layer == "BASELINE_PATH"}
     lanes = frames["lanes_polygons"]
     assert {"lane_fid", "lane_group_fid", "lane_index", "speed_limit_mps"} <= set(lanes.columns)
     conns = frames["lane_connectors"]
@@ -150,11 +151,17 @@ def test_gdal_reads_the_map_as_nuplan_does(exported) -> None:
         assert bool(row.traffic_light_stop_line_fids) == conn.has_traffic_light
         for stop_fid in filter(None, row.traffic_light_stop_line_fids.split(",")):
             stop = by_key[("STOP_LINE", stop_fid)]
-            assert (stop.stop_line_type, stop.lane_id) == ("TRAFFIC_LIGHT", conn.entry_lane_id)
+            assert (stop.stop_line_type, stop.lane_id) == ("TRAFFIC_LIGHT", conn.exit_lane_id)  # the upstream lane
         signalised += bool(conn.has_traffic_light)
         # the connector's LINESTRING is its baseline path
-        baseline = by_key[("BASELINE_PATH", str(fid))]
+        baseline = baselines_of[("LANE_CONNECTOR", str(fid))]
         np.testing.assert_array_equal(np.asarray(row.geometry.coords), baseline.coords_world_m)
+        # nuPlan's direction: the connector leaves its exit_lane_fid lane and enters its entry_lane_fid lane
+        line = np.asarray(row.geometry.coords)
+        upstream, downstream = (baselines_of[("LANE", str(int(v)))].coords_world_m
+                                for v in (row.exit_lane_fid, row.entry_lane_fid))
+        np.testing.assert_allclose(line[0], upstream[-1], atol=1e-6)
+        np.testing.assert_allclose(line[-1], downstream[0], atol=1e-6)
     gen = frames["gen_lane_connectors_scaled_width_polygons"]
     assert set(gen.lane_connector_fid) == set(conns.index)
     paths_df = frames["baseline_paths"]
@@ -201,7 +208,7 @@ def test_write_refuses_bad_features(tmp_path: Path) -> None:
     with pytest.raises(ScenarioError, match="LANE/5: field turn_type"):
         write_map_gpkg(out, [_lane("5", turn_type="LEFT")])
     path = MapFeature("9", "BASELINE_PATH", np.array([[0.0, 1.5], [10.0, 1.5]]), lane_id="6")
-    with pytest.raises(ScenarioError, match="BASELINE_PATH/9: lane_id '6'.*neither"):
+    with pytest.raises(ScenarioError, match="BASELINE_PATH/9: lane_id '6' names no LANE"):
         write_map_gpkg(out, [_lane("5"), path])
     with pytest.raises(ValueError, match="utm_epsg"):
         write_map_gpkg(out, [_lane("5")], utm_epsg=4326)
@@ -244,6 +251,37 @@ def test_read_errors_name_the_file_layer_and_column(good_map: Path, tmp_path: Pa
         MapIndex.open(bad_type)
     with pytest.raises(SourceError, match="missing.gpkg"):
         read_map_features(tmp_path / "missing.gpkg", np.zeros(1), np.zeros(1))
+    old = copy_with_sql(good_map, tmp_path / "old.gpkg", "UPDATE meta SET value = '1' WHERE key = 'tiwm_map_format'")
+    with pytest.raises(SourceError, match=r"old\.gpkg: layer 'meta': tiwm_map_format '1'.*reversed"):
+        MapIndex.open(old)
+
+
+def test_baselines_join_their_lane_or_connector_by_link_not_by_equal_id(tmp_path: Path) -> None:
+    # As on real maps: lane and connector fids are separate id spaces (both 5 here), and a baseline
+    # path's own fid is unrelated to its lane's.
+    lane = _lane("5")
+    connector = MapFeature("5", "LANE_CONNECTOR", np.array([[10.0, 0.0], [30.0, 0.0], [30.0, 3.0], [10.0, 3.0]]),
+                           roadblock_id="7", exit_lane_id="5", entry_lane_id="6", intersection_id="8",
+                           speed_limit_mps=10.0, has_traffic_light=False)
+    downstream = replace(_lane("6"), coords_world_m=_lane("6").coords_world_m + [30.0, 0.0])
+    lane_path = MapFeature("100", "BASELINE_PATH", np.array([[0.0, 1.5], [10.0, 1.5]]), lane_id="5")
+    conn_path = MapFeature("101", "BASELINE_PATH", np.array([[10.0, 1.5], [30.0, 1.5]]), lane_connector_id="5")
+    out = tmp_path / "map.gpkg"
+    write_map_gpkg(out, [lane, connector, downstream, lane_path, conn_path])
+    index = MapIndex.open(out)
+    by_key = {(f.layer, f.feature_id): f for f in index.features}
+    assert by_key[("BASELINE_PATH", "101")].baseline_owner() == ("LANE_CONNECTOR", "5")
+    assert by_key[("BASELINE_PATH", "100")].baseline_owner() == ("LANE", "5")
+    # a box on the lane alone (x < 9, margin 0.5) brings the lane's baseline, not the connector's
+    near = index.features_near(np.array([2.0, 8.0]), np.array([1.5, 1.5]), margin_m=0.5)
+    assert [(f.layer, f.feature_id) for f in near] == [("BASELINE_PATH", "100"), ("LANE", "5")]
+    # a box on the connector alone brings its baseline
+    near = index.features_near(np.array([20.0]), np.array([1.5]), margin_m=0.5)
+    assert [(f.layer, f.feature_id) for f in near] == [("BASELINE_PATH", "101"), ("LANE_CONNECTOR", "5")]
+    with pytest.raises(ScenarioError, match="BASELINE_PATH/101: lane_connector_id '9' names no LANE_CONNECTOR"):
+        write_map_gpkg(tmp_path / "bad.gpkg", [lane, replace(conn_path, lane_connector_id="9")])
+    with pytest.raises(ScenarioError, match="BASELINE_PATH/100.*not both"):
+        write_map_gpkg(tmp_path / "bad.gpkg", [lane, connector, replace(lane_path, lane_connector_id="5")])
 
 
 def _stored_in_lonlat(source: Path, target: Path, layers: tuple[str, ...] = NUPLAN_LAYERS) -> Path:

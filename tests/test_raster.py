@@ -81,8 +81,10 @@ def rect(feature_id: str, layer: str, x0: float, y0: float, x1: float, y1: float
     return MapFeature(feature_id, layer, ring, **links)  # type: ignore[arg-type]
 
 
-def line(feature_id: str, lane_id: str, points: list[tuple[float, float]]) -> MapFeature:
-    return MapFeature(feature_id, "BASELINE_PATH", np.array(points, dtype=np.float64), lane_id=lane_id)
+def line(feature_id: str, lane_id: str, points: list[tuple[float, float]], connector: bool = False) -> MapFeature:
+    """A baseline path of LANE `lane_id` (of LANE_CONNECTOR `lane_id` if `connector`)."""
+    link = {"lane_connector_id" if connector else "lane_id": lane_id}
+    return MapFeature(feature_id, "BASELINE_PATH", np.array(points, dtype=np.float64), **link)  # type: ignore[arg-type]
 
 
 def set_pixels(layer: np.ndarray) -> tuple[int, int, int, int, int]:
@@ -105,7 +107,8 @@ def rotate_scene(scene_args: dict, angle_rad: float, pivot: tuple[float, float])
     ex, ey, eh = scene_args["ego_pose"]
     boxes = [(*rot(x, y), wrap(h + angle_rad), length, width) for x, y, h, length, width in scene_args["boxes"]]
     features = [
-        MapFeature(f.feature_id, f.layer, np.array([rot(x, y) for x, y in f.coords_world_m]), lane_id=f.lane_id)
+        MapFeature(f.feature_id, f.layer, np.array([rot(x, y) for x, y in f.coords_world_m]), lane_id=f.lane_id,
+                   lane_connector_id=f.lane_connector_id)
         for f in scene_args["features"]
     ]
     return {"ego_pose": (*rot(ex, ey), wrap(eh + angle_rad)), "boxes": boxes, "features": features}
@@ -123,7 +126,7 @@ def busy_scene_args() -> dict:
         rect("cw", "CROSSWALK", 81.03, 40.07, 84.19, 60.29),
         line("b1", "l1", [(80.13, 46.99), (120.0, 47.0), (160.37, 46.99)]),
         line("b2", "l2", [(80.13, 50.55), (160.37, 50.55)]),
-        line("bc", "lc", [(60.11, 49.01), (80.13, 49.01)]),
+        line("bc", "lc", [(60.11, 49.01), (80.13, 49.01)], connector=True),
     ]
     boxes = [(120.31, 47.03, 0.02, 4.61, 1.93), (90.77, 50.51, -0.05, 5.13, 2.11),
              (95.17, 57.93, 1.41, 0.71, 0.67), (140.9, 60.3, 2.9, 4.4, 1.8)]
@@ -396,6 +399,21 @@ def test_nuplan4_axis_aligned_map_query_misses_rotated_corners() -> None:
     scene = make_scene(ego_pose=(0.0, 0.0, np.pi / 4), features=features)
     assert not rasterize_frame(scene, 0, NUPLAN4)[..., ROADMAP].any()
     assert rasterize_frame(scene, 0)[CROSSWALK].any()
+
+
+def test_nuplan4_queries_a_connector_by_its_centreline() -> None:
+    # Heading 45 deg again: the query square ends at world y = 57.03 but the image reaches further.
+    # A polygon over y in [56, 61] meets the square; its centreline at y = 60 does not, yet lies in
+    # the image (42.4 m ahead, 42.4 m left). nuPlan queries lanes by their polygon and connectors by
+    # their `lane_connectors` line.
+    def baselines(layer: str) -> np.ndarray:
+        features = [rect("a", layer, -5.0, 56.0, 5.0, 61.0),
+                    line("b", "a", [(-5.0, 60.0), (5.0, 60.0)], connector=layer == "LANE_CONNECTOR")]
+        scene = make_scene(ego_pose=(0.0, 0.0, np.pi / 4), features=features)
+        return rasterize_frame(scene, 0, NUPLAN4)[..., BASELINES]
+
+    assert baselines("LANE").any()
+    assert not baselines("LANE_CONNECTOR").any()
     # Moved to y = 56 (inside the query square) it is drawn.
     inside = make_scene(ego_pose=(0.0, 0.0, np.pi / 4), features=[rect("cw", "CROSSWALK", -1.0, 55.0, 1.0, 57.0)])
     assert rasterize_frame(inside, 0, NUPLAN4)[..., ROADMAP].any()
@@ -502,16 +520,23 @@ def ref_get_baseline_paths_raster(center: tuple[float, float, float], features: 
                                   shape: tuple[int, int], resolution: float, thickness: int) -> np.ndarray:
     image = np.zeros(shape, np.float32)
     patch = shapely.box(center[0] - radius, center[1] - radius, center[0] + radius, center[1] + radius)
+    paths = [f for f in features if f.layer == "BASELINE_PATH"]
     for layer in ("LANE", "LANE_CONNECTOR"):
         for lane in features:
-            if lane.layer != layer or not shapely.Polygon(lane.coords_world_m).intersects(patch):
+            if lane.layer != layer:
                 continue
-            for path in features:
-                if path.layer == "BASELINE_PATH" and path.lane_id == lane.feature_id:
-                    index = (radius + _ref_map_coords(center, path.coords_world_m)) / resolution
-                    pts = (index * 2**13).astype(np.int64)
-                    cv2.polylines(image, [pts], isClosed=False, color=1, thickness=thickness, shift=13,
-                                  lineType=cv2.LINE_AA)
+            mine = [p for p in paths if p.baseline_owner() == (layer, lane.feature_id)]
+            # the devkit's proximity geometry: lanes_polygons for a lane, the lane_connectors line (the
+            # connector's baseline in our maps) for a connector
+            geometry = (shapely.Polygon(lane.coords_world_m) if layer == "LANE"
+                        else shapely.MultiLineString([p.coords_world_m for p in mine]))
+            if not geometry.intersects(patch):
+                continue
+            for path in mine:
+                index = (radius + _ref_map_coords(center, path.coords_world_m)) / resolution
+                pts = (index * 2**13).astype(np.int64)
+                cv2.polylines(image, [pts], isClosed=False, color=1, thickness=thickness, shift=13,
+                              lineType=cv2.LINE_AA)
     return np.ascontiguousarray(np.flip(image, axis=0), dtype=np.float32)
 
 

@@ -89,10 +89,10 @@ def test_null_list_elements_are_refused() -> None:
 
 
 def test_version_compatibility() -> None:
-    check_version_compatible("1.0.0", "x")
-    check_version_compatible("1.7.3", "x")
-    with pytest.raises(SchemaError, match=r"2\.0\.0.*1\.0\.0"):
-        check_version_compatible("2.0.0", "x")
+    check_version_compatible("2.0.0", "x")
+    check_version_compatible("2.7.3", "x")
+    with pytest.raises(SchemaError, match=r"1\.0\.0.*2\.0\.0"):
+        check_version_compatible("1.0.0", "x")
     with pytest.raises(SchemaError, match="MAJOR.MINOR.PATCH"):
         check_version_compatible("one", "x")
 
@@ -132,4 +132,4 @@ def test_regular_install_ships_the_schemas(tmp_path: Path) -> None:
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path,
                           env={**os.environ, "PYTHONPATH": str(target)})
     assert done.returncode == 0, done.stderr
-    assert done.stdout.split() == ["16"]
+    assert done.stdout.split() == [str(len(load_schema("map_features").columns))]

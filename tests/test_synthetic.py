@@ -66,9 +66,9 @@ def test_scenarios_are_valid_and_shaped_for_sixteen_samples(log0: list) -> None:
         assert {"LANE", "LANE_CONNECTOR", "INTERSECTION", "BASELINE_PATH"} <= layers
         assert scenario.meta.split == "train"
         # every lane and connector comes with its baseline path, and every path with its lane
-        lanes = {f.feature_id for f in scenario.map_features if f.layer in ("LANE", "LANE_CONNECTOR")}
-        paths = [f.lane_id for f in scenario.map_features if f.layer == "BASELINE_PATH"]
-        assert sorted(paths) == sorted(lanes)
+        lanes = {(f.layer, f.feature_id) for f in scenario.map_features if f.layer in ("LANE", "LANE_CONNECTOR")}
+        owners = [f.baseline_owner() for f in scenario.map_features if f.layer == "BASELINE_PATH"]
+        assert sorted(owners) == sorted(lanes)  # type: ignore[type-var]
 
 
 def test_every_tenth_log_is_validation() -> None:
@@ -87,10 +87,10 @@ def test_network_invariants() -> None:
     lanes, connectors = network.lanes, network.connectors
     assert connectors and len(network.junctions) >= 4
     for c in connectors:
-        assert network.segments[c.entry_lane].kind == "lane" and network.segments[c.exit_lane].kind == "lane"
-        # a connector starts where its entry lane ends and ends where its exit lane starts
-        assert np.allclose(c.xy[0], network.segments[c.entry_lane].xy[-1])
-        assert np.allclose(c.xy[-1], network.segments[c.exit_lane].xy[0])
+        assert network.segments[c.from_lane].kind == "lane" and network.segments[c.to_lane].kind == "lane"
+        # a connector starts where its upstream lane ends and ends where its downstream lane starts
+        assert np.allclose(c.xy[0], network.segments[c.from_lane].xy[-1])
+        assert np.allclose(c.xy[-1], network.segments[c.to_lane].xy[0])
         assert network.junctions[c.junction].polygon.buffer(0.5).contains(shapely.LineString(c.xy))
     for lane in lanes:
         assert lane.polygon.is_valid

@@ -289,19 +289,21 @@ class ScenarioRasterizer:
         values = [value for _, value in config.roadmap_values]  # type: ignore[union-attr]
         self._roadmap_value = np.array(values, np.float64)
 
-        # Baseline paths are selected through their lane: nuPlan queries the LANE and
-        # LANE_CONNECTOR polygons and draws the baseline of each hit, lanes before connectors.
-        # A baseline whose lane is not in the scenario is queried on its own line instead.
-        lanes = {f.feature_id: f for f in features if f.layer in _BASELINE_LANE_LAYERS}
+        # Baseline paths are selected through their lane, as nuPlan's get_baseline_paths_raster
+        # queries the map: a lane's baseline when the LANE polygon meets the query box, a connector's
+        # when its `lane_connectors` line (its centreline: the baseline itself) does; lanes are drawn
+        # before connectors. A baseline whose lane is not in the scenario is queried on its own line.
+        owners = {(f.layer, f.feature_id) for f in features if f.layer in _BASELINE_LANE_LAYERS}
+        lane_polygons = {f.feature_id: f.coords_world_m for f in features if f.layer == "LANE"}
         baselines = [f for f in features if f.layer == "BASELINE_PATH"]
 
         def draw_rank(feature: MapFeature) -> int:
-            lane = lanes.get(feature.lane_id or "")
-            return _BASELINE_LANE_LAYERS.index(lane.layer) if lane is not None else len(_BASELINE_LANE_LAYERS)
+            owner = feature.baseline_owner()
+            return _BASELINE_LANE_LAYERS.index(owner[0]) if owner in owners else len(_BASELINE_LANE_LAYERS)
 
         baselines.sort(key=draw_rank)  # stable: keeps the feature order inside a layer
         query = [
-            shapely.Polygon(lanes[b.lane_id].coords_world_m) if b.lane_id in lanes
+            shapely.Polygon(lane_polygons[b.lane_id]) if b.lane_id in lane_polygons
             else shapely.LineString(b.coords_world_m)
             for b in baselines
         ]

@@ -11,6 +11,7 @@ is not observed in a frame simply has no row in that frame: there is no sentinel
 
 from __future__ import annotations
 
+from collections.abc import Sequence, Set
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -224,10 +225,14 @@ class MapFeature:
         feature_id: id unique within the layer of one map (nuPlan fid as text).
         layer: one of MAP_LAYERS.
         coords_world_m: vertices, see above.
-        lane_id: BASELINE_PATH -> its LANE or LANE_CONNECTOR; STOP_LINE -> the lane it stops.
+        lane_id: BASELINE_PATH -> its LANE; STOP_LINE -> the lane it stops.
+        lane_connector_id: BASELINE_PATH -> its LANE_CONNECTOR. A baseline path names exactly one of the
+            two, as nuPlan's baseline_paths.lane_fid / lane_connector_fid: lane and connector ids are
+            separate id spaces and may be equal.
         roadblock_id: LANE -> lane group; LANE_CONNECTOR -> lane-group connector.
         lane_index: LANE -> 0 for the leftmost lane of its roadblock.
-        entry_lane_id, exit_lane_id: LANE_CONNECTOR -> the lanes it joins.
+        exit_lane_id: LANE_CONNECTOR -> the lane it leaves, upstream (nuPlan's exit_lane_fid).
+        entry_lane_id: LANE_CONNECTOR -> the lane it enters, downstream (nuPlan's entry_lane_fid).
         intersection_id: LANE_CONNECTOR -> its INTERSECTION.
         turn_type: LANE_CONNECTOR -> one of TURN_TYPES.
         stop_line_type: STOP_LINE -> one of STOP_LINE_TYPES.
@@ -240,6 +245,7 @@ class MapFeature:
     layer: str
     coords_world_m: np.ndarray
     lane_id: str | None = None
+    lane_connector_id: str | None = None
     roadblock_id: str | None = None
     lane_index: int | None = None
     entry_lane_id: str | None = None
@@ -268,6 +274,33 @@ class MapFeature:
             value = getattr(self, name)
             if value is not None and value not in allowed:
                 raise ScenarioError(f"{where}: {name} {value!r} is not one of {allowed}")
+        if self.layer == "BASELINE_PATH" and self.lane_id is not None and self.lane_connector_id is not None:
+            raise ScenarioError(f"{where}: a baseline path names a lane or a lane connector, not both")
+
+    def baseline_owner(self) -> tuple[str, str] | None:
+        """(layer, feature_id) of the LANE or LANE_CONNECTOR this BASELINE_PATH belongs to; None if it names none."""
+        if self.lane_id is not None:
+            return ("LANE", self.lane_id)
+        if self.lane_connector_id is not None:
+            return ("LANE_CONNECTOR", self.lane_connector_id)
+        return None
+
+
+def with_linked_lanes(features: Sequence[MapFeature], near: Set[tuple[str, str]]) -> list[MapFeature]:
+    """The features whose (layer, feature_id) is in `near`, plus what their links bring: a near LANE or
+    LANE_CONNECTOR brings its baseline path and a near baseline path its lane or connector, so a lane
+    and its centreline travel together. Links are the baseline's lane_id / lane_connector_id (nuPlan's
+    lane_fid / lane_connector_fid), never equal ids. Keeps the order of `features`."""
+    linked: set[tuple[str, str]] = set()
+    for f in features:
+        owner = f.baseline_owner() if f.layer == "BASELINE_PATH" else None
+        if owner is None:
+            continue
+        if (f.layer, f.feature_id) in near:
+            linked.add(owner)
+        if owner in near:
+            linked.add((f.layer, f.feature_id))
+    return [f for f in features if (f.layer, f.feature_id) in near or (f.layer, f.feature_id) in linked]
 
 
 @dataclass(frozen=True)

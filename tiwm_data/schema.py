@@ -28,7 +28,7 @@ TABLE_NAMES: Final[tuple[str, ...]] = (
 )
 
 #: Version every schema file carries; datasets with another major version are refused.
-SCHEMA_VERSION: Final[str] = "1.0.0"
+SCHEMA_VERSION: Final[str] = "2.0.0"
 
 _ARROW_TYPES: Final[dict[str, pa.DataType]] = {
     "string": pa.string(),

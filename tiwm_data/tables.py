@@ -32,7 +32,7 @@ _META_FIELDS = (
     "scenario_type", "tags", "split", "seed", "preset",
 )
 _FEATURE_LINKS = (
-    "lane_id", "roadblock_id", "lane_index", "entry_lane_id", "exit_lane_id", "intersection_id",
+    "lane_id", "lane_connector_id", "roadblock_id", "lane_index", "entry_lane_id", "exit_lane_id", "intersection_id",
     "turn_type", "stop_line_type", "intersection_type", "speed_limit_mps", "has_traffic_light",
 )
 

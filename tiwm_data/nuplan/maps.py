@@ -22,7 +22,8 @@ field survives a round trip exactly). fids are `int(feature_id)`; ids must be ca
 | LANE_CONNECTOR: feature_id         | lane_connectors . fid                                 |      |
 | LANE_CONNECTOR: coords_world_m     | gen_lane_connectors_scaled_width_polygons . geom      | (a)  |
 | (derived)                          | lane_connectors . geom (LINESTRING)                   | (b)  |
-| LANE_CONNECTOR: entry/exit_lane_id | lane_connectors . entry_lane_fid, exit_lane_fid       |      |
+| LANE_CONNECTOR: exit_lane_id       | lane_connectors . exit_lane_fid (upstream lane)       | (j)  |
+| LANE_CONNECTOR: entry_lane_id      | lane_connectors . entry_lane_fid (downstream lane)    | (j)  |
 | LANE_CONNECTOR: roadblock_id       | lane_connectors . lane_group_connector_fid            |      |
 | LANE_CONNECTOR: intersection_id    | lane_connectors . intersection_fid                    |      |
 | LANE_CONNECTOR: speed_limit_mps    | lane_connectors . speed_limit_mps                     |      |
@@ -30,7 +31,8 @@ field survives a round trip exactly). fids are `int(feature_id)`; ids must be ca
 | (derived)                          | lane_connectors . traffic_light_stop_line_fids (TEXT) | (c)  |
 | LANE_CONNECTOR: turn_type          | lane_connectors . tiwm_turn_type (TEXT)               | (d)  |
 | BASELINE_PATH: feature_id, coords  | baseline_paths . fid, geom (LINESTRING)               |      |
-| BASELINE_PATH: lane_id             | baseline_paths . lane_fid or lane_connector_fid       | (e)  |
+| BASELINE_PATH: lane_id             | baseline_paths . lane_fid                             | (e)  |
+| BASELINE_PATH: lane_connector_id   | baseline_paths . lane_connector_fid                   | (e)  |
 | INTERSECTION: feature_id, coords   | intersections . fid, geom (POLYGON)                   |      |
 | INTERSECTION: intersection_type    | intersections . tiwm_intersection_type (TEXT)         | (f)  |
 | INTERSECTION: has_traffic_light    | intersections . tiwm_has_traffic_light (0/1/NULL)     |      |
@@ -45,19 +47,22 @@ field survives a round trip exactly). fids are `int(feature_id)`; ids must be ca
 (b) The connector's baseline path when the map has one, else its polygon's exterior ring (closed). The devkit uses
     this geometry only for proximity tests; the reader uses the polygon (a), as the synthetic generator does.
 (c) tiwm_has_traffic_light is the field. traffic_light_stop_line_fids is what the devkit's `has_traffic_lights()`
-    reads (truthy = signalised): the fids of the TRAFFIC_LIGHT stop lines whose lane is the connector's entry lane,
+    reads (truthy = signalised): the fids of the TRAFFIC_LIGHT stop lines whose lane is the connector's upstream
+    lane (exit_lane_id),
     "a,b"; "" when not signalised (not NULL: GDAL reads NULL as NaN, and bool(NaN) is True); also "" when signalised
     but the map holds no such stop line (then only tiwm_has_traffic_light says so).
 (d) A TURN_TYPES name. Real maps carry a `turn_type_fid` the devkit does not read; its numbering is not documented,
     so we do not write it.
-(e) lane_fid when lane_id names a LANE of the map, lane_connector_fid when it names a LANE_CONNECTOR; the other is
-    NULL. A lane_id naming neither (or both) cannot be stored and is an error.
+(e) The link to the baseline's lane or connector, as the devkit joins them (`NuPlanLane.baseline_path`: the row
+    whose lane_fid is the lane's fid); the other column is NULL. A link naming no feature of the map is an error.
 (f) The devkit hard-codes IntersectionType.DEFAULT ("GPKG does not support intersection types yet").
 (g) nuPlan's StopLineType numbers: PED_CROSSING 0, STOP_SIGN 1, TRAFFIC_LIGHT 2, TURN_STOP 3, YIELD 4, UNKNOWN 5.
 (h) One row per LANE roadblock_id (fid = that id): the union of its lanes; if the lanes do not touch, the union
     closed by 1 cm, and if still in pieces its convex hull. Read back as `MapIndex.roadblock_polygons`.
 (i) projectedCoordSystem = "EPSG:<utm_epsg>" (we store the layers in that WGS 84 / UTM zone too; the released
-    nuPlan maps are said to store longitude/latitude); tiwm_map_format = "1".
+    nuPlan maps are said to store longitude/latitude); tiwm_map_format = "2".
+(j) As the devkit's lane graph reads them (`NuPlanLaneConnector.incoming_edges` is the exit_lane_fid lane,
+    `outgoing_edges` the entry_lane_fid lane): a connector exits its upstream lane and enters its downstream one.
 
 A field a layer does not store (e.g. a LANE with a turn_type) is refused on write rather than dropped. nuPlan's
 `boundaries`, `lane_group_connectors`, `left/right_boundary_fid`, walkways, carparks and drivable areas are not
@@ -77,8 +82,9 @@ Selection rule (`MapIndex.features_near`, the synthetic generator's `_scenario`)
 vertices grown by `margin_m` on each side, axis-aligned in a frame rotated by `frame_rotation_rad` from the world
 frame (0 for nuPlan; a synthetic city's placement rotation reproduces its generator's box exactly, because the
 generator draws the box in the city's local frame); a feature is near when its geometry (polygon, or the baseline
-polyline; a connector by its polygon) intersects the box; then every LANE, LANE_CONNECTOR and BASELINE_PATH whose
-id is the id of a near feature of those three layers joins (a lane and its baseline path travel together).
+polyline; a connector by its polygon) intersects the box; then a near lane or connector brings its baseline path
+and a near baseline path its lane or connector (`scenario.with_linked_lanes`, by the lane_fid / lane_connector_fid
+links).
 Features come back sorted by (layer, feature_id), the order of `Scenario.map_features`.
 """
 
@@ -101,7 +107,7 @@ from shapely.geometry.base import BaseGeometry
 from tiwm_data.constants import INTERSECTION_TYPES, MAP_LAYERS, STOP_LINE_TYPES, TURN_TYPES
 from tiwm_data.errors import ScenarioError, SourceError, one_line
 from tiwm_data.nuplan.gpkg import GeoPackage, GpkgLayer, LayerSpec, SrsSpec, write_geopackage
-from tiwm_data.scenario import MapFeature
+from tiwm_data.scenario import MapFeature, with_linked_lanes
 from tiwm_data.synthetic.log import MAP_MARGIN_M
 
 #: GPKG layer of each MapFeature layer (the LANE_CONNECTOR polygon lives in GEN_CONNECTOR_POLYGONS).
@@ -116,7 +122,7 @@ GPKG_LAYERS: Final[dict[str, str]] = {
 GEN_CONNECTOR_POLYGONS: Final[str] = "gen_lane_connectors_scaled_width_polygons"
 LANE_GROUPS: Final[str] = "lane_groups_polygons"
 META_LAYER: Final[str] = "meta"
-MAP_FORMAT_VERSION: Final[str] = "1"
+MAP_FORMAT_VERSION: Final[str] = "2"
 
 #: nuPlan columns the reader needs, per GPKG layer.
 REQUIRED_COLUMNS: Final[dict[str, tuple[str, ...]]] = {
@@ -143,14 +149,14 @@ STORED_FIELDS: Final[dict[str, frozenset[str]]] = {
     "INTERSECTION": frozenset({"intersection_type", "has_traffic_light"}),
     "STOP_LINE": frozenset({"lane_id", "stop_line_type"}),
     "CROSSWALK": frozenset(),
-    "BASELINE_PATH": frozenset({"lane_id"}),
+    "BASELINE_PATH": frozenset({"lane_id", "lane_connector_id"}),
 }
-_LANE_LIKE: Final[frozenset[str]] = frozenset({"LANE", "LANE_CONNECTOR", "BASELINE_PATH"})
 _POLYGON_GPKG_LAYERS: Final[frozenset[str]] = frozenset(
     {"lanes_polygons", GEN_CONNECTOR_POLYGONS, "intersections", "stop_polygons", "crosswalks"}
 )
 _FIELD_NAMES: Final[tuple[str, ...]] = tuple(f.name for f in fields(MapFeature))
-_LINK_FIELDS: Final[tuple[str, ...]] = ("lane_id", "roadblock_id", "entry_lane_id", "exit_lane_id", "intersection_id")
+_LINK_FIELDS: Final[tuple[str, ...]] = ("lane_id", "lane_connector_id", "roadblock_id", "entry_lane_id", "exit_lane_id",
+                                        "intersection_id")
 _EPSG_RE: Final[re.Pattern[str]] = re.compile(r"\s*epsg:(\d+)\s*", re.IGNORECASE)
 _PROJ_UTM_RE: Final[re.Pattern[str]] = re.compile(r"\+proj=utm\b.*?\+zone=(\d+)", re.IGNORECASE)
 
@@ -257,25 +263,20 @@ def write_map_gpkg(path: str | os.PathLike[str], features: Iterable[MapFeature],
         return [_fid(getattr(f, name), f"map feature {f.layer}/{f.feature_id}: {name}") for f in items]
 
     path_of: dict[str, MapFeature] = {}
-    path_lane: list[int | None] = []
-    path_conn: list[int | None] = []
     for bp in paths:
-        where = f"map feature BASELINE_PATH/{bp.feature_id}: lane_id {bp.lane_id!r}"
-        lane_fid = _fid(bp.lane_id, where)
-        in_lanes, in_conns = bp.lane_id in lane_ids, bp.lane_id in conn_ids
-        if lane_fid is not None and in_lanes == in_conns:
-            raise ScenarioError(f"{where}: names {'both' if in_lanes else 'neither'} a LANE and/or a LANE_CONNECTOR "
-                                "of this map, so neither lane_fid nor lane_connector_fid can hold it")
-        path_lane.append(lane_fid if in_lanes else None)
-        path_conn.append(lane_fid if in_conns else None)
-        if in_conns:
-            path_of.setdefault(bp.lane_id, bp)  # type: ignore[arg-type]
+        for name, layer, known in (("lane_id", "LANE", lane_ids), ("lane_connector_id", "LANE_CONNECTOR", conn_ids)):
+            value = getattr(bp, name)
+            if value is not None and value not in known:
+                raise ScenarioError(f"map feature BASELINE_PATH/{bp.feature_id}: {name} {value!r} names no {layer} "
+                                    "of this map")
+        if bp.lane_connector_id is not None:
+            path_of.setdefault(bp.lane_connector_id, bp)
     light_lines: dict[str, list[int]] = {}
     for sl in stops:
         if sl.stop_line_type == "TRAFFIC_LIGHT" and sl.lane_id is not None:
             light_lines.setdefault(sl.lane_id, []).append(int(sl.feature_id))
     # "" rather than NULL when unsignalised: GDAL reads NULL as NaN, and the devkit's bool(NaN) is True
-    tl_fids = ["" if not c.has_traffic_light else ",".join(map(str, light_lines.get(c.entry_lane_id or "", [])))
+    tl_fids = ["" if not c.has_traffic_light else ",".join(map(str, light_lines.get(c.exit_lane_id or "", [])))
                for c in conns]
     conn_lines = [shapely.LineString(path_of[c.feature_id].coords_world_m) if c.feature_id in path_of
                   else _polygon(c).exterior for c in conns]
@@ -306,7 +307,7 @@ def write_map_gpkg(path: str | os.PathLike[str], features: Iterable[MapFeature],
         LayerSpec(GEN_CONNECTOR_POLYGONS, "POLYGON", {"lane_connector_fid": "INTEGER"}, ids(conns),
                   {"lane_connector_fid": ids(conns)}, [_polygon(f) for f in conns]),
         LayerSpec("baseline_paths", "LINESTRING", {"lane_fid": "INTEGER", "lane_connector_fid": "INTEGER"},
-                  ids(paths), {"lane_fid": path_lane, "lane_connector_fid": path_conn},
+                  ids(paths), {"lane_fid": link(paths, "lane_id"), "lane_connector_fid": link(paths, "lane_connector_id")},
                   [shapely.LineString(f.coords_world_m) for f in paths]),
         LayerSpec("intersections", "POLYGON", {"tiwm_intersection_type": "TEXT", "tiwm_has_traffic_light": "INTEGER"},
                   ids(intersections),
@@ -450,6 +451,10 @@ class MapIndex:
             if expected_epsg is not None and epsg != expected_epsg:
                 raise SourceError(f"{path}: layer 'meta': projectedCoordSystem is EPSG:{epsg}, "
                                   f"expected EPSG:{expected_epsg}")
+            written_as = meta.get("tiwm_map_format", MAP_FORMAT_VERSION)  # absent in nuPlan's own maps
+            if written_as != MAP_FORMAT_VERSION:
+                raise SourceError(f"{path}: layer 'meta': tiwm_map_format {written_as!r} is not {MAP_FORMAT_VERSION!r} "
+                                  "(format 1 stored lane connectors reversed); export the map again")
             available = {info.name for info in gpkg.layers()}
             to_map_crs = _Reprojection(gpkg, epsg)
             layers: dict[str, GpkgLayer] = {}
@@ -494,9 +499,7 @@ class MapIndex:
         box = _query_box(x, y, float(margin_m), float(frame_rotation_rad))
         hits = self._tree.query(box, predicate="intersects")
         near = {(self.features[i].layer, self.features[i].feature_id) for i in hits.tolist()}
-        lanes = {fid for layer, fid in near if layer in _LANE_LIKE}
-        return tuple(f for f in self.features if (f.layer, f.feature_id) in near
-                     or (f.layer in _LANE_LIKE and f.feature_id in lanes))
+        return tuple(with_linked_lanes(self.features, near))
 
 
 def _query_box(x: np.ndarray, y: np.ndarray, margin_m: float, theta: float) -> BaseGeometry:
@@ -597,8 +600,8 @@ class _Builder:
         for i, fid, geom in self.rows(B):
             if on_lane[i] is not None and on_conn[i] is not None:
                 raise SourceError(f"{self.path}: layer {B!r} fid {fid}: both lane_fid and lane_connector_fid are set")
-            out.append((geom, MapFeature(str(fid), "BASELINE_PATH", self.coords(geom),
-                                         lane_id=on_lane[i] if on_lane[i] is not None else on_conn[i])))
+            out.append((geom, MapFeature(str(fid), "BASELINE_PATH", self.coords(geom), lane_id=on_lane[i],
+                                         lane_connector_id=on_conn[i])))
         X = "intersections"
         kind = self.choice(X, "tiwm_intersection_type", INTERSECTION_TYPES)
         x_tl = self.column(X, "tiwm_has_traffic_light", lambda v: bool(int(v)))

@@ -14,7 +14,7 @@ import shapely
 
 from tiwm_data.constants import FRAME_INTERVAL_US
 from tiwm_data.errors import ConfigError
-from tiwm_data.scenario import AgentTracks, EgoTrack, MapFeature, Scenario, ScenarioMeta, TrafficLights
+from tiwm_data.scenario import AgentTracks, EgoTrack, MapFeature, Scenario, ScenarioMeta, TrafficLights, with_linked_lanes
 from tiwm_data.samples import wrap_angle_rad
 from tiwm_data.synthetic.config import SyntheticConfig
 from tiwm_data.synthetic.network import Network, build_network
@@ -181,7 +181,7 @@ def _signals(table: _Table, rec: Recording, network: Network, vid: int, lo: int,
     conn_start = np.zeros(n, bool)
     conn_start[1:] = on_conn[1:] & (table.seg[rows][1:] != table.seg[rows][:-1])
     turn = np.array([s.turn_type if s.kind == "connector" else "" for s in segs])
-    control = np.array([network.segments[s.entry_lane].control if s.kind == "connector" else s.control for s in segs])
+    control = np.array([network.segments[s.from_lane].control if s.kind == "connector" else s.control for s in segs])
     infos = [rec.ego[table.step[r]].get(vid) for r in rows]
     lead_gap = np.array([i.lead_gap_m if i and i.lead_vid >= 0 else np.inf for i in infos])
     obstacle = np.array([i.obstacle if i else 0 for i in infos])
@@ -217,16 +217,19 @@ def _map_features(network: Network, sim: Simulation, place: _Placement) -> list[
             out.append((poly, MapFeature(seg.feature_id, "LANE", place.coords(ring), roadblock_id=rbs[seg.roadblock].feature_id,
                                          lane_index=seg.lane_index, speed_limit_mps=seg.speed_limit_mps)))
         else:
-            entry, exit_ = network.segments[seg.entry_lane], network.segments[seg.exit_lane]
-            group = network.connector_groups[(seg.junction, entry.roadblock, exit_.roadblock)]
+            upstream, downstream = network.segments[seg.from_lane], network.segments[seg.to_lane]
+            group = network.connector_groups[(seg.junction, upstream.roadblock, downstream.roadblock)]
+            # nuPlan's direction: a connector exits its upstream lane and enters its downstream lane
             out.append((poly, MapFeature(seg.feature_id, "LANE_CONNECTOR", place.coords(ring), roadblock_id=group,
-                                         entry_lane_id=entry.feature_id, exit_lane_id=exit_.feature_id,
+                                         exit_lane_id=upstream.feature_id, entry_lane_id=downstream.feature_id,
                                          intersection_id=network.junctions[seg.junction].feature_id,
                                          turn_type=seg.turn_type, speed_limit_mps=seg.speed_limit_mps,
                                          has_traffic_light=seg.index in signalised)))
-        # baseline paths share their lane's id: nuPlan links them by lane_fid / lane_connector_fid
-        out.append((shapely.LineString(seg.xy), MapFeature(seg.feature_id, "BASELINE_PATH", place.coords(seg.xy),
-                                                          lane_id=seg.feature_id)))
+        # a baseline path takes its lane's id (an id of our choosing: the link is lane_id / lane_connector_id)
+        on_lane = seg.kind == "lane"
+        out.append((shapely.LineString(seg.xy), MapFeature(
+            seg.feature_id, "BASELINE_PATH", place.coords(seg.xy), lane_id=seg.feature_id if on_lane else None,
+            lane_connector_id=None if on_lane else seg.feature_id)))
     for j in network.junctions:
         kind = {"signal": "TRAFFIC_LIGHT", "all_way_stop": "STOP_SIGN", "two_way_stop": "STOP_SIGN"}[j.control]
         ring = np.asarray(j.polygon.exterior.coords)[:-1]
@@ -264,9 +267,7 @@ def _scenario(config: SyntheticConfig, log_index: int, index: int, vid: int, f0:
     box = shapely.box(ex.min() - MAP_MARGIN_M, ey.min() - MAP_MARGIN_M, ex.max() + MAP_MARGIN_M, ey.max() + MAP_MARGIN_M)
     near = {(f.layer, f.feature_id) for geom, f in features if geom.intersects(box)}
     # a lane and its baseline path travel together, as in nuPlan's map (one may reach the box alone)
-    lanes = {fid for layer, fid in near if layer in ("LANE", "LANE_CONNECTOR", "BASELINE_PATH")}
-    chosen = [f for _, f in features if (f.layer, f.feature_id) in near
-              or (f.layer in ("LANE", "LANE_CONNECTOR", "BASELINE_PATH") and f.feature_id in lanes)]
+    chosen = with_linked_lanes([f for _, f in features], near)
     chosen.sort(key=lambda f: (f.layer, f.feature_id))
     conns = sorted({f.feature_id for f in chosen if f.layer == "LANE_CONNECTOR" and f.has_traffic_light}, key=int)
     by_id = {s.feature_id: s.index for s in network.segments if s.kind == "connector"}

@@ -66,8 +66,8 @@ class Segment:
     successors: list[int] = field(default_factory=list)
     junction: int = -1  # lane: junction at its end (-1: map exit); connector: its junction
     turn_type: str = "UNKNOWN"
-    entry_lane: int = -1
-    exit_lane: int = -1
+    from_lane: int = -1
+    to_lane: int = -1
     control: str = "exit"  # lane end: "signal", "all_way_stop", "stop", "priority" or "exit"
     stop_s_m: float = 0.0  # lane: where the front bumper waits when it may not enter the junction
     stop_line: int = -1  # index into Network.stop_lines
@@ -425,7 +425,7 @@ def _junction(rng: np.random.Generator, ids: _Ids, n: int, nodes: np.ndarray, ro
     for i, ci in enumerate(conns):
         for j in range(i + 1, len(conns)):
             cj = conns[j]
-            if ci.entry_lane != cj.entry_lane and shrunk[i].intersects(shrunk[j]):
+            if ci.from_lane != cj.from_lane and shrunk[i].intersects(shrunk[j]):
                 ci.conflicts.add(cj.index)
                 cj.conflicts.add(ci.index)
     ends = [Point(segments[lane].left_boundary[-1]) for rb, _ in arriving for lane in roadblocks[rb].lanes]
@@ -472,7 +472,7 @@ def _connector(ids: _Ids, index: int, a: Segment, b: Segment, turn: str) -> Segm
     seg = Segment(index, ids("LANE_CONNECTOR"), "connector", xy, width,
                   min(a.speed_limit_mps, b.speed_limit_mps),
                   LineString(xy).buffer(width / 2.0, cap_style="flat"), turn_type=turn,
-                  entry_lane=a.index, exit_lane=b.index, successors=[b.index])
+                  from_lane=a.index, to_lane=b.index, successors=[b.index])
     if np.max(np.abs(seg.curvature_1pm)) > 1.0 / MIN_CONNECTOR_RADIUS_M or not seg.polygon.is_valid:
         raise NetworkRejected("connector too tight")
     return seg

@@ -64,7 +64,7 @@ def _opposite_pair(approaches: list[int], heads: dict[int, float]) -> list[int]:
 def _phases(junction: Junction, network: Network, permissive: bool) -> list[list[int]]:
     by_approach: dict[int, list[int]] = {}
     for c in junction.connectors:
-        rb = network.segments[network.segments[c].entry_lane].roadblock
+        rb = network.segments[network.segments[c].from_lane].roadblock
         by_approach.setdefault(rb, []).append(c)
     approaches = sorted(by_approach)
     heads = {rb: float(network.segments[network.roadblocks[rb].lanes[0]].heading_rad[-1]) for rb in approaches}

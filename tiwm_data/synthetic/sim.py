@@ -269,7 +269,7 @@ class Simulation:
                 elif lane in seen or not straight:
                     ok[lane] = False
                 else:
-                    ok[lane] = reaches_exit(segs[straight[0]].exit_lane, seen | {lane})
+                    ok[lane] = reaches_exit(segs[straight[0]].to_lane, seen | {lane})
             return ok[lane]
 
         return frozenset(s.index for s in segs if s.kind == "lane" and reaches_exit(s.index, frozenset()))
@@ -282,7 +282,7 @@ class Simulation:
         for li in rb.lanes:
             for c in self.net.segments[li].successors:
                 conn = self.net.segments[c]
-                seen.setdefault(self.net.segments[conn.exit_lane].roadblock, conn.turn_type)
+                seen.setdefault(self.net.segments[conn.to_lane].roadblock, conn.turn_type)
         choices = sorted(seen.items())
         if self.ego[k]:  # egos stay in the city while they can
             inside = [c for c in choices if self.net.roadblocks[c[0]].to_junction >= 0]
@@ -307,7 +307,7 @@ class Simulation:
 
     def _connector_to(self, lane_index: int, exit_rb: int) -> int:
         for c in self.net.segments[lane_index].successors:
-            if self.net.segments[self.net.segments[c].exit_lane].roadblock == exit_rb:
+            if self.net.segments[self.net.segments[c].to_lane].roadblock == exit_rb:
                 return c
         return -1
 
@@ -325,7 +325,7 @@ class Simulation:
             seg = self.net.segments[self.seg[k]]
             if seg.kind == "connector":
                 # until its rear clears the fork, a vehicle is ahead of followers on sibling connectors
-                for sib in self.net.segments[seg.entry_lane].successors:
+                for sib in self.net.segments[seg.from_lane].successors:
                     if sib != seg.index and self.s[k] - self.rear[k] < self._fork_s[(seg.index, sib)]:
                         occ.setdefault(sib, []).append((float(self.s[k]), int(k)))
         for lst in occ.values():
@@ -347,13 +347,13 @@ class Simulation:
         path = [(seg, -s)]
         dist = self.seg_len[seg] - s
         cur = seg
-        nxt = self.next_conn.get(k, -1) if self.net.segments[seg].kind == "lane" else self.net.segments[seg].exit_lane
+        nxt = self.next_conn.get(k, -1) if self.net.segments[seg].kind == "lane" else self.net.segments[seg].to_lane
         while nxt >= 0 and dist < LOOKAHEAD_M and len(path) < 4:
             path.append((nxt, dist))
             dist += self.seg_len[nxt]
             cur = nxt
             nseg = self.net.segments[cur]
-            nxt = nseg.exit_lane if nseg.kind == "connector" else -1
+            nxt = nseg.to_lane if nseg.kind == "connector" else -1
         return path
 
     def _leader(self, k: int, path: list[tuple[int, float]], occ: dict[int, list[tuple[float, int]]]) -> tuple[int, float]:
@@ -383,7 +383,7 @@ class Simulation:
             if any(j != k for j in self.claims.get(other, ())):
                 return False
         # do not enter unless the exit lane has room for the whole vehicle
-        rear_most = self._rear_min.get(seg.exit_lane)
+        rear_most = self._rear_min.get(seg.to_lane)
         if rear_most is not None:
             if rear_most < self.L[k] + 2.0:
                 queued = sum(1 for j in self.claims.get(conn, ()) if j != k)
@@ -524,7 +524,7 @@ class Simulation:
         straight = [c for c in choices if self.net.segments[c].turn_type == "STRAIGHT"]
         conn = (straight or choices)[0]
         self.next_conn[k] = self.next_seg[k] = conn
-        self.routes[k] = self.net.segments[self.net.segments[conn].exit_lane].roadblock
+        self.routes[k] = self.net.segments[self.net.segments[conn].to_lane].roadblock
         return conn
 
     def _curve_limit(self, k: int, path: list[tuple[int, float]], v: float) -> float:
@@ -649,7 +649,7 @@ class Simulation:
         if prog.walk.any():
             return bool(prog.walk[interval])
         lanes = self.net.roadblocks[approach].lanes
-        cols = [k for k, c in enumerate(prog.connectors) if self.net.segments[int(c)].entry_lane in lanes]
+        cols = [k for k, c in enumerate(prog.connectors) if self.net.segments[int(c)].from_lane in lanes]
         return bool(np.all(prog.states[interval, cols] == RED))
 
     def _move_pedestrians(self) -> None:
@@ -735,12 +735,12 @@ class Simulation:
                     self._despawn(k)
                     return
                 self.claims.setdefault(conn, set()).add(k)
-                self.seg[k], self.s[k], self.next_seg[k] = conn, overshoot, self.net.segments[conn].exit_lane
+                self.seg[k], self.s[k], self.next_seg[k] = conn, overshoot, self.net.segments[conn].to_lane
             else:
                 for holders in self.claims.values():
                     holders.discard(k)
-                self.seg[k], self.s[k] = seg.exit_lane, overshoot
-                self._enter_lane(k, seg.exit_lane)
+                self.seg[k], self.s[k] = seg.to_lane, overshoot
+                self._enter_lane(k, seg.to_lane)
 
     def _despawn(self, k: int) -> None:
         self.alive[k] = False
