@@ -141,8 +141,8 @@ def _check_log_contents(db: Path) -> None:
     for table in (log.agents, log.traffic_lights):
         assert np.all((table.frame_index >= 0) & (table.frame_index < frames))
     assert all(0 <= frame < frames and isinstance(kind, str) for frame, kind in log.tags)
-    timestamps_us, tags = read_log_tags(db)  # every merged lidar_pc, also those without an ego pose
-    assert np.all(np.diff(timestamps_us) > 0) and len(timestamps_us) >= frames
+    timestamps_us, tags, offered = read_log_tags(db)  # every merged lidar_pc, also those without an ego pose
+    assert np.all(np.diff(timestamps_us) > 0) and len(timestamps_us) >= frames and offered.shape == timestamps_us.shape
     assert all(0 <= frame < len(timestamps_us) for frame, _ in tags)
 
 

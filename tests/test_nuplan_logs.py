@@ -31,7 +31,7 @@ def test_round_trip_is_exact(scenarios: list, exported: list[Path]) -> None:
         log = read_log(path)
         assert log.logfile == path.stem and log.map_name == scenario.meta.map_name
         assert log.location == scenario.meta.location
-        assert log.lidar_pc_tokens[0] == scenario.meta.scenario_id
+        assert log.lidar_pc_tokens[30] == scenario.meta.scenario_id  # the tagged lidar_pc, nuPlan's scenario token
         for name in ("timestamp_us", "x_world_m", "y_world_m", "vx_body_mps", "vy_body_mps", "ax_body_mps2",
                      "ay_body_mps2", "yaw_rate_radps"):
             np.testing.assert_array_equal(getattr(log.ego, name), getattr(scenario.ego, name), err_msg=name)
@@ -43,9 +43,13 @@ def test_round_trip_is_exact(scenarios: list, exported: list[Path]) -> None:
             np.testing.assert_array_equal(getattr(log.traffic_lights, name), getattr(scenario.traffic_lights, name),
                                           err_msg=name)
         assert log.tags[0] == (30, scenario.meta.scenario_type)
-        timestamps, tags = read_log_tags(path)  # the light read used to count windows
+        # the scene filter offers frames 2 .. n-3; the other types sit on the last frame, never offered
+        assert np.flatnonzero(log.offered).tolist() == list(range(2, len(log.ego) - 2))
+        assert all(frame == len(log.ego) - 1 for frame, _ in log.tags[1:])
+        timestamps, tags, offered = read_log_tags(path)  # the light read used to count windows
         np.testing.assert_array_equal(timestamps, log.ego.timestamp_us)
         assert tags == log.tags
+        np.testing.assert_array_equal(offered, log.offered)
         assert sorted({kind for _, kind in log.tags}) == sorted(scenario.meta.tags)
 
 
@@ -67,6 +71,17 @@ def test_nuplan_layout_and_scene_rule(scenarios: list, exported: list[Path]) -> 
     assert connection.execute("SELECT channel FROM lidar").fetchall() == [("MergedPointCloud",)]
     assert connection.execute("SELECT COUNT(*) FROM lidar_pc WHERE next_token IS NULL").fetchone() == (1,)
     connection.close()
+
+
+def test_the_scene_filter_ranks_scenes_by_name(exported: list[Path], tmp_path: Path) -> None:
+    # Renamed, the first scene sorts last: by name the ranks are 0001 0002 0003 0004 9999, so only
+    # scene-0003 (frame n-2) is offered, as in nuPlan's ROW_NUMBER() OVER (ORDER BY name).
+    renamed = copy_with_sql(exported[0], tmp_path / "renamed.db",
+                            "UPDATE scene SET name = 'scene-9999' WHERE name = 'scene-0000'")
+    log = read_log(renamed)
+    assert np.flatnonzero(log.offered).tolist() == [len(log.ego) - 2]
+    outside = copy_with_sql(exported[0], tmp_path / "outside.db", "UPDATE lidar_pc SET scene_token = NULL")
+    assert not read_log(outside).offered.any()
 
 
 def test_writing_is_deterministic(scenarios: list, exported: list[Path], tmp_path: Path) -> None:

@@ -30,8 +30,9 @@ def test_round_trip_gives_the_same_scenarios(small_synth: Path, tmp_path: Path) 
         maps[name] = MapIndex.open(tmp_path / f"{name}.gpkg")
     for original in scenarios:
         log = read_log(write_scenario_log(tmp_path / f"{log_file_name(original)}.db", original))
-        (window,) = cut_windows(log.ego.timestamp_us, log.tags)
-        assert (window.first_frame, window.last_frame) == (0, len(original.ego) - 1)
+        (window,) = cut_windows(log.ego.timestamp_us, log.tags, log.offered)
+        assert (window.first_frame, window.last_frame) == (0, len(original.ego) - 1)  # cut short at the log's start
+        assert cut_windows(log.ego.timestamp_us, log.tags, log.offered, WindowSpec(selection="tiwm")) == [window]
         got = scenario_from_window(log, window, maps[original.meta.map_name], split=original.meta.split,
                                    map_version=original.meta.map_version,
                                    frame_rotation_rad=placement_rotation_rad(original))
@@ -51,13 +52,40 @@ def test_round_trip_gives_the_same_scenarios(small_synth: Path, tmp_path: Path) 
             assert dataclasses.replace(a, coords_world_m=None) == dataclasses.replace(b, coords_world_m=None)
 
 
-def test_window_rules() -> None:
-    log = (50_000 * np.arange(600, dtype=np.int64), [(10, "a"), (30, "b"), (40, "a"), (300, "c"), (590, "a")])
+def test_tiwm_window_rules() -> None:
+    timestamps_us = 50_000 * np.arange(600, dtype=np.int64)
+    log = (timestamps_us, [(10, "a"), (30, "b"), (40, "a"), (300, "c"), (590, "a")], np.ones(600, bool))
+    tiwm = WindowSpec(selection="tiwm")
     # 10: no 1.5 s of history; 30: kept; 40: overlaps it; 300: kept; 590: runs past the end.
-    assert cut_windows(*log) == [Window(0, 240, "b"), Window(270, 510, "c")]
-    assert cut_windows(*log, WindowSpec(scenario_types=("a",))) == [Window(10, 250, "a")]
+    assert cut_windows(*log, tiwm) == [Window(0, 240, "b", 30), Window(270, 510, "c", 300)]
+    assert cut_windows(*log, dataclasses.replace(tiwm, scenario_types=("a",))) == [Window(10, 250, "a", 40)]
     # 0.5 s + 0.5 s windows: 30's window [20, 40] shares frame 20 with 10's [0, 20]; 590's ends past frame 599.
-    assert cut_windows(*log, WindowSpec(history_s=0.5, duration_s=1.0)) == [
-        Window(0, 20, "a"), Window(30, 50, "a"), Window(290, 310, "c")]
-    with pytest.raises(ConfigError, match="WindowSpec.history_s: 3 exceeds duration_s 2"):
+    assert cut_windows(*log, WindowSpec(selection="tiwm", history_s=0.5, duration_s=1.0)) == [
+        Window(0, 20, "a", 10), Window(30, 50, "a", 40), Window(290, 310, "c", 300)]
+    with pytest.raises(ConfigError, match="WindowSpec.history_s: 3.0 exceeds duration_s 2.0"):
         WindowSpec(history_s=3, duration_s=2)
+    with pytest.raises(ConfigError, match="WindowSpec.selection"):
+        WindowSpec(selection="carla")
+    with pytest.raises(ConfigError, match="min_interval_s: only the 'nuplan' selection"):
+        WindowSpec(selection="tiwm", min_interval_s=5.0)
+
+
+def test_nuplan_window_rules() -> None:
+    # 20 Hz; the scene filter offers frames 40 .. 559 (the first two and last two scenes are not).
+    timestamps_us = 50_000 * np.arange(600, dtype=np.int64)
+    offered = np.zeros(600, bool)
+    offered[40:560] = True
+    tags = [(10, "a"), (45, "b"), (45, "c"), (46, "a"), (100, "c"), (300, "c"), (550, "a"), (580, "z")]
+    log = (timestamps_us, tags, offered)
+    # Defaults: 3 s (60 frames) before the tag, 15 s (300 frames) long, cut short at the log's ends;
+    # MAX(type) at frame 45; windows overlap; 10 and 580 lie in scenes nuPlan does not offer.
+    assert cut_windows(*log) == [Window(0, 285, "c", 45), Window(0, 286, "a", 46), Window(40, 340, "c", 100),
+                                 Window(240, 540, "c", 300), Window(490, 599, "a", 550)]
+    # MAX among the wanted types only
+    assert cut_windows(*log, WindowSpec(scenario_types=("a", "b")))[0] == Window(0, 285, "b", 45)
+    # timestamp_threshold_s = 5 s, per type: "c" at 100 comes 2.75 s after "c" at 45
+    assert [w.tag_frame for w in cut_windows(*log, WindowSpec(min_interval_s=5.0))] == [45, 46, 300, 550]
+    # windows are chosen by timestamp: a gap in the log does not stretch them
+    gapped = timestamps_us.copy()
+    gapped[400:] += 10_000_000  # frame 400 is at 30 s, after the window's end at 27 s
+    assert cut_windows(gapped, [(300, "c")], offered) == [Window(240, 399, "c", 300)]

@@ -43,7 +43,8 @@ def make_source(args: argparse.Namespace) -> ScenarioSource:
         return NuPlanSource(NuPlanConfig(
             db_root=str(args.db_root.resolve()), map_root=str(args.map_root.resolve()),
             scenario_types=tuple(args.scenario_types) if args.scenario_types else None,
-            log_names=tuple(args.logs) if args.logs else None, limit=args.limit))
+            log_names=tuple(args.logs) if args.logs else None, limit=args.limit, selection=args.selection,
+            min_interval_s=args.min_interval_s))
     config = SyntheticConfig(num_scenarios=args.scenarios, seed=args.seed, preset=args.preset)
     return SyntheticSource(config)
 
@@ -192,6 +193,12 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--scenario-types", nargs="+", default=None, metavar="TYPE",
                        help="nuplan: keep only windows of these scenario types")
     build.add_argument("--logs", nargs="+", default=None, metavar="LOG", help="nuplan: read only these logs")
+    build.add_argument("--selection", choices=["nuplan", "tiwm"], default="nuplan",
+                       help="nuplan: windows as nuPlan's scenario builder chooses them (default: 3 s before each "
+                            "tag, 15 s long, may overlap) or tiwm's (1.5 s + 10.5 s, never overlapping)")
+    build.add_argument("--min-interval-s", type=float, default=None, metavar="S",
+                       help="nuplan selection: keep a tag only S seconds after the last kept one of its type "
+                            "(nuPlan's timestamp_threshold_s)")
     build.add_argument("--limit", type=int, default=None, help="nuplan: at most this many scenarios")
     build.add_argument("--on-error", choices=["raise", "skip"], default="raise",
                        help="a bad input (e.g. a broken log): stop (default) or skip it, listed in the manifest")

@@ -5,15 +5,16 @@ Writing (the exporter's conventions, each chosen so that nuPlan's own queries wo
 reader gets the scenario back unchanged):
 
     one log per scenario window     a nuPlan log is one vehicle's drive; logfile = "<log_name>_<scenario_id>"
-    lidar_pc                        one per ego frame (20 Hz); frame 0's token is the scenario id
-                                    (16 hex digits = nuPlan's 8-byte token), the others are derived
+    lidar_pc                        one per ego frame (20 Hz); the tagged frame's token is the scenario
+                                    id (16 hex digits = nuPlan's 8-byte token), the others are derived
     ego_pose                        rear axle; yaw as the quaternion (cos h/2, 0, 0, sin h/2); body-frame
                                     vx, vy and accelerations; angular_rate_z = yaw rate
     lidar_box / track / category    one box per agent observation, track token = the agent's track token
     traffic_light_status            one row per (frame, lane connector)
     scenario_tag                    the scenario type at the first anchor (t = 1.5 s, the first frame
-                                    with a full history); the window's other types on the next frame
-                                    (the dataset does not record where they fire)
+                                    with a full history); the window's other types on the last frame,
+                                    which no scenario query offers (the dataset does not record where
+                                    they fire)
     scene                           five scenes, frames [0], [1], [2, n-3], [n-2], [n-1]: nuPlan's
                                     scenario query keeps scenes 3 … n-2 by name only, and the tagged
                                     frame lies in the kept one
@@ -104,7 +105,8 @@ def write_scenario_log(path: str | Path, scenario: Scenario, *, epsg: int = 3261
         path: the .db to write (its directory must exist).
         scenario: the window to export; its id and track tokens must be 16-hex-digit tokens.
         epsg: the map's projected CRS, stored in every ego_pose row as nuPlan does.
-        history_frames: frames before the first anchor, where the scenario type is tagged.
+        history_frames: frames before the first anchor, where the scenario type is tagged (clamped to n - 3:
+            the tag must lie in the scene nuPlan offers).
 
     Raises:
         SourceError: an id that is not a nuPlan token, or a window shorter than 5 frames.
@@ -116,8 +118,9 @@ def write_scenario_log(path: str | Path, scenario: Scenario, *, epsg: int = 3261
     n = len(ego)
     if n < 5:
         raise SourceError(f"{where}: {n} frames; a log needs at least 5 (five scenes)")
-    lidar_pc = [_hex_token(meta.scenario_id, f"{where}: scenario_id")]
-    lidar_pc += [_token(meta.scenario_id, "lidar_pc", i) for i in range(1, n)]
+    anchor = min(history_frames, n - 3)
+    lidar_pc = [_token(meta.scenario_id, "lidar_pc", i) for i in range(n)]
+    lidar_pc[anchor] = _hex_token(meta.scenario_id, f"{where}: scenario_id")  # nuPlan's scenario token
     ego_pose = [_token(meta.scenario_id, "ego_pose", i) for i in range(n)]
     log_token, lidar_token = _token(meta.scenario_id, "log"), _token(meta.scenario_id, "lidar")
     scene_bounds = [(0, 0), (1, 1), (2, n - 3), (n - 2, n - 2), (n - 1, n - 1)]
@@ -128,7 +131,7 @@ def write_scenario_log(path: str | Path, scenario: Scenario, *, epsg: int = 3261
         create_tables(connection)
         connection.execute("BEGIN")
         _insert_log(connection, scenario, log_token, lidar_token, lidar_pc, ego_pose, scenes, scene_bounds,
-                    scene_of_frame, epsg, history_frames)
+                    scene_of_frame, epsg, anchor)
         _insert_agents(connection, agents, lidar_pc, meta.scenario_id, where)
         connection.executemany(
             "INSERT INTO traffic_light_status VALUES (?, ?, ?, ?)",
@@ -141,7 +144,7 @@ def write_scenario_log(path: str | Path, scenario: Scenario, *, epsg: int = 3261
 def _insert_log(connection: sqlite3.Connection, scenario: Scenario, log_token: bytes, lidar_token: bytes,
                 lidar_pc: list[bytes], ego_pose: list[bytes], scenes: list[bytes],
                 scene_bounds: list[tuple[int, int]], scene_of_frame: np.ndarray, epsg: int,
-                history_frames: int) -> None:
+                anchor: int) -> None:
     meta, ego = scenario.meta, scenario.ego
     n = len(ego)
     date = np.datetime64(int(meta.start_timestamp_us), "us").astype("datetime64[D]").astype(str).replace("-", ".")
@@ -165,9 +168,8 @@ def _insert_log(connection: sqlite3.Connection, scenario: Scenario, log_token: b
     connection.executemany(
         "INSERT INTO scene VALUES (?, ?, ?, ?, '')",
         [(token, log_token, f"scene-{k:04d}", ego_pose[b]) for k, (token, (_, b)) in enumerate(zip(scenes, scene_bounds))])
-    anchor = min(history_frames, n - 2)
     others = [t for t in meta.tags if t != meta.scenario_type]
-    tags = [(anchor, meta.scenario_type)] + [(anchor + 1, t) for t in others]
+    tags = [(anchor, meta.scenario_type)] + [(n - 1, t) for t in others]
     connection.executemany("INSERT INTO scenario_tag VALUES (?, ?, ?, NULL)",
                            [(_token(meta.scenario_id, "tag", i), lidar_pc[f], t) for i, (f, t) in enumerate(tags)])
 
@@ -203,6 +205,8 @@ class LogContents:
         path: the .db file.
         logfile, location, map_name: from the `log` table (nuPlan's map_version holds the map name).
         lidar_pc_tokens: (F,) hex tokens; scene_names: (F,) name of each frame's scene.
+        offered: bool (F,), the frames nuPlan's scenario query offers: those of the log's scenes ranked
+            3 .. count-2 by name (`offered_frames`).
         ego: EgoTrack of the F frames (rear axle, yaw from the quaternion).
         agents: AgentTracks, frame_index into the F frames, track tokens as hex.
         traffic_lights: TrafficLights, lane connector ids as text.
@@ -215,6 +219,7 @@ class LogContents:
     map_name: str
     lidar_pc_tokens: list[str]
     scene_names: list[str]
+    offered: np.ndarray
     ego: EgoTrack
     agents: AgentTracks
     traffic_lights: TrafficLights
@@ -271,16 +276,28 @@ def read_log(path: str | Path) -> LogContents:
     return _with_log(path, _read)
 
 
-def read_log_tags(path: str | Path) -> tuple[np.ndarray, list[tuple[int, str]]]:
-    """Only what window cutting needs: int64 (F,) lidar_pc timestamps and the sorted (frame, type)
-    tags, as in `read_log` but without ego poses, boxes or lights (cheap, for counting windows)."""
+def read_log_tags(path: str | Path) -> tuple[np.ndarray, list[tuple[int, str]], np.ndarray]:
+    """Only what window cutting needs: int64 (F,) lidar_pc timestamps, the sorted (frame, type) tags
+    and the offered frames, as in `read_log` but without ego poses, boxes or lights (cheap, for
+    counting windows)."""
 
-    def read(connection: sqlite3.Connection, path: Path) -> tuple[np.ndarray, list[tuple[int, str]]]:
-        frames = _merged_lidar_frames(connection, path, "lp.token, lp.timestamp", "")
+    def read(connection: sqlite3.Connection, path: Path) -> tuple[np.ndarray, list[tuple[int, str]], np.ndarray]:
+        frames = _merged_lidar_frames(connection, path, "lp.token, lp.timestamp, lp.scene_token", "")
         index_of = {bytes(r[0]): i for i, r in enumerate(frames)}
-        return np.array([r[1] for r in frames], dtype=np.int64), _read_tags(connection, index_of)
+        return (np.array([r[1] for r in frames], dtype=np.int64), _read_tags(connection, index_of),
+                offered_frames(connection, [r[2] for r in frames]))
 
-    return _with_log(path, read, ("lidar_pc", "lidar", "scenario_tag"))
+    return _with_log(path, read, ("lidar_pc", "lidar", "scenario_tag", "scene"))
+
+
+def offered_frames(connection: sqlite3.Connection, scene_tokens: list[bytes | None]) -> np.ndarray:
+    """bool (F,): whether each frame's scene ranks 3 .. count-2 by name among all the log's scenes, the
+    scene filter of nuPlan's `get_scenarios_from_db` (ROW_NUMBER() OVER (ORDER BY name), row_num >= 3
+    AND row_num < count - 1). A frame outside every scene is not offered."""
+    scenes = sorted(((name is not None, str(name or "")), bytes(token))  # SQLite sorts NULL first
+                    for token, name in connection.execute("SELECT token, name FROM scene"))
+    valid = {token for _, token in scenes[2:len(scenes) - 2]}
+    return np.array([token is not None and bytes(token) in valid for token in scene_tokens], dtype=bool)
 
 
 def _merged_lidar_frames(connection: sqlite3.Connection, path: Path, columns: str, joins: str) -> list:
@@ -318,13 +335,13 @@ def _read(connection: sqlite3.Connection, path: Path) -> LogContents:
     map_name = map_name.replace(".gpkg", "")  # as the devkit names the map (map_factory.py, gpkg_mapsdb.py)
     frames = _merged_lidar_frames(
         connection, path,
-        """lp.token, lp.timestamp, s.name, ep.x, ep.y, ep.qw, ep.qx, ep.qy, ep.qz, ep.vx, ep.vy,
+        """lp.token, lp.timestamp, s.name, lp.scene_token, ep.x, ep.y, ep.qw, ep.qx, ep.qy, ep.qz, ep.vx, ep.vy,
            ep.acceleration_x, ep.acceleration_y, ep.angular_rate_z""",
         """JOIN ego_pose AS ep ON ep.token = lp.ego_pose_token
            LEFT JOIN scene AS s ON s.token = lp.scene_token""")
     tokens = [bytes(r[0]).hex() for r in frames]
     index_of = {bytes(r[0]): i for i, r in enumerate(frames)}
-    numbers = np.array([r[3:] for r in frames], dtype=np.float64)
+    numbers = np.array([r[4:] for r in frames], dtype=np.float64)
     ego = EgoTrack(
         timestamp_us=np.array([r[1] for r in frames], dtype=np.int64),
         x_world_m=numbers[:, 0], y_world_m=numbers[:, 1],
@@ -334,7 +351,8 @@ def _read(connection: sqlite3.Connection, path: Path) -> LogContents:
     )
     return LogContents(
         path=path, logfile=str(logfile), location=str(location), map_name=str(map_name), lidar_pc_tokens=tokens,
-        scene_names=[str(r[2]) if r[2] is not None else "" for r in frames], ego=ego,
+        scene_names=[str(r[2]) if r[2] is not None else "" for r in frames],
+        offered=offered_frames(connection, [r[3] for r in frames]), ego=ego,
         agents=_read_agents(connection, path, index_of), traffic_lights=_read_lights(connection, index_of),
         tags=_read_tags(connection, index_of),
     )

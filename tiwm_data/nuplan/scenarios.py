@@ -1,16 +1,28 @@
-"""Scenario windows from a nuPlan log, cut the way nuPlan's scenario builder picks scenarios.
+"""Scenario windows from a nuPlan log, chosen the way nuPlan's scenario builder chooses them.
 
-nuPlan enumerates scenarios from tagged lidar_pcs (`scenario_tag`, one of ~70 types), the tagged
-frame being the scenario's "current" time with history before it. The choices made here:
+nuPlan enumerates scenarios from tagged lidar_pcs (`scenario_tag`, ~70 types); the tagged lidar_pc is
+the scenario's token. Two selections (`WindowSpec.selection`, docs/nuplan.md):
 
-- A window is `history_s` before a tagged lidar_pc to `duration_s - history_s` after it (default
-  1.5 s + 10.5 s = 12 s, the synthetic windows), and must lie inside the log.
-- Candidates are the tags in time order (at one frame, by type name), filtered by `scenario_types`;
-  a candidate whose window overlaps an earlier kept window of the same log is dropped (nuPlan's
-  builder has the same kind of filter, `timestamp_threshold_s`), so windows never share frames.
-- The window's scenario id is the token of its first lidar_pc, its type the tag that made it, its
-  tags every type tagged inside it.
-- Map features are those near the ego path, selected by `tiwm_data.nuplan.maps.MapIndex.features_near`.
+- "nuplan" (default), as the devkit's `get_scenarios_from_db` and scenario builder:
+  - only lidar_pcs of the log's scenes ranked 3 .. count-2 by name are offered (the first two and
+    last two scenes never are);
+  - one candidate per tagged lidar_pc; with several types on it the largest by name wins
+    (`MAX(st.type)`), among `scenario_types` when those are given;
+  - the window runs from `history_s` before the tag for `duration_s` (nuPlan's scenario mapping:
+    3 s and 15 s), by timestamp, both ends inclusive, cut short at the log's ends rather than dropped;
+  - windows may overlap; `min_interval_s` is nuPlan's optional `timestamp_threshold_s` (per type, a
+    tag kept only `min_interval_s` after the last kept one of its type).
+  nuPlan's builder also offers every untagged lidar_pc as type "unknown" when no type filter is set;
+  we do not: a scenario here is always a tagged one.
+- "tiwm", the windows tiwm cut before it followed nuPlan: every tag in frame order (at one frame by
+  type name) is a candidate, the window is `history_s` (1.5 s) before it and `duration_s` (12 s) long
+  in frames, it must lie inside the log, and a window overlapping the previous kept one is dropped,
+  so windows never share frames.
+
+Frames are every lidar_pc of the log (20 Hz); the devkit's scenario iterations take every other one.
+The scenario id is the token of the tagged lidar_pc, its type the tag that made it, its tags every
+type tagged inside the window. Map features are those near the ego path
+(`tiwm_data.nuplan.maps.MapIndex.features_near`).
 """
 
 from __future__ import annotations
@@ -25,41 +37,66 @@ from tiwm_data.nuplan.logs import LogContents
 from tiwm_data.nuplan.maps import MAP_MARGIN_M, MapIndex
 from tiwm_data.scenario import AgentTracks, EgoTrack, Scenario, ScenarioMeta, TrafficLights
 
-__all__ = ["Window", "WindowSpec", "cut_windows", "scenario_from_window"]
+__all__ = ["SELECTIONS", "Window", "WindowSpec", "cut_windows", "scenario_from_window"]
+
+#: Window selections and their (history_s, duration_s) defaults.
+SELECTIONS: dict[str, tuple[float, float]] = {"nuplan": (3.0, 15.0), "tiwm": (1.5, 12.0)}
 
 
 @dataclass(frozen=True)
 class WindowSpec:
-    """How windows are cut. Frozen; validated on construction.
+    """How windows are chosen (module docstring). Frozen; validated on construction.
 
     Attributes:
-        history_s: time before the tagged lidar_pc.
-        duration_s: window length (from its first to its last frame).
+        selection: one of SELECTIONS.
+        history_s: time before the tagged lidar_pc (None: the selection's default).
+        duration_s: window length, first to last frame (None: the selection's default).
         scenario_types: keep only tags of these types (None: all).
+        min_interval_s: "nuplan" only: nuPlan's timestamp_threshold_s (None: every tagged lidar_pc).
         map_margin_m: map features within this distance of the ego path go into the scenario.
     """
 
-    history_s: float = 1.5
-    duration_s: float = 12.0
+    selection: str = "nuplan"
+    history_s: float | None = None
+    duration_s: float | None = None
     scenario_types: tuple[str, ...] | None = None
+    min_interval_s: float | None = None
     map_margin_m: float = MAP_MARGIN_M
 
     def __post_init__(self) -> None:
-        for name in ("history_s", "duration_s", "map_margin_m"):
+        if self.selection not in SELECTIONS:
+            raise ConfigError(f"WindowSpec.selection: must be one of {sorted(SELECTIONS)}, got {self.selection!r}")
+        for name in ("history_s", "duration_s", "min_interval_s", "map_margin_m"):
             value = getattr(self, name)
+            if value is None and name != "map_margin_m":
+                continue
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < float("inf"):
                 raise ConfigError(f"WindowSpec.{name}: must be a finite number >= 0, got {value!r}")
-        if self.history_s > self.duration_s:
-            raise ConfigError(f"WindowSpec.history_s: {self.history_s} exceeds duration_s {self.duration_s}")
+        if self.min_interval_s is not None and self.selection != "nuplan":
+            raise ConfigError("WindowSpec.min_interval_s: only the 'nuplan' selection has it (tiwm windows never "
+                              "overlap)")
+        if self.history > self.duration:
+            raise ConfigError(f"WindowSpec.history_s: {self.history} exceeds duration_s {self.duration}")
+
+    @property
+    def history(self) -> float:
+        """history_s, or the selection's default."""
+        return SELECTIONS[self.selection][0] if self.history_s is None else float(self.history_s)
+
+    @property
+    def duration(self) -> float:
+        """duration_s, or the selection's default."""
+        return SELECTIONS[self.selection][1] if self.duration_s is None else float(self.duration_s)
 
 
 @dataclass(frozen=True)
 class Window:
-    """Frames [first_frame, last_frame] of a log and the tag that made them a scenario."""
+    """Frames [first_frame, last_frame] of a log and the tag (at `tag_frame`) that made them a scenario."""
 
     first_frame: int
     last_frame: int
     scenario_type: str
+    tag_frame: int
 
 
 def frame_interval_us(timestamp_us: np.ndarray) -> int:
@@ -69,25 +106,48 @@ def frame_interval_us(timestamp_us: np.ndarray) -> int:
     return int(np.median(np.diff(timestamp_us)))
 
 
-def cut_windows(timestamp_us: np.ndarray, tags: list[tuple[int, str]],
+def cut_windows(timestamp_us: np.ndarray, tags: list[tuple[int, str]], offered: np.ndarray,
                 spec: WindowSpec = WindowSpec()) -> list[Window]:
-    """A log's scenario windows in time order (see the module docstring).
+    """A log's scenario windows in tag order (see the module docstring).
 
     Args:
         timestamp_us: int64 (F,) the log's lidar_pc timestamps (`LogContents.ego.timestamp_us`).
         tags: (frame, type) sorted by frame, then type (`LogContents.tags`).
+        offered: bool (F,) frames nuPlan's scene filter offers as scenarios (`LogContents.offered`).
     """
+    wanted = [(f, kind) for f, kind in tags if spec.scenario_types is None or kind in spec.scenario_types]
+    if spec.selection == "tiwm":
+        return _tiwm_windows(timestamp_us, wanted, spec)
+    largest: dict[int, str] = {}
+    for frame, kind in wanted:
+        if offered[frame] and kind > largest.get(frame, ""):  # Python compares code points: SQLite's BINARY order
+            largest[frame] = kind
+    history_us, duration_us = round(spec.history * 1e6), round(spec.duration * 1e6)
+    next_allowed_us: dict[str, int] = {}
+    windows: list[Window] = []
+    for frame in sorted(largest):
+        kind, tag_us = largest[frame], int(timestamp_us[frame])
+        if spec.min_interval_s is not None:
+            if tag_us < next_allowed_us.get(kind, tag_us):
+                continue
+            next_allowed_us[kind] = tag_us + round(spec.min_interval_s * 1e6)
+        start_us = tag_us - history_us
+        first = int(np.searchsorted(timestamp_us, start_us, side="left"))
+        last = int(np.searchsorted(timestamp_us, start_us + duration_us, side="right")) - 1
+        windows.append(Window(first, last, kind, frame))
+    return windows
+
+
+def _tiwm_windows(timestamp_us: np.ndarray, tags: list[tuple[int, str]], spec: WindowSpec) -> list[Window]:
     interval_us = frame_interval_us(timestamp_us)
-    history = round(spec.history_s * 1e6 / interval_us)
-    length = round(spec.duration_s * 1e6 / interval_us)
+    history = round(spec.history * 1e6 / interval_us)
+    length = round(spec.duration * 1e6 / interval_us)
     windows: list[Window] = []
     for frame, kind in tags:
-        if spec.scenario_types is not None and kind not in spec.scenario_types:
-            continue
         first, last = frame - history, frame - history + length
         if first < 0 or last >= len(timestamp_us) or (windows and first <= windows[-1].last_frame):
             continue
-        windows.append(Window(first, last, kind))
+        windows.append(Window(first, last, kind, frame))
     return windows
 
 
@@ -106,7 +166,7 @@ def scenario_from_window(log: LogContents, window: Window, map_index: MapIndex, 
     lights = _rows_in(log.traffic_lights, first, last)
     tags = tuple(sorted({kind for frame, kind in log.tags if first <= frame <= last}))
     meta = ScenarioMeta(
-        scenario_id=log.lidar_pc_tokens[first], source="nuplan", log_name=log.logfile, location=log.location,
+        scenario_id=log.lidar_pc_tokens[window.tag_frame], source="nuplan", log_name=log.logfile, location=log.location,
         map_name=log.map_name, map_version=map_version, start_timestamp_us=int(ego.timestamp_us[0]),
         end_timestamp_us=int(ego.timestamp_us[-1]), num_frames=len(ego), frame_interval_us=frame_interval_us(log.ego.timestamp_us),
         scenario_type=window.scenario_type, tags=tags, split=split,

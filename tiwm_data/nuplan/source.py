@@ -42,7 +42,7 @@ class NuPlanConfig:
         scenario_types: keep only windows tagged with these types (None: all).
         log_names: read only these logs (file stems; None: all).
         limit: at most this many scenarios (None: all).
-        history_s, duration_s: the windows (see `WindowSpec`).
+        selection, history_s, duration_s, min_interval_s: how windows are chosen (see `WindowSpec`).
     """
 
     db_root: str
@@ -50,18 +50,21 @@ class NuPlanConfig:
     scenario_types: tuple[str, ...] | None = None
     log_names: tuple[str, ...] | None = None
     limit: int | None = None
-    history_s: float = 1.5
-    duration_s: float = 12.0
+    selection: str = "nuplan"
+    history_s: float | None = None
+    duration_s: float | None = None
+    min_interval_s: float | None = None
 
     def __post_init__(self) -> None:
         if self.limit is not None and (isinstance(self.limit, bool) or not isinstance(self.limit, int)
                                        or self.limit < 1):
             raise ConfigError(f"NuPlanConfig.limit: must be None or an integer >= 1, got {self.limit!r}")
-        WindowSpec(self.history_s, self.duration_s)  # validates both
+        _ = self.window_spec  # validates the window fields
 
     @property
     def window_spec(self) -> WindowSpec:
-        return WindowSpec(self.history_s, self.duration_s, self.scenario_types)
+        return WindowSpec(selection=self.selection, history_s=self.history_s, duration_s=self.duration_s,
+                          scenario_types=self.scenario_types, min_interval_s=self.min_interval_s)
 
 
 class NuPlanSource:
@@ -104,7 +107,7 @@ class NuPlanSource:
         path = self.logs[part_index]
         log = read_log(path)
         spec = self.config.window_spec
-        windows = cut_windows(log.ego.timestamp_us, log.tags, spec)
+        windows = cut_windows(log.ego.timestamp_us, log.tags, log.offered, spec)
         if self.config.limit is not None:
             # Logs before this one in file order use up the limit first (deterministic in any worker);
             # counting their windows needs only their timestamps and tags.
