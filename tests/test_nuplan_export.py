@@ -13,6 +13,7 @@ from factories import assert_one_line_error, copy_with_sql, run_cli
 
 from tiwm_data import cli
 from tiwm_data.dataset import open_dataset
+from tiwm_data.nuplan.export import NUPLAN_LOCATIONS
 from tiwm_data.nuplan.logs import log_file_name, read_log
 from tiwm_data.nuplan.maps import MapIndex
 
@@ -29,9 +30,14 @@ def test_layout_and_index(export_dir: Path, small_synth: Path) -> None:
     dbs = sorted(p.name for p in (export_dir / "splits" / "mini").glob("*.db"))
     assert dbs == sorted(f"{log_file_name(s)}.db" for s in scenarios)
     index = json.loads((export_dir / "maps" / "nuplan-maps-v1.0.json").read_text())
-    assert set(index) == {s.meta.map_name for s in scenarios}
-    for name, entry in index.items():
-        assert entry == {"version": "1.0", "layers": {}}
+    ours = {s.meta.map_name for s in scenarios}
+    assert set(index) == ours | set(NUPLAN_LOCATIONS)  # the devkit's loader opens all four of its locations
+    for location, (version, epsg) in NUPLAN_LOCATIONS.items():
+        assert index[location] == {"version": version, "layers": {}}
+        stub = MapIndex.open(export_dir / "maps" / location / version / "map.gpkg")
+        assert stub.epsg == epsg and stub.features == ()
+    for name in ours:
+        assert index[name] == {"version": "1.0", "layers": {}}
         map_index = MapIndex.open(export_dir / "maps" / name / "1.0" / "map.gpkg")
         assert map_index.epsg == 32611
         lanes = [f for f in map_index.features if f.layer == "LANE"]

@@ -70,6 +70,15 @@ def test_nuplan_layout_and_scene_rule(scenarios: list, exported: list[Path]) -> 
     # The ego is the rear axle of a nuPlan Pacifica log: one merged lidar, next/prev chain complete.
     assert connection.execute("SELECT channel FROM lidar").fetchall() == [("MergedPointCloud",)]
     assert connection.execute("SELECT COUNT(*) FROM lidar_pc WHERE next_token IS NULL").fetchone() == (1,)
+    # The route, space-separated as the devkit splits it, the same in every scene: roadblocks and roadblock
+    # connectors of the scenario's map, no id twice in a row.
+    routes = {route for route, in connection.execute("SELECT roadblock_ids FROM scene")}
+    (route,) = routes
+    ids = route.split(" ")
+    known = {f.roadblock_id for f in scenarios[0].map_features if f.layer in ("LANE", "LANE_CONNECTOR")}
+    assert ids and set(ids) <= known and all(a != b for a, b in zip(ids, ids[1:]))
+    # The devkit's sensor queries join camera and image: present, empty.
+    assert connection.execute("SELECT (SELECT COUNT(*) FROM camera) + (SELECT COUNT(*) FROM image)").fetchone() == (0,)
     connection.close()
 
 

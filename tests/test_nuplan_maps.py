@@ -177,6 +177,35 @@ def test_gdal_reads_the_map_as_nuplan_does(exported) -> None:
     assert set(groups.index) == {int(lane.roadblock_id) for key, lane in by_key.items() if key[0] == "LANE"}
     assert set(groups.geometry.geom_type) == {"Polygon"}
     assert len(frames["intersections"]) and len(frames["crosswalks"]) >= 0
+    # What the devkit's lane graph needs: every layer it opens, and id columns GDAL reads as integers (one NULL
+    # would make a column float, and str(12.0) misses the fid index).
+    for layer in ("boundaries", "lane_group_connectors", "road_segments", "walkways", "carpark_areas",
+                  "generic_drivable_areas"):
+        frames[layer] = pyogrio.read_dataframe(path, layer=layer, fid_as_index=True)
+    for layer, columns in {"lanes_polygons": ("lane_group_fid", "left_boundary_fid", "right_boundary_fid"),
+                           "lane_connectors": ("entry_lane_fid", "exit_lane_fid", "lane_group_connector_fid"),
+                           "gen_lane_connectors_scaled_width_polygons": ("left_boundary_fid", "right_boundary_fid"),
+                           "lane_group_connectors": ("from_lane_group_fid", "to_lane_group_fid", "intersection_fid")
+                           }.items():
+        for column in columns:
+            assert frames[layer][column].dtype.kind == "i", (layer, column)
+    boundaries = frames["boundaries"]
+    sides = list(lanes.left_boundary_fid) + list(lanes.right_boundary_fid)
+    sides += list(gen.left_boundary_fid) + list(gen.right_boundary_fid)
+    assert sorted(sides) == sorted(boundaries.index)  # one per side, each used once
+    for fid in lanes.index[:5]:  # the left boundary lies left of the baseline's start, the right one right of it
+        start, second = baselines_of[("LANE", str(fid))].coords_world_m[:2]
+        for column, sign in (("left_boundary_fid", 1.0), ("right_boundary_fid", -1.0)):
+            first = np.asarray(boundaries.loc[lanes.loc[fid, column]].geometry.coords)[0]
+            d, o = second - start, first - start
+            assert sign * (d[0] * o[1] - d[1] * o[0]) > 0
+    rbc = frames["lane_group_connectors"]
+    assert set(rbc.index) == {int(c.roadblock_id) for key, c in by_key.items() if key[0] == "LANE_CONNECTOR"}
+    for fid in conns.index[:20]:
+        conn, row = by_key[("LANE_CONNECTOR", str(fid))], rbc.loc[int(conns.loc[fid, "lane_group_connector_fid"])]
+        assert (str(row.from_lane_group_fid), str(row.to_lane_group_fid)) == (
+            by_key[("LANE", conn.exit_lane_id)].roadblock_id, by_key[("LANE", conn.entry_lane_id)].roadblock_id)
+    assert set(frames["road_segments"].index) == set(groups.index)
 
 
 def test_projected_crs_strings() -> None:

@@ -24,6 +24,7 @@ from tiwm_bench.report import (
     mode_table,
     select_long_run,
     significance_tables,
+    speed_band_table,
     speed_table,
     summary_lines,
     table1,
@@ -453,6 +454,21 @@ def test_mode_and_speed_tables(scored: Path) -> None:
     stopped = np.arange(NUM) % 4 == 0
     assert cnd["stopped"]["ade_m"]["mean"] == pytest.approx(float(np.mean(DIFFICULTY_M[stopped])) + 0.5)
     assert cnd["moving"]["fde_m"]["mean"] == pytest.approx(float(np.mean(DIFFICULTY_M[~stopped])) + 0.5)
+
+
+def test_speed_band_table(scored: Path, tmp_path: Path) -> None:
+    doc = speed_band_table(collect(scored))
+    assert doc["edges_mps"] == [0.5, 6.0, 12.0]
+    rows = {row["planner"]: row for row in doc["rows"]}
+    stopped = np.arange(NUM) % 4 == 0  # speed 0; the others 8 m/s
+    fi = rows["future-intent"]["bands"]  # seeds +0.3 and +0.5, averaged per sample
+    assert [(b["low_mps"], b["high_mps"], b["num_samples"]) for b in fi] == [
+        (0.0, 0.5, 24), (0.5, 6.0, 0), (6.0, 12.0, 72), (12.0, None, 0)]
+    assert fi[0]["ade_m"] == pytest.approx(float(np.mean(DIFFICULTY_M[stopped])) + 0.4)
+    assert fi[2]["ade_m"] == pytest.approx(float(np.mean(DIFFICULTY_M[~stopped])) + 0.4)
+    assert fi[1]["ade_m"] is None and fi[3]["ade_m"] is None
+    old = speed_band_table(collect(build_tree(tmp_path / "old")))  # eval.json without per-sample files
+    assert all(row["bands"] is None and "per-sample file" in row["reason"] for row in old["rows"])
 
 
 def test_significance_rows_and_claims(scored: Path) -> None:

@@ -9,15 +9,16 @@ planner may appear once per seed. Outputs, each written atomically, each stamped
 content hash(es), profile(s), train config and seeds:
 
     table1.md / .csv / .json    every metric of every planner (rows: baselines, then TIWM variants);
-                                table1.json also holds top1_vs_best_of_k, speed_split, significance
-                                and claims (below)
+                                table1.json also holds top1_vs_best_of_k, speed_split, speed_bands,
+                                significance and claims (below)
     table2.md / .csv / .json    val ADE / FDE (MAX) at chosen epochs, from the histories
     fig2.png                    val ADE and training loss vs epoch, every planner with a history
     fig3.png                    the long run of one planner: val ADE, FDE and training loss vs epoch
     report.md                   the stamp, both tables, the checks below and links to both figures
 
 Checks a reviewer asks for, next to Table I: top-1 ADE vs minADE_K and the mode accuracy
-(`mode_table`); ADE / FDE of stopped and moving samples (`speed_table`); for every TIWM variant the
+(`mode_table`); ADE / FDE of stopped and moving samples (`speed_table`) and ADE in bands of ego speed
+(`speed_band_table`, from the per-sample files); for every TIWM variant the
 ADE difference to `future-no-intent` and to `constant-velocity` with a 95 % scenario-bootstrap
 interval, and the paper's three claims answered from such intervals (`significance_tables`, from
 the eval-samples.parquet beside each eval.json; a pair without them is listed as not tested).
@@ -127,6 +128,12 @@ _SPEED_NOTE: Final[str] = (
     f"Stopped: ego speed at the anchor t below {STOPPED_SPEED_MPS} m/s (tiwm_bench.evaluation.STOPPED_SPEED_MPS), "
     "taken from the logged rear-axle displacement between t - 0.5 s and t; moving: all others. n is the number "
     "of validation samples in each group. ADE and FDE are the MAX protocol's, of the highest-weight mode.")
+#: Edges (m/s) of `speed_band_table`'s bands: stopped, urban speeds, arterial speeds, faster.
+SPEED_BAND_EDGES_MPS: Final[tuple[float, ...]] = (STOPPED_SPEED_MPS, 6.0, 12.0)
+_BAND_NOTE: Final[str] = (
+    "Speed as in the stopped / moving split. Each sample's ADE is averaged over the planner's seeds first; no ± "
+    "(the spread is in Table I). Read a row against constant velocity's: a learned planner that wins at low "
+    "speed and loses at high speed has not learnt to read speed, or to keep it, from its input.")
 _SIGNIFICANCE_NOTES: Final[tuple[str, ...]] = (
     "Δ ADE = mean over the same validation samples of ADE(planner) - ADE(reference); ADE is Table I's (MAX "
     "protocol, highest-weight mode). Negative: the planner is better.",
@@ -525,6 +532,7 @@ class _PlannerSamples:
     scenario_ids: np.ndarray
     anchor_frames: np.ndarray
     ade_m: np.ndarray
+    speed_mps: np.ndarray
     dataset_hashes: tuple[str, ...]
 
 
@@ -540,7 +548,7 @@ def _shown(path: Path, root: Path | None) -> str:
 
 def _load_samples(group: Sequence[PlannerRecord], root: Path | None) -> _PlannerSamples | str:
     """The group's per-sample files, checked against their eval.json, seed-averaged; or why not."""
-    keys, values = None, []
+    keys, values, speed = None, [], None
     for record in group:
         reference = (record.document or {}).get("samples")
         if not isinstance(reference, dict) or not isinstance(reference.get("file"), str):
@@ -554,13 +562,41 @@ def _load_samples(group: Sequence[PlannerRecord], root: Path | None) -> _Planner
         ids, anchors = np.array(scores.scenario_ids, dtype=str), np.asarray(scores.anchor_frames, dtype=np.int64)
         order = np.lexsort((anchors, ids))
         if keys is None:
-            keys = (ids[order], anchors[order])
+            keys, speed = (ids[order], anchors[order]), np.asarray(scores.speed_mps, np.float64)[order]
         elif not (np.array_equal(keys[0], ids[order]) and np.array_equal(keys[1], anchors[order])):
             return f"the seeds of {record.planner} were scored on different samples"
         values.append(scores.ade_m[order])
-    assert keys is not None  # a group holds at least one record
-    return _PlannerSamples(keys[0], keys[1], mean_over_seeds(values),
+    assert keys is not None and speed is not None  # a group holds at least one record
+    return _PlannerSamples(keys[0], keys[1], mean_over_seeds(values), speed,
                            tuple(sorted({r.dataset_hash or "unknown" for r in group})))
+
+
+def speed_band_table(records: Sequence[PlannerRecord], root: str | Path | None = None) -> dict[str, Any]:
+    """ADE (MAX, top-1, seed-averaged per sample) of each planner in bands of ego speed at t
+    (`SPEED_BAND_EDGES_MPS`), from the per-sample files: where a planner wins or loses against another.
+
+    Returns:
+        {"caption", "notes", "edges_mps", "rows"}; each row has the Table I head, "reason" (why it has no
+        bands, else None) and "bands": [{"low_mps", "high_mps" (None: open), "num_samples", "ade_m" (None if
+        empty)}] | None.
+    """
+    edges = (0.0, *SPEED_BAND_EDGES_MPS, math.inf)
+    rows = []
+    for group in _groups(records):
+        samples = _load_samples(group, None if root is None else Path(root))
+        row: dict[str, Any] = {**_row_head(group), "reason": None, "bands": None}
+        if isinstance(samples, str):
+            row["reason"] = samples
+        else:
+            row["bands"] = []
+            for low, high in zip(edges, edges[1:]):
+                mask = (samples.speed_mps >= low) & (samples.speed_mps < high)
+                row["bands"].append({"low_mps": low, "high_mps": None if math.isinf(high) else high,
+                                     "num_samples": int(mask.sum()),
+                                     "ade_m": float(samples.ade_m[mask].mean()) if mask.any() else None})
+        rows.append(row)
+    return {"caption": "ADE (m, MAX protocol, top-1) by ego speed at t; n samples per band.",
+            "notes": [_BAND_NOTE], "edges_mps": list(SPEED_BAND_EDGES_MPS), "rows": rows}
 
 
 class _PairedTests:
@@ -799,6 +835,23 @@ def _speed_md_body(doc: dict[str, Any]) -> list[str]:
     lines = [f"*{doc['caption']}* " + " ".join(doc["notes"]), ""]
     return lines + _md_table(["Planner", "Seeds", "n stopped", "ADE stopped (m)", "FDE stopped (m)", "n moving",
                               "ADE moving (m)", "FDE moving (m)"], body) + [""]
+
+
+def _bands_md_body(doc: dict[str, Any]) -> list[str]:
+    first = next((r["bands"] for r in doc["rows"] if r["bands"]), None)
+    if first is None:
+        return [f"*{doc['caption']}* No planner has per-sample files.", ""]
+    header = ["Planner", "Seeds"] + [
+        f"{band['low_mps']:g}–{band['high_mps']:g} m/s" if band["high_mps"] is not None else f"≥ {band['low_mps']:g} m/s"
+        for band in first]
+    body = []
+    for r in doc["rows"]:
+        if r["bands"] is None:
+            body.append([_label(r), _seeds_text(r["seeds"])] + [DASH] * len(first))
+        else:
+            body.append([_label(r), _seeds_text(r["seeds"])]
+                        + [f"{_fmt(b['ade_m'], 1, 3)} (n {b['num_samples']})" for b in r["bands"]])
+    return [f"*{doc['caption']}* " + " ".join(doc["notes"]), ""] + _md_table(header, body) + [""]
 
 
 def _interval_text(pair: dict[str, Any]) -> str:
@@ -1119,10 +1172,12 @@ def write_report(root: str | Path, out_dir: str | Path | None = None, long_run: 
     except OSError as exc:
         raise OutputDirError(f"{out}: cannot create ({exc.strerror or exc})") from None
     modes, speeds, tests = mode_table(records), speed_table(records), significance_tables(records, root=root)
+    bands = speed_band_table(records, root)
     stamp_md = _stamp_md(t1["stamp"])
     atomic_write_bytes(out / "table1.md", _md_bytes(["# Table I", "", *stamp_md, *_table1_md_body(t1)]))
     atomic_write_bytes(out / "table1.csv", _table1_csv(t1).encode("utf-8"))
-    atomic_write_json(out / "table1.json", {**t1, "top1_vs_best_of_k": modes, "speed_split": speeds, **tests})
+    atomic_write_json(out / "table1.json", {**t1, "top1_vs_best_of_k": modes, "speed_split": speeds,
+                                             "speed_bands": bands, **tests})
     atomic_write_bytes(out / "table2.md", _md_bytes(["# Table II", "", *stamp_md, *_table2_md_body(t2)]))
     atomic_write_bytes(out / "table2.csv", _table2_csv(t2).encode("utf-8"))
     atomic_write_json(out / "table2.json", t2)
@@ -1133,6 +1188,7 @@ def write_report(root: str | Path, out_dir: str | Path | None = None, long_run: 
     report = ["# TIWM benchmark report", "", *stamp_md, "## Table I", "", *_table1_md_body(t1),
               "## Top-1 vs best-of-K", "", *_modes_md_body(modes),
               "## Stopped and moving samples", "", *_speed_md_body(speeds),
+              "## ADE by ego speed", "", *_bands_md_body(bands),
               "## Significance", "", *_significance_md_body(tests["significance"]),
               "## Claims of the paper", "", *_claims_md_body(tests["claims"]),
               "## Table II", "", *_table2_md_body(t2),

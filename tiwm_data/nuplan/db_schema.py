@@ -65,6 +65,17 @@ TABLES: Final[dict[str, tuple[tuple[str, str], ...]]] = {
         ("token", "BLOB NOT NULL PRIMARY KEY"), ("lidar_pc_token", "BLOB NOT NULL"),
         ("lane_connector_id", "INTEGER"), ("status", "VARCHAR(8)"),
     ),
+    # Written empty (we have no cameras): the devkit's sensor queries join them unconditionally.
+    "camera": (
+        ("token", "BLOB NOT NULL PRIMARY KEY"), ("log_token", "BLOB NOT NULL"), ("channel", "VARCHAR(64)"),
+        ("model", "VARCHAR(64)"), ("translation", "BLOB"), ("rotation", "BLOB"), ("intrinsic", "BLOB"),
+        ("distortion", "BLOB"), ("width", "FLOAT"), ("height", "FLOAT"),
+    ),
+    "image": (
+        ("token", "BLOB NOT NULL PRIMARY KEY"), ("next_token", "BLOB"), ("prev_token", "BLOB"),
+        ("ego_pose_token", "BLOB NOT NULL"), ("camera_token", "BLOB NOT NULL"), ("filename_jpg", "VARCHAR(128)"),
+        ("timestamp", "INTEGER"),
+    ),
 }
 
 #: The columns the reader needs, per table: a log lacking one of them cannot be converted.

@@ -2,6 +2,8 @@
 
     OUT/splits/<split_dir>/<logfile>.db        one log database per scenario window (`logs.py`)
     OUT/maps/<map_name>/<map_version>/map.gpkg every map the scenarios use (`maps.py`)
+    OUT/maps/<location>/<version>/map.gpkg     an empty map for each of nuPlan's four locations the export
+                                                does not hold: the devkit's map loader opens all four
     OUT/maps/nuplan-maps-v1.0.json              nuPlan's map index: {map_name: {"version", "layers"}}
     OUT/tiwm-export.json                        what nuPlan's files cannot hold: the source dataset's
                                                 content hash, each log's train/val split, each map's
@@ -47,6 +49,15 @@ MAPS_INDEX_FILE: Final[str] = "nuplan-maps-v1.0.json"
 #: The projected CRS written into every exported map and log (synthetic cities sit at UTM-like
 #: coordinates; nuPlan's Las Vegas map is in zone 11N).
 SYNTHETIC_EPSG: Final[int] = 32611
+#: The four locations nuPlan's GPKGMapsDB loads a layer of on construction (gpkg_mapsdb.py MAP_LOCATIONS), with
+#: the map versions of nuplan-maps-v1.0 (devkit docs/dataset_setup.md) and their UTM zones (by public accounts
+#: of the released maps' projectedCoordSystem; the devkit does not list them).
+NUPLAN_LOCATIONS: Final[dict[str, tuple[str, int]]] = {
+    "sg-one-north": ("9.17.1964", 32648),
+    "us-ma-boston": ("9.12.1817", 32619),
+    "us-nv-las-vegas-strip": ("9.15.1915", 32611),
+    "us-pa-pittsburgh-hazelwood": ("9.17.1937", 32617),
+}
 
 
 def _is_ours(directory: Path) -> bool:
@@ -167,15 +178,21 @@ def _export(dataset: Dataset, out: Path, logs_dir: Path, maps_dir: Path, split_d
         synthetic_config = SyntheticConfig.from_dict(config)
         for name, entry in maps.items():
             entry["frame_rotation_rad"] = city_frame_rotation_rad(synthetic_config, name)
-    for name, path in map_paths.items():
+    writes = [(path, list(features[name].values()), SYNTHETIC_EPSG) for name, path in map_paths.items()]
+    index = {name: entry["version"] for name, entry in maps.items()}
+    for location, (version, epsg) in NUPLAN_LOCATIONS.items():
+        if location not in index:
+            writes.append((maps_dir / location / version / "map.gpkg", [], epsg))
+            index[location] = version
+    for path, map_features, epsg in writes:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise OutputDirError(f"{path.parent}: cannot create ({exc.strerror or exc})") from None
-        write_map_gpkg(path, features[name].values(), utm_epsg=SYNTHETIC_EPSG)
+        write_map_gpkg(path, map_features, utm_epsg=epsg)
     # Vector layers only: nuPlan reads "layers" for raster layers, which an export has none of.
     atomic_write_json(maps_dir / MAPS_INDEX_FILE,
-                      {name: {"version": entry["version"], "layers": {}} for name, entry in sorted(maps.items())})
+                      {name: {"version": version, "layers": {}} for name, version in sorted(index.items())})
     document = {
         "format": EXPORT_FORMAT, "source_dataset": {"path": str(dataset.path), "content_hash": dataset.content_hash},
         "split_dir": split_dir, "epsg": SYNTHETIC_EPSG, "logs": dict(sorted(logs.items())),

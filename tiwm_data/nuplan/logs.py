@@ -17,7 +17,9 @@ reader gets the scenario back unchanged):
                                     they fire)
     scene                           five scenes, frames [0], [1], [2, n-3], [n-2], [n-1]: nuPlan's
                                     scenario query keeps scenes 3 … n-2 by name only, and the tagged
-                                    frame lies in the kept one
+                                    frame lies in the kept one; roadblock_ids = the window's route
+                                    (`lane_graph.route_roadblock_ids`), goal = the scene's last frame
+    camera / image                  empty (the devkit's sensor queries join them)
 
 Reading returns the log's frames as arrays (struct of arrays, one row per lidar_pc in timestamp
 order) so that a scenario builder can cut windows from them; tokens come back as hex strings.
@@ -37,6 +39,7 @@ import numpy as np
 from tiwm_data.constants import AGENT_CATEGORIES
 from tiwm_data.errors import SourceError
 from tiwm_data.nuplan.db_schema import TOKEN_BYTES, check_schema, check_values, create_tables
+from tiwm_data.nuplan.lane_graph import route_roadblock_ids
 from tiwm_data.nuplan.sqlite_ro import READ_ERRORS, connect_read_only
 from tiwm_data.safe_paths import check_name
 from tiwm_data.samples import wrap_angle_rad
@@ -165,9 +168,12 @@ def _insert_log(connection: sqlite3.Connection, scenario: Scenario, log_token: b
         [(lidar_pc[i], lidar_pc[i + 1] if i + 1 < n else None, lidar_pc[i - 1] if i else None, ego_pose[i],
           lidar_token, scenes[int(scene_of_frame[i])], f"{LIDAR_CHANNEL}/{i:06d}.pcd", int(ego.timestamp_us[i]))
          for i in range(n)])
+    # the devkit reads the route from the initial lidar_pc's scene, space-separated: every scene gets the window's
+    route = " ".join(route_roadblock_ids(scenario.map_features, ego.x_world_m, ego.y_world_m))
     connection.executemany(
-        "INSERT INTO scene VALUES (?, ?, ?, ?, '')",
-        [(token, log_token, f"scene-{k:04d}", ego_pose[b]) for k, (token, (_, b)) in enumerate(zip(scenes, scene_bounds))])
+        "INSERT INTO scene VALUES (?, ?, ?, ?, ?)",
+        [(token, log_token, f"scene-{k:04d}", ego_pose[b], route)
+         for k, (token, (_, b)) in enumerate(zip(scenes, scene_bounds))])
     others = [t for t in meta.tags if t != meta.scenario_type]
     tags = [(anchor, meta.scenario_type)] + [(n - 1, t) for t in others]
     connection.executemany("INSERT INTO scenario_tag VALUES (?, ?, ?, NULL)",

@@ -41,6 +41,12 @@ field survives a round trip exactly). fids are `int(feature_id)`; ids must be ca
 | STOP_LINE: lane_id                 | stop_polygons . tiwm_lane_fid                         |      |
 | CROSSWALK: feature_id, coords      | crosswalks . fid, geom (POLYGON)                      |      |
 | (derived)                          | lane_groups_polygons . fid, geom (POLYGON)            | (h)  |
+| (derived)                          | road_segments . fid, geom (POLYGON): the same         | (h)  |
+| (derived)                          | lane_group_connectors . fid, from_lane_group_fid,     | (k)  |
+|                                    |   to_lane_group_fid, intersection_fid, geom (POLYGON) |      |
+| (derived)                          | boundaries . fid, geom (LINESTRING); left_boundary_fid| (l)  |
+|                                    |   / right_boundary_fid on lanes_polygons and (a)      |      |
+| (none)                             | walkways, carpark_areas, generic_drivable_areas: empty|      |
 | (map)                              | meta . key, value                                     | (i)  |
 
 (a) POLYGON; its lane_connector_fid (and its fid) is the connector's fid; the reader joins on lane_connector_fid.
@@ -58,15 +64,21 @@ field survives a round trip exactly). fids are `int(feature_id)`; ids must be ca
 (f) The devkit hard-codes IntersectionType.DEFAULT ("GPKG does not support intersection types yet").
 (g) nuPlan's StopLineType numbers: PED_CROSSING 0, STOP_SIGN 1, TRAFFIC_LIGHT 2, TURN_STOP 3, YIELD 4, UNKNOWN 5.
 (h) One row per LANE roadblock_id (fid = that id): the union of its lanes; if the lanes do not touch, the union
-    closed by 1 cm, and if still in pieces its convex hull. Read back as `MapIndex.roadblock_polygons`.
+    closed by 1 cm, and if still in pieces its convex hull. Read back as `MapIndex.roadblock_polygons`. Written
+    as road_segments too, so that the devkit's drivable area (road_segments + intersections + generic drivable
+    areas + car parks) covers the roads.
 (i) projectedCoordSystem = "EPSG:<utm_epsg>" (we store the layers in that WGS 84 / UTM zone too; the released
     nuPlan maps are said to store longitude/latitude); tiwm_map_format = "2".
 (j) As the devkit's lane graph reads them (`NuPlanLaneConnector.incoming_edges` is the exit_lane_fid lane,
     `outgoing_edges` the entry_lane_fid lane): a connector exits its upstream lane and enters its downstream one.
+(k) One row per LANE_CONNECTOR roadblock_id: the union of its connectors (as (h)), from the roadblock of their
+    upstream lanes to that of their downstream lanes; NULL where the map lacks those lanes (a partial map: the
+    devkit then reads the column as floats). `tiwm_data.nuplan.lane_graph`.
+(l) Two per lane and per connector, not shared between neighbours as nuPlan's are: the polygon's ring cut where
+    the baseline path starts and ends, each side in the driving direction (`lane_graph.lane_boundaries`).
 
-A field a layer does not store (e.g. a LANE with a turn_type) is refused on write rather than dropped. nuPlan's
-`boundaries`, `lane_group_connectors`, `left/right_boundary_fid`, walkways, carparks and drivable areas are not
-written (MapFeature has nothing for them). Polygons are written with their exterior ring as given and come back
+A field a layer does not store (e.g. a LANE with a turn_type) is refused on write rather than dropped; the derived
+layers are written for the devkit and not read back. Polygons are written with their exterior ring as given and come back
 without the repeated closing vertex; holes in a read polygon are dropped (MapFeature keeps the exterior only).
 
 Reading a real nuPlan map: every layer is reprojected from the CRS the GeoPackage records for it
@@ -107,6 +119,7 @@ from shapely.geometry.base import BaseGeometry
 from tiwm_data.constants import INTERSECTION_TYPES, MAP_LAYERS, STOP_LINE_TYPES, TURN_TYPES
 from tiwm_data.errors import ScenarioError, SourceError, one_line
 from tiwm_data.nuplan.gpkg import GeoPackage, GpkgLayer, LayerSpec, SrsSpec, write_geopackage
+from tiwm_data.nuplan.lane_graph import lane_boundaries, roadblock_connectors, roadblock_polygons
 from tiwm_data.scenario import MapFeature, with_linked_lanes
 from tiwm_data.synthetic.log import MAP_MARGIN_M
 
@@ -121,6 +134,10 @@ GPKG_LAYERS: Final[dict[str, str]] = {
 }
 GEN_CONNECTOR_POLYGONS: Final[str] = "gen_lane_connectors_scaled_width_polygons"
 LANE_GROUPS: Final[str] = "lane_groups_polygons"
+LANE_GROUP_CONNECTORS: Final[str] = "lane_group_connectors"
+BOUNDARIES: Final[str] = "boundaries"
+#: Layers the devkit's map loader opens that our features have nothing for: written empty.
+EMPTY_LAYERS: Final[tuple[str, ...]] = ("walkways", "carpark_areas", "generic_drivable_areas")
 META_LAYER: Final[str] = "meta"
 MAP_FORMAT_VERSION: Final[str] = "2"
 
@@ -216,23 +233,6 @@ def _bool_int(value: Any) -> int | None:
     return None if value is None else int(bool(value))
 
 
-def _lane_groups(lanes: Sequence[MapFeature]) -> tuple[list[int], list[BaseGeometry]]:
-    groups: dict[int, list[shapely.Polygon]] = {}
-    for lane in lanes:
-        if lane.roadblock_id is not None:
-            groups.setdefault(int(lane.roadblock_id), []).append(_polygon(lane))
-    fids, geoms = [], []
-    for fid in sorted(groups):
-        union = shapely.union_all(shapely.make_valid(np.array(groups[fid], dtype=object)))
-        if union.geom_type != "Polygon":
-            union = union.buffer(0.01, join_style="mitre").buffer(-0.01, join_style="mitre")
-        if union.geom_type != "Polygon":
-            union = union.convex_hull
-        fids.append(fid)
-        geoms.append(union)
-    return fids, geoms
-
-
 def _srs_for_epsg(epsg: int) -> SrsSpec:
     if 32601 <= epsg <= 32660:
         return SrsSpec.utm_wgs84(epsg - 32600, north=True)
@@ -262,15 +262,16 @@ def write_map_gpkg(path: str | os.PathLike[str], features: Iterable[MapFeature],
     def link(items: Sequence[MapFeature], name: str) -> list[int | None]:
         return [_fid(getattr(f, name), f"map feature {f.layer}/{f.feature_id}: {name}") for f in items]
 
-    path_of: dict[str, MapFeature] = {}
+    path_of: dict[tuple[str, str], MapFeature] = {}
     for bp in paths:
         for name, layer, known in (("lane_id", "LANE", lane_ids), ("lane_connector_id", "LANE_CONNECTOR", conn_ids)):
             value = getattr(bp, name)
             if value is not None and value not in known:
                 raise ScenarioError(f"map feature BASELINE_PATH/{bp.feature_id}: {name} {value!r} names no {layer} "
                                     "of this map")
-        if bp.lane_connector_id is not None:
-            path_of.setdefault(bp.lane_connector_id, bp)
+        owner = bp.baseline_owner()
+        if owner is not None:
+            path_of.setdefault(owner, bp)
     light_lines: dict[str, list[int]] = {}
     for sl in stops:
         if sl.stop_line_type == "TRAFFIC_LIGHT" and sl.lane_id is not None:
@@ -278,19 +279,26 @@ def write_map_gpkg(path: str | os.PathLike[str], features: Iterable[MapFeature],
     # "" rather than NULL when unsignalised: GDAL reads NULL as NaN, and the devkit's bool(NaN) is True
     tl_fids = ["" if not c.has_traffic_light else ",".join(map(str, light_lines.get(c.exit_lane_id or "", [])))
                for c in conns]
-    conn_lines = [shapely.LineString(path_of[c.feature_id].coords_world_m) if c.feature_id in path_of
-                  else _polygon(c).exterior for c in conns]
+    conn_lines = [shapely.LineString(path_of[("LANE_CONNECTOR", c.feature_id)].coords_world_m)
+                  if ("LANE_CONNECTOR", c.feature_id) in path_of else _polygon(c).exterior for c in conns]
     conn_lines = [shapely.LineString(g.coords) for g in conn_lines]
-    group_fids, group_geoms = _lane_groups(lanes)
+    roadblocks = roadblock_polygons(lanes)
+    roadblock_conns = roadblock_connectors(lanes, conns)
+    # one left and one right boundary per lane, then per connector (nuPlan shares them between neighbours)
+    sides = [lane_boundaries(f.coords_world_m, path_of[(f.layer, f.feature_id)].coords_world_m
+                             if (f.layer, f.feature_id) in path_of else None) for f in lanes + conns]
+    boundary_lines = [shapely.LineString(xy) for pair in sides for xy in pair]
+    left_fids, right_fids = list(range(1, 2 * len(sides), 2)), list(range(2, 2 * len(sides) + 1, 2))
     intersections = list(by_layer["INTERSECTION"].values())
     crosswalks = list(by_layer["CROSSWALK"].values())
     layers = [
         LayerSpec("lanes_polygons", "POLYGON",
                   {"lane_fid": "INTEGER", "lane_group_fid": "INTEGER", "lane_index": "INTEGER",
-                   "speed_limit_mps": "REAL"},
+                   "speed_limit_mps": "REAL", "left_boundary_fid": "INTEGER", "right_boundary_fid": "INTEGER"},
                   ids(lanes),
                   {"lane_fid": ids(lanes), "lane_group_fid": link(lanes, "roadblock_id"),
-                   "lane_index": [f.lane_index for f in lanes], "speed_limit_mps": [f.speed_limit_mps for f in lanes]},
+                   "lane_index": [f.lane_index for f in lanes], "speed_limit_mps": [f.speed_limit_mps for f in lanes],
+                   "left_boundary_fid": left_fids[:len(lanes)], "right_boundary_fid": right_fids[:len(lanes)]},
                   [_polygon(f) for f in lanes]),
         LayerSpec("lane_connectors", "LINESTRING",
                   {"entry_lane_fid": "INTEGER", "exit_lane_fid": "INTEGER", "lane_group_connector_fid": "INTEGER",
@@ -304,8 +312,13 @@ def write_map_gpkg(path: str | os.PathLike[str], features: Iterable[MapFeature],
                    "tiwm_turn_type": [f.turn_type for f in conns],
                    "tiwm_has_traffic_light": [_bool_int(f.has_traffic_light) for f in conns]},
                   conn_lines),
-        LayerSpec(GEN_CONNECTOR_POLYGONS, "POLYGON", {"lane_connector_fid": "INTEGER"}, ids(conns),
-                  {"lane_connector_fid": ids(conns)}, [_polygon(f) for f in conns]),
+        LayerSpec(GEN_CONNECTOR_POLYGONS, "POLYGON",
+                  {"lane_connector_fid": "INTEGER", "left_boundary_fid": "INTEGER", "right_boundary_fid": "INTEGER"},
+                  ids(conns),
+                  {"lane_connector_fid": ids(conns), "left_boundary_fid": left_fids[len(lanes):],
+                   "right_boundary_fid": right_fids[len(lanes):]},
+                  [_polygon(f) for f in conns]),
+        LayerSpec(BOUNDARIES, "LINESTRING", {}, list(range(1, len(boundary_lines) + 1)), {}, boundary_lines),
         LayerSpec("baseline_paths", "LINESTRING", {"lane_fid": "INTEGER", "lane_connector_fid": "INTEGER"},
                   ids(paths), {"lane_fid": link(paths, "lane_id"), "lane_connector_fid": link(paths, "lane_connector_id")},
                   [shapely.LineString(f.coords_world_m) for f in paths]),
@@ -321,7 +334,17 @@ def write_map_gpkg(path: str | os.PathLike[str], features: Iterable[MapFeature],
                    "tiwm_lane_fid": link(stops, "lane_id")},
                   [_polygon(f) for f in stops]),
         LayerSpec("crosswalks", "POLYGON", {}, ids(crosswalks), {}, [_polygon(f) for f in crosswalks]),
-        LayerSpec(LANE_GROUPS, "POLYGON", {}, group_fids, {}, group_geoms),
+        LayerSpec(LANE_GROUPS, "POLYGON", {}, list(roadblocks), {}, list(roadblocks.values())),
+        LayerSpec(LANE_GROUP_CONNECTORS, "POLYGON",
+                  {"from_lane_group_fid": "INTEGER", "to_lane_group_fid": "INTEGER", "intersection_fid": "INTEGER"},
+                  list(roadblock_conns),
+                  {"from_lane_group_fid": [c.from_roadblock for c in roadblock_conns.values()],
+                   "to_lane_group_fid": [c.to_roadblock for c in roadblock_conns.values()],
+                   "intersection_fid": [c.intersection for c in roadblock_conns.values()]},
+                  [c.polygon for c in roadblock_conns.values()]),
+        # the devkit's drivable area is road_segments + intersections + generic_drivable_areas + carpark_areas
+        LayerSpec("road_segments", "POLYGON", {}, list(roadblocks), {}, list(roadblocks.values())),
+        *(LayerSpec(name, "POLYGON", {}, [], {}, []) for name in EMPTY_LAYERS),
         LayerSpec(META_LAYER, None, {"key": "TEXT", "value": "TEXT"}, [1, 2],
                   {"key": ["projectedCoordSystem", "tiwm_map_format"],
                    "value": [f"EPSG:{utm_epsg}", MAP_FORMAT_VERSION]}),
