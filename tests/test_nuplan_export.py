@@ -68,28 +68,32 @@ def test_refuses_a_non_empty_directory(export_dir: Path, small_synth: Path, caps
 
 def test_round_trip_build_gives_the_same_scenarios(export_dir: Path, small_synth: Path, tmp_path: Path,
                                                    capsys: pytest.CaptureFixture[str]) -> None:
-    out = tmp_path / "rt"
-    code, stdout, err = run_cli(cli.main, capsys, "build", "--source", "nuplan", "--db-root",
-                                str(export_dir / "splits" / "mini"), "--map-root", str(export_dir / "maps"),
-                                "--out", str(out), "--executor", "sequential", "--no-progress")
-    assert code == 0, err
+    lonlat = tmp_path / "lonlat"  # maps stored as the released nuPlan maps are said to be: reprojected on read
+    assert cli.main(["export-nuplan", str(small_synth), "--out", str(lonlat), "--map-storage", "lonlat"]) == 0
     direct = {s.meta.scenario_id: s for s in open_dataset(small_synth).iter_scenarios()}
-    back = {s.meta.scenario_id: s for s in open_dataset(out).iter_scenarios()}
-    assert sorted(back) == sorted(direct)
-    for sid, got in back.items():
-        want = direct[sid]
-        assert got.meta == dataclasses.replace(want.meta, source="nuplan", log_name=log_file_name(want), seed=None,
-                                               preset=None)
-        for table in ("ego", "agents", "traffic_lights"):
-            for name in type(getattr(want, table)).__dataclass_fields__:
-                a, b = getattr(getattr(got, table), name), getattr(getattr(want, table), name)
-                if name == "heading_world_rad":
-                    np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)  # the tolerance
-                else:
-                    np.testing.assert_array_equal(a, b, err_msg=f"{sid} {table}.{name}")
-        assert [(f.layer, f.feature_id) for f in got.map_features] == [(f.layer, f.feature_id) for f in want.map_features]
-        for a, b in zip(got.map_features, want.map_features):
-            np.testing.assert_allclose(a.coords_world_m, b.coords_world_m, rtol=0, atol=1e-6)
+    for root, map_tolerance_m in ((export_dir, 0.0), (lonlat, 1e-6)):
+        out = tmp_path / f"rt-{root.name}"
+        code, stdout, err = run_cli(cli.main, capsys, "build", "--source", "nuplan", "--db-root",
+                                    str(root / "splits" / "mini"), "--map-root", str(root / "maps"),
+                                    "--out", str(out), "--executor", "sequential", "--no-progress")
+        assert code == 0, err
+        back = {s.meta.scenario_id: s for s in open_dataset(out).iter_scenarios()}
+        assert sorted(back) == sorted(direct)
+        for sid, got in back.items():
+            want = direct[sid]
+            assert got.meta == dataclasses.replace(want.meta, source="nuplan", log_name=log_file_name(want),
+                                                   seed=None, preset=None)
+            for table in ("ego", "agents", "traffic_lights"):
+                for name in type(getattr(want, table)).__dataclass_fields__:
+                    a, b = getattr(getattr(got, table), name), getattr(getattr(want, table), name)
+                    if name == "heading_world_rad":
+                        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)  # the tolerance
+                    else:
+                        np.testing.assert_array_equal(a, b, err_msg=f"{sid} {table}.{name}")
+            assert [(f.layer, f.feature_id) for f in got.map_features] == \
+                [(f.layer, f.feature_id) for f in want.map_features]
+            for a, b in zip(got.map_features, want.map_features):
+                np.testing.assert_allclose(a.coords_world_m, b.coords_world_m, rtol=0, atol=map_tolerance_m)
 
     code, _, err = run_cli(cli.main, capsys, "build", "--source", "nuplan", "--db-root", str(export_dir / "splits"
                                                                                             / "mini"),

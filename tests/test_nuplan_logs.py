@@ -12,7 +12,9 @@ from factories import copy_with_sql
 
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import SourceError
+from tiwm_data.nuplan.db_schema import create_tables
 from tiwm_data.nuplan.logs import log_file_name, quaternion_yaw_rad, read_log, read_log_tags, write_scenario_log
+from tiwm_data.nuplan.scenarios import Window, cut_windows
 
 
 @pytest.fixture(scope="module")
@@ -168,3 +170,54 @@ def test_the_lidar_pose_is_a_pickled_identity_as_the_devkit_reads_it(exported: l
     with sqlite3.connect(exported[0]) as connection:
         rows = connection.execute("SELECT translation, rotation FROM lidar").fetchall()
     assert [(pickle.loads(t), pickle.loads(r)) for t, r in rows] == [([0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])]
+
+
+def _devkit_like_log(path: Path) -> Path:
+    """A log shaped like the devkit's own test databases (minimal_db_test_utils): 4-byte tokens, two lidars
+    (only one the merged cloud), 1 Hz lidar_pcs, non-unit quaternions, unwrapped box yaws, boxes of
+    static categories, 8 scenes of 3 frames, several tags on one lidar_pc and a tag in the last scene."""
+    def token(kind: int, i: int) -> bytes:
+        return bytes.fromhex(f"{kind:02d}{i:06d}")  # 4 bytes
+
+    connection = sqlite3.connect(path)
+    create_tables(connection)
+    rows = {
+        "log": [(token(1, 0), "car", "2021.05.12", 0, "devkit_like", "las_vegas", "us-nv-las-vegas-strip")],
+        "lidar": [(token(2, 0), token(1, 0), "MergedPointCloud", "m", None, None),
+                  (token(2, 1), token(1, 0), "channel_1", "m", None, None)],
+        "category": [(token(3, i), name, "") for i, name in enumerate(("vehicle", "traffic_cone", "barrier"))],
+        "track": [(token(4, i), token(3, i), 1.0, 1.0, 1.0) for i in range(3)],
+        "scene": [(token(5, k), token(1, 0), f"scene-{k:04d}", None, f"{k} {k + 1}") for k in range(8)],
+        "ego_pose": [], "lidar_pc": [], "lidar_box": [],
+    }
+    n = 24
+    for i in range(n):
+        rows["ego_pose"].append((token(6, i), i * 1_000_000 + 333, float(i), 0.0, 0.0, i + 3.0, i + 4.0, i + 5.0,
+                                 i + 6.0, *([0.0] * 9), 32611, token(1, 0)))
+        for lidar in (0, 1):  # each lidar has its own lidar_pc; the reader keeps the merged cloud's
+            rows["lidar_pc"].append((token(7 + lidar, i), None, None, token(6, i), token(2, lidar), token(5, i // 3),
+                                     f"{i}.pcd", i * 1_000_000 + lidar))
+        for k in range(3):
+            rows["lidar_box"].append((token(9, 3 * i + k), token(7, i), token(4, k), None, None, float(k), 5.0, 0.0,
+                                      1.0, 1.0, 1.0, 0.0, 0.0, 0.0, k + 9.0, 1.0))
+    rows["scenario_tag"] = [(token(10, 0), token(7, 9), "b", None), (token(10, 1), token(7, 9), "c", None),
+                            (token(10, 2), token(7, 23), "z", None)]
+    for table, values in rows.items():
+        connection.executemany(f"INSERT INTO {table} VALUES ({', '.join('?' * len(values[0]))})", values)
+    connection.commit()
+    connection.close()
+    return path
+
+
+def test_a_log_shaped_like_the_devkits_test_databases(tmp_path: Path) -> None:
+    log = read_log(_devkit_like_log(tmp_path / "devkit_like.db"))
+    assert len(log.lidar_pc_tokens) == 24 and log.lidar_pc_tokens[:2] == ["07000000", "07000001"]
+    np.testing.assert_array_equal(log.ego.timestamp_us, np.arange(24) * 1_000_000)  # the merged cloud's, 1 Hz
+    # pyquaternion's yaw of the non-unit (i + 3, i + 4, i + 5, i + 6); box yaws k + 9 wrapped
+    assert log.ego.heading_world_rad[0] == pytest.approx(quaternion_yaw_rad(3.0, 4.0, 5.0, 6.0), abs=1e-15)
+    assert set(log.agents.category) == {"vehicle", "traffic_cone", "barrier"}
+    assert np.all(np.abs(log.agents.heading_world_rad) <= np.pi)
+    # scenes 2..5 of 8 (by name) are offered: frames 6..17; MAX(type) "c" at frame 9; frame 23 is in the last scene
+    np.testing.assert_array_equal(np.flatnonzero(log.offered), np.arange(6, 18))
+    (window,) = cut_windows(log.ego.timestamp_us, log.tags, log.offered)
+    assert window == Window(6, 21, "c", 9)  # 3 s before the tag to 12 s after it, by timestamp

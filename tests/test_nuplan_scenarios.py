@@ -19,14 +19,16 @@ from tiwm_data.nuplan.scenarios import Window, WindowSpec, cut_windows, scenario
 from tiwm_data.scenario import MapFeature
 
 
-def test_round_trip_gives_the_same_scenarios(small_synth: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("storage", ["utm", "lonlat"])
+def test_round_trip_gives_the_same_scenarios(small_synth: Path, tmp_path: Path, storage: str) -> None:
+    # "lonlat" stores the map in EPSG:4326 as the released nuPlan maps are said to be: the reader reprojects.
     scenarios = list(open_dataset(small_synth).iter_scenarios())
     by_map: dict[str, list[MapFeature]] = defaultdict(list)
     for scenario in scenarios:
         by_map[scenario.meta.map_name].extend(scenario.map_features)
     maps = {}
     for name, features in by_map.items():
-        write_map_gpkg(tmp_path / f"{name}.gpkg", features)
+        write_map_gpkg(tmp_path / f"{name}.gpkg", features, storage=storage)
         maps[name] = MapIndex.open(tmp_path / f"{name}.gpkg")
     for original in scenarios:
         log = read_log(write_scenario_log(tmp_path / f"{log_file_name(original)}.db", original))
@@ -48,7 +50,8 @@ def test_round_trip_gives_the_same_scenarios(small_synth: Path, tmp_path: Path) 
         assert [(f.layer, f.feature_id) for f in got.map_features] == \
             [(f.layer, f.feature_id) for f in original.map_features]
         for a, b in zip(got.map_features, original.map_features):
-            np.testing.assert_allclose(a.coords_world_m, b.coords_world_m, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(a.coords_world_m, b.coords_world_m, rtol=0,
+                                       atol=1e-9 if storage == "utm" else 1e-6)
             assert dataclasses.replace(a, coords_world_m=None) == dataclasses.replace(b, coords_world_m=None)
 
 

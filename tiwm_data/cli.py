@@ -250,6 +250,9 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("dir", type=Path, help="dataset directory")
     export.add_argument("--out", required=True, type=Path, help="export root (splits/<split-dir>/*.db, maps/)")
     export.add_argument("--split-dir", default="mini", help="directory under OUT/splits for the logs (default mini)")
+    export.add_argument("--map-storage", choices=["utm", "lonlat"], default="utm",
+                        help="CRS of the map layers: the map's UTM zone (default) or longitude/latitude, as the "
+                             "released nuPlan maps (readers reproject them to meta's UTM zone)")
     export.add_argument("--overwrite", action="store_true", help="replace an earlier export in --out")
     export.set_defaults(run=_cmd_export_nuplan)
     return parser
@@ -258,7 +261,8 @@ def build_parser() -> argparse.ArgumentParser:
 def _cmd_export_nuplan(args: argparse.Namespace) -> int:
     from tiwm_data.nuplan.export import export_nuplan
 
-    document = export_nuplan(args.dir, args.out, split_dir=args.split_dir, overwrite=args.overwrite)
+    document = export_nuplan(args.dir, args.out, split_dir=args.split_dir, overwrite=args.overwrite,
+                             map_storage=args.map_storage)
     print(f"{args.out}: {len(document['logs'])} logs in splits/{args.split_dir}, {len(document['maps'])} maps in "
           f"maps/ (from {args.dir}, content hash {document['source_dataset']['content_hash'][:12]})")
     return 0

@@ -32,7 +32,7 @@ from tiwm_data.dataset import Dataset, open_dataset
 from tiwm_data.errors import ConfigError, DatasetError, OutputDirError
 from tiwm_data.locking import directory_entries, exclusive_lock
 from tiwm_data.nuplan.logs import log_file_name, write_scenario_log
-from tiwm_data.nuplan.maps import write_map_gpkg
+from tiwm_data.nuplan.maps import MAP_STORAGE_CRS, write_map_gpkg
 from tiwm_data.safe_paths import check_name, inside
 from tiwm_data.scenario import MapFeature, Scenario
 from tiwm_data.writer import atomic_write_json
@@ -109,7 +109,7 @@ def _prepare(out: Path, overwrite: bool, split_dir: str) -> tuple[Path, Path]:
 
 
 def export_nuplan(data: str | Path, out_dir: str | Path, *, split_dir: str = "mini", overwrite: bool = False,
-                  on_scenario: Callable[[str], None] | None = None) -> dict[str, Any]:
+                  map_storage: str = "utm", on_scenario: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Export every scenario of the dataset at `data` to nuPlan's layout under `out_dir`.
 
     Args:
@@ -117,13 +117,15 @@ def export_nuplan(data: str | Path, out_dir: str | Path, *, split_dir: str = "mi
         out_dir: the export root (created).
         split_dir: the directory under OUT/splits the logs go to (nuPlan: mini, trainval, test).
         overwrite: replace an earlier export in `out_dir` (one whose directories carry EXPORT_MARKER).
+        map_storage: the CRS the map layers are stored in (`maps.MAP_STORAGE_CRS`: "utm", or "lonlat" as the
+            released nuPlan maps are said to be, which makes a round trip go through the reader's reprojection).
         on_scenario: called with each scenario id once its log is written (progress).
 
     Returns:
         the tiwm-export.json document.
 
     Raises:
-        ConfigError: `split_dir` is not a safe directory name.
+        ConfigError: `split_dir` is not a safe directory name, or `map_storage` is unknown.
         OutputDirError: `out_dir` is not empty (and not `overwrite`), holds directories an export did not
             write, is locked by another process, or cannot be written.
         DatasetError: the dataset cannot be read, or a log name, map name, map version or scenario id in
@@ -131,13 +133,15 @@ def export_nuplan(data: str | Path, out_dir: str | Path, *, split_dir: str = "mi
             format cannot hold (the message names it).
     """
     check_name(split_dir, "--split-dir", ConfigError)
+    if map_storage not in MAP_STORAGE_CRS:
+        raise ConfigError(f"--map-storage: must be one of {', '.join(MAP_STORAGE_CRS)}, got {map_storage!r}")
     dataset = open_dataset(data)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise OutputDirError(f"{out}: exists and is not a directory")
     with exclusive_lock(out):
         logs_dir, maps_dir = _prepare(out, overwrite, split_dir)
-        return _export(dataset, out, logs_dir, maps_dir, split_dir, on_scenario)
+        return _export(dataset, out, logs_dir, maps_dir, split_dir, map_storage, on_scenario)
 
 
 def _scenario_paths(dataset: Dataset, scenario: Scenario, logs_dir: Path, maps_dir: Path) -> tuple[Path, Path]:
@@ -151,7 +155,7 @@ def _scenario_paths(dataset: Dataset, scenario: Scenario, logs_dir: Path, maps_d
     return log_path, map_path
 
 
-def _export(dataset: Dataset, out: Path, logs_dir: Path, maps_dir: Path, split_dir: str,
+def _export(dataset: Dataset, out: Path, logs_dir: Path, maps_dir: Path, split_dir: str, map_storage: str,
             on_scenario: Callable[[str], None] | None) -> dict[str, Any]:
     config = dataset.build_config
     synthetic = config.get("source") == "synthetic"
@@ -189,13 +193,13 @@ def _export(dataset: Dataset, out: Path, logs_dir: Path, maps_dir: Path, split_d
             path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise OutputDirError(f"{path.parent}: cannot create ({exc.strerror or exc})") from None
-        write_map_gpkg(path, map_features, utm_epsg=epsg)
+        write_map_gpkg(path, map_features, utm_epsg=epsg, storage=map_storage)
     # Vector layers only: nuPlan reads "layers" for raster layers, which an export has none of.
     atomic_write_json(maps_dir / MAPS_INDEX_FILE,
                       {name: {"version": version, "layers": {}} for name, version in sorted(index.items())})
     document = {
         "format": EXPORT_FORMAT, "source_dataset": {"path": str(dataset.path), "content_hash": dataset.content_hash},
-        "split_dir": split_dir, "epsg": SYNTHETIC_EPSG, "logs": dict(sorted(logs.items())),
+        "split_dir": split_dir, "epsg": SYNTHETIC_EPSG, "map_storage": map_storage, "logs": dict(sorted(logs.items())),
         "maps": dict(sorted(maps.items())),
     }
     atomic_write_json(out / EXPORT_FILE, document)

@@ -67,8 +67,9 @@ field survives a round trip exactly). fids are `int(feature_id)`; ids must be ca
     closed by 1 cm, and if still in pieces its convex hull. Read back as `MapIndex.roadblock_polygons`. Written
     as road_segments too, so that the devkit's drivable area (road_segments + intersections + generic drivable
     areas + car parks) covers the roads.
-(i) projectedCoordSystem = "EPSG:<utm_epsg>" (we store the layers in that WGS 84 / UTM zone too; the released
-    nuPlan maps are said to store longitude/latitude); tiwm_map_format = "2".
+(i) projectedCoordSystem = "EPSG:<utm_epsg>"; the layers are stored in that WGS 84 / UTM zone too, or with
+    storage="lonlat" in EPSG:4326 longitude/latitude, as the released nuPlan maps are said to be (then every
+    reader, ours included, reprojects them); tiwm_map_format = "2".
 (j) As the devkit's lane graph reads them (`NuPlanLaneConnector.incoming_edges` is the exit_lane_fid lane,
     `outgoing_edges` the entry_lane_fid lane): a connector exits its upstream lane and enters its downstream one.
 (k) One row per LANE_CONNECTOR roadblock_id: the union of its connectors (as (h)), from the roadblock of their
@@ -118,7 +119,7 @@ from shapely.geometry.base import BaseGeometry
 
 from tiwm_data.constants import INTERSECTION_TYPES, MAP_LAYERS, STOP_LINE_TYPES, TURN_TYPES
 from tiwm_data.errors import ScenarioError, SourceError, one_line
-from tiwm_data.nuplan.gpkg import GeoPackage, GpkgLayer, LayerSpec, SrsSpec, write_geopackage
+from tiwm_data.nuplan.gpkg import WGS84_GEODETIC_SRS, GeoPackage, GpkgLayer, LayerSpec, SrsSpec, write_geopackage
 from tiwm_data.nuplan.lane_graph import lane_boundaries, roadblock_connectors, roadblock_polygons
 from tiwm_data.scenario import MapFeature, with_linked_lanes
 from tiwm_data.synthetic.log import MAP_MARGIN_M
@@ -241,14 +242,25 @@ def _srs_for_epsg(epsg: int) -> SrsSpec:
     raise ValueError(f"utm_epsg must be a WGS 84 / UTM code (32601-32660 or 32701-32760), got {epsg}")
 
 
-def write_map_gpkg(path: str | os.PathLike[str], features: Iterable[MapFeature], utm_epsg: int = 32611) -> None:
+#: The coordinate systems `write_map_gpkg` can store layers in: the map's own UTM zone, or longitude / latitude
+#: (EPSG:4326, how the released nuPlan maps are said to be stored; readers reproject to the UTM zone).
+MAP_STORAGE_CRS: Final[tuple[str, ...]] = ("utm", "lonlat")
+
+
+def write_map_gpkg(path: str | os.PathLike[str], features: Iterable[MapFeature], utm_epsg: int = 32611,
+                   storage: str = "utm") -> None:
     """Write `features` as a nuPlan `map.gpkg` at `path` (atomically; see the module docstring for the layers).
+
+    `storage` (one of MAP_STORAGE_CRS) is the CRS the feature layers are stored in; meta's projectedCoordSystem is
+    EPSG:`utm_epsg` either way, and features come in and are read back in that UTM zone.
 
     The same feature may come many times (once per scenario): identical copies are merged, copies that differ are
     a ScenarioError naming the feature and field. Ids that are not canonical integer text, links that name no
     feature of the right layer (baseline paths), and fields a layer cannot store are ScenarioErrors too.
     """
     srs = _srs_for_epsg(utm_epsg)
+    if storage not in MAP_STORAGE_CRS:
+        raise ValueError(f"storage must be one of {MAP_STORAGE_CRS}, got {storage!r}")
     by_layer = _dedupe(features)
     lanes = list(by_layer["LANE"].values())
     conns = list(by_layer["LANE_CONNECTOR"].values())
@@ -349,7 +361,24 @@ def write_map_gpkg(path: str | os.PathLike[str], features: Iterable[MapFeature],
                   {"key": ["projectedCoordSystem", "tiwm_map_format"],
                    "value": [f"EPSG:{utm_epsg}", MAP_FORMAT_VERSION]}),
     ]
+    if storage == "lonlat":
+        layers = [_to_lonlat(layer, utm_epsg) for layer in layers]
+        srs = WGS84_GEODETIC_SRS
     write_geopackage(path, layers, srs)
+
+
+def _to_lonlat(layer: LayerSpec, utm_epsg: int) -> LayerSpec:
+    if layer.geometries is None:
+        return layer
+    import pyproj
+
+    transformer = pyproj.Transformer.from_crs(utm_epsg, 4326, always_xy=True)
+
+    def project(xy: np.ndarray) -> np.ndarray:
+        return np.column_stack(transformer.transform(xy[:, 0], xy[:, 1], errcheck=True))
+
+    return dataclasses.replace(layer, geometries=[None if g is None else shapely.transform(g, project)
+                                                  for g in layer.geometries])
 
 
 # ------------------------------------------------------------------------------------------------ reading
