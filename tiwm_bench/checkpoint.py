@@ -35,7 +35,7 @@ import torch
 
 from tiwm_data.errors import OutputDirError, one_line
 
-__all__ = ["check_plain", "checkpoint_bytes", "load_plain_file", "one_line", "plain_state", "restore_rng_states",
+__all__ = ["check_plain", "checkpoint_bytes", "load_plain_file", "plain_state", "restore_rng_states",
            "rng_states"]
 
 #: Longest message part quoted from a library error.

@@ -50,10 +50,9 @@ from tiwm_bench.evaluation import (
 )
 from tiwm_bench.metrics import PROTOCOL_HORIZONS_S, MetricInputError
 from tiwm_bench.model import ModelConfig
-from tiwm_bench.checkpoint import one_line
 from tiwm_bench.run_dir import RUN_FILE, OwnedWrites, owned_output_dir
 from tiwm_data.dataset import open_dataset
-from tiwm_data.errors import OutputDirError
+from tiwm_data.errors import OutputDirError, one_line
 from tiwm_data.samples import SampleSpec, history_poses_in_ego_frame_batch
 from tiwm_data.writer import atomic_write_json
 

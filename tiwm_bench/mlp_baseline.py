@@ -44,14 +44,14 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from tiwm_bench.checkpoint import checkpoint_bytes, load_plain_file, one_line, plain_state
+from tiwm_bench.checkpoint import checkpoint_bytes, load_plain_file, plain_state
 from tiwm_bench.metrics import MetricInputError, evaluate_planning
 from tiwm_bench.model import history_features
 from tiwm_bench.run_dir import METRICS_FILE, RUN_FILE, OwnedWrites, owned_output_dir, plan_run_dir, read_metrics, \
     write_metrics
 from tiwm_bench.train import TrainingError, _deterministic, _epoch_seed
 from tiwm_data.dataset import open_dataset
-from tiwm_data.errors import ConfigError, OutputDirError
+from tiwm_data.errors import ConfigError, OutputDirError, one_line
 from tiwm_data.loaders import RasterSampleDataset
 from tiwm_data.samples import SampleSpec
 from tiwm_data.writer import atomic_write_bytes, atomic_write_json

@@ -61,7 +61,6 @@ from tiwm_bench.batching import GroupedBatchSampler, dedupe_frames, sample_frame
 from tiwm_bench.checkpoint import (
     checkpoint_bytes,
     load_plain_file,
-    one_line,
     plain_state,
     restore_rng_states,
     rng_states,
@@ -77,7 +76,7 @@ from tiwm_bench.run_dir import METRICS_FILE, RUN_FILE, OwnedWrites, owned_output
     write_metrics
 from tiwm_bench.variants import VariantSpec, build_model, get_variant, variant_model_config
 from tiwm_data.dataset import open_dataset
-from tiwm_data.errors import ConfigError, OutputDirError, TiwmError
+from tiwm_data.errors import ConfigError, OutputDirError, TiwmError, one_line
 from tiwm_data.loaders import RasterSampleDataset
 from tiwm_data.samples import input_frame_indices
 from tiwm_data.writer import atomic_write_bytes, atomic_write_json
