@@ -95,8 +95,8 @@ def lane_boundaries(polygon_xy: np.ndarray, baseline_xy: np.ndarray | None) -> t
     ring = np.asarray(polygon_xy, np.float64)
     n = len(ring)
     if baseline_xy is None or len(baseline_xy) < 2:
-        half = n // 2
-        return ring[:half + 1], ring[half:][::-1] if n - half >= 2 else np.vstack([ring[half:], ring[:1]])
+        half = n // 2  # n >= 3: both halves hold at least 2 vertices
+        return ring[:half + 1], ring[half:][::-1]
     start, end = baseline_xy[0], baseline_xy[-1]
     i_start, i_end = _nearest_edge(ring, start), _nearest_edge(ring, end)
     forward = ring[np.arange(i_start + 1, i_start + 1 + (i_end - i_start) % n) % n]  # start cap -> end cap

@@ -362,23 +362,24 @@ def write_map_gpkg(path: str | os.PathLike[str], features: Iterable[MapFeature],
                    "value": [f"EPSG:{utm_epsg}", MAP_FORMAT_VERSION]}),
     ]
     if storage == "lonlat":
-        layers = [_to_lonlat(layer, utm_epsg) for layer in layers]
+        import pyproj
+
+        to_lonlat = pyproj.Transformer.from_crs(utm_epsg, 4326, always_xy=True)  # one for every layer
+        layers = [layer if layer.geometries is None
+                  else dataclasses.replace(layer, geometries=_projected(layer.geometries, to_lonlat))
+                  for layer in layers]
         srs = WGS84_GEODETIC_SRS
     write_geopackage(path, layers, srs)
 
 
-def _to_lonlat(layer: LayerSpec, utm_epsg: int) -> LayerSpec:
-    if layer.geometries is None:
-        return layer
-    import pyproj
-
-    transformer = pyproj.Transformer.from_crs(utm_epsg, 4326, always_xy=True)
+def _projected(geometries: Sequence[BaseGeometry | None], transformer: Any) -> list[BaseGeometry | None]:
+    """Every geometry's vertices through a pyproj `transformer` (always_xy); NULL geometries stay NULL.
+    Raises pyproj's ProjError for a vertex it cannot project."""
 
     def project(xy: np.ndarray) -> np.ndarray:
         return np.column_stack(transformer.transform(xy[:, 0], xy[:, 1], errcheck=True))
 
-    return dataclasses.replace(layer, geometries=[None if g is None else shapely.transform(g, project)
-                                                  for g in layer.geometries])
+    return [None if g is None else shapely.transform(g, project) for g in geometries]
 
 
 # ------------------------------------------------------------------------------------------------ reading
@@ -442,13 +443,8 @@ class _Reprojection:
         transformer = self._transformers[layer.srs_id]
         if transformer is None or layer.geometries is None:
             return layer
-
-        def project(xy: np.ndarray) -> np.ndarray:
-            x, y = transformer.transform(xy[:, 0], xy[:, 1], errcheck=True)
-            return np.column_stack([x, y])
-
         try:
-            geometries = [None if g is None else shapely.transform(g, project) for g in layer.geometries]
+            geometries = _projected(layer.geometries, transformer)
         except self._pyproj.exceptions.ProjError as exc:
             raise SourceError(f"{self._gpkg.path}: layer {layer.name!r}: coordinates cannot be projected to "
                               f"EPSG:{self._target.to_epsg()} ({one_line(exc)})") from None
