@@ -56,6 +56,10 @@ def test_roadblock_connector_ends_follow_nuplan_direction() -> None:
     ends = roadblock_connectors(lanes, [conn, dangling])
     assert (ends[150].from_roadblock, ends[150].to_roadblock, ends[150].intersection) == (100, 200, 9)
     assert (ends[160].from_roadblock, ends[160].to_roadblock) == (100, None)  # lane 7 is not in the map
+    # a second connector of group 160 knows its downstream roadblock: each end is taken where it is known
+    other = _connector("8", "160", _box(50.0, 13.0, 60.0, 16.0), upstream="9", downstream="2")
+    ends = roadblock_connectors(lanes, [conn, dangling, other])
+    assert (ends[160].from_roadblock, ends[160].to_roadblock) == (100, 200)
 
 
 def test_route_of_a_drive_through_a_junction() -> None:

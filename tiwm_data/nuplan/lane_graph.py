@@ -58,20 +58,20 @@ class RoadblockConnector:
 
 
 def roadblock_connectors(lanes: Sequence[MapFeature], connectors: Sequence[MapFeature]) -> dict[int, RoadblockConnector]:
-    """{roadblock connector fid: RoadblockConnector} of `connectors` grouped by roadblock_id. Its ends come from the
-    first connector of the group (by the order given) whose lanes the map has: all of a group join the same two
-    roadblocks."""
+    """{roadblock connector fid: RoadblockConnector} of `connectors` grouped by roadblock_id. Each end (and the
+    intersection) comes from the first connector of the group (by the order given) that has it in the map: all of a
+    group join the same two roadblocks."""
     roadblock_of = {lane.feature_id: lane.roadblock_id for lane in lanes}
-    ends: dict[int, tuple[int | None, int | None, int | None]] = {}
+    ends: dict[int, list[int | None]] = {}
     for conn in connectors:
         if conn.roadblock_id is None:
             continue
-        upstream, downstream = roadblock_of.get(conn.exit_lane_id or ""), roadblock_of.get(conn.entry_lane_id or "")
-        known = ends.get(int(conn.roadblock_id))
-        if known is None or (known[0] is None and upstream is not None) or (known[1] is None and downstream is not None):
-            ends[int(conn.roadblock_id)] = (None if upstream is None else int(upstream),
-                                            None if downstream is None else int(downstream),
-                                            None if conn.intersection_id is None else int(conn.intersection_id))
+        found = (roadblock_of.get(conn.exit_lane_id or ""), roadblock_of.get(conn.entry_lane_id or ""),
+                 conn.intersection_id)
+        known = ends.setdefault(int(conn.roadblock_id), [None, None, None])
+        for k, value in enumerate(found):
+            if known[k] is None and value is not None:
+                known[k] = int(value)
     return {fid: RoadblockConnector(polygon, *ends[fid]) for fid, polygon in roadblock_polygons(connectors).items()}
 
 
