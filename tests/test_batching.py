@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -66,9 +68,11 @@ def test_grouped_sampler_ranks_are_disjoint_and_equally_long() -> None:
     assert seen[0] | seen[1] == set(range(40))
 
 
-def test_model_on_deduplicated_frames_equals_the_plain_forward() -> None:
+@pytest.mark.parametrize("motion_token", [False, True])
+def test_model_on_deduplicated_frames_equals_the_plain_forward(motion_token: bool) -> None:
     torch.manual_seed(0)
-    model = build_model(get_profile("smoke").model, "future-no-intent").eval()
+    config = dataclasses.replace(get_profile("smoke").model, motion_token=motion_token)
+    model = build_model(config, "future-no-intent").eval()
     ids, frames = _samples(4, 1)
     keys = sample_frame_keys(ids, frames)[:, :-1]  # history frames only
     positions, inverse = dedupe_frames(keys)

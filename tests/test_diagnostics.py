@@ -8,11 +8,20 @@ import numpy as np
 import pytest
 import torch
 
-from tiwm_bench.diagnostics import effective_rank, ego_speed_mps, mean_pairwise_cosine, ridge_probe_r2
+from tiwm_bench.diagnostics import (
+    TRAVEL_GRID_M,
+    effective_rank,
+    ego_speed_mps,
+    map_registration_costs,
+    mean_pairwise_cosine,
+    ridge_probe_r2,
+)
 from tiwm_bench.intent_target import IntentTarget
 from tiwm_bench.profiles import get_profile
 from tiwm_bench.train import lr_factor, strided_indices
 from tiwm_bench.variants import build_model
+from tiwm_data.raster import pixel_from_ego
+from tiwm_data.raster_config import RasterConfig
 
 
 def test_effective_rank_closed_forms() -> None:
@@ -116,3 +125,35 @@ def test_strided_subset_spans_the_whole_split() -> None:
     assert strided_indices(4, 10) == [0, 1, 2, 3]
     picks = strided_indices(10368, 2048)
     assert len(set(picks)) == 2048 and picks[-1] >= 10368 - 16  # reaches the last scenario (16 samples each)
+
+
+def _map_frames(travel_m: float, stop_line: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Two (2, 256, 256) map frames (LANE, STOP_LINE) 0.5 s apart of an ego driving straight up a lane
+    strip; with `stop_line`, a stop line across it 10 m ahead of the ego in the later frame."""
+    frames = np.zeros((2, 2, 256, 256), np.uint8)
+    frames[:, 0, :, 120:136] = 1  # the lane: the same in both frames whatever the travel
+    if stop_line:
+        row_now = 108  # ≈ 10 m ahead of the rear axle (row 127.5) at 0.5 m/px, heading up
+        row_before = row_now - round(travel_m / 0.5)  # it was further ahead before
+        frames[1, 1, row_now:row_now + 2, 120:136] = 1
+        frames[0, 1, row_before:row_before + 2, 120:136] = 1
+    return frames[0], frames[1]
+
+
+def test_map_registration_recovers_the_travel_a_stop_line_shows() -> None:
+    matrix = pixel_from_ego(RasterConfig())
+    pose = np.array([-6.0, 0.0, 0.0])  # 6 m behind: 12 m/s
+    previous, current = _map_frames(6.0, stop_line=True)
+    costs = map_registration_costs(previous, current, pose, matrix, crop_px=128)
+    assert costs.shape == TRAVEL_GRID_M.shape
+    assert TRAVEL_GRID_M[int(np.argmin(costs))] == pytest.approx(6.0)
+    assert costs.min() == pytest.approx(0.0, abs=1e-6)  # a whole-pixel shift: the frames agree exactly
+    assert costs[0] == pytest.approx(2 * 2 * 16)  # no travel: both stop lines (2 rows × 16 px) disagree
+    # only the logged direction is kept: the distance searched is the same whatever the logged one
+    assert np.array_equal(map_registration_costs(previous, current, np.array([-1.0, 0.0, 0.0]), matrix, 128), costs)
+
+
+def test_map_registration_is_flat_where_the_map_looks_the_same() -> None:
+    previous, current = _map_frames(6.0, stop_line=False)
+    costs = map_registration_costs(previous, current, np.array([-6.0, 0.0, 0.0]), pixel_from_ego(RasterConfig()), 128)
+    assert np.all(costs == 0.0)  # a straight strip: every travel matches

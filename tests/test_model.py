@@ -12,6 +12,7 @@ from tiwm_bench.losses import (
     INTENT_REDUCTIONS,
     PAPER_INTENT_LOSS_WEIGHT,
     best_mode_by_ade,
+    ego_motion_loss,
     intent_loss,
     trajectory_loss,
 )
@@ -20,6 +21,7 @@ from tiwm_bench.model import (
     ModelConfig,
     causal_block_mask,
     format_parameter_counts,
+    history_features,
     position_encoding_2d,
     prepare_rasters,
 )
@@ -444,6 +446,76 @@ def test_train_config_validation() -> None:
                                ({"intent_loss_reduction": "sum"}, "intent_loss_reduction"),
                                ({"anchors_per_group": 0}, "anchors_per_group"),
                                ({"mode_label_temperature_m": 0.0}, "mode_label_temperature_m"),
-                               ({"top1_loss_weight": -1.0}, "top1_loss_weight")):
+                               ({"top1_loss_weight": -1.0}, "top1_loss_weight"),
+                               ({"ego_motion_loss_weight": float("inf")}, "ego_motion_loss_weight")):
         with pytest.raises(ConfigError, match=message):
             TrainConfig(**overrides)
+
+
+# -- the ego-motion head (not in the paper) ---------------------------------------------------------
+
+
+def test_ego_motion_loss_closed_form_and_target_detached() -> None:
+    predicted = torch.tensor([[1.0, 2.0], [0.0, -1.0]], requires_grad=True)
+    target = torch.tensor([[0.0, 0.0], [0.0, 1.0]], requires_grad=True)
+    loss = ego_motion_loss(predicted, target, weight=2.0)
+    assert loss.item() == pytest.approx(2.0 * (1 + 4 + 0 + 4) / 4)
+    loss.backward()
+    assert target.grad is None and torch.allclose(predicted.grad, 2.0 * 2 * (predicted - target).detach() / 4)
+    with pytest.raises(ValueError, match="expected the same"):
+        ego_motion_loss(predicted, target[:1])
+
+
+def test_ego_motion_head_reads_the_belief_and_never_the_plan() -> None:
+    config = dataclasses.replace(SMOKE, ego_motion_head=True)
+    torch.manual_seed(0)
+    model = TIWM(config).eval()
+    poses = torch.tensor([[[-3.0, 0.1, 0.02], [-2.0, 0.05, 0.01], [-1.0, 0.0, 0.0], [0.0, 0.0, 0.0]]])
+    mean, std = history_features(poses)[0], torch.full((12,), 2.0)
+    model.set_normalization(torch.zeros(6, 2), torch.ones(6, 2), mean, std)
+    assert torch.equal(model.ego_motion.z_scored(poses), torch.zeros(1, 12))  # (f - mean) / std
+    frames = random_frames(1, 4, config)
+    with torch.no_grad():
+        out = model(frames)
+        assert model.ego_motion(out.belief).shape == (1, 12)
+        for p in model.ego_motion.parameters():  # training-only: its weights do not move the plan
+            p.add_(1.0)
+        again = model(frames)
+    assert torch.equal(out.trajectories, again.trajectories) and torch.equal(out.mode_logits, again.mode_logits)
+    assert TIWM(SMOKE).ego_motion is None
+    with pytest.raises(ValueError, match="ego feature statistics"):
+        model.set_normalization(torch.zeros(6, 2), torch.ones(6, 2))
+
+
+def test_ego_motion_head_and_weight_go_together() -> None:
+    smoke = get_profile("smoke")
+    with pytest.raises(ConfigError, match="on together"):
+        dataclasses.replace(smoke, model=dataclasses.replace(smoke.model, ego_motion_head=True))
+    with pytest.raises(ConfigError, match="on together"):
+        dataclasses.replace(smoke, train=dataclasses.replace(smoke.train, ego_motion_loss_weight=1.0))
+    both = dataclasses.replace(smoke, model=dataclasses.replace(smoke.model, ego_motion_head=True),
+                               train=dataclasses.replace(smoke.train, ego_motion_loss_weight=1.0))
+    assert both.model.ego_motion_head and both.train.ego_motion_loss_weight == 1.0
+
+
+def test_raster_motion_token_reads_the_map_of_the_last_two_frames_only() -> None:
+    config = dataclasses.replace(SMOKE, motion_token=True)
+    torch.manual_seed(0)
+    model = TIWM(config).eval()
+    frames = random_frames(2, 4, config)
+    with torch.no_grad():
+        token = model.motion(frames[:, -2], frames[:, -1])
+        assert token.shape == (2, config.d_model)
+        moved = frames.clone()
+        moved[:, :, :2] = 1.0 - moved[:, :, :2]  # ego and agents: not read
+        moved[:, :2] = 0.0  # the older history frames: not read
+        assert torch.equal(model.motion(moved[:, -2], moved[:, -1]), token)
+        shifted = frames.clone()
+        shifted[:, -1, 2:] = torch.roll(frames[:, -1, 2:], 3, dims=-2)  # the map moved between t - 0.5 s and t
+        assert not torch.allclose(model.motion(shifted[:, -2], shifted[:, -1]), token)
+        plan = model(frames)
+        model.motion.out.bias.add_(1.0)  # the token reaches the plan
+        assert not torch.allclose(model(frames).trajectories, plan.trajectories)
+    assert TIWM(SMOKE).motion is None
+    with pytest.raises(ConfigError, match="in_channels 6"):
+        ModelConfig(in_channels=4, motion_token=True)

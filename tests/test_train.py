@@ -106,6 +106,22 @@ def test_same_seed_same_curve_other_seed_other_curve(straight_run: Path, small_s
     assert read_metrics(tmp_path / "seed1")[0]["train_loss"] != read_metrics(straight_run)[0]["train_loss"]
 
 
+def test_ego_motion_term_is_trained_and_logged(small_synth: Path, tmp_path: Path) -> None:
+    smoke = get_profile("smoke")
+    prof = dataclasses.replace(smoke, model=dataclasses.replace(smoke.model, ego_motion_head=True),
+                               train=dataclasses.replace(smoke.train, ego_motion_loss_weight=0.5))
+    train_variant(small_synth, VARIANT, prof, tmp_path / "motion", epochs=2, seed=0, **LIMITS)
+    lines = read_metrics(tmp_path / "motion")
+    for line in lines:
+        assert line["train_ego_motion_loss"] > 0
+        assert line["train_loss"] == pytest.approx(line["train_traj_loss"] + line["train_intent_loss"]
+                                                   + line["train_ego_motion_loss"])
+    assert lines[1]["train_ego_motion_loss"] < lines[0]["train_ego_motion_loss"]
+    run = json.loads((tmp_path / "motion" / "run.json").read_text())
+    assert run["model_config"]["ego_motion_head"] and run["train_config"]["ego_motion_loss_weight"] == 0.5
+    assert any(k.startswith("ego_motion.") for k in load_checkpoint(tmp_path / "motion" / "last.pt")["model"])
+
+
 def _crash_in_epoch_2(monkeypatch: pytest.MonkeyPatch) -> None:
     """Make `train._run_epoch` raise in epoch 2 (undo with `monkeypatch.undo()`)."""
     real_epoch = train._run_epoch

@@ -4,6 +4,7 @@
     mean_pairwise_cosine(features)       (S, D) -> mean cosine between different samples
     ridge_probe_r2(features, y, groups)  how much of y a linear read-out of the features explains
     ego_speed_mps(history_poses, step_s) (S, H, 3) -> speed over the last history step
+    map_registration_costs(...)          how well two frames' map agrees for each travel distance
 
 A collapsed representation (every sample the same token) has effective rank 1 and mean cosine 1;
 a tokenizer that does not see the ego's speed has a speed-probe R² near 0.
@@ -11,9 +12,17 @@ a tokenizer that does not see the ego's speed has a speed-probe R² near 0.
 
 from __future__ import annotations
 
+import math
+from typing import Final
+
+import cv2
 import numpy as np
 
-__all__ = ["effective_rank", "ego_speed_mps", "mean_pairwise_cosine", "ridge_probe_r2"]
+__all__ = ["TRAVEL_GRID_M", "effective_rank", "ego_speed_mps", "map_registration_costs", "mean_pairwise_cosine",
+           "ridge_probe_r2"]
+
+#: Travel distances (m) between two frames 0.5 s apart that `map_registration_costs` tries: 0 … 24 m/s.
+TRAVEL_GRID_M: Final[np.ndarray] = np.arange(0.0, 12.0 + 1e-9, 0.25)
 
 
 def _matrix(features: np.ndarray) -> np.ndarray:
@@ -90,3 +99,50 @@ def ego_speed_mps(history_poses: np.ndarray, step_s: float) -> np.ndarray:
     speed over the last history step, ‖p_{t−step}‖ / step_s."""
     poses = np.asarray(history_poses, dtype=np.float64)
     return np.linalg.norm(poses[:, -2, :2], axis=1) / float(step_s)
+
+
+def _rotation(angle_rad: float) -> np.ndarray:
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    return np.array([[c, -s], [s, c]])
+
+
+def map_registration_costs(previous: np.ndarray, current: np.ndarray, pose_prev_in_cur: np.ndarray,
+                           pixel_from_ego_m: np.ndarray, crop_px: int,
+                           travel_grid_m: np.ndarray = TRAVEL_GRID_M) -> np.ndarray:
+    """Sum of absolute map-pixel differences in the central crop for each travel distance.
+
+    The map of the earlier frame is warped (bilinearly) into the later one as if the ego had travelled
+    d metres: the heading change and the direction of travel are the logged pose's, its distance is
+    replaced by each value of `travel_grid_m`. Frames are ego-centred, so the best d is the ego's travel
+    wherever the map has something that does not look the same when shifted along the road.
+
+    Args:
+        previous, current: (C, S, S) map channels of the two frames (0/1 values).
+        pose_prev_in_cur: (3,) the ego pose of the earlier frame in the ego frame of the later one
+            (x_m, y_m, heading_rad).
+        pixel_from_ego_m: (3, 3) the raster's ego → pixel transform (`tiwm_data.raster.pixel_from_ego`).
+        crop_px: side of the central window scored.
+        travel_grid_m: (G,) distances tried.
+
+    Returns:
+        float64 (G,).
+    """
+    x, y, heading = (float(v) for v in pose_prev_in_cur)
+    distance = math.hypot(x, y)
+    direction = np.array([x, y]) / distance if distance > 1e-6 else np.array([-1.0, 0.0])
+    ego_from_pixel = np.linalg.inv(pixel_from_ego_m)
+    size = current.shape[-1]
+    lo, hi = (size - crop_px) // 2, (size + crop_px) // 2
+    target = current[:, lo:hi, lo:hi].astype(np.float32)
+    source = np.ascontiguousarray(np.moveaxis(previous, 0, -1), dtype=np.float32)  # (S, S, C) for OpenCV
+    costs = np.empty(len(travel_grid_m))
+    for i, d in enumerate(travel_grid_m):
+        # a point p of the later frame lies at q = R(-h) (p - d · direction) in the earlier one
+        prev_from_cur = np.eye(3)
+        prev_from_cur[:2, :2] = _rotation(-heading)
+        prev_from_cur[:2, 2] = -_rotation(-heading) @ (direction * d)
+        src_from_dst = pixel_from_ego_m @ prev_from_cur @ ego_from_pixel
+        warped = cv2.warpAffine(source, src_from_dst[:2], (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                borderMode=cv2.BORDER_CONSTANT, borderValue=0).reshape(size, size, -1)
+        costs[i] = float(np.abs(np.moveaxis(warped, -1, 0)[:, lo:hi, lo:hi] - target).sum())
+    return costs

@@ -56,7 +56,8 @@ from tiwm_data.errors import OutputDirError, one_line
 from tiwm_data.samples import SampleSpec, history_poses_in_ego_frame_batch
 from tiwm_data.writer import atomic_write_json
 
-__all__ = ["EVAL_FILE", "EVAL_FORMAT", "BASELINE_LABELS", "evaluate_run", "evaluate_reference", "read_run_json"]
+__all__ = ["EVAL_FILE", "EVAL_FORMAT", "BASELINE_LABELS", "evaluate_run", "evaluate_reference", "load_tiwm_model",
+           "read_run_json"]
 
 EVAL_FORMAT: Final[str] = "tiwm-eval-1"
 EVAL_FILE: Final[str] = "eval.json"
@@ -95,15 +96,19 @@ def _protocol(spec: SampleSpec) -> dict[str, Any]:
     return {"step_s": float(spec.step_s), "future_steps": spec.future_steps, "horizons_s": list(PROTOCOL_HORIZONS_S)}
 
 
-def _tiwm_planner(run_dir: Path, identity: dict[str, Any], data: Path, split: str, checkpoint: int | None,
-                  device: torch.device, batch_size: int, num_workers: int) -> tuple[Any, dict[str, Any]]:
-    from torch.utils.data import DataLoader
+def load_tiwm_model(run_dir: str | Path, checkpoint: int | None = None,
+                    device: torch.device | str = "cpu") -> tuple[Any, dict[str, Any]]:
+    """The TIWM model of a training run with the weights of `checkpoint` (None: last.pt), on `device`,
+    and the checkpoint it was loaded from.
 
-    from tiwm_bench.inference import predict_loader
+    Raises:
+        OutputDirError: run.json is not a tiwm training run, or the checkpoint does not fit its model.
+    """
     from tiwm_bench.train import CHECKPOINT_DIR, LAST_CHECKPOINT, checkpoint_name, load_checkpoint
     from tiwm_bench.variants import VariantSpec, build_model
-    from tiwm_data.loaders import RasterSampleDataset
 
+    run_dir = Path(run_dir)
+    identity = read_run_json(run_dir)
     path = run_dir / (LAST_CHECKPOINT if checkpoint is None else f"{CHECKPOINT_DIR}/{checkpoint_name(checkpoint)}")
     try:
         config = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v
@@ -117,7 +122,18 @@ def _tiwm_planner(run_dir: Path, identity: dict[str, Any], data: Path, split: st
         model.load_state_dict(state["model"])
     except RuntimeError as exc:
         raise OutputDirError(f"{path}: does not fit the run's model ({one_line(exc)})") from None
-    model = model.to(device)
+    return model.to(device), state
+
+
+def _tiwm_planner(run_dir: Path, identity: dict[str, Any], data: Path, split: str, checkpoint: int | None,
+                  device: torch.device, batch_size: int, num_workers: int) -> tuple[Any, dict[str, Any]]:
+    from torch.utils.data import DataLoader
+
+    from tiwm_bench.inference import predict_loader
+    from tiwm_data.loaders import RasterSampleDataset
+
+    model, state = load_tiwm_model(run_dir, checkpoint, device)
+    config = model.config
     dataset = RasterSampleDataset(data, split=split)
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers)
     predictions = predict_loader(model, loader, config.input_size_px, device)

@@ -155,3 +155,20 @@ def intent_loss(intent: torch.Tensor, target_tokens: torch.Tensor, weight: float
         distance = torch.sqrt(difference.square().sum(dim=-1) + eps * eps) - eps  # (B, N)
         return weight * distance.mean()
     raise ValueError(f"reduction: unknown {reduction!r}; known: {INTENT_REDUCTIONS}")
+
+
+def ego_motion_loss(predicted: torch.Tensor, target: torch.Tensor, weight: float = 1.0) -> torch.Tensor:
+    """weight · mean over (B, features) of (predicted − target)², the auxiliary ego-motion term
+    (not in the paper; `tiwm_bench.model.EgoMotionHead`).
+
+    Args:
+        predicted: (B, E) the head's z-scored `history_features`.
+        target: (B, E) the logged ones, z-scored with the same statistics (no gradient flows to it).
+        weight: the term's weight (`TrainConfig.ego_motion_loss_weight`).
+
+    Raises:
+        ValueError: shapes differ.
+    """
+    if predicted.ndim != 2 or predicted.shape != target.shape:
+        raise ValueError(f"predicted {tuple(predicted.shape)} and target {tuple(target.shape)}: expected the same (B, E)")
+    return weight * (predicted - target.detach()).square().mean()

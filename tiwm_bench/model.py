@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from typing import Final
 
 import torch
 import torch.nn.functional as F
@@ -94,6 +95,12 @@ class ModelConfig:
         feature_position_encoding: add a fixed 2-D sinusoidal encoding to X before the token learner.
         mode_head: one of `MODE_HEADS`: "pooled" (the paper's W_m on the pooled intent) or "query".
         ego_status: the predictor also reads the ego's past poses (not in the paper).
+        motion_token: the predictor also reads a raster motion token (`RasterMotionEncoder`, not in
+            the paper): a small CNN on the map channels of the frames at t - 0.5 s and t side by
+            side and their difference. Raster-only, like the paper's variants.
+        ego_motion_head: a training-only head reads the ego's past poses back from the belief
+            T_t (`EgoMotionHead`, not in the paper); the planner never sees its output, so the
+            model stays raster-only at inference.
     """
 
     in_channels: int = 6
@@ -120,6 +127,8 @@ class ModelConfig:
     feature_position_encoding: bool = False
     mode_head: str = "pooled"
     ego_status: bool = False
+    ego_motion_head: bool = False
+    motion_token: bool = False
 
     def __post_init__(self) -> None:
         for field in fields(self):
@@ -164,6 +173,9 @@ class ModelConfig:
             raise ConfigError(f"ModelConfig.output_scale_m: must be a finite number > 0, got {scale!r}")
         if self.mode_head not in MODE_HEADS:
             raise ConfigError(f"ModelConfig.mode_head: unknown {self.mode_head!r}; known: {MODE_HEADS}")
+        if self.motion_token and self.in_channels != 6:
+            raise ConfigError(f"ModelConfig.motion_token: reads the tiwm6 map channels 2-5, needs in_channels 6, "
+                              f"got {self.in_channels}")
         if self.feature_position_encoding and self.d_model % 4:
             raise ConfigError(f"ModelConfig: feature_position_encoding needs d_model divisible by 4, "
                               f"got {self.d_model}")
@@ -334,8 +346,8 @@ class TrajectoryPredictor(nn.Module):
         uses_intent: context is [T_t; I_{t+1}] and the "pooled" mode weights pool I_{t+1}
             ("future" variants); otherwise the context is T_t and the weights pool T_t ("current").
 
-    Shapes: belief (B, N, D), intent (B, N, D), ego_status (B, D) or None -> trajectories
-    (B, K, future_steps, 2) in metres, mode_logits (B, K).
+    Shapes: belief (B, N, D), intent (B, N, D), ego_status (B, D) or None, motion (B, D) or None ->
+    trajectories (B, K, future_steps, 2) in metres, mode_logits (B, K).
     """
 
     def __init__(self, config: ModelConfig, uses_intent: bool) -> None:
@@ -369,15 +381,17 @@ class TrajectoryPredictor(nn.Module):
             self.register_buffer("target_mean_xy_m", torch.zeros(steps, 2))
             self.register_buffer("target_std_xy_m", torch.ones(steps, 2))
 
-    def forward(self, belief: torch.Tensor, intent: torch.Tensor,
-                ego_status: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, N, D), (B, N, D)[, (B, D)] -> trajectories (B, K, future_steps, 2), mode_logits (B, K)."""
+    def forward(self, belief: torch.Tensor, intent: torch.Tensor, ego_status: torch.Tensor | None = None,
+                motion: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, N, D), (B, N, D)[, (B, D)][, (B, D)] -> trajectories (B, K, future_steps, 2), mode_logits (B, K)."""
         b = belief.shape[0]
         parts = [belief + self.context_type_embedding[0]]
         if self.uses_intent:
             parts.append(intent + self.context_type_embedding[1])
         if ego_status is not None:
             parts.append((ego_status + self.context_type_embedding[2])[:, None])
+        if motion is not None:  # its own encoder's output layer tells it apart (no type embedding)
+            parts.append(motion[:, None])
         context = torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]  # (B, N | 2N [+1], D)
         queries = self.mode_queries.expand(b, -1, -1)  # (B, K, D)
         fused, _ = self.cross_attention(queries, context, context, need_weights=False)
@@ -394,7 +408,82 @@ class TrajectoryPredictor(nn.Module):
         return trajectories, mode_logits
 
 
-class EgoStatusEncoder(nn.Module):
+class _EgoFeatureStatistics(nn.Module):
+    """Buffers of the training split's mean and std of `history_features` (set by
+    `TIWM.set_normalization`), for modules that read or predict z-scored ego features."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.num_features = (config.history_frames - 1) * 4
+        self.register_buffer("feature_mean", torch.zeros(self.num_features))
+        self.register_buffer("feature_std", torch.ones(self.num_features))
+
+    def z_scored(self, history_poses: torch.Tensor) -> torch.Tensor:
+        """(B, H, 3) -> (B, (H-1)·4) z-scored `history_features`."""
+        return (history_features(history_poses) - self.feature_mean) / self.feature_std
+
+
+class EgoMotionHead(_EgoFeatureStatistics):
+    """Training-only read-out of the ego's past poses from the belief T_t (not in the paper).
+
+    Why: frames are ego-centred, so the ego's speed exists in the rasters only as the shift of the
+    map between frames. The trajectory loss rewards reading it only through the winner-take-all
+    mode and the mode weights: with K modes spread over speeds, some mode is close whatever the
+    speed, and the encoder is never made to read it precisely (measured: a ridge probe of T_t
+    under-reads speeds above 12 m/s by 3 m/s). This head asks T_t for the past poses directly.
+    Measured on the cpu profile it did not help (docs/results.md, scripts/ablate_speed_cues.py).
+
+    Shapes: belief (B, N, D) -> (B, (F-1)·4) predicted z-scored `history_features`.
+    """
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__(config)
+        self.mlp = nn.Sequential(nn.Linear(config.num_tokens * config.d_model, config.d_model), nn.ReLU(inplace=True),
+                                 nn.Linear(config.d_model, self.num_features))
+
+    def forward(self, belief: torch.Tensor) -> torch.Tensor:
+        return self.mlp(belief.flatten(1))
+
+
+#: tiwm6 channels of the static map (LANE, INTERSECTION, STOP_LINE, CROSSWALK): in ego-centred
+#: frames their shift between two frames is the ego's own motion.
+MAP_CHANNELS: Final[slice] = slice(2, 6)
+
+
+class RasterMotionEncoder(nn.Module):
+    """One D-wide token from the last two history frames (not in the paper).
+
+    Why: frames are ego-centred, so the ego's speed is in the rasters only as the shift of the map
+    between frames; the paper's per-frame encoder must find it by comparing token positions across
+    frames, and measured, it does not (its speed probe errs 1.1-1.5 m/s near junctions, where a
+    registration of the two frames reads the speed to 0.2 m/s: scripts/speed_readout.py,
+    scripts/raster_odometry.py). Here a CNN sees both frames' map channels and their difference at
+    pixel level, where a shifted stop line is a band as wide as the ego's travel. Measured on the
+    cpu profile it did not help either (docs/results.md, scripts/ablate_speed_cues.py).
+
+    Shapes: previous, current (B, C, S, S) float frames t - 0.5 s and t -> (B, D).
+    """
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        channels = 3 * (MAP_CHANNELS.stop - MAP_CHANNELS.start)
+        widths = (16, 32, 64, 64)
+        layers: list[nn.Module] = []
+        for index, width in enumerate(widths):
+            layers += [nn.Conv2d(channels, width, 5 if index == 0 else 3, stride=2, padding=2 if index == 0 else 1,
+                                 bias=False), nn.BatchNorm2d(width), nn.ReLU(inplace=True)]
+            channels = width
+        self.convs = nn.Sequential(*layers)
+        # mean and max over the map: how much moved and how far
+        self.out = nn.Linear(2 * channels, config.d_model)
+
+    def forward(self, previous: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
+        a, b = previous[:, MAP_CHANNELS], current[:, MAP_CHANNELS]
+        features = self.convs(torch.cat([a, b, b - a], dim=1))
+        return self.out(torch.cat([features.mean(dim=(2, 3)), features.amax(dim=(2, 3))], dim=1))
+
+
+class EgoStatusEncoder(_EgoFeatureStatistics):
     """The ego's past poses (t-1.5 … t-0.5 s in the ego frame at t) as one D-wide token, for the
     "ego status" shortcut row (not in the paper). Features are z-scored with training-split
     statistics (buffers set by `TIWM.set_normalization`).
@@ -403,15 +492,12 @@ class EgoStatusEncoder(nn.Module):
     """
 
     def __init__(self, config: ModelConfig) -> None:
-        super().__init__()
-        features = (config.history_frames - 1) * 4
-        self.register_buffer("feature_mean", torch.zeros(features))
-        self.register_buffer("feature_std", torch.ones(features))
-        self.mlp = nn.Sequential(nn.Linear(features, config.d_model), nn.ReLU(inplace=True),
+        super().__init__(config)
+        self.mlp = nn.Sequential(nn.Linear(self.num_features, config.d_model), nn.ReLU(inplace=True),
                                  nn.Linear(config.d_model, config.d_model))
 
     def forward(self, history_poses: torch.Tensor) -> torch.Tensor:
-        return self.mlp((history_features(history_poses) - self.feature_mean) / self.feature_std)
+        return self.mlp(self.z_scored(history_poses))
 
 
 @dataclass
@@ -462,6 +548,8 @@ class TIWM(nn.Module):
         self.intent_chain = IntentChain(config)
         self.predictor = TrajectoryPredictor(config, uses_intent_in_decoder)
         self.ego_status = EgoStatusEncoder(config) if config.ego_status else None
+        self.ego_motion = EgoMotionHead(config) if config.ego_motion_head else None
+        self.motion = RasterMotionEncoder(config) if config.motion_token else None
         if config.feature_position_encoding:
             h = config.feature_map_px
             self.register_buffer("feature_position", position_encoding_2d(config.d_model, h, h), persistent=False)
@@ -473,15 +561,19 @@ class TIWM(nn.Module):
                           ego_feature_mean: torch.Tensor | None = None,
                           ego_feature_std: torch.Tensor | None = None) -> None:
         """Set the training-split statistics: target μ, σ (future_steps, 2) and, with
-        `ego_status`, the mean and std of `history_features` ((history_frames - 1) · 4,)."""
+        `ego_status` or `ego_motion_head`, the mean and std of `history_features`
+        ((history_frames - 1) · 4,)."""
         if self.config.target_normalization:
             self.predictor.target_mean_xy_m.copy_(target_mean_xy_m)
             self.predictor.target_std_xy_m.copy_(target_std_xy_m)
-        if self.ego_status is not None:
+        for module in (self.ego_status, self.ego_motion):
+            if module is None:
+                continue
             if ego_feature_mean is None or ego_feature_std is None:
-                raise ValueError("set_normalization: a model with ego_status needs the ego feature statistics")
-            self.ego_status.feature_mean.copy_(ego_feature_mean)
-            self.ego_status.feature_std.copy_(ego_feature_std)
+                raise ValueError("set_normalization: a model with ego_status or ego_motion_head needs the ego "
+                                 "feature statistics")
+            module.feature_mean.copy_(ego_feature_mean)
+            module.feature_std.copy_(ego_feature_std)
 
     @property
     def target_std_xy_m(self) -> torch.Tensor | None:
@@ -538,6 +630,12 @@ class TIWM(nn.Module):
                 raise ValueError(f"frame_index: expected (B, {self.config.history_frames}), got "
                                  f"{tuple(frame_index.shape)}")
             tokens = self._tokens(history_frames)[frame_index]  # (U, N, D) -> (B, F, N, D)
+        motion = None
+        if self.motion is not None:
+            if frame_index is None:
+                motion = self.motion(history_frames[:, -2], history_frames[:, -1])
+            else:
+                motion = self.motion(history_frames[frame_index[:, -2]], history_frames[frame_index[:, -1]])
         slots = self.intent_chain(tokens)
         belief, intent = slots[:, frames - 1], slots[:, frames]
         ego = None
@@ -545,7 +643,7 @@ class TIWM(nn.Module):
             if history_poses is None:
                 raise ValueError("history_poses: a model with ego_status needs the ego's past poses (B, F, 3)")
             ego = self.ego_status(history_poses)
-        trajectories, mode_logits = self.predictor(belief, intent, ego)
+        trajectories, mode_logits = self.predictor(belief, intent, ego, motion)
         return TIWMOutput(trajectories=trajectories, mode_logits=mode_logits, intent=intent, belief=belief)
 
 

@@ -71,6 +71,9 @@ class TrainConfig:
         mode_label_temperature_m: None trains the mode weights towards the winner-take-all
             mode (cross entropy with a hard label); τ > 0 towards softmax(−ADE_k / τ) instead.
         top1_loss_weight: weight of an extra SmoothL1 on the highest-weight mode (0: none).
+        ego_motion_loss_weight: weight of the auxiliary term that reads the ego's past poses back
+            from T_t (`tiwm_bench.losses.ego_motion_loss`; > 0 needs `ModelConfig.ego_motion_head`,
+            which in turn needs a weight > 0).
         learning_rate: AdamW's peak learning rate.
         min_learning_rate: where the cosine schedule ends.
         lr_schedule: one of `LR_SCHEDULES`.
@@ -104,6 +107,7 @@ class TrainConfig:
     anchors_per_group: int = 1
     mode_label_temperature_m: float | None = None
     top1_loss_weight: float = 0.0
+    ego_motion_loss_weight: float = 0.0
     intent_loss_reduction: str = "element_mse"
     intent_target: str = "ema"
     intent_ema_decay: float = 0.99
@@ -115,7 +119,7 @@ class TrainConfig:
             _check_positive("TrainConfig", name, getattr(self, name), integer=True)
         for name in ("learning_rate", "adam_eps", "trajectory_loss_weight", "smooth_l1_beta_m"):
             _check_positive("TrainConfig", name, getattr(self, name))
-        for name in ("min_learning_rate", "weight_decay"):
+        for name in ("min_learning_rate", "weight_decay", "top1_loss_weight", "ego_motion_loss_weight"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value < float("inf"):
                 raise ConfigError(f"TrainConfig.{name}: must be a finite number >= 0, got {value!r}")
@@ -132,9 +136,6 @@ class TrainConfig:
         temperature = self.mode_label_temperature_m
         if temperature is not None:
             _check_positive("TrainConfig", "mode_label_temperature_m", temperature)
-        if isinstance(self.top1_loss_weight, bool) or not isinstance(self.top1_loss_weight, (int, float)) \
-                or not 0.0 <= self.top1_loss_weight < float("inf"):
-            raise ConfigError(f"TrainConfig.top1_loss_weight: must be a finite number >= 0, got {self.top1_loss_weight!r}")
         if self.grad_clip_norm is not None:
             _check_positive("TrainConfig", "grad_clip_norm", self.grad_clip_norm)
         for name in ("warmup_fraction", "intent_ema_decay"):
@@ -185,6 +186,11 @@ class Profile:
             raise ConfigError(
                 f"Profile {self.name!r}: the model's input_crop_px {crop} does not fit evenly around the centre "
                 f"of raster_size_px {self.raster_size_px}"
+            )
+        if self.model.ego_motion_head != (self.train.ego_motion_loss_weight > 0):
+            raise ConfigError(
+                f"Profile {self.name!r}: the model's ego_motion_head ({self.model.ego_motion_head}) and the training's "
+                f"ego_motion_loss_weight ({self.train.ego_motion_loss_weight}) must be on together or off together"
             )
         if self.raster_size_px % self.model.input_size_px:
             raise ConfigError(

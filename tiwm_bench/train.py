@@ -68,7 +68,7 @@ from tiwm_bench.checkpoint import (
 from tiwm_bench.diagnostics import effective_rank, ego_speed_mps, mean_pairwise_cosine, ridge_probe_r2
 from tiwm_bench.inference import predict_loader
 from tiwm_bench.intent_target import IntentTarget
-from tiwm_bench.losses import intent_loss, trajectory_loss
+from tiwm_bench.losses import ego_motion_loss, intent_loss, trajectory_loss
 from tiwm_bench.metrics import MetricInputError, evaluate_planning, per_mode_l2_m
 from tiwm_bench.model import TIWM, history_features, prepare_rasters
 from tiwm_bench.profiles import Profile, TrainConfig, get_profile
@@ -120,7 +120,7 @@ _CHECKPOINT_FIELDS: Final[dict[str, type | tuple[type, ...]]] = {
 #: best-of-K mode.
 EPOCH_FIELDS: Final[tuple[str, ...]] = (
     "epoch", "steps", "learning_rate", "train_loss", "train_traj_loss", "train_intent_loss",
-    "train_intent_share", "intent_grad_ratio",
+    "train_intent_share", "intent_grad_ratio", "train_ego_motion_loss",
     "val_ade_m", "val_fde_m", "val_l2_1s_m", "val_l2_2s_m", "val_l2_3s_m", "val", "val_min_ade_m",
     "val_mode_accuracy", "token_mean_cosine", "token_effective_rank", "speed_probe_r2",
     "train_samples", "samples_per_s", "train_wall_s", "wall_s",
@@ -376,7 +376,7 @@ class _TrainStep(nn.Module):
     """The model's forward pass as a module that returns a tuple, so that DDP sees all of it.
 
     forward(distinct frames (U, C, S, S) float, frame index (B, F), history poses (B, F, 3)) ->
-    (trajectories, mode_logits, intent, belief).
+    (trajectories, mode_logits, intent, ego motion (B, (F-1)·4) from `TIWM.ego_motion` or None).
     """
 
     def __init__(self, model: TIWM) -> None:
@@ -384,9 +384,10 @@ class _TrainStep(nn.Module):
         self.model = model
 
     def forward(self, frames: torch.Tensor, frame_index: torch.Tensor, history_poses: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
         out = self.model(frames, history_poses, frame_index=frame_index)
-        return out.trajectories, out.mode_logits, out.intent, out.belief
+        motion = None if self.model.ego_motion is None else self.model.ego_motion(out.belief)
+        return out.trajectories, out.mode_logits, out.intent, motion
 
 
 def strided_indices(num_samples: int, max_samples: int) -> list[int]:
@@ -594,7 +595,7 @@ def train_variant(data: str | Path, variant: str | VariantSpec, profile: str | P
     train_set = _limit(RasterSampleDataset(data, split="train"), max_train_samples, train.anchors_per_group)
     val_set = _limit(RasterSampleDataset(data, split="val"), max_val_samples)
     normalization = training_statistics(train_set) if prof.model.target_normalization or prof.model.ego_status \
-        else None
+        or prof.model.ego_motion_head else None
     identity = run_identity(spec, prof, train, dataset.path, dataset.content_hash, max_train_samples,
                             max_val_samples, normalization)
 
@@ -722,7 +723,7 @@ def _run_epoch(epoch: int, step_module: nn.Module, model: TIWM, target: IntentTa
         sampler.set_epoch(epoch)
     step_module.train()
     # Per-process sums (loss · samples) in float64; all-reduced at the end under DDP.
-    sums = torch.zeros(4, dtype=torch.float64, device=device)  # total, traj, intent, samples
+    sums = torch.zeros(5, dtype=torch.float64, device=device)  # total, traj, intent, ego motion, samples
     probe_steps = set(strided_indices(len(loader), GRAD_PROBE_STEPS)) \
         if spec.uses_intent_loss and not ctx.enabled else set()
     grad_ratios: list[float] = []
@@ -738,7 +739,7 @@ def _run_epoch(epoch: int, step_module: nn.Module, model: TIWM, target: IntentTa
                                                   prof.model.input_crop_px)
             target_xy_m = batch["target_poses"][..., :2].to(device, non_blocking=True)
             history_poses = batch["history_poses"].to(device, non_blocking=True)
-            trajectories, mode_logits, intent, _ = step_module(frames, frame_index[:, :-1], history_poses)
+            trajectories, mode_logits, intent, motion = step_module(frames, frame_index[:, :-1], history_poses)
             traj = trajectory_loss(trajectories, mode_logits, target_xy_m, weight=train.trajectory_loss_weight,
                                    smooth_l1_beta_m=train.smooth_l1_beta_m, target_std_xy_m=target_std,
                                    mode_label_temperature_m=train.mode_label_temperature_m,
@@ -755,9 +756,14 @@ def _run_epoch(epoch: int, step_module: nn.Module, model: TIWM, target: IntentTa
                                        else math.inf)
             else:
                 intent_term = torch.zeros((), device=device)
-            loss = traj + intent_term
+            if motion is not None:
+                motion_term = ego_motion_loss(motion, model.ego_motion.z_scored(history_poses),
+                                              train.ego_motion_loss_weight)
+            else:
+                motion_term = torch.zeros((), device=device)
+            loss = traj + intent_term + motion_term
             batch_size = len(target_xy_m)
-            observed = torch.stack([loss.detach(), traj.detach(), intent_term.detach()]).double()
+            observed = torch.stack([loss.detach(), traj.detach(), intent_term.detach(), motion_term.detach()]).double()
             if ctx.enabled:  # every rank must see a non-finite loss on any rank, or the others would hang
                 checked = observed.clone()
                 dist.all_reduce(checked)
@@ -766,7 +772,8 @@ def _run_epoch(epoch: int, step_module: nn.Module, model: TIWM, target: IntentTa
             if not bool(torch.isfinite(checked).all()):
                 raise TrainingError(
                     f"non-finite loss at epoch {epoch}, step {step}/{len(loader)} "
-                    f"(loss {observed[0].item()}, trajectory {observed[1].item()}, intent {observed[2].item()}); "
+                    f"(loss {observed[0].item()}, trajectory {observed[1].item()}, intent {observed[2].item()}, "
+                    f"ego motion {observed[3].item()}); "
                     f"stopped, the last good checkpoint is epoch {epoch - 1}"
                     + ("" if epoch > 1 else " (none: the first epoch failed)")
                 )
@@ -789,7 +796,7 @@ def _run_epoch(epoch: int, step_module: nn.Module, model: TIWM, target: IntentTa
     if ctx.enabled:
         dist.all_reduce(sums)
     train_wall_s = time.perf_counter() - started
-    total, traj_sum, intent_sum, samples = (float(v) for v in sums.cpu())
+    total, traj_sum, intent_sum, motion_sum, samples = (float(v) for v in sums.cpu())
     record: dict[str, Any] = {
         "epoch": epoch,
         "steps": epoch * len(loader),
@@ -799,6 +806,7 @@ def _run_epoch(epoch: int, step_module: nn.Module, model: TIWM, target: IntentTa
         "train_intent_loss": intent_sum / samples if spec.uses_intent_loss else None,
         "train_intent_share": intent_sum / total if spec.uses_intent_loss and total > 0 else None,
         "intent_grad_ratio": float(np.mean(grad_ratios)) if grad_ratios else None,
+        "train_ego_motion_loss": motion_sum / samples if model.ego_motion is not None else None,
         "train_samples": int(samples),
         "samples_per_s": samples / train_wall_s if train_wall_s > 0 else math.inf,
         "train_wall_s": train_wall_s,
