@@ -20,7 +20,8 @@ from tiwm_bench.baselines import (
     stationary,
 )
 from tiwm_data.errors import ConfigError, ScenarioError
-from tiwm_data.samples import SampleSpec, future_poses_in_ego_frame_batch, sample_anchor_frames, wrap_angle_rad
+from tiwm_data.geometry import wrap_angle_rad
+from tiwm_data.samples import SampleSpec, future_poses_in_ego_frame_batch, sample_anchor_frames
 from tiwm_data.scenario import EgoTrack
 
 DT_S = 0.05  # 20 Hz

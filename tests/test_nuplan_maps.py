@@ -18,7 +18,7 @@ from tiwm_data.errors import ScenarioError, SourceError
 from tiwm_data.nuplan.gpkg import GeoPackage
 from tiwm_data.nuplan.maps import MapIndex, load_map_index, parse_projected_crs, read_map_features, write_map_gpkg
 from tiwm_data.scenario import MapFeature, Scenario
-from tiwm_data.synthetic.log import MAP_MARGIN_M
+from tiwm_data.constants import MAP_MARGIN_M
 
 NUPLAN_LAYERS = ("lanes_polygons", "lane_connectors", "gen_lane_connectors_scaled_width_polygons", "baseline_paths",
                  "intersections", "stop_polygons", "crosswalks", "lane_groups_polygons")

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from tiwm_data.errors import ConfigError, ScenarioError
+from tiwm_data.geometry import wrap_angle_rad
 from tiwm_data.samples import (
     SampleSpec,
     future_frame_indices,
@@ -15,7 +16,6 @@ from tiwm_data.samples import (
     future_poses_in_ego_frame_batch,
     history_frame_indices,
     sample_anchor_frames,
-    wrap_angle_rad,
 )
 from tiwm_data.scenario import EgoTrack
 

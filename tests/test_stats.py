@@ -11,7 +11,8 @@ from scipy.signal import savgol_filter
 
 from tiwm_data.constants import PACIFICA
 from tiwm_data.errors import ConfigError, ScenarioError
-from tiwm_data.samples import SampleSpec, sample_anchor_frames, wrap_angle_rad
+from tiwm_data.geometry import wrap_angle_rad
+from tiwm_data.samples import SampleSpec, sample_anchor_frames
 from tiwm_data.scenario import AgentTracks, EgoTrack, MapFeature, Scenario, ScenarioMeta
 from tiwm_data.stats import (
     COMFORT_QUANTITIES,

@@ -35,8 +35,9 @@ import torch
 
 from tiwm_data.errors import OutputDirError, one_line
 
-__all__ = ["check_plain", "checkpoint_bytes", "load_plain_file", "plain_state", "restore_rng_states",
-           "rng_states"]
+__all__ = ["CHECKPOINT_DIR", "CHECKPOINT_FILE", "CHECKPOINT_FORMAT", "LAST_CHECKPOINT", "check_plain",
+           "checkpoint_bytes", "checkpoint_name", "load_checkpoint", "load_plain_file", "plain_state",
+           "restore_rng_states", "rng_states"]
 
 #: Longest message part quoted from a library error.
 _UNSUPPORTED_GLOBAL: Final[re.Pattern[str]] = re.compile(r"Unsupported global: GLOBAL (\S+)")
@@ -175,3 +176,61 @@ def restore_rng_states(states: Any) -> None:
             torch.cuda.set_rng_state_all([state.cpu() for state in cuda])
     except (KeyError, TypeError, ValueError, IndexError, RuntimeError, AttributeError) as exc:
         raise ValueError(f"rng states: {one_line(exc)}") from None
+
+
+# --- training checkpoints ------------------------------------------------------------------
+
+#: 2: tensors and plain data only (RNG states included), read with weights_only=True.
+CHECKPOINT_FORMAT: Final[str] = "tiwm-checkpoint-2"
+#: Formats this version refuses with a message to retrain (1 held numpy objects: unpickled unsafely).
+OLD_CHECKPOINT_FORMATS: Final[frozenset[str]] = frozenset({"tiwm-checkpoint-1"})
+CHECKPOINT_DIR: Final[str] = "checkpoints"
+LAST_CHECKPOINT: Final[str] = "last.pt"
+#: The name of a per-epoch checkpoint (`checkpoint_name`).
+CHECKPOINT_FILE: Final[re.Pattern[str]] = re.compile(r"epoch-\d{3,}\.pt")
+#: Every field of a checkpoint and its type (checked on load).
+_CHECKPOINT_FIELDS: Final[dict[str, type | tuple[type, ...]]] = {
+    "format": str, "epoch": int, "model": dict, "optimizer": dict, "scheduler": dict, "rng": dict,
+    "intent_target": (dict, type(None)), "metrics": list, "variant": str, "profile": str, "model_config": dict,
+    "train_config": dict,
+}
+
+
+def checkpoint_name(epoch: int) -> str:
+    """File name of the checkpoint written after `epoch` (1-based): epoch-001.pt, …"""
+    return f"epoch-{epoch:03d}.pt"
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Read a checkpoint written by `tiwm_bench.train.train_variant`, safely (weights-only; see above).
+
+    Returns:
+        The checkpoint: every field of `_CHECKPOINT_FIELDS`, of its type; "model" maps names to
+        tensors and "metrics" holds one dict per epoch up to "epoch".
+
+    Raises:
+        OutputDirError: missing, unreadable, not a tiwm checkpoint of `CHECKPOINT_FORMAT` (random
+            bytes, truncated, a foreign pickle, an older format); one line naming the file.
+    """
+    path = Path(path)
+    what = "tiwm training checkpoint"
+    checkpoint = load_plain_file(path, what, map_location)
+    found = checkpoint.get("format")
+    if found in OLD_CHECKPOINT_FORMATS:
+        raise OutputDirError(f"{path}: a checkpoint of the older, unsafe format {found}, which this version does "
+                             f"not load (it reads {CHECKPOINT_FORMAT}); retrain the run (--overwrite)")
+    if found != CHECKPOINT_FORMAT:
+        raise OutputDirError(f"{path}: not a {what} (format {found!r}, expected {CHECKPOINT_FORMAT!r})")
+    for name, kind in _CHECKPOINT_FIELDS.items():
+        value = checkpoint.get(name)
+        if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+            raise OutputDirError(f"{path}: not a {what} (field {name!r} is missing or not a "
+                                 f"{getattr(kind, '__name__', 'dict or None')})")
+    epoch, metrics = checkpoint["epoch"], checkpoint["metrics"]
+    if epoch < 1 or len(metrics) != epoch or not all(isinstance(line, dict) for line in metrics):
+        raise OutputDirError(f"{path}: not a {what} (epoch {epoch} with {len(metrics)} metrics lines)")
+    for name in ("model", "intent_target"):
+        state = checkpoint[name] or {}
+        if not all(isinstance(value, torch.Tensor) for value in state.values()):
+            raise OutputDirError(f"{path}: not a {what} (field {name!r} holds more than tensors)")
+    return checkpoint

@@ -23,8 +23,8 @@ from tiwm_bench.metrics import (
     DEFAULT_STEP_S,
     PROTOCOL_HORIZONS_S,
     MetricInputError,
-    _as_float_array,
-    _check_finite,
+    as_float_array,
+    check_finite,
     horizon_step_indices,
 )
 from tiwm_data.boxes import boxes_overlap
@@ -49,10 +49,10 @@ def _check_shape(array: np.ndarray, expected: tuple[int, ...], name: str, shown:
 
 
 def _check_plan_xy(plan_xy_m: Any) -> np.ndarray:
-    plan = _as_float_array(plan_xy_m, "plan_xy_m")
+    plan = as_float_array(plan_xy_m, "plan_xy_m")
     if plan.ndim != 3 or plan.shape[-1] != 2 or plan.shape[1] < 1:
         raise MetricInputError(f"plan_xy_m: expected shape (N, T, 2) with T >= 1, got {plan.shape}")
-    _check_finite(plan, "plan_xy_m")
+    check_finite(plan, "plan_xy_m")
     return plan
 
 
@@ -123,9 +123,9 @@ def ego_box_collisions(
     """
     plan = _check_plan_xy(plan_xy_m)
     n, t, _ = plan.shape
-    heading = _as_float_array(plan_heading_rad, "plan_heading_rad")
+    heading = as_float_array(plan_heading_rad, "plan_heading_rad")
     _check_shape(heading, (n, t), "plan_heading_rad", "(N, T)")
-    _check_finite(heading, "plan_heading_rad")
+    check_finite(heading, "plan_heading_rad")
 
     valid = _as_mask(agent_valid, "agent_valid")
     if valid.ndim != 3 or valid.shape[:2] != (n, t):
@@ -133,9 +133,9 @@ def ego_box_collisions(
     agent_names = ("agent_x_m", "agent_y_m", "agent_heading_rad", "agent_length_m", "agent_width_m")
     agents = []
     for name, values in zip(agent_names, (agent_x_m, agent_y_m, agent_heading_rad, agent_length_m, agent_width_m)):
-        array = _as_float_array(values, name)
+        array = as_float_array(values, name)
         _check_shape(array, valid.shape, name, "(N, T, A) of agent_valid")
-        _check_finite(array, name, where=valid)
+        check_finite(array, name, where=valid)
         # Padding may hold NaN; zero it so the overlap test stays quiet (the mask drops it anyway).
         agents.append(np.where(valid, array, 0.0))
     ax, ay, ah, al, aw = agents

@@ -23,7 +23,7 @@ eval.json (format `EVAL_FORMAT`):
 
 A scoring that writes holds the directory's lock (`tiwm_bench.run_dir.owned_output_dir`) from
 before it reads the checkpoint, so it never runs beside a training run or another eval of the
-same directory. Checkpoints are read safely (`tiwm_bench.train.load_checkpoint`): a file that is
+same directory. Checkpoints are read safely (`tiwm_bench.checkpoint.load_checkpoint`): a file that is
 not a tiwm checkpoint is refused with one line, and nothing in it runs.
 """
 
@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 from tiwm_bench.baselines import FITTED_BASELINES, Baseline, FittedBaseline, get_baseline
+from tiwm_bench.checkpoint import CHECKPOINT_DIR, LAST_CHECKPOINT, checkpoint_name, load_checkpoint
 from tiwm_bench.evaluation import (
     SampleScores,
     baseline_planner,
@@ -104,7 +105,6 @@ def load_tiwm_model(run_dir: str | Path, checkpoint: int | None = None,
     Raises:
         OutputDirError: run.json is not a tiwm training run, or the checkpoint does not fit its model.
     """
-    from tiwm_bench.train import CHECKPOINT_DIR, LAST_CHECKPOINT, checkpoint_name, load_checkpoint
     from tiwm_bench.variants import VariantSpec, build_model
 
     run_dir = Path(run_dir)

@@ -43,12 +43,12 @@ from tiwm_bench.metrics import (
 )
 from tiwm_data.dataset import Dataset
 from tiwm_data.errors import OutputDirError
+from tiwm_data.geometry import to_ego_frame
 from tiwm_data.samples import (
     SampleSpec,
     future_frame_indices,
     future_poses_in_ego_frame_batch,
     sample_anchor_frames,
-    to_anchor_frame,
 )
 from tiwm_data.scenario import EgoTrack, Scenario
 from tiwm_data.writer import PARQUET_COMPRESSION, atomic_write_bytes
@@ -100,7 +100,7 @@ def future_agent_boxes(scenario: Scenario, anchors: np.ndarray, spec: SampleSpec
     slot = np.arange(width)
     valid = slot < count[..., None]  # (S, T, A)
     rows = np.where(valid, start[..., None] + slot, 0)
-    x_m, y_m, heading_rad = to_anchor_frame(
+    x_m, y_m, heading_rad = to_ego_frame(
         agents.x_world_m[rows], agents.y_world_m[rows], agents.heading_world_rad[rows],
         ego.x_world_m[anchors][:, None, None], ego.y_world_m[anchors][:, None, None],
         ego.heading_world_rad[anchors][:, None, None])

@@ -34,7 +34,8 @@ class MetricInputError(TiwmError, ValueError):
     """Predictions or ground truth have the wrong shape, are not finite, or do not fit the horizons."""
 
 
-def _as_float_array(values: Any, name: str) -> np.ndarray:
+def as_float_array(values: Any, name: str) -> np.ndarray:
+    """`values` as a float64 array, or a MetricInputError naming `name`."""
     try:
         array = np.asarray(values, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -42,7 +43,7 @@ def _as_float_array(values: Any, name: str) -> np.ndarray:
     return array
 
 
-def _check_finite(array: np.ndarray, name: str, where: np.ndarray | None = None) -> None:
+def check_finite(array: np.ndarray, name: str, where: np.ndarray | None = None) -> None:
     """Raise unless every entry (every entry where `where` is True) is finite."""
     bad_mask = ~np.isfinite(array) if where is None else ~np.isfinite(array) & where
     if np.any(bad_mask):
@@ -51,8 +52,8 @@ def _check_finite(array: np.ndarray, name: str, where: np.ndarray | None = None)
 
 
 def _check_pair(pred: Any, gt: Any, pred_name: str, pred_ndim: int) -> tuple[np.ndarray, np.ndarray]:
-    pred_arr = _as_float_array(pred, pred_name)
-    gt_arr = _as_float_array(gt, "gt_xy_m")
+    pred_arr = as_float_array(pred, pred_name)
+    gt_arr = as_float_array(gt, "gt_xy_m")
     if gt_arr.ndim != 3 or gt_arr.shape[-1] != 2 or gt_arr.shape[1] < 1:
         raise MetricInputError(f"gt_xy_m: expected shape (N, T, 2) with T >= 1, got {gt_arr.shape}")
     n, t, _ = gt_arr.shape
@@ -63,16 +64,16 @@ def _check_pair(pred: Any, gt: Any, pred_name: str, pred_ndim: int) -> tuple[np.
         shown = "(" + ", ".join(str(d) for d in expected) + ")"
         raise MetricInputError(f"{pred_name}: expected shape {shown} to match gt_xy_m {gt_arr.shape}, "
                                f"got {pred_arr.shape}")
-    _check_finite(pred_arr, pred_name)
-    _check_finite(gt_arr, "gt_xy_m")
+    check_finite(pred_arr, pred_name)
+    check_finite(gt_arr, "gt_xy_m")
     return pred_arr, gt_arr
 
 
 def _check_l2(per_step_l2_m: Any) -> np.ndarray:
-    errors = _as_float_array(per_step_l2_m, "per_step_l2_m")
+    errors = as_float_array(per_step_l2_m, "per_step_l2_m")
     if errors.ndim != 2 or errors.shape[1] < 1:
         raise MetricInputError(f"per_step_l2_m: expected shape (N, T) with T >= 1, got {errors.shape}")
-    _check_finite(errors, "per_step_l2_m")
+    check_finite(errors, "per_step_l2_m")
     if np.any(errors < 0):
         raise MetricInputError("per_step_l2_m: errors must be >= 0")
     return errors
@@ -173,10 +174,10 @@ class MeanStd:
 
 def mean_std(values: Any, name: str = "values") -> MeanStd:
     """Mean and population std of a (N,) array of per-sample values; N >= 1."""
-    array = _as_float_array(values, name).reshape(-1)
+    array = as_float_array(values, name).reshape(-1)
     if array.size == 0:
         raise MetricInputError(f"{name}: no samples to aggregate")
-    _check_finite(array, name)
+    check_finite(array, name)
     return MeanStd(float(array.mean()), float(array.std()))
 
 

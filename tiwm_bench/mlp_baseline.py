@@ -49,7 +49,8 @@ from tiwm_bench.metrics import MetricInputError, evaluate_planning
 from tiwm_bench.model import history_features
 from tiwm_bench.run_dir import METRICS_FILE, RUN_FILE, OwnedWrites, owned_output_dir, plan_run_dir, read_metrics, \
     write_metrics
-from tiwm_bench.train import TrainingError, _deterministic, _epoch_seed
+from tiwm_bench.seeding import deterministic, epoch_seed
+from tiwm_bench.train import TrainingError
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import ConfigError, OutputDirError, one_line
 from tiwm_data.loaders import RasterSampleDataset
@@ -331,7 +332,7 @@ def train_mlp_baseline(data: str | Path, out_dir: str | Path, config: MLPBaselin
                 (run_dir / name).unlink(missing_ok=True)
         owned.creating(run_dir / RUN_FILE)
         atomic_write_json(run_dir / RUN_FILE, identity)
-        with _deterministic(True):  # always on CPU: this run never leaves it
+        with deterministic(True):  # always on CPU: this run never leaves it
             history = _train(train_set, val_set, run_dir, config, spec, owned)
     return {**result, "trained": True, "final": history[-1]}
 
@@ -357,7 +358,7 @@ def _train(train_set: SamplePoses, val_set: SamplePoses, run_dir: Path, config: 
     for epoch in range(1, config.epochs + 1):
         started = time.perf_counter()
         model.train()
-        generator.manual_seed(_epoch_seed(config.seed, epoch))
+        generator.manual_seed(epoch_seed(config.seed, epoch))
         order = torch.randperm(num_samples, generator=generator)
         loss_sum = 0.0  # Σ loss · batch size, float64, so the epoch mean weighs every sample once
         for step, batch in enumerate(order.split(config.batch_size), start=1):

@@ -40,12 +40,9 @@ from __future__ import annotations
 
 import math
 import os
-import random
-import re
 import sys
 import time
-from collections.abc import Iterator
-from contextlib import ExitStack, contextmanager
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Final
@@ -59,8 +56,13 @@ from tqdm import tqdm
 
 from tiwm_bench.batching import GroupedBatchSampler, dedupe_frames, sample_frame_keys, scenario_groups
 from tiwm_bench.checkpoint import (
+    CHECKPOINT_DIR,
+    CHECKPOINT_FILE,
+    CHECKPOINT_FORMAT,
+    LAST_CHECKPOINT,
     checkpoint_bytes,
-    load_plain_file,
+    checkpoint_name,
+    load_checkpoint,
     plain_state,
     restore_rng_states,
     rng_states,
@@ -74,6 +76,7 @@ from tiwm_bench.model import TIWM, history_features, prepare_rasters
 from tiwm_bench.profiles import Profile, TrainConfig, get_profile
 from tiwm_bench.run_dir import METRICS_FILE, RUN_FILE, OwnedWrites, owned_output_dir, plan_run_dir, read_metrics, \
     write_metrics
+from tiwm_bench.seeding import deterministic, epoch_seed, seed_everything
 from tiwm_bench.variants import VariantSpec, build_model, get_variant, variant_model_config
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import ConfigError, OutputDirError, TiwmError, one_line
@@ -96,20 +99,6 @@ __all__ = [
 ]
 
 RUN_FORMAT: Final[str] = "tiwm-run-1"
-#: 2: tensors and plain data only (RNG states included), read with weights_only=True.
-CHECKPOINT_FORMAT: Final[str] = "tiwm-checkpoint-2"
-#: Formats this version refuses with a message to retrain (1 held numpy objects: unpickled unsafely).
-OLD_CHECKPOINT_FORMATS: Final[frozenset[str]] = frozenset({"tiwm-checkpoint-1"})
-CHECKPOINT_DIR: Final[str] = "checkpoints"
-LAST_CHECKPOINT: Final[str] = "last.pt"
-_CHECKPOINT_FILE: Final[re.Pattern[str]] = re.compile(r"epoch-\d{3,}\.pt")
-#: Every field of a checkpoint and its type (checked on load).
-_CHECKPOINT_FIELDS: Final[dict[str, type | tuple[type, ...]]] = {
-    "format": str, "epoch": int, "model": dict, "optimizer": dict, "scheduler": dict, "rng": dict,
-    "intent_target": (dict, type(None)), "metrics": list, "variant": str, "profile": str, "model_config": dict,
-    "train_config": dict,
-}
-
 #: Keys of every metrics.jsonl line. val_* are the MAX protocol on the highest-weight mode
 #: (means over validation samples, metres); "val" holds every protocol's mean and std.
 #: Diagnostics (see `tiwm_bench.diagnostics`): train_intent_share = intent / total loss;
@@ -159,11 +148,6 @@ class RunResult:
     start_epoch: int
     final: dict[str, Any]
     num_parameters: int
-
-
-def checkpoint_name(epoch: int) -> str:
-    """File name of the checkpoint written after `epoch` (1-based): epoch-001.pt, …"""
-    return f"epoch-{epoch:03d}.pt"
 
 
 def run_identity(variant: VariantSpec, profile: Profile, train: TrainConfig, dataset_path: Path,
@@ -242,41 +226,6 @@ def lr_factor(step: int, total_steps: int, warmup_steps: int, schedule: str, min
     return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Read a checkpoint written by `train_variant`, safely (weights-only; see `tiwm_bench.checkpoint`).
-
-    Returns:
-        The checkpoint: every field of `_CHECKPOINT_FIELDS`, of its type; "model" maps names to
-        tensors and "metrics" holds one dict per epoch up to "epoch".
-
-    Raises:
-        OutputDirError: missing, unreadable, not a tiwm checkpoint of `CHECKPOINT_FORMAT` (random
-            bytes, truncated, a foreign pickle, an older format); one line naming the file.
-    """
-    path = Path(path)
-    what = "tiwm training checkpoint"
-    checkpoint = load_plain_file(path, what, map_location)
-    found = checkpoint.get("format")
-    if found in OLD_CHECKPOINT_FORMATS:
-        raise OutputDirError(f"{path}: a checkpoint of the older, unsafe format {found}, which this version does "
-                             f"not load (it reads {CHECKPOINT_FORMAT}); retrain the run (--overwrite)")
-    if found != CHECKPOINT_FORMAT:
-        raise OutputDirError(f"{path}: not a {what} (format {found!r}, expected {CHECKPOINT_FORMAT!r})")
-    for name, kind in _CHECKPOINT_FIELDS.items():
-        value = checkpoint.get(name)
-        if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
-            raise OutputDirError(f"{path}: not a {what} (field {name!r} is missing or not a "
-                                 f"{getattr(kind, '__name__', 'dict or None')})")
-    epoch, metrics = checkpoint["epoch"], checkpoint["metrics"]
-    if epoch < 1 or len(metrics) != epoch or not all(isinstance(line, dict) for line in metrics):
-        raise OutputDirError(f"{path}: not a {what} (epoch {epoch} with {len(metrics)} metrics lines)")
-    for name in ("model", "intent_target"):
-        state = checkpoint[name] or {}
-        if not all(isinstance(value, torch.Tensor) for value in state.values()):
-            raise OutputDirError(f"{path}: not a {what} (field {name!r} holds more than tensors)")
-    return checkpoint
-
-
 # --- process setup ---------------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -332,17 +281,6 @@ def _barrier(ctx: _Dist) -> None:
         dist.barrier()
 
 
-def _epoch_seed(seed: int, epoch: int) -> int:
-    """A 32-bit seed for epoch `epoch` (1-based) of a run seeded `seed`."""
-    return int(np.random.SeedSequence([seed, epoch]).generate_state(1)[0])
-
-
-def _seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-
-
 def _all_ranks_agree(ctx: _Dist, device: torch.device, failure: TiwmError | None, run_dir: Path) -> None:
     """Raise `failure` if this rank failed, and an OutputDirError on the other ranks if any failed
     (under torchrun: instead of leaving them waiting at the next collective). A sync point."""
@@ -356,18 +294,6 @@ def _all_ranks_agree(ctx: _Dist, device: torch.device, failure: TiwmError | None
     if not ok:
         raise OutputDirError(f"{run_dir}: another process of this torchrun job could not start the run "
                              "(its error says why)")
-
-
-@contextmanager
-def _deterministic(enabled: bool) -> Iterator[None]:
-    """`torch.use_deterministic_algorithms(True)` for the block (then the caller's setting again)."""
-    previous = torch.are_deterministic_algorithms_enabled()
-    if enabled:
-        torch.use_deterministic_algorithms(True)
-    try:
-        yield
-    finally:
-        torch.use_deterministic_algorithms(previous)
 
 
 # --- the model step --------------------------------------------------------------------------
@@ -455,7 +381,7 @@ def _clear_run(run_dir: Path) -> None:
     checkpoints = run_dir / CHECKPOINT_DIR
     if checkpoints.is_dir() and not checkpoints.is_symlink():
         for path in checkpoints.iterdir():
-            if _CHECKPOINT_FILE.fullmatch(path.name) and path.is_file() and not path.is_symlink():
+            if CHECKPOINT_FILE.fullmatch(path.name) and path.is_file() and not path.is_symlink():
                 path.unlink()
         try:
             checkpoints.rmdir()
@@ -612,7 +538,7 @@ def train_variant(data: str | Path, variant: str | VariantSpec, profile: str | P
             except TiwmError as exc:
                 failure = exc
             _all_ranks_agree(ctx, dev, failure, run_dir)  # every rank has looked before rank 0 writes
-            with _deterministic(dev.type == "cpu"):
+            with deterministic(dev.type == "cpu"):
                 return _train(train_set, val_set, normalization, spec, prof, train, run_dir, identity, plan, owned,
                               ctx, dev, progress, num_workers)
     finally:
@@ -628,7 +554,7 @@ def _train(train_set: Dataset, val_set: Dataset, normalization: dict[str, Any] |
     frame_keys = sample_frame_keys(base.scenario_ids, input_frame_indices(base.anchor_frames, base.spec))
     val_loader, _, _ = _epoch_loader(val_set, train, ctx, False, num_workers, device)
 
-    _seed_everything(train.seed)
+    seed_everything(train.seed)
     model = build_model(prof.model, spec)
     apply_normalization(model, normalization)
     model = model.to(device)
@@ -717,8 +643,8 @@ def _run_epoch(epoch: int, step_module: nn.Module, model: TIWM, target: IntentTa
                progress: bool) -> dict[str, Any]:
     """Train one epoch, validate on rank 0, return its metrics line."""
     started = time.perf_counter()
-    _seed_everything(_epoch_seed(train.seed, epoch))
-    generator.manual_seed(_epoch_seed(train.seed, epoch))
+    seed_everything(epoch_seed(train.seed, epoch))
+    generator.manual_seed(epoch_seed(train.seed, epoch))
     if sampler is not None:
         sampler.set_epoch(epoch)
     step_module.train()

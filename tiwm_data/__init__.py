@@ -5,10 +5,10 @@
 
 from typing import Any
 
-__version__ = "0.1.0"  # before the imports below: tiwm_data.dataset reads it
+from tiwm_data.dataset import open_dataset
+from tiwm_data.version import __version__
 
-from tiwm_data.dataset import open_dataset  # noqa: E402
-__all__ = ["RasterSampleDataset", "open_dataset"]
+__all__ = ["RasterSampleDataset", "__version__", "open_dataset"]
 
 
 def __getattr__(name: str) -> Any:

@@ -8,9 +8,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Final
 
+#: Microseconds per second: timestamps are integer microseconds (nuPlan's).
+US_PER_S: Final[int] = 1_000_000
 #: nuPlan logs lidar_pc rows at 20 Hz; every table here uses the same rate.
 FRAME_INTERVAL_US: Final[int] = 50_000
-FRAME_RATE_HZ: Final[int] = 1_000_000 // FRAME_INTERVAL_US
+FRAME_RATE_HZ: Final[int] = US_PER_S // FRAME_INTERVAL_US
+#: Map features within this distance (m) of the ego's path go into a scenario (both sources).
+MAP_MARGIN_M: Final[float] = 80.0
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,6 @@ from typing import Any, Final
 import polars as pl
 import pyarrow as pa
 
-from tiwm_data import __version__
 from tiwm_data.errors import DatasetError
 from tiwm_data.integrity import read_parquet, size_problem, verify_file
 from tiwm_data.raster_config import LAYOUTS
@@ -37,6 +36,7 @@ from tiwm_data.safe_paths import inside
 from tiwm_data.scenario import Scenario
 from tiwm_data.schema import SCHEMA_VERSION, TABLE_NAMES, arrow_schema, check_version_compatible
 from tiwm_data.tables import scenarios_from_tables
+from tiwm_data.version import __version__
 from tiwm_data.writer import FileRecord, OwnedTree, part_file_name
 
 MANIFEST_NAME: Final[str] = "manifest.json"

@@ -32,6 +32,7 @@ import numpy as np
 import shapely
 
 from tiwm_data.boxes import box_corners
+from tiwm_data.geometry import ego_from_world, world_from_body
 from tiwm_data.raster_config import TIWM6_MAP_LAYERS, RasterConfig
 from tiwm_data.scenario import MapFeature, Scenario
 
@@ -53,34 +54,11 @@ _BASELINE_LANE_LAYERS: Final[tuple[str, ...]] = ("LANE", "LANE_CONNECTOR")
 
 __all__ = [
     "NUPLAN_AGENT_SHIFT_BITS", "NUPLAN_BASELINE_SHIFT_BITS", "NUPLAN_MAP_SHIFT_BITS", "TIWM6_SHIFT_BITS",
-    "RasterConfig", "ScenarioRasterizer", "ego_from_world", "pixel_from_ego", "rasterize_frame", "world_from_body",
+    "RasterConfig", "ScenarioRasterizer", "pixel_from_ego", "rasterize_frame",
 ]
 
 
 # -- transforms ----------------------------------------------------------------------------------
-
-
-def world_from_body(x_m: float, y_m: float, heading_rad: float) -> np.ndarray:
-    """SE(2) matrix (3, 3) float64 mapping homogeneous body coordinates to the parent frame.
-
-    This is nuPlan's `StateSE2.as_matrix()`: [[cos, -sin, x], [sin, cos, y], [0, 0, 1]].
-    """
-    cos_h, sin_h = np.cos(heading_rad), np.sin(heading_rad)
-    return np.array([[cos_h, -sin_h, x_m], [sin_h, cos_h, y_m], [0.0, 0.0, 1.0]])
-
-
-def ego_from_world(x_world_m: float, y_world_m: float, heading_world_rad: float) -> np.ndarray:
-    """SE(2) matrix (3, 3) float64 mapping world points to the ego frame whose origin is the rear
-    axle at (x_world_m, y_world_m) with heading heading_world_rad (the closed-form inverse of
-    `world_from_body`)."""
-    cos_h, sin_h = np.cos(heading_world_rad), np.sin(heading_world_rad)
-    return np.array(
-        [
-            [cos_h, sin_h, -(cos_h * x_world_m + sin_h * y_world_m)],
-            [-sin_h, cos_h, sin_h * x_world_m - cos_h * y_world_m],
-            [0.0, 0.0, 1.0],
-        ]
-    )
 
 
 def pixel_from_ego(config: RasterConfig) -> np.ndarray:

@@ -14,22 +14,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tiwm_data.constants import FRAME_INTERVAL_US
+from tiwm_data.constants import FRAME_INTERVAL_US, US_PER_S
 from tiwm_data.errors import ConfigError, ScenarioError
+from tiwm_data.geometry import to_ego_frame
 from tiwm_data.scenario import EgoTrack
-
-_US_PER_S = 1_000_000
-
-
-def wrap_angle_rad(angle_rad: np.ndarray | float) -> np.ndarray:
-    """Wrap angles to (-pi, pi], the convention of every heading in this project. Shape kept."""
-    angle = np.asarray(angle_rad, dtype=np.float64)
-    return np.pi - np.mod(np.pi - angle, 2.0 * np.pi)
 
 
 def _seconds_to_frames(value_s: float, frame_interval_us: int, name: str) -> int:
     """Whole number of frames in `value_s`; refuses durations that are not a multiple of a frame."""
-    frames = value_s * _US_PER_S / frame_interval_us
+    frames = value_s * US_PER_S / frame_interval_us
     rounded = int(round(frames))
     # 1e-6 frames absorbs the float error of e.g. 0.1 s while still catching 0.51 s at 20 Hz.
     if rounded < 1 or abs(frames - rounded) > 1e-6:
@@ -197,26 +190,10 @@ def poses_in_anchor_frame(x_world_m: np.ndarray, y_world_m: np.ndarray, heading_
     Returns:
         float64 (num_samples, K, 3): x_m forward, y_m left, heading_rad relative, wrapped.
     """
-    x_ego, y_ego, heading_ego = to_anchor_frame(
+    x_ego, y_ego, heading_ego = to_ego_frame(
         x_world_m[frames], y_world_m[frames], heading_world_rad[frames],
         x_world_m[anchors][:, None], y_world_m[anchors][:, None], heading_world_rad[anchors][:, None])
     return np.stack([x_ego, y_ego, heading_ego], axis=-1)
-
-
-def to_anchor_frame(x_world_m: np.ndarray, y_world_m: np.ndarray, heading_world_rad: np.ndarray,
-                    anchor_x_world_m: np.ndarray, anchor_y_world_m: np.ndarray,
-                    anchor_heading_world_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """World poses expressed in the frame of anchor poses (x forward, y left); all arguments broadcast.
-
-    Returns:
-        (x_m, y_m, heading_rad) in the anchor frame, heading wrapped to (-pi, pi].
-    """
-    dx = x_world_m - anchor_x_world_m
-    dy = y_world_m - anchor_y_world_m
-    cos_h, sin_h = np.cos(anchor_heading_world_rad), np.sin(anchor_heading_world_rad)
-    # ego_from_world is the inverse rotation of the anchor pose applied after the translation.
-    return (cos_h * dx + sin_h * dy, -sin_h * dx + cos_h * dy,
-            wrap_angle_rad(heading_world_rad - anchor_heading_world_rad))
 
 
 def future_poses_in_ego_frame(ego: EgoTrack, anchor: int, spec: SampleSpec = SampleSpec()) -> np.ndarray:

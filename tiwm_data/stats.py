@@ -26,12 +26,11 @@ import shapely
 from scipy.signal import savgol_filter
 
 from tiwm_data.boxes import DEFAULT_MIN_PENETRATION_M, box_circumradius_m, boxes_overlap
-from tiwm_data.constants import PACIFICA, VehicleParameters
+from tiwm_data.constants import PACIFICA, US_PER_S, VehicleParameters
 from tiwm_data.errors import ConfigError, ScenarioError
 from tiwm_data.samples import SampleSpec, future_poses_in_ego_frame_batch, sample_anchor_frames
 from tiwm_data.scenario import AgentTracks, EgoTrack, MapFeature, Scenario
 
-_US_PER_S = 1_000_000
 
 #: Percentiles reported for speeds and for acceleration-like quantities.
 SPEED_PERCENTILES: tuple[float, ...] = (5.0, 25.0, 50.0, 75.0, 95.0)
@@ -837,7 +836,7 @@ class StatisticsAccumulator:
 
         if len(ego) >= self.filters.min_frames:
             quantities = nuplan_comfort_quantities(
-                ego, meta.frame_interval_us / _US_PER_S, self.vehicle, self.filters
+                ego, meta.frame_interval_us / US_PER_S, self.vehicle, self.filters
             )
             within = comfort_within_bounds(quantities, self.bounds)
             for name in COMFORT_QUANTITIES:
@@ -903,7 +902,7 @@ class StatisticsAccumulator:
 
     def result(self) -> dict[str, Any]:
         """The statistics as plain JSON types (None where a figure has no data)."""
-        frame_interval_s = self.spec.frame_interval_us / _US_PER_S
+        frame_interval_s = self.spec.frame_interval_us / US_PER_S
         speed = {
             "mean": _round(self.speed.mean()),
             **_percentiles(self.speed, SPEED_PERCENTILES),

@@ -31,6 +31,7 @@ from typing import Any, Final
 from tiwm_data.dataset import Dataset, open_dataset
 from tiwm_data.errors import ConfigError, DatasetError, OutputDirError
 from tiwm_data.locking import directory_entries, exclusive_lock
+from tiwm_data.nuplan.files import EXPORT_FILE, MAPS_INDEX_FILE
 from tiwm_data.nuplan.logs import log_file_name, write_scenario_log
 from tiwm_data.nuplan.maps import MAP_STORAGE_CRS, write_map_gpkg
 from tiwm_data.safe_paths import check_name, inside
@@ -40,12 +41,9 @@ from tiwm_data.writer import atomic_write_json
 __all__ = ["EXPORT_FILE", "EXPORT_FORMAT", "EXPORT_MARKER", "MAPS_INDEX_FILE", "export_nuplan"]
 
 EXPORT_FORMAT: Final[str] = "tiwm-nuplan-export-1"
-EXPORT_FILE: Final[str] = "tiwm-export.json"
 #: Written into maps/ and splits/<split_dir>/ before anything else: `overwrite` deletes only directories
 #: that carry it.
 EXPORT_MARKER: Final[str] = ".tiwm-nuplan-export"
-#: nuPlan's map index (`GPKGMapsDB(map_version="nuplan-maps-v1.0", map_root=...)` reads it).
-MAPS_INDEX_FILE: Final[str] = "nuplan-maps-v1.0.json"
 #: The projected CRS written into every exported map and log (synthetic cities sit at UTM-like
 #: coordinates; nuPlan's Las Vegas map is in zone 11N).
 SYNTHETIC_EPSG: Final[int] = 32611

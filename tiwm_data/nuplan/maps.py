@@ -117,12 +117,11 @@ import numpy as np
 import shapely
 from shapely.geometry.base import BaseGeometry
 
-from tiwm_data.constants import INTERSECTION_TYPES, MAP_LAYERS, STOP_LINE_TYPES, TURN_TYPES
+from tiwm_data.constants import INTERSECTION_TYPES, MAP_LAYERS, MAP_MARGIN_M, STOP_LINE_TYPES, TURN_TYPES
 from tiwm_data.errors import ScenarioError, SourceError, one_line
 from tiwm_data.nuplan.gpkg import WGS84_GEODETIC_SRS, GeoPackage, GpkgLayer, LayerSpec, SrsSpec, write_geopackage
 from tiwm_data.nuplan.lane_graph import lane_boundaries, roadblock_connectors, roadblock_polygons
 from tiwm_data.scenario import MapFeature, with_linked_lanes
-from tiwm_data.synthetic.log import MAP_MARGIN_M
 
 #: GPKG layer of each MapFeature layer (the LANE_CONNECTOR polygon lives in GEN_CONNECTOR_POLYGONS).
 GPKG_LAYERS: Final[dict[str, str]] = {

@@ -31,10 +31,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tiwm_data.constants import FRAME_INTERVAL_US
+from tiwm_data.constants import FRAME_INTERVAL_US, MAP_MARGIN_M
 from tiwm_data.errors import ConfigError, ScenarioError, SourceError
 from tiwm_data.nuplan.logs import LogContents
-from tiwm_data.nuplan.maps import MAP_MARGIN_M, MapIndex
+from tiwm_data.nuplan.maps import MapIndex
 from tiwm_data.scenario import AgentTracks, EgoTrack, Scenario, ScenarioMeta, TrafficLights
 
 __all__ = ["SELECTIONS", "Window", "WindowSpec", "cut_windows", "scenario_from_window"]

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from tiwm_data.errors import ConfigError, SourceError
-from tiwm_data.nuplan.export import EXPORT_FILE, MAPS_INDEX_FILE
+from tiwm_data.nuplan.files import EXPORT_FILE, MAPS_INDEX_FILE
 from tiwm_data.nuplan.logs import read_log, read_log_tags
 from tiwm_data.nuplan.maps import load_map_index
 from tiwm_data.nuplan.scenarios import WindowSpec, cut_windows, scenario_from_window

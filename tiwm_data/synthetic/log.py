@@ -12,10 +12,10 @@ import hashlib
 import numpy as np
 import shapely
 
-from tiwm_data.constants import FRAME_INTERVAL_US
+from tiwm_data.constants import FRAME_INTERVAL_US, MAP_MARGIN_M
 from tiwm_data.errors import ConfigError
 from tiwm_data.scenario import AgentTracks, EgoTrack, MapFeature, Scenario, ScenarioMeta, TrafficLights, with_linked_lanes
-from tiwm_data.samples import wrap_angle_rad
+from tiwm_data.geometry import wrap_angle_rad
 from tiwm_data.synthetic.config import SyntheticConfig
 from tiwm_data.synthetic.network import Network, build_network
 from tiwm_data.synthetic.signals import STATUS_NAMES
@@ -25,7 +25,6 @@ from tiwm_data.synthetic.tagging import EgoSignals, decision_events, scenario_ty
 WARMUP_S = 12.0
 RECORD_S = 26.0  # two 12 s windows per ego that stays in the city
 AGENT_RADIUS_M = 80.0  # agents farther than this from the ego are not "detected"
-MAP_MARGIN_M = 80.0  # map features within this distance of the ego's path go into the scenario
 LOG_EPOCH_US = 1_625_097_600_000_000  # 2021-07-01T00:00:00Z, when nuPlan's logs were recorded
 
 

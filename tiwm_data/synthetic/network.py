@@ -20,7 +20,7 @@ import shapely
 from shapely.geometry import LineString, Point, Polygon
 
 from tiwm_data.boxes import box_corners
-from tiwm_data.samples import wrap_angle_rad
+from tiwm_data.geometry import wrap_angle_rad
 
 from tiwm_data.synthetic.geometry import (
     arc_lengths,
