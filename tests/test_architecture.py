@@ -16,7 +16,7 @@ PACKAGES = ("tiwm_data", "tiwm_bench")
 
 #: Bottom first. A module belongs to the first layer with a prefix that names it or a package above it.
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("foundation", ("tiwm_data.errors", "tiwm_data.constants", "tiwm_data.geometry", "tiwm_data.version",
+    ("foundation", ("tiwm_data.errors", "tiwm_data.checks", "tiwm_data.constants", "tiwm_data.geometry", "tiwm_data.version",
                     "tiwm_data.boxes", "tiwm_data.safe_paths", "tiwm_data.locking", "tiwm_data.schema",
                     "tiwm_data.writer", "tiwm_data.integrity", "tiwm_data.executors", "tiwm_data.raster_config",
                     "tiwm_data.console")),

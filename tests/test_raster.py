@@ -6,7 +6,7 @@ Conventions used below (docs/raster.md):
 - OpenCV fills, on each row, from the left edge rounded to the nearest integer to the right edge
   rounded likewise, both included; vertically the same. So an axis-aligned box spanning continuous
   cols [a, b] sets cols round(a)..round(b). Test boxes avoid .5 ties.
-- nuplan4 at 224 px: the nuPlan conventions of shared/reference/nuplan-devkit.md §1.
+- nuplan4 at 224 px: the nuPlan conventions of docs/raster.md.
 
 The bottom of the file holds an independent, loop-by-loop re-implementation of nuPlan's four raster
 functions (get_ego_raster, get_agents_raster, get_roadmap_raster, get_baseline_paths_raster) written
@@ -453,7 +453,7 @@ def test_smoke_on_a_synthetic_scenario(synthetic_scenario: Scenario) -> None:
 
 
 # -- independent re-implementation of nuPlan's raster functions ------------------------------------
-# Written loop by loop from shared/reference/nuplan-devkit.md §1 (not from the rasterizer above):
+# Written loop by loop from nuPlan's conventions in docs/raster.md (not from the rasterizer above):
 # nuPlan-style SE2 matrices inverted with np.linalg.inv, scipy's rotation for the map, a brute-force
 # shapely `intersects` over every map object, one OpenCV call per object.
 

@@ -1,4 +1,4 @@
-"""tiwm_bench: the TIWM model, its ablation variants, baselines and open-loop metrics (SPEC §7–8).
+"""tiwm_bench: the TIWM model, its ablation variants, baselines and open-loop metrics.
 
 Modules: `metrics` (pure numpy L2 / ADE / FDE under the MAX and AVG protocols, best-of-K),
 `baselines` (mean trajectory, stationary, constant velocity, constant acceleration, linear fit),

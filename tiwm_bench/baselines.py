@@ -1,4 +1,4 @@
-"""Reference planners that need no training, so every benchmark table has a floor (SPEC §7).
+"""Reference planners that need no training, so every benchmark table has a floor.
 
 A baseline maps (ego track, anchor frames, sample spec) to float64 (num_anchors, future_steps, 2):
 the planned rear-axle x_m, y_m at t+step_s ... t+future_steps*step_s in the ego frame at each

@@ -1,6 +1,6 @@
 """Collision rate of a planned ego trajectory against logged agent boxes: pure numpy functions.
 
-Conventions (reference/metric-protocol.md §1):
+Conventions:
     Everything is in the ego frame at the anchor time (x forward, y left, metres). Waypoint k = 1 ... T
     is the ego REAR-AXLE position k * step_s after the anchor (T = 6, step_s = 0.5 s). The ego box is
     the vehicle's box (`PACIFICA` by default) whose centre lies `rear_axle_to_center_m` ahead of the
@@ -28,6 +28,7 @@ from tiwm_bench.metrics import (
     horizon_step_indices,
 )
 from tiwm_data.boxes import boxes_overlap
+from tiwm_data.checks import is_number
 from tiwm_data.constants import PACIFICA, VehicleParameters
 
 
@@ -75,7 +76,7 @@ def planned_headings_rad(plan_xy_m: Any, min_step_m: float = 0.1) -> np.ndarray:
         MetricInputError: bad shape, a NaN / inf waypoint, or a bad `min_step_m`.
     """
     plan = _check_plan_xy(plan_xy_m)
-    if isinstance(min_step_m, bool) or not isinstance(min_step_m, (int, float)) or not np.isfinite(min_step_m) \
+    if not is_number(min_step_m) or not np.isfinite(min_step_m) \
             or min_step_m < 0:
         raise MetricInputError(f"min_step_m: must be a finite number of metres >= 0, got {min_step_m!r}")
     previous = np.concatenate([np.zeros_like(plan[:, :1]), plan[:, :-1]], axis=1)

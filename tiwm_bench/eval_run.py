@@ -1,4 +1,4 @@
-"""`tiwm-bench eval`: score a finished run (or a reference planner) with every SPEC §8 metric and
+"""`tiwm-bench eval`: score a finished run (or a reference planner) with every metric of `tiwm_bench.metrics` and
 write the result, stamped with what produced it, as `eval.json`.
 
     from tiwm_bench.eval_run import evaluate_run

@@ -1,4 +1,4 @@
-"""Score any planner on a dataset split: every SPEC §8 metric from one pass over the scenarios.
+"""Score any planner on a dataset split: every metric of the report from one pass over the scenarios.
 
 A planner is a function `(scenario, anchors, spec) -> (modes_xy_m, mode_weights)`:
 

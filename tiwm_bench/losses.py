@@ -1,4 +1,4 @@
-"""TIWM training losses (paper eq. (4)-(6), SPEC §7) as pure functions of tensors.
+"""TIWM training losses (paper eq. (4)-(6)) as pure functions of tensors.
 
 - Trajectory loss: λ_traj · (SmoothL1 of the winner-take-all mode against the target + cross
   entropy of the mode logits towards that mode). The winner is the mode with the smallest ADE

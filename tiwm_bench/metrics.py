@@ -1,6 +1,6 @@
 """Open-loop planning metrics: pure numpy functions over (x, y) waypoints in metres.
 
-Conventions (SPEC §8, reference/metric-protocol.md):
+Conventions:
     Waypoint k = 1 ... T lies k * step_s after the anchor (T = 6, step_s = 0.5 s: 0.5 ... 3.0 s).
     e_k is a sample's Euclidean (L2) error at waypoint k.
 
@@ -22,6 +22,7 @@ from typing import Any, Final
 
 import numpy as np
 
+from tiwm_data.checks import is_number
 from tiwm_data.errors import TiwmError
 
 PROTOCOL_HORIZONS_S: Final[tuple[float, float, float]] = (1.0, 2.0, 3.0)
@@ -106,7 +107,7 @@ def horizon_step_indices(horizons_s: tuple[float, ...], step_s: float, num_steps
         MetricInputError: step_s is not a positive finite number, a horizon is not a whole number of
             steps, or it lies beyond the last of `num_steps` waypoints.
     """
-    if isinstance(step_s, bool) or not isinstance(step_s, (int, float)) or not np.isfinite(step_s) or step_s <= 0:
+    if not is_number(step_s) or not np.isfinite(step_s) or step_s <= 0:
         raise MetricInputError(f"step_s: must be a positive number of seconds, got {step_s!r}")
     indices = []
     for horizon_s in horizons_s:

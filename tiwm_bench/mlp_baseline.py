@@ -1,4 +1,4 @@
-"""A learned floor for the benchmark table: an MLP on the ego's past poses alone (SPEC §7).
+"""A learned floor for the benchmark table: an MLP on the ego's past poses alone.
 
     from tiwm_bench.mlp_baseline import MLPBaselineConfig, train_mlp_baseline, predict_mlp
     result = train_mlp_baseline("data/synth", "runs/mlp")

@@ -1,4 +1,4 @@
-"""The TIWM planner (paper §III, SPEC §7): ResNet-18 → Sparse Token Learner → intent chain →
+"""The TIWM planner (paper §III): ResNet-18 → Sparse Token Learner → intent chain →
 multi-modal trajectory predictor.
 
 Data flow for a batch of B samples, F = 4 history frames (t-1.5 … t s), N = 16 tokens, D = 256:
@@ -46,6 +46,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from tiwm_bench.resnet import ResNetEncoder
+from tiwm_data.checks import is_int, is_number
 from tiwm_data.errors import ConfigError
 
 
@@ -133,14 +134,14 @@ class ModelConfig:
     def __post_init__(self) -> None:
         for field in fields(self):
             value = getattr(self, field.name)
-            if field.type == "int" and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+            if field.type == "int" and (not is_int(value) or value < 1):
                 raise ConfigError(f"ModelConfig.{field.name}: must be an integer >= 1, got {value!r}")
             if field.type == "bool" and not isinstance(value, bool):
                 raise ConfigError(f"ModelConfig.{field.name}: must be a bool, got {value!r}")
         for name in ("encoder_widths", "encoder_blocks"):
             value = getattr(self, name)
             if not isinstance(value, tuple) or not value or any(
-                    isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in value):
+                    not is_int(v) or v < 1 for v in value):
                 raise ConfigError(f"ModelConfig.{name}: must be a non-empty tuple of integers >= 1, got {value!r}")
         if len(self.encoder_widths) != len(self.encoder_blocks):
             raise ConfigError(
@@ -154,7 +155,7 @@ class ModelConfig:
                 f"{max(1, round(self.input_size_px / self.encoder_stride)) * self.encoder_stride}"
             )
         crop = self.input_crop_px
-        if crop is not None and (isinstance(crop, bool) or not isinstance(crop, int) or crop < self.input_size_px
+        if crop is not None and (not is_int(crop) or crop < self.input_size_px
                                  or crop % self.input_size_px):
             raise ConfigError(f"ModelConfig.input_crop_px: must be None or a multiple of input_size_px "
                               f"{self.input_size_px}, got {crop!r}")
@@ -166,10 +167,10 @@ class ModelConfig:
                 f"got {self.token_learner_kernel_px}"
             )
         dropout = self.dropout
-        if isinstance(dropout, bool) or not isinstance(dropout, (int, float)) or not 0.0 <= dropout < 1.0:
+        if not is_number(dropout) or not 0.0 <= dropout < 1.0:
             raise ConfigError(f"ModelConfig.dropout: must be a number in [0, 1), got {self.dropout!r}")
         scale = self.output_scale_m
-        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not 0.0 < scale < float("inf"):
+        if not is_number(scale) or not 0.0 < scale < float("inf"):
             raise ConfigError(f"ModelConfig.output_scale_m: must be a finite number > 0, got {scale!r}")
         if self.mode_head not in MODE_HEADS:
             raise ConfigError(f"ModelConfig.mode_head: unknown {self.mode_head!r}; known: {MODE_HEADS}")

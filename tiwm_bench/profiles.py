@@ -1,4 +1,4 @@
-"""Named model + training profiles (SPEC §7): `paper`, `cpu` and `smoke`.
+"""Named model + training profiles: `paper`, `cpu` and `smoke`.
 
     profile  input      encoder widths        D    N   FFN   params    use
     paper    256² px    64, 128, 256, 512     256  16  2048  14.28 M   the paper's model; a GPU job
@@ -34,6 +34,7 @@ from typing import Final
 from tiwm_bench.losses import INTENT_REDUCTIONS
 from tiwm_bench.model import ModelConfig, format_parameter_counts, parameter_counts
 from tiwm_bench.registry import lookup
+from tiwm_data.checks import is_int, is_number
 from tiwm_data.errors import ConfigError
 
 __all__ = [
@@ -52,8 +53,7 @@ INTENT_TARGETS: Final[tuple[str, ...]] = ("ema", "online")
 
 
 def _check_positive(owner: str, name: str, value: object, integer: bool = False) -> None:
-    kinds = (int,) if integer else (int, float)
-    if isinstance(value, bool) or not isinstance(value, kinds) or not value > 0 or value == float("inf"):
+    if not (is_int(value) if integer else is_number(value)) or not value > 0 or value == float("inf"):
         raise ConfigError(f"{owner}.{name}: must be a finite {'integer' if integer else 'number'} > 0, got {value!r}")
 
 
@@ -121,7 +121,7 @@ class TrainConfig:
             _check_positive("TrainConfig", name, getattr(self, name))
         for name in ("min_learning_rate", "weight_decay", "top1_loss_weight", "ego_motion_loss_weight"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value < float("inf"):
+            if not is_number(value) or not 0.0 <= value < float("inf"):
                 raise ConfigError(f"TrainConfig.{name}: must be a finite number >= 0, got {value!r}")
         if self.min_learning_rate > self.learning_rate:
             raise ConfigError(
@@ -140,14 +140,14 @@ class TrainConfig:
             _check_positive("TrainConfig", "grad_clip_norm", self.grad_clip_norm)
         for name in ("warmup_fraction", "intent_ema_decay"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value < 1.0:
+            if not is_number(value) or not 0.0 <= value < 1.0:
                 raise ConfigError(f"TrainConfig.{name}: must be a number in [0, 1), got {value!r}")
         if self.intent_loss_reduction not in INTENT_REDUCTIONS:
             raise ConfigError(f"TrainConfig.intent_loss_reduction: unknown {self.intent_loss_reduction!r}; "
                               f"known: {INTENT_REDUCTIONS}")
         if self.intent_target not in INTENT_TARGETS:
             raise ConfigError(f"TrainConfig.intent_target: unknown {self.intent_target!r}; known: {INTENT_TARGETS}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+        if not is_int(self.seed) or self.seed < 0:
             raise ConfigError(f"TrainConfig.seed: must be an integer >= 0, got {self.seed!r}")
 
 

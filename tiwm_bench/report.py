@@ -1,4 +1,4 @@
-"""`tiwm-bench report RUN_DIR`: the paper's Table I, Table II, Fig. 2 and Fig. 3 from scored runs (SPEC §8).
+"""`tiwm-bench report RUN_DIR`: the paper's Table I, Table II, Fig. 2 and Fig. 3 from scored runs.
 
     from tiwm_bench.report import write_report
     out_dir = write_report("runs/abl")          # runs/abl/report/
@@ -57,6 +57,7 @@ from tiwm_bench.significance import (
     paired_bootstrap,
 )
 from tiwm_bench.variants import VARIANT_NAMES
+from tiwm_data.checks import is_int
 from tiwm_data.errors import ConfigError, OutputDirError
 from tiwm_data.writer import atomic_write_bytes, atomic_write_json
 
@@ -195,7 +196,7 @@ def _read_history(run_dir: Path) -> tuple[dict[str, Any], ...]:
     except (OSError, ValueError) as exc:
         raise OutputDirError(f"{path}: unreadable ({exc})") from None
     for number, line in enumerate(lines, start=1):
-        if not isinstance(line, dict) or isinstance(line.get("epoch"), bool) or not isinstance(line.get("epoch"), int):
+        if not isinstance(line, dict) or not is_int(line.get("epoch")):
             raise OutputDirError(f"{path}: line {number} is not an epoch record (no integer 'epoch')")
     return tuple(sorted(lines, key=lambda line: line["epoch"]))
 
@@ -372,7 +373,7 @@ def stamp(records: Sequence[PlannerRecord]) -> dict[str, Any]:
 
 
 def table1(records: Sequence[PlannerRecord]) -> dict[str, Any]:
-    """Table I: one row per planner, every SPEC §8 metric (see the module docstring for ± and seeds).
+    """Table I: one row per planner, every metric of `tiwm_bench.metrics` (see the module docstring for ± and seeds).
 
     Returns:
         {"caption", "units", "notes", "stamp", "metric_keys_m", "collision_keys", "rows"}; each row has planner,
@@ -454,7 +455,7 @@ def table2(records: Sequence[PlannerRecord], epochs: Sequence[int] | None = None
         columns = default_table2_epochs(max((r.last_epoch for g in chosen for r in g), default=0))
     else:
         for epoch in epochs:
-            if isinstance(epoch, bool) or not isinstance(epoch, int) or epoch < 1:
+            if not is_int(epoch) or epoch < 1:
                 raise ConfigError(f"table2 epochs: each must be an integer >= 1, got {epoch!r}")
         columns = sorted(set(epochs))
     rows = []

@@ -35,6 +35,7 @@ from typing import Any, Final
 import numpy as np
 
 from tiwm_bench.metrics import MetricInputError
+from tiwm_data.checks import is_int
 
 __all__ = ["DEFAULT_CONFIDENCE", "DEFAULT_NUM_RESAMPLES", "DEFAULT_SEED", "PairedDifference", "mean_over_seeds",
            "paired_bootstrap"]
@@ -138,7 +139,7 @@ def paired_bootstrap(a: Any, b: Any, scenario_ids: Any, *, num_resamples: int = 
                                f"{b_arr.shape} and {ids.shape}")
     if a_arr.size == 0:
         raise MetricInputError("a, b: no samples to compare")
-    if isinstance(num_resamples, bool) or not isinstance(num_resamples, (int, np.integer)) or num_resamples < 1:
+    if not is_int(num_resamples, numpy=True) or num_resamples < 1:
         raise MetricInputError(f"num_resamples: must be an integer >= 1, got {num_resamples!r}")
     if not isinstance(confidence, (int, float)) or isinstance(confidence, bool) or not 0.0 < confidence < 1.0:
         raise MetricInputError(f"confidence: must lie in (0, 1), got {confidence!r}")

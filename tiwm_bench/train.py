@@ -1,4 +1,4 @@
-"""Train one TIWM variant (paper §IV-A, SPEC §7): AdamW, warmup + cosine decay, a checkpoint every epoch.
+"""Train one TIWM variant (paper §IV-A): AdamW, warmup + cosine decay, a checkpoint every epoch.
 
     from tiwm_bench.train import train_variant
     result = train_variant("data/synth", "future-no-intent", "cpu", "runs/fni")
@@ -78,6 +78,7 @@ from tiwm_bench.run_dir import METRICS_FILE, RUN_FILE, OwnedWrites, owned_output
     write_metrics
 from tiwm_bench.seeding import deterministic, epoch_seed, seed_everything
 from tiwm_bench.variants import VariantSpec, build_model, get_variant, variant_model_config
+from tiwm_data.checks import is_int
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import ConfigError, OutputDirError, TiwmError, one_line
 from tiwm_data.loaders import RasterSampleDataset
@@ -339,7 +340,7 @@ def _limit(dataset: RasterSampleDataset, max_samples: int | None, anchors_per_gr
 
 
 def _check_limit(name: str, value: int | None) -> None:
-    if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+    if value is not None and (not is_int(value) or value < 1):
         raise ConfigError(f"{name}: must be None or an integer >= 1, got {value!r}")
 
 
@@ -514,7 +515,7 @@ def train_variant(data: str | Path, variant: str | VariantSpec, profile: str | P
     _check_limit("max_val_samples", max_val_samples)
     max_train_samples = prof.max_train_samples if max_train_samples is None else max_train_samples
     max_val_samples = prof.max_val_samples if max_val_samples is None else max_val_samples
-    if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 0:
+    if not is_int(num_workers) or num_workers < 0:
         raise ConfigError(f"num_workers: must be an integer >= 0, got {num_workers!r}")
     run_dir = Path(out_dir)
     dataset = open_dataset(data)

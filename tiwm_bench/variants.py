@@ -22,6 +22,7 @@ from typing import Final
 from tiwm_bench.losses import PAPER_INTENT_LOSS_WEIGHT
 from tiwm_bench.model import TIWM, ModelConfig
 from tiwm_bench.registry import lookup
+from tiwm_data.checks import is_number
 from tiwm_data.errors import ConfigError
 
 
@@ -49,7 +50,7 @@ class VariantSpec:
             raise ConfigError(
                 f"VariantSpec.uses_intent_in_decoder: must be a bool, got {self.uses_intent_in_decoder!r}")
         weight = self.intent_loss_weight
-        if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not 0.0 <= weight < float("inf"):
+        if not is_number(weight) or not 0.0 <= weight < float("inf"):
             raise ConfigError(f"VariantSpec.intent_loss_weight: must be a finite number >= 0, got {weight!r}")
         if not isinstance(self.uses_ego_status, bool):
             raise ConfigError(f"VariantSpec.uses_ego_status: must be a bool, got {self.uses_ego_status!r}")

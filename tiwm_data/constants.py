@@ -1,6 +1,6 @@
 """Constants shared by every source and table: rates, vehicle geometry, vocabularies.
 
-Values that come from nuPlan are nuPlan's (see shared/reference/nuplan-devkit.md).
+Values that come from nuPlan are nuPlan's (docs/nuplan.md says what is read as the devkit reads it).
 """
 
 from __future__ import annotations

@@ -24,6 +24,7 @@ from typing import Any, Final
 
 import numpy as np
 
+from tiwm_data.checks import is_int, is_number
 from tiwm_data.constants import PACIFICA, POLYGON_LAYERS
 from tiwm_data.errors import ConfigError
 
@@ -97,7 +98,7 @@ class RasterConfig:
             raise ConfigError(f"RasterConfig.layout: unknown layout {self.layout!r}; known layouts are {LAYOUTS}")
         set_ = object.__setattr__  # frozen: defaults are resolved once, here
         size = DEFAULT_SIZE_PX[self.layout] if self.size_px is None else self.size_px
-        if isinstance(size, bool) or not isinstance(size, (int, np.integer)):
+        if not is_int(size, numpy=True):
             raise ConfigError(f"RasterConfig.size_px: must be an integer, got {size!r}")
         if not _MIN_SIZE_PX <= size <= _MAX_SIZE_PX:
             raise ConfigError(f"RasterConfig.size_px: must lie in [{_MIN_SIZE_PX}, {_MAX_SIZE_PX}], got {size}")
@@ -118,7 +119,7 @@ class RasterConfig:
             values = NUPLAN_ROADMAP_VALUES if self.roadmap_values is None else self.roadmap_values
             set_(self, "roadmap_values", _roadmap_values(values))
             thickness = 1 if self.baseline_thickness_px is None else self.baseline_thickness_px
-            if isinstance(thickness, bool) or not isinstance(thickness, (int, np.integer)) or not 1 <= thickness <= 32:
+            if not is_int(thickness, numpy=True) or not 1 <= thickness <= 32:
                 raise ConfigError(
                     f"RasterConfig.baseline_thickness_px: must be an integer in [1, 32], got {thickness!r}"
                 )
@@ -213,7 +214,7 @@ class RasterConfig:
 
 
 def _positive_float(value: Any, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+    if not is_number(value, numpy=True):
         raise ConfigError(f"RasterConfig.{name}: must be a number, got {value!r}")
     number = float(value)
     if not math.isfinite(number) or number <= 0.0:

@@ -5,7 +5,7 @@ apart and ending at t (t-1.5 s ... t by default); its target is the ego rear-axl
 `future_steps` instants t+step_s ... t+future_steps*step_s (t+0.5 ... t+3.0 s), expressed in the
 ego frame at t (origin at the rear axle, x forward, y left). Anchors lie on a `stride_s` grid that
 starts at the first frame with a full history; an anchor whose future leaves the scenario is not a
-sample (SPEC §6).
+sample.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tiwm_data.checks import is_int, is_number
 from tiwm_data.constants import FRAME_INTERVAL_US, US_PER_S
 from tiwm_data.errors import ConfigError, ScenarioError
 from tiwm_data.geometry import to_ego_frame
@@ -59,11 +60,11 @@ class SampleSpec:
         for name in ("history_frames", "future_steps", "frame_interval_us"):
             value = getattr(self, name)
             # bool is an int subclass; True frames is a typo, not a count.
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+            if not is_int(value, numpy=True) or value < 1:
                 raise ConfigError(f"SampleSpec.{name}: must be an integer >= 1, got {value!r}")
         for name in ("step_s", "stride_s"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+            if not is_number(value) or not np.isfinite(value):
                 raise ConfigError(f"SampleSpec.{name}: must be a finite number of seconds, got {value!r}")
             _seconds_to_frames(float(value), self.frame_interval_us, name)
 
@@ -99,7 +100,7 @@ def sample_anchor_frames(num_frames: int, spec: SampleSpec = SampleSpec()) -> np
     Returns:
         int64 array (num_samples,), increasing; empty when the scenario is too short.
     """
-    if isinstance(num_frames, bool) or not isinstance(num_frames, (int, np.integer)) or num_frames < 0:
+    if not is_int(num_frames, numpy=True) or num_frames < 0:
         raise ScenarioError(f"num_frames: must be an integer >= 0, got {num_frames!r}")
     first = spec.history_span_frames
     last = int(num_frames) - 1 - spec.future_span_frames

@@ -9,8 +9,8 @@ from fine fixed-width histograms, so they are exact to the bin width named in `H
 
 Conventions follow the rest of the package: world frame in metres, body/ego frame at the rear
 axle (x forward, y left), angles in radians wrapped to (-pi, pi], time in µs on disk and in seconds
-here. nuPlan facts (comfort bounds, filter settings, 0.3 m drivable-area tolerance) are quoted from
-shared/reference/synthetic-generator.md §1.6.
+here. nuPlan facts (comfort bounds, filter settings, 0.3 m drivable-area tolerance) are nuPlan's
+own values, named where they are used (docs/synthetic.md, Realism).
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ import shapely
 from scipy.signal import savgol_filter
 
 from tiwm_data.boxes import DEFAULT_MIN_PENETRATION_M, box_circumradius_m, boxes_overlap
+from tiwm_data.checks import is_int
 from tiwm_data.constants import PACIFICA, US_PER_S, VehicleParameters
 from tiwm_data.errors import ConfigError, ScenarioError
 from tiwm_data.samples import SampleSpec, future_poses_in_ego_frame_batch, sample_anchor_frames
@@ -150,7 +151,7 @@ class ComfortFilterSpec:
     frame_step: int = 1
 
     def __post_init__(self) -> None:
-        if isinstance(self.frame_step, bool) or not isinstance(self.frame_step, int) or self.frame_step < 1:
+        if not is_int(self.frame_step) or self.frame_step < 1:
             raise ConfigError(f"ComfortFilterSpec.frame_step: must be an integer >= 1, got {self.frame_step!r}")
         for window, order, name in (
             (self.accel_window, self.accel_polyorder, "accel"),

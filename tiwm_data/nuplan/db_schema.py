@@ -1,4 +1,4 @@
-"""nuPlan's log database layout (reference/nuplan-devkit.md §2.3): the tables and columns a log
+"""nuPlan's log database layout (docs/nuplan.md): the tables and columns a log
 `.db` has, as CREATE TABLE statements for the exporter and as a checklist for the reader.
 
 Types follow nuPlan's ORM and its test-database generator: tokens are 8-byte BLOBs (`HexLen8`),

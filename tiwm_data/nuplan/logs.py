@@ -1,4 +1,4 @@
-"""nuPlan log databases (reference/nuplan-devkit.md §2): write one scenario window as a log `.db`,
+"""nuPlan log databases (docs/nuplan.md): write one scenario window as a log `.db`,
 and read a log `.db` back into frames, agents, traffic lights and scenario tags.
 
 Writing (the exporter's conventions, each chosen so that nuPlan's own queries work and our

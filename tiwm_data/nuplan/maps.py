@@ -1,6 +1,6 @@
 """nuPlan `map.gpkg` files <-> `MapFeature` records: write a city's map, read the features near a scenario.
 
-A nuPlan map is a GeoPackage (`<location>/<version>/map.gpkg`, reference/nuplan-devkit.md §3) read by the devkit
+A nuPlan map is a GeoPackage (`<location>/<version>/map.gpkg`, docs/nuplan.md) read by the devkit
 through GDAL: one feature layer per `SemanticMapLayer`, an attributes table `meta` whose `projectedCoordSystem`
 row names the city's UTM CRS. `write_map_gpkg` writes our features with nuPlan's layer and column names (through
 `tiwm_data.nuplan.gpkg`, so GDAL reads it back); `MapIndex` holds a map's layers in memory (as nuPlan's

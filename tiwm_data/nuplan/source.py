@@ -21,6 +21,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+from tiwm_data.checks import is_int, is_number
 from tiwm_data.errors import ConfigError, SourceError
 from tiwm_data.nuplan.files import EXPORT_FILE, MAPS_INDEX_FILE
 from tiwm_data.nuplan.logs import read_log, read_log_tags
@@ -56,7 +57,7 @@ class NuPlanConfig:
     min_interval_s: float | None = None
 
     def __post_init__(self) -> None:
-        if self.limit is not None and (isinstance(self.limit, bool) or not isinstance(self.limit, int)
+        if self.limit is not None and (not is_int(self.limit)
                                        or self.limit < 1):
             raise ConfigError(f"NuPlanConfig.limit: must be None or an integer >= 1, got {self.limit!r}")
         _ = self.window_spec  # validates the window fields
@@ -121,7 +122,7 @@ class NuPlanSource:
         export = _export_document(str(export_path))
         split = _export_entry(export, export_path, "logs", log.logfile).get("split") or _hashed_split(log.logfile)
         rotation = _export_entry(export, export_path, "maps", log.map_name).get("frame_rotation_rad", 0.0)
-        if isinstance(rotation, bool) or not isinstance(rotation, (int, float)) or not math.isfinite(rotation):
+        if not is_number(rotation) or not math.isfinite(rotation):
             raise SourceError(f"{export_path}: maps.{log.map_name}.frame_rotation_rad: {rotation!r} is not a "
                               "finite number")
         scenarios = [scenario_from_window(log, window, map_index, split=split, map_version=version, spec=spec,

@@ -13,6 +13,7 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Any, Final
 
+from tiwm_data.checks import is_int
 from tiwm_data.errors import ConfigError
 
 #: Bumped whenever a change to the generator changes its output for the same config.
@@ -90,7 +91,7 @@ class SyntheticConfig:
     def __post_init__(self) -> None:
         def require_int(name: str, low: int, high: int) -> None:
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int):
+            if not is_int(value):
                 raise ConfigError(f"{name}: must be an integer, got {value!r}")
             if not low <= value <= high:
                 raise ConfigError(f"{name}: must be in [{low}, {high}], got {value}")

@@ -1,6 +1,6 @@
 """Procedural road network: a perturbed grid of junctions joined by straight and curved roads.
 
-Layout, following nuPlan's map semantics (shared/reference/synthetic-generator.md §3.3):
+Layout, following nuPlan's map semantics (docs/synthetic.md, Road network):
 - every road is two-way with 1–3 lanes per direction; the lanes of one direction form a roadblock;
   LANE polygons stop at the junction box, where LANE_CONNECTORs (G1 cubic curves) join them;
 - the INTERSECTION polygon covers all connectors of a junction;

@@ -1,6 +1,6 @@
 """nuPlan scenario-type taggers over an ego window, as pure functions of per-frame signals.
 
-Definitions follow nuPlan's (shared/reference/synthetic-generator.md §1.5) where they apply; where
+Definitions follow nuPlan's scenario types (docs/synthetic.md, Mining and tagging) where they apply; where
 nuPlan's wording is ambiguous the threshold chosen here is in the code. A tag marks the frames at
 which it holds; a scenario's type is the highest-priority tag in its window.
 """
