@@ -11,7 +11,6 @@ import argparse
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 from tiwm_bench.baselines import BASELINE_NAMES
 from tiwm_bench.mlp_baseline import PLANNER as MLP_BASELINE
@@ -27,53 +26,13 @@ SPLIT_CHOICES = ("val", "train", "all")
 ALL_ABLATIONS = "all-ablations"
 RUN_CHOICES = (*VARIANT_NAMES, ALL_ABLATIONS, MLP_BASELINE)
 
-# (label, metrics field) in table order; metres, mean ± std over samples.
-TABLE_ROWS: tuple[tuple[str, str], ...] = (
-    ("ADE  (MAX: mean of L2@1,2,3 s)", "ade_m"),
-    ("FDE  (MAX: L2@3 s)", "fde_m"),
-    ("L2@1s  MAX", "l2_1s_m"),
-    ("L2@2s  MAX", "l2_2s_m"),
-    ("L2@3s  MAX", "l2_3s_m"),
-    ("L2@1s  AVG", "l2_avg_1s_m"),
-    ("L2@2s  AVG", "l2_avg_2s_m"),
-    ("L2@3s  AVG", "l2_avg_3s_m"),
-    ("ADE  all steps", "ade_all_steps_m"),
-    ("minADE_K  (best of K)", "min_ade_m"),
-    ("minFDE_K  (best of K)", "min_fde_m"),
-)
-# (label, collision field): fractions of samples, printed in percent.
-COLLISION_ROWS: tuple[tuple[str, str], ...] = (
-    ("collision@1s  MAX", "max_1s"), ("collision@2s  MAX", "max_2s"), ("collision@3s  MAX", "max_3s"),
-    ("collision@1s  AVG", "avg_1s"), ("collision@2s  AVG", "avg_2s"), ("collision@3s  AVG", "avg_3s"),
-)
-
-
-def format_report(document: dict[str, Any]) -> list[str]:
-    """An eval document (`tiwm_bench.eval_run`) as a small text table."""
-    metrics = document["metrics"]
-    dataset = document["dataset"]
-    lines = [f"planner   {document['planner']}"
-             + (f" (epoch {document['checkpoint_epoch']}, seed {document['seed']})" if document["seed"] is not None
-                else ""),
-             f"dataset   {dataset['path']} (content hash {dataset['content_hash'][:12]})",
-             f"split     {document['split']}, {metrics['num_samples']} samples, "
-             f"top-1 by weight of {metrics['num_modes']} mode{'s' if metrics['num_modes'] != 1 else ''}",
-             "",
-             f"{'metric':<32} {'mean ± std [m]':>17}"]
-    for label, field in TABLE_ROWS:
-        lines.append(f"{label:<32} {metrics[field]['mean']:>8.3f} ± {metrics[field]['std']:.3f}")
-    for label, field in COLLISION_ROWS:
-        lines.append(f"{label:<32} {100.0 * metrics['collision'][field]:>8.2f} %")
-    return lines
-
-
 def _cmd_baseline(args: argparse.Namespace) -> int:
-    from tiwm_bench.eval_run import evaluate_reference
+    from tiwm_bench.eval_run import evaluate_reference, format_eval
 
     document = evaluate_reference(args.name, args.data, split=args.split)
     if args.json is not None:
         atomic_write_json(args.json, document)
-    print("\n".join(format_report(document)))
+    print("\n".join(format_eval(document)))
     return 0
 
 
@@ -168,7 +127,7 @@ def _run_dirs(root: Path) -> list[Path]:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from tiwm_bench.eval_run import evaluate_run
+    from tiwm_bench.eval_run import evaluate_run, format_eval
 
     _note_raster_source(args.data)
     for index, run_dir in enumerate(_run_dirs(args.run_path)):
@@ -177,7 +136,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         if index:
             print()
         print(f"run       {run_dir}")
-        print("\n".join(format_report(document)))
+        print("\n".join(format_eval(document)))
     return 0
 
 

@@ -57,8 +57,8 @@ from tiwm_data.errors import OutputDirError, one_line
 from tiwm_data.samples import SampleSpec, history_poses_in_ego_frame_batch
 from tiwm_data.writer import atomic_write_json
 
-__all__ = ["EVAL_FILE", "EVAL_FORMAT", "BASELINE_LABELS", "evaluate_run", "evaluate_reference", "load_tiwm_model",
-           "read_run_json"]
+__all__ = ["EVAL_FILE", "EVAL_FORMAT", "BASELINE_LABELS", "evaluate_run", "evaluate_reference", "format_eval",
+           "load_tiwm_model", "read_run_json"]
 
 EVAL_FORMAT: Final[str] = "tiwm-eval-1"
 EVAL_FILE: Final[str] = "eval.json"
@@ -296,3 +296,42 @@ def _score(planner: Any, dataset: Any, split: str, spec: SampleSpec,
         "metrics": scores.summary(),
     }, scores
 
+
+# (label, metrics field) in table order; metres, mean ± std over samples.
+EVAL_TABLE_ROWS: tuple[tuple[str, str], ...] = (
+    ("ADE  (MAX: mean of L2@1,2,3 s)", "ade_m"),
+    ("FDE  (MAX: L2@3 s)", "fde_m"),
+    ("L2@1s  MAX", "l2_1s_m"),
+    ("L2@2s  MAX", "l2_2s_m"),
+    ("L2@3s  MAX", "l2_3s_m"),
+    ("L2@1s  AVG", "l2_avg_1s_m"),
+    ("L2@2s  AVG", "l2_avg_2s_m"),
+    ("L2@3s  AVG", "l2_avg_3s_m"),
+    ("ADE  all steps", "ade_all_steps_m"),
+    ("minADE_K  (best of K)", "min_ade_m"),
+    ("minFDE_K  (best of K)", "min_fde_m"),
+)
+# (label, collision field): fractions of samples, printed in percent.
+EVAL_COLLISION_ROWS: tuple[tuple[str, str], ...] = (
+    ("collision@1s  MAX", "max_1s"), ("collision@2s  MAX", "max_2s"), ("collision@3s  MAX", "max_3s"),
+    ("collision@1s  AVG", "avg_1s"), ("collision@2s  AVG", "avg_2s"), ("collision@3s  AVG", "avg_3s"),
+)
+
+
+def format_eval(document: dict[str, Any]) -> list[str]:
+    """An eval document (`evaluate_run`, `evaluate_reference`) as the small text table `tiwm-bench eval` prints."""
+    metrics = document["metrics"]
+    dataset = document["dataset"]
+    lines = [f"planner   {document['planner']}"
+             + (f" (epoch {document['checkpoint_epoch']}, seed {document['seed']})" if document["seed"] is not None
+                else ""),
+             f"dataset   {dataset['path']} (content hash {dataset['content_hash'][:12]})",
+             f"split     {document['split']}, {metrics['num_samples']} samples, "
+             f"top-1 by weight of {metrics['num_modes']} mode{'s' if metrics['num_modes'] != 1 else ''}",
+             "",
+             f"{'metric':<32} {'mean ± std [m]':>17}"]
+    for label, field in EVAL_TABLE_ROWS:
+        lines.append(f"{label:<32} {metrics[field]['mean']:>8.3f} ± {metrics[field]['std']:.3f}")
+    for label, field in EVAL_COLLISION_ROWS:
+        lines.append(f"{label:<32} {100.0 * metrics['collision'][field]:>8.2f} %")
+    return lines

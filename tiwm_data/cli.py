@@ -19,7 +19,7 @@ from typing import Any
 
 from tiwm_data.build import build_dataset
 from tiwm_data.console import OneLineParser, report_error
-from tiwm_data.dataset import Dataset, open_dataset
+from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import ConfigError, TiwmError
 from tiwm_data.executors import EXECUTOR_NAMES
 from tiwm_data.raster import RasterConfig
@@ -74,62 +74,12 @@ def _cmd_build(args: argparse.Namespace) -> int:
     return 0
 
 
-def collect_info(dataset: Dataset) -> dict[str, Any]:
-    """Counts, split, samples, schema, hash, build config and realism statistics of a dataset."""
-    # Imported here so that build and validate do not depend on the statistics modules.
-    from tiwm_data.samples import sample_anchor_frames
-    from tiwm_data.stats import compute_statistics
-
-    scenarios = dataset.scan("scenarios").select("log_name", "split", "num_frames").collect()
-    splits = {row["split"]: row["len"] for row in scenarios.group_by("split").len().sort("split").iter_rows(named=True)}
-    num_samples = sum(len(sample_anchor_frames(int(n))) for n in scenarios["num_frames"])
-    return {
-        "path": str(dataset.path),
-        "schema_version": dataset.schema_version,
-        "content_hash": dataset.content_hash,
-        "counts": {
-            "scenarios": dataset.num_rows("scenarios"),
-            "logs": scenarios["log_name"].n_unique(),
-            "frames": dataset.num_rows("ego"),
-            "agent_rows": dataset.num_rows("agents"),
-            "map_features": dataset.num_rows("map_features"),
-            "traffic_light_rows": dataset.num_rows("traffic_lights"),
-            "samples": num_samples,
-            "parts": dataset.num_parts,
-            "bytes": sum(dataset.manifest["tables"][t]["num_bytes"] for t in dataset.manifest["tables"]),
-        },
-        "splits": splits,
-        "build_config": dataset.build_config,
-        "source_fingerprint": dict(dataset.manifest["source_fingerprint"]),
-        "statistics": compute_statistics(dataset.iter_scenarios()),
-    }
-
-
 def _cmd_info(args: argparse.Namespace) -> int:
-    from tiwm_data.stats import format_statistics
+    # Imported here so that the other commands do not load the statistics modules (scipy).
+    from tiwm_data.info import collect_info, format_info
 
     info = collect_info(open_dataset(args.dir))
-    if args.json:
-        print(json.dumps(info, indent=2, sort_keys=True))
-        return 0
-    counts = info["counts"]
-    lines = [
-        f"dataset        {info['path']}",
-        f"schema         {info['schema_version']}",
-        f"content hash   {info['content_hash']}",
-        f"scenarios      {counts['scenarios']} from {counts['logs']} logs, {counts['parts']} parts, "
-        f"{counts['bytes'] / 1e6:.1f} MB",
-        "split          " + ", ".join(f"{k} {v}" for k, v in info["splits"].items()),
-        f"samples        {counts['samples']}",
-        f"frames         {counts['frames']}",
-        f"agent rows     {counts['agent_rows']}",
-        f"map features   {counts['map_features']}",
-        f"light rows     {counts['traffic_light_rows']}",
-        "build config   " + json.dumps(info["build_config"], sort_keys=True),
-        "",
-        *format_statistics(info["statistics"]),
-    ]
-    print("\n".join(lines))
+    print(json.dumps(info, indent=2, sort_keys=True) if args.json else "\n".join(format_info(info)))
     return 0
 
 
