@@ -58,7 +58,8 @@ def main() -> None:
     }
     for step in ("export", "convert"):
         r = results[step]
-        print(f"{step:<8} {r['wall_s']:7.1f} s  {r['lidar_pc_per_s']:8.0f} lidar_pc/s  peak RSS {r['peak_rss_mb']:6.0f} MB")
+        print(f"{step:<8} {r['wall_s']:7.1f} s  {r['lidar_pc_per_s']:8.0f} lidar_pc/s  "
+              f"peak RSS {r['peak_rss_mb']:6.0f} MB")
     print(f"{len(logs)} logs, {frames} lidar_pc, {results['export_bytes'] / 1e6:.0f} MB exported")
     document = {"benchmark": "bench_nuplan", "data": str(args.data), "content_hash": dataset.content_hash,
                 "machine": {"platform": platform.platform(), "cpus": os.cpu_count()}, "results": results}

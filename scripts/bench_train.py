@@ -26,11 +26,10 @@ import os
 import platform
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
-
-from dataclasses import replace
 
 from tiwm_bench.profiles import PROFILE_NAMES, get_profile
 from tiwm_bench.train import train_variant

@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-
 from factories import synthetic_nuplan_scenario, write_nuplan_root
 
 from tiwm_data.build import build_dataset

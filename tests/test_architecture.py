@@ -16,7 +16,8 @@ PACKAGES = ("tiwm_data", "tiwm_bench")
 
 #: Bottom first. A module belongs to the first layer with a prefix that names it or a package above it.
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("foundation", ("tiwm_data.errors", "tiwm_data.checks", "tiwm_data.constants", "tiwm_data.geometry", "tiwm_data.version",
+    ("foundation", ("tiwm_data.errors", "tiwm_data.checks", "tiwm_data.constants", "tiwm_data.geometry",
+                    "tiwm_data.version",
                     "tiwm_data.boxes", "tiwm_data.safe_paths", "tiwm_data.locking", "tiwm_data.schema",
                     "tiwm_data.writer", "tiwm_data.integrity", "tiwm_data.executors", "tiwm_data.raster_config",
                     "tiwm_data.console")),
@@ -131,7 +132,8 @@ def test_imports_point_down_the_layers() -> None:
 def test_the_check_catches_each_kind_of_violation(tmp_path: Path) -> None:
     files = {
         "tiwm_data/errors.py": "from tiwm_data.samples import SampleSpec\n",  # foundation -> samples
-        "tiwm_data/synthetic/log.py": "def f():\n    from tiwm_data.nuplan.maps import MapIndex\n",  # lazy, cross-source
+        # lazy, and one source importing another
+        "tiwm_data/synthetic/log.py": "def f():\n    from tiwm_data.nuplan.maps import MapIndex\n",
         "tiwm_data/dataset.py": "from tiwm_data import __version__\n",  # the package __init__
         "tiwm_bench/train.py": "from tiwm_bench.metrics import _check\n",  # a private name
         "tiwm_data/samples.py": "", "tiwm_data/nuplan/maps.py": "", "tiwm_data/__init__.py": "",

@@ -122,7 +122,8 @@ def _bad_files(trained: Path, marker: Path) -> dict[str, bytes]:
 
 
 BAD_CASES = ("foreign-object-zip", "foreign-object-bare-pickle", "random-bytes", "truncated-half", "truncated-tail",
-             "flipped-byte", "empty", "old-format-numpy-objects", "old-format-tag", "not-a-dict", "other-format", "missing-fields",
+             "flipped-byte", "empty", "old-format-numpy-objects", "old-format-tag", "not-a-dict", "other-format",
+             "missing-fields",
              "dtype-object")
 #: What the one-line message says per case (beside the file's path).
 EXPECTED = {

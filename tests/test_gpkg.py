@@ -179,7 +179,8 @@ def test_file_header_pragmas(written: Path) -> None:
     finally:
         connection.close()
     # magic, version 0, flags: little-endian + envelope indicator 1; srs_id; envelope minx, maxx, miny, maxy
-    assert blob[:4] == b"GP\x00\x03" and struct.unpack_from("<i4d", blob, 4) == (32611, X0_M, X0_M + 10, Y0_M, Y0_M + 10)
+    assert blob[:4] == b"GP\x00\x03"
+    assert struct.unpack_from("<i4d", blob, 4) == (32611, X0_M, X0_M + 10, Y0_M, Y0_M + 10)
 
 
 def test_rewrite_is_byte_identical(tmp_path: Path, written: Path) -> None:
@@ -304,7 +305,8 @@ def test_unknown_geometry_type_name_is_refused(tmp_path: Path, written: Path) ->
         (b"GP\x00\x0b" + struct.pack("<i", 32611), "invalid envelope indicator 5"),
         (b"GP\x00\x03" + struct.pack("<i", 32611) + b"\x00" * 8, "truncated or corrupt WKB"),
         (
-            b"GP\x00\x01" + struct.pack("<i", 32611) + shapely.to_wkb(shapely.from_wkt("GEOMETRYCOLLECTION (POINT (1 2))")),
+            b"GP\x00\x01" + struct.pack("<i", 32611)
+            + shapely.to_wkb(shapely.from_wkt("GEOMETRYCOLLECTION (POINT (1 2))")),
             "unsupported geometry type GEOMETRYCOLLECTION",
         ),
         (b"GP\x00\x01" + struct.pack("<i", 32611) + b"\x01\x03\x00\x00\x00\xff", "corrupt WKB geometry"),
@@ -360,7 +362,8 @@ def test_our_reader_reads_a_gdal_file(tmp_path: Path) -> None:
     )
     pyogrio.write_dataframe(frame, path, layer="lanes_polygons", driver="GPKG")
     lines = [LineString([(X0_M, Y0_M, 600.0), (X0_M + 1, Y0_M, 601.5)]), LineString([(0, 0, 0), (1, 1, 1)])]
-    pyogrio.write_dataframe(geopandas.GeoDataFrame({"n": [1, 2]}, geometry=lines, crs="EPSG:32611"), path, layer="lines")
+    pyogrio.write_dataframe(geopandas.GeoDataFrame({"n": [1, 2]}, geometry=lines, crs="EPSG:32611"), path,
+                            layer="lines")
     points = geopandas.GeoDataFrame(geometry=[Point(X0_M, Y0_M), Point(1, 2)], crs="EPSG:32611")
     pyogrio.write_dataframe(points, path, layer="points")  # GDAL writes points without an envelope
     meta = pandas.DataFrame({"key": ["projectedCoordSystem"], "value": ["epsg:32611"]})
@@ -370,7 +373,8 @@ def test_our_reader_reads_a_gdal_file(tmp_path: Path) -> None:
         assert [info.name for info in gpkg.layers()] == ["lanes_polygons", "lines", "points", "meta"]
         lanes = gpkg.read_layer("lanes_polygons")
         assert lanes.fids.tolist() == [1, 2, 3] and lanes.srs_id == 32611
-        assert lanes.columns == {"lane_fid": [5, None, 7], "speed_limit_mps": [1.5, None, 2.5], "name": ["x", None, "z"]}
+        assert lanes.columns == {"lane_fid": [5, None, 7], "speed_limit_mps": [1.5, None, 2.5],
+                                 "name": ["x", None, "z"]}
         _assert_same_geometries(lanes.geometries, polygons)
         z_lines = gpkg.read_layer("lines")
         assert z_lines.columns["n"].tolist() == [1, 2]

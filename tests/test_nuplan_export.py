@@ -165,7 +165,8 @@ def test_bad_log_and_map_from_the_command_line(export_dir: Path, tmp_path: Path,
     db_root.mkdir()
     broken = copy_with_sql(one, db_root / one.name, "DROP TABLE scenario_tag")
     argv = ["build", "--source", "nuplan", "--db-root", str(db_root), "--executor", "sequential", "--no-progress"]
-    code, _, err = run_cli(cli.main, capsys, *argv, "--map-root", str(export_dir / "maps"), "--out", str(tmp_path / "a"))
+    code, _, err = run_cli(cli.main, capsys, *argv, "--map-root", str(export_dir / "maps"),
+                           "--out", str(tmp_path / "a"))
     assert_one_line_error(code, err, "tiwm-data", f"{one.name}: not a nuPlan log database: table 'scenario_tag'")
 
     broken.write_bytes(one.read_bytes())
@@ -173,7 +174,8 @@ def test_bad_log_and_map_from_the_command_line(export_dir: Path, tmp_path: Path,
     shutil.copytree(export_dir / "maps", maps)
     (gpkg,) = list(maps.glob(f"{read_log(broken).map_name}/*/map.gpkg"))
     copy_with_sql(export_dir / "maps" / gpkg.relative_to(maps), gpkg,
-                  "UPDATE gpkg_geometry_columns SET geometry_type_name = 'CURVEPOLYGON' WHERE table_name = 'crosswalks'")
+                  "UPDATE gpkg_geometry_columns SET geometry_type_name = 'CURVEPOLYGON' "
+                  "WHERE table_name = 'crosswalks'")
     code, _, err = run_cli(cli.main, capsys, *argv, "--map-root", str(maps), "--out", str(tmp_path / "b"))
     assert_one_line_error(code, err, "tiwm-data", "map.gpkg: layer 'crosswalks'")
     assert "CURVEPOLYGON" in err and not (tmp_path / "b" / "manifest.json").exists()

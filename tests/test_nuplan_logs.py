@@ -159,7 +159,8 @@ def test_tilted_and_unwrapped_values_read_as_nuplan_reads_them(exported: list[Pa
 
 
 def test_a_map_version_with_the_file_suffix_names_the_same_map(exported: list[Path], tmp_path: Path) -> None:
-    suffixed = copy_with_sql(exported[0], tmp_path / "suffixed.db", "UPDATE log SET map_version = map_version || '.gpkg'")
+    suffixed = copy_with_sql(exported[0], tmp_path / "suffixed.db",
+                             "UPDATE log SET map_version = map_version || '.gpkg'")
     assert read_log(suffixed).map_name == read_log(exported[0]).map_name
 
 

@@ -13,12 +13,12 @@ import pytest
 import shapely
 from factories import copy_with_sql, placement_rotation_rad
 
+from tiwm_data.constants import MAP_MARGIN_M
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import ScenarioError, SourceError
 from tiwm_data.nuplan.gpkg import GeoPackage
 from tiwm_data.nuplan.maps import MapIndex, load_map_index, parse_projected_crs, read_map_features, write_map_gpkg
 from tiwm_data.scenario import MapFeature, Scenario
-from tiwm_data.constants import MAP_MARGIN_M
 
 NUPLAN_LAYERS = ("lanes_polygons", "lane_connectors", "gen_lane_connectors_scaled_width_polygons", "baseline_paths",
                  "intersections", "stop_polygons", "crosswalks", "lane_groups_polygons")
@@ -264,7 +264,8 @@ def test_read_errors_name_the_file_layer_and_column(good_map: Path, tmp_path: Pa
                      "DELETE FROM gpkg_geometry_columns WHERE table_name = 'crosswalks'")
     with pytest.raises(SourceError, match=r"no_layer\.gpkg: no layer 'crosswalks'"):
         MapIndex.open(no_layer)
-    no_column = copy_with_sql(good_map, tmp_path / "no_column.gpkg", "ALTER TABLE lanes_polygons DROP COLUMN lane_index")
+    no_column = copy_with_sql(good_map, tmp_path / "no_column.gpkg",
+                              "ALTER TABLE lanes_polygons DROP COLUMN lane_index")
     with pytest.raises(SourceError, match=r"no_column\.gpkg: layer 'lanes_polygons' has no column 'lane_index'"):
         MapIndex.open(no_column)
     curve = copy_with_sql(good_map, tmp_path / "curve.gpkg",
@@ -325,7 +326,8 @@ def _stored_in_lonlat(source: Path, target: Path, layers: tuple[str, ...] = NUPL
         for name in layers:
             layer = gpkg.read_layer(name, columns=[])
             for fid, geometry in zip(layer.fids, layer.geometries):
-                lonlat = shapely.transform(geometry, lambda xy: np.column_stack(to_lonlat.transform(xy[:, 0], xy[:, 1])))
+                lonlat = shapely.transform(
+                    geometry, lambda xy: np.column_stack(to_lonlat.transform(xy[:, 0], xy[:, 1])))
                 blob = b"GP" + bytes([0, 1]) + struct.pack("<i", 4326) + shapely.to_wkb(lonlat, byte_order=1)
                 statements.append(f"UPDATE {name} SET geom = X'{blob.hex()}' WHERE fid = {int(fid)}")
             statements.append(f"UPDATE gpkg_geometry_columns SET srs_id = 4326 WHERE table_name = '{name}'")

@@ -173,7 +173,8 @@ def test_pictures(dataset_dir: Path, tmp_path: Path) -> None:
     sid = open_dataset(dataset_dir).read_table("scenarios")["scenario_id"][0].as_py()
     frame_png, strip_png = tmp_path / "frame.png", tmp_path / "strip.png"
     assert main(["show", str(dataset_dir), "--scenario", sid, "--frame", "100", "--out", str(frame_png)]) == 0
-    assert main(["show", str(dataset_dir), "--scenario", sid, "--frame", "100", "--strip", "--out", str(strip_png)]) == 0
+    assert main(["show", str(dataset_dir), "--scenario", sid, "--frame", "100", "--strip",
+                 "--out", str(strip_png)]) == 0
     for png in (frame_png, strip_png):
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert main(["show", str(dataset_dir), "--scenario", sid, "--frame", "5", "--strip", "--out",

@@ -17,10 +17,9 @@ import torch
 from factories import assert_one_line_error, run_cli
 
 from tiwm_bench import cli, train
-from tiwm_bench.profiles import get_profile
-from tiwm_bench.variants import build_model
 from tiwm_bench.losses import TrajectoryLoss
 from tiwm_bench.metrics import MetricInputError
+from tiwm_bench.profiles import get_profile
 from tiwm_bench.train import (
     EPOCH_FIELDS,
     WALL_CLOCK_FIELDS,
@@ -30,6 +29,7 @@ from tiwm_bench.train import (
     read_metrics,
     train_variant,
 )
+from tiwm_bench.variants import build_model
 from tiwm_data.errors import ConfigError, OutputDirError
 from tiwm_data.locking import LOCK_FILE
 
@@ -80,7 +80,8 @@ def test_run_directory_layout(straight_run: Path, small_synth: Path) -> None:
     smoke = get_profile("smoke").train
     assert run["train_config"]["learning_rate"] == smoke.learning_rate and run["train_config"]["weight_decay"] == 1e-4
     assert run["train_config"]["warmup_fraction"] == smoke.warmup_fraction
-    assert run["train_config"]["intent_target"] == "ema" and run["train_config"]["intent_loss_reduction"] == "element_mse"
+    assert run["train_config"]["intent_target"] == "ema"
+    assert run["train_config"]["intent_loss_reduction"] == "element_mse"
     norm = run["normalization"]  # the training-split statistics the model normalizes with
     assert len(norm["target_mean_xy_m"]) == 6 and all(sx == sy > 0 for sx, sy in norm["target_std_xy_m"])
     assert run["dataset"]["path"] == str(small_synth) and len(run["dataset"]["content_hash"]) == 64

@@ -100,7 +100,8 @@ def trajectory_loss(trajectories: torch.Tensor, mode_logits: torch.Tensor, targe
     """
     _check_trajectories(trajectories, mode_logits, target_xy_m)
     if target_std_xy_m is not None and tuple(target_std_xy_m.shape) != tuple(target_xy_m.shape[1:]):
-        raise ValueError(f"target_std_xy_m: expected {tuple(target_xy_m.shape[1:])}, got {tuple(target_std_xy_m.shape)}")
+        raise ValueError(f"target_std_xy_m: expected {tuple(target_xy_m.shape[1:])}, "
+                         f"got {tuple(target_std_xy_m.shape)}")
 
     def smooth_l1(plan_xy_m: torch.Tensor) -> torch.Tensor:
         if target_std_xy_m is None:
@@ -170,5 +171,6 @@ def ego_motion_loss(predicted: torch.Tensor, target: torch.Tensor, weight: float
         ValueError: shapes differ.
     """
     if predicted.ndim != 2 or predicted.shape != target.shape:
-        raise ValueError(f"predicted {tuple(predicted.shape)} and target {tuple(target.shape)}: expected the same (B, E)")
+        raise ValueError(f"predicted {tuple(predicted.shape)} and target {tuple(target.shape)}: "
+                         "expected the same (B, E)")
     return weight * (predicted - target.detach()).square().mean()

@@ -47,8 +47,15 @@ from torch.nn import functional as F
 from tiwm_bench.checkpoint import checkpoint_bytes, load_plain_file, plain_state
 from tiwm_bench.metrics import MetricInputError, evaluate_planning
 from tiwm_bench.model import history_features
-from tiwm_bench.run_dir import METRICS_FILE, RUN_FILE, OwnedWrites, owned_output_dir, plan_run_dir, read_metrics, \
-    write_metrics
+from tiwm_bench.run_dir import (
+    METRICS_FILE,
+    RUN_FILE,
+    OwnedWrites,
+    owned_output_dir,
+    plan_run_dir,
+    read_metrics,
+    write_metrics,
+)
 from tiwm_bench.seeding import deterministic, epoch_seed
 from tiwm_bench.train import TrainingError
 from tiwm_data.dataset import open_dataset

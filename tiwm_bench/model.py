@@ -49,7 +49,6 @@ from tiwm_bench.resnet import ResNetEncoder
 from tiwm_data.checks import is_int, is_number
 from tiwm_data.errors import ConfigError
 
-
 #: Mode-weight heads (see `ModelConfig.mode_head`).
 MODE_HEADS: tuple[str, ...] = ("pooled", "query")
 

@@ -63,7 +63,8 @@ from tiwm_data.writer import atomic_write_bytes, atomic_write_json
 
 __all__ = [
     "COLLISION_KEYS", "METRIC_KEYS_M", "PAPER_CLAIMS", "REPORT_FILES", "SIGNIFICANCE_REFERENCES", "PlannerRecord",
-    "collect", "collect_run", "default_table2_epochs", "figure2", "figure3", "mode_table", "select_long_run", "summary_lines",
+    "collect", "collect_run", "default_table2_epochs", "figure2", "figure3", "mode_table", "select_long_run",
+    "summary_lines",
     "significance_tables", "speed_table", "stamp", "table1", "table2", "write_report",
 ]
 
@@ -843,7 +844,8 @@ def _bands_md_body(doc: dict[str, Any]) -> list[str]:
     if first is None:
         return [f"*{doc['caption']}* No planner has per-sample files.", ""]
     header = ["Planner", "Seeds"] + [
-        f"{band['low_mps']:g}–{band['high_mps']:g} m/s" if band["high_mps"] is not None else f"≥ {band['low_mps']:g} m/s"
+        f"{band['low_mps']:g}–{band['high_mps']:g} m/s" if band["high_mps"] is not None
+        else f"≥ {band['low_mps']:g} m/s"
         for band in first]
     body = []
     for r in doc["rows"]:
@@ -1033,7 +1035,8 @@ def figure2(records: Sequence[PlannerRecord], path: str | Path) -> Path:
             name = group[0].table_label + (f" ({len(group)} seeds)" if len(group) > 1 else "")
             last = max(last, _plot_series(ade_ax, group, "val_ade_m", name, color, style))
             _plot_series(loss_ax, group, "train_loss", name, color, style)
-        for index, group in enumerate(g for g in _groups(records) if g[0].kind != "tiwm" and g[0].planner not in curves):
+        references = (g for g in _groups(records) if g[0].kind != "tiwm" and g[0].planner not in curves)
+        for index, group in enumerate(references):
             ade = _aggregate([_mean_std((r.document or {}).get("metrics", {}).get("ade_m")) for r in group])
             if ade is not None and group[0].planner != "stationary":  # far above the others: it would squash them
                 ade_ax.axhline(ade["mean"], linestyle=("--", ":", "-.")[index % 3],

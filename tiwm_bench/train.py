@@ -74,8 +74,15 @@ from tiwm_bench.losses import ego_motion_loss, intent_loss, trajectory_loss
 from tiwm_bench.metrics import MetricInputError, evaluate_planning, per_mode_l2_m
 from tiwm_bench.model import TIWM, history_features, prepare_rasters
 from tiwm_bench.profiles import Profile, TrainConfig, get_profile
-from tiwm_bench.run_dir import METRICS_FILE, RUN_FILE, OwnedWrites, owned_output_dir, plan_run_dir, read_metrics, \
-    write_metrics
+from tiwm_bench.run_dir import (
+    METRICS_FILE,
+    RUN_FILE,
+    OwnedWrites,
+    owned_output_dir,
+    plan_run_dir,
+    read_metrics,
+    write_metrics,
+)
 from tiwm_bench.seeding import deterministic, epoch_seed, seed_everything
 from tiwm_bench.variants import VariantSpec, build_model, get_variant, variant_model_config
 from tiwm_data.checks import is_int

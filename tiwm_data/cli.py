@@ -101,7 +101,12 @@ def _cmd_raster(args: argparse.Namespace) -> int:
 
 
 def _cmd_show(args: argparse.Namespace) -> int:
-    from tiwm_data.show import find_scenario, render_frame, render_sample_strip, save_png  # matplotlib: only here, render_frame, render_sample_strip, save_png
+    from tiwm_data.show import (  # matplotlib: only here, render_frame, render_sample_strip, save_png
+        find_scenario,
+        render_frame,
+        render_sample_strip,
+        save_png,
+    )
 
     scenario = find_scenario(open_dataset(args.dir), args.scenario)
     config = _raster_config(args)

@@ -125,7 +125,8 @@ def packed_frames(blobs: list[bytes], shape: tuple[int, ...]) -> np.ndarray:
 
 
 def _part_metadata(config: RasterConfig, frame_shape: tuple[int, ...], frame_dtype: str) -> dict[bytes, bytes]:
-    return {b"tiwm.raster_cache_version": CACHE_VERSION.encode(), b"tiwm.raster_config_hash": config.config_hash().encode(),
+    return {b"tiwm.raster_cache_version": CACHE_VERSION.encode(),
+            b"tiwm.raster_config_hash": config.config_hash().encode(),
             b"tiwm.frame_shape": ",".join(map(str, frame_shape)).encode(), b"tiwm.frame_dtype": frame_dtype.encode(),
             b"tiwm.encoding": encoding_for(config).encode()}
 

@@ -130,7 +130,8 @@ def future_frame_indices(anchor: int | np.ndarray, spec: SampleSpec = SampleSpec
 
     int64 (future_steps,) for one anchor, (num_anchors, future_steps) for an array of anchors.
     """
-    return np.asarray(anchor, dtype=np.int64)[..., None] + np.arange(1, spec.future_steps + 1, dtype=np.int64) * spec.step_frames
+    offsets = np.arange(1, spec.future_steps + 1, dtype=np.int64) * spec.step_frames
+    return np.asarray(anchor, dtype=np.int64)[..., None] + offsets
 
 
 def future_poses_in_ego_frame_batch(

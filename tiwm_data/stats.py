@@ -32,7 +32,6 @@ from tiwm_data.errors import ConfigError, ScenarioError
 from tiwm_data.samples import SampleSpec, future_poses_in_ego_frame_batch, sample_anchor_frames
 from tiwm_data.scenario import AgentTracks, EgoTrack, MapFeature, Scenario
 
-
 #: Percentiles reported for speeds and for acceleration-like quantities.
 SPEED_PERCENTILES: tuple[float, ...] = (5.0, 25.0, 50.0, 75.0, 95.0)
 TAIL_PERCENTILES: tuple[float, ...] = (1.0, 5.0, 50.0, 95.0, 99.0)

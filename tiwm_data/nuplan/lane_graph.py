@@ -57,7 +57,8 @@ class RoadblockConnector:
     intersection: int | None
 
 
-def roadblock_connectors(lanes: Sequence[MapFeature], connectors: Sequence[MapFeature]) -> dict[int, RoadblockConnector]:
+def roadblock_connectors(lanes: Sequence[MapFeature],
+                         connectors: Sequence[MapFeature]) -> dict[int, RoadblockConnector]:
     """{roadblock connector fid: RoadblockConnector} of `connectors` grouped by roadblock_id. Each end (and the
     intersection) comes from the first connector of the group (by the order given) that has it in the map: all of a
     group join the same two roadblocks."""

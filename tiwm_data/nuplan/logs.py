@@ -38,11 +38,11 @@ import numpy as np
 
 from tiwm_data.constants import AGENT_CATEGORIES
 from tiwm_data.errors import SourceError
+from tiwm_data.geometry import wrap_angle_rad
 from tiwm_data.nuplan.db_schema import TOKEN_BYTES, check_schema, check_values, create_tables
 from tiwm_data.nuplan.lane_graph import route_roadblock_ids
 from tiwm_data.nuplan.sqlite_ro import READ_ERRORS, connect_read_only
 from tiwm_data.safe_paths import check_name
-from tiwm_data.geometry import wrap_angle_rad
 from tiwm_data.scenario import AgentTracks, EgoTrack, Scenario, TrafficLights
 from tiwm_data.writer import atomic_sqlite_file
 

@@ -79,8 +79,8 @@ field survives a round trip exactly). fids are `int(feature_id)`; ids must be ca
     the baseline path starts and ends, each side in the driving direction (`lane_graph.lane_boundaries`).
 
 A field a layer does not store (e.g. a LANE with a turn_type) is refused on write rather than dropped; the derived
-layers are written for the devkit and not read back. Polygons are written with their exterior ring as given and come back
-without the repeated closing vertex; holes in a read polygon are dropped (MapFeature keeps the exterior only).
+layers are written for the devkit and not read back. Polygons are written with their exterior ring as given and come
+back without the repeated closing vertex; holes in a read polygon are dropped (MapFeature keeps the exterior only).
 
 Reading a real nuPlan map: every layer is reprojected from the CRS the GeoPackage records for it
 (gpkg_geometry_columns.srs_id, resolved through gpkg_spatial_ref_sys as GDAL does) to meta's projectedCoordSystem,
@@ -331,7 +331,8 @@ def write_map_gpkg(path: str | os.PathLike[str], features: Iterable[MapFeature],
                   [_polygon(f) for f in conns]),
         LayerSpec(BOUNDARIES, "LINESTRING", {}, list(range(1, len(boundary_lines) + 1)), {}, boundary_lines),
         LayerSpec("baseline_paths", "LINESTRING", {"lane_fid": "INTEGER", "lane_connector_fid": "INTEGER"},
-                  ids(paths), {"lane_fid": link(paths, "lane_id"), "lane_connector_fid": link(paths, "lane_connector_id")},
+                  ids(paths),
+                  {"lane_fid": link(paths, "lane_id"), "lane_connector_fid": link(paths, "lane_connector_id")},
                   [shapely.LineString(f.coords_world_m) for f in paths]),
         LayerSpec("intersections", "POLYGON", {"tiwm_intersection_type": "TEXT", "tiwm_has_traffic_light": "INTEGER"},
                   ids(intersections),

@@ -169,7 +169,8 @@ def scenario_from_window(log: LogContents, window: Window, map_index: MapIndex, 
     meta = ScenarioMeta(
         scenario_id=log.lidar_pc_tokens[window.tag_frame], source="nuplan", log_name=log.logfile, location=log.location,
         map_name=log.map_name, map_version=map_version, start_timestamp_us=int(ego.timestamp_us[0]),
-        end_timestamp_us=int(ego.timestamp_us[-1]), num_frames=len(ego), frame_interval_us=frame_interval_us(log.ego.timestamp_us),
+        end_timestamp_us=int(ego.timestamp_us[-1]), num_frames=len(ego),
+        frame_interval_us=frame_interval_us(log.ego.timestamp_us),
         scenario_type=window.scenario_type, tags=tags, split=split,
     )
     features = map_index.features_near(ego.x_world_m, ego.y_world_m, spec.map_margin_m, frame_rotation_rad)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 
 
-
 def unit(heading_rad: float) -> np.ndarray:
     return np.array([np.cos(heading_rad), np.sin(heading_rad)])
 

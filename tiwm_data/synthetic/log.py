@@ -14,8 +14,16 @@ import shapely
 
 from tiwm_data.constants import FRAME_INTERVAL_US, MAP_MARGIN_M
 from tiwm_data.errors import ConfigError
-from tiwm_data.scenario import AgentTracks, EgoTrack, MapFeature, Scenario, ScenarioMeta, TrafficLights, with_linked_lanes
 from tiwm_data.geometry import wrap_angle_rad
+from tiwm_data.scenario import (
+    AgentTracks,
+    EgoTrack,
+    MapFeature,
+    Scenario,
+    ScenarioMeta,
+    TrafficLights,
+    with_linked_lanes,
+)
 from tiwm_data.synthetic.config import SyntheticConfig
 from tiwm_data.synthetic.network import Network, build_network
 from tiwm_data.synthetic.signals import STATUS_NAMES
@@ -213,8 +221,9 @@ def _map_features(network: Network, sim: Simulation, place: _Placement) -> list[
         poly = seg.polygon
         ring = np.asarray(poly.exterior.coords)[:-1]
         if seg.kind == "lane":
-            out.append((poly, MapFeature(seg.feature_id, "LANE", place.coords(ring), roadblock_id=rbs[seg.roadblock].feature_id,
-                                         lane_index=seg.lane_index, speed_limit_mps=seg.speed_limit_mps)))
+            out.append((poly, MapFeature(seg.feature_id, "LANE", place.coords(ring),
+                                         roadblock_id=rbs[seg.roadblock].feature_id, lane_index=seg.lane_index,
+                                         speed_limit_mps=seg.speed_limit_mps)))
         else:
             upstream, downstream = network.segments[seg.from_lane], network.segments[seg.to_lane]
             group = network.connector_groups[(seg.junction, upstream.roadblock, downstream.roadblock)]
@@ -263,7 +272,8 @@ def _scenario(config: SyntheticConfig, log_index: int, index: int, vid: int, f0:
     sig = _signals(table, rec, network, vid, f0, f0 + window)
     scenario_type, tags = scenario_type_and_tags(tag_frames(sig))
     # map features near the ego path
-    box = shapely.box(ex.min() - MAP_MARGIN_M, ey.min() - MAP_MARGIN_M, ex.max() + MAP_MARGIN_M, ey.max() + MAP_MARGIN_M)
+    box = shapely.box(ex.min() - MAP_MARGIN_M, ey.min() - MAP_MARGIN_M,
+                      ex.max() + MAP_MARGIN_M, ey.max() + MAP_MARGIN_M)
     near = {(f.layer, f.feature_id) for geom, f in features if geom.intersects(box)}
     # a lane and its baseline path travel together, as in nuPlan's map (one may reach the box alone)
     chosen = with_linked_lanes([f for _, f in features], near)
@@ -320,12 +330,14 @@ def _agents(table: _Table, rec: Recording, network: Network, ego_vid: int, f0: i
                       arr[idx, 3], arr[idx, 4], np.zeros(len(idx))))
     frame, oid, cat, x, y, h, length, width, speed = (np.concatenate(col) for col in zip(*parts))
     near = np.hypot(x - ex[frame], y - ey[frame]) <= AGENT_RADIUS_M
-    frame, oid, cat, x, y, h, length, width, speed = (col[near] for col in (frame, oid, cat, x, y, h, length, width, speed))
+    frame, oid, cat, x, y, h, length, width, speed = (
+        col[near] for col in (frame, oid, cat, x, y, h, length, width, speed))
     tokens = np.array([f"{token_base + int(o):016x}" for o in oid], object)
     order = np.lexsort((tokens.astype(str), frame))
     wx, wy = place.xy(x[order], y[order])
     wh = place.heading(h[order])
     speed = speed[order]
-    return AgentTracks(frame[order].astype(np.int32), tokens[order], np.array(["vehicle", "pedestrian"], object)[cat[order]],
-                       wx, wy, wh, np.round(length[order], 6), np.round(width[order], 6),
+    categories = np.array(["vehicle", "pedestrian"], object)[cat[order]]
+    return AgentTracks(frame[order].astype(np.int32), tokens[order], categories, wx, wy, wh,
+                       np.round(length[order], 6), np.round(width[order], 6),
                        np.round(speed * np.cos(wh), 6), np.round(speed * np.sin(wh), 6))

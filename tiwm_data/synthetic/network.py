@@ -21,12 +21,11 @@ from shapely.geometry import LineString, Point, Polygon
 
 from tiwm_data.boxes import box_corners
 from tiwm_data.geometry import wrap_angle_rad
-
 from tiwm_data.synthetic.geometry import (
     arc_lengths,
+    cubic_bezier,
     curvature,
     hermite,
-    cubic_bezier,
     offset,
     point_at,
     resample,
@@ -484,7 +483,8 @@ def _road_cross_section(ref: np.ndarray, s_m: float, half_width_m: float) -> tup
     return p + half_width_m * n, p - half_width_m * n
 
 
-def _crosswalk_polygon(ref: np.ndarray, s0: float, s1: float, half_width_m: float) -> tuple[Polygon, np.ndarray, np.ndarray]:
+def _crosswalk_polygon(ref: np.ndarray, s0: float, s1: float,
+                       half_width_m: float) -> tuple[Polygon, np.ndarray, np.ndarray]:
     l0, r0 = _road_cross_section(ref, s0, half_width_m + 0.5)
     l1, r1 = _road_cross_section(ref, s1, half_width_m + 0.5)
     return Polygon([l0, l1, r1, r0]), (l0 + l1) / 2.0, (r0 + r1) / 2.0

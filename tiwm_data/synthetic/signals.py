@@ -113,5 +113,6 @@ def build_program(junction: Junction, network: Network, rng: np.random.Generator
             rows.append(np.full(len(conns), RED, np.int8))
             walk.append(can_walk)
             t += duration
-    lefts = frozenset(int(c) for c in conns if network.segments[int(c)].turn_type == "LEFT") if permissive else frozenset()
+    lefts = (frozenset(int(c) for c in conns if network.segments[int(c)].turn_type == "LEFT") if permissive
+             else frozenset())
     return SignalProgram(conns, np.array(starts), np.stack(rows), np.array(walk), t, float(rng.uniform(0.0, t)), lefts)

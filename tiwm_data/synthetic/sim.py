@@ -202,7 +202,8 @@ class Simulation:
             self.L[k], self.W[k], self.rear[k] = PACIFICA.length_m, PACIFICA.width_m, PACIFICA.rear_axle_to_rear_m
             self.wb[k] = PACIFICA.wheelbase_m
             self.v0f[k], self.T[k], self.s0[k] = rng.uniform(0.85, 1.1), rng.uniform(1.2, 1.8), rng.uniform(1.5, 2.5)
-            self.amax[k], self.bcomf[k], self.alat[k] = rng.uniform(1.2, 1.8), rng.uniform(1.5, 2.2), rng.uniform(1.8, 2.6)
+            self.amax[k], self.bcomf[k], self.alat[k] = (rng.uniform(1.2, 1.8), rng.uniform(1.5, 2.2),
+                                                         rng.uniform(1.8, 2.6))
         else:
             kind = rng.choice(3, p=[0.55, 0.37, 0.08])
             if kind == 2 and seg not in self.straight_corridors:
@@ -212,7 +213,8 @@ class Simulation:
                              (rng.uniform(8.5, 12.0), rng.uniform(2.5, 2.6))][kind]
             self.L[k], self.W[k], self.rear[k], self.wb[k] = length, width, 0.22 * length, 0.6 * length
             self.v0f[k], self.T[k], self.s0[k] = rng.uniform(0.8, 1.15), rng.uniform(1.0, 2.0), rng.uniform(1.5, 3.0)
-            self.amax[k], self.bcomf[k], self.alat[k] = rng.uniform(1.2, 2.2), rng.uniform(1.5, 3.0), rng.uniform(2.0, 3.0)
+            self.amax[k], self.bcomf[k], self.alat[k] = (rng.uniform(1.2, 2.2), rng.uniform(1.5, 3.0),
+                                                         rng.uniform(2.0, 3.0))
         self.gap[k], self.lead[k], self.a_cap[k] = np.inf, -1, np.inf
         self.lc[k], self.lc_hold[k], self.d[k], self.dd[k] = False, 0.0, 0.0, 0.0
         self.brake_until[k], self.stop_time[k], self.stopped_ok[k], self.yellow[k] = -1.0, 0.0, False, -1
@@ -356,7 +358,8 @@ class Simulation:
             nxt = nseg.to_lane if nseg.kind == "connector" else -1
         return path
 
-    def _leader(self, k: int, path: list[tuple[int, float]], occ: dict[int, list[tuple[float, int]]]) -> tuple[int, float]:
+    def _leader(self, k: int, path: list[tuple[int, float]],
+                occ: dict[int, list[tuple[float, int]]]) -> tuple[int, float]:
         s_self = self.s[k] if not self.lc[k] or path[0][0] == self.seg[k] else self._mapped_s(k, path[0][0])
         front = self.L[k] - self.rear[k]
         for seg, start in path:
@@ -551,7 +554,8 @@ class Simulation:
         s_star = self.s0[k] + max(0.0, v * self.T[k] + v * (v - v_lead) / (2 * np.sqrt(self.amax[k] * self.bcomf[k])))
         return free - self.amax[k] * (s_star / max(gap, 0.2)) ** 2
 
-    def _neighbour_state(self, k: int, target: int, occ: dict[int, list[tuple[float, int]]]) -> tuple[int, float, int, float]:
+    def _neighbour_state(self, k: int, target: int,
+                         occ: dict[int, list[tuple[float, int]]]) -> tuple[int, float, int, float]:
         """Leader and follower of vehicle k if it were on lane `target`: (lead, gap, follower, gap)."""
         s_here = self._mapped_s(k, target)
         front, rear = self.L[k] - self.rear[k], self.rear[k]
@@ -602,7 +606,8 @@ class Simulation:
                 continue
             self_new = self._idm(k, lead_gap, self.v[lead] if lead >= 0 else 0.0)
             self_old = self._idm(k, self.gap[k], self.v[self.lead[k]] if self.lead[k] >= 0 else 0.0)
-            fol_old = self._idm(fol, self.gap[fol], self.v[self.lead[fol]] if self.lead[fol] >= 0 else 0.0) if fol >= 0 else 0.0
+            fol_old = (self._idm(fol, self.gap[fol], self.v[self.lead[fol]] if self.lead[fol] >= 0 else 0.0)
+                       if fol >= 0 else 0.0)
             politeness = 0.25
             gain = self_new - self_old + politeness * (fol_new - fol_old)
             if gain > self.behaviour.lane_change_threshold_mps2:
@@ -623,8 +628,9 @@ class Simulation:
                 a, b = (c.end_a, c.end_b) if end == 0 else (c.end_b, c.end_a)
                 waiting = sum(1 for p in self.peds if p.crosswalk == cw and not p.crossing)
                 if waiting < 4:
-                    self.peds.append(Pedestrian(self.next_pid, cw, a.copy(), b.copy(), float(self.rng.uniform(1.1, 1.6)),
-                                                float(self.rng.uniform(0.5, 0.8)), float(self.rng.uniform(-1.0, 1.0))))
+                    self.peds.append(Pedestrian(self.next_pid, cw, a.copy(), b.copy(),
+                                                float(self.rng.uniform(1.1, 1.6)), float(self.rng.uniform(0.5, 0.8)),
+                                                float(self.rng.uniform(-1.0, 1.0))))
                     self.next_pid += 1
                 self.ped_next[(cw, end)] = t + float(self.rng.exponential(1.0 / self.behaviour.pedestrian_rate_per_s))
         busy = np.zeros(len(net.crosswalks), bool)
@@ -680,7 +686,8 @@ class Simulation:
         v_new = np.maximum(v + a * DT_S, 0.0)
         ds = 0.5 * (v + v_new) * DT_S
         # never pass the leader or a stop obstacle
-        ds_lead = np.where(has_lead, 0.5 * (v_lead + np.maximum(v_lead + self.a[np.maximum(lead, 0)] * DT_S, 0.0)) * DT_S, 0.0)
+        v_lead_next = np.maximum(v_lead + self.a[np.maximum(lead, 0)] * DT_S, 0.0)
+        ds_lead = np.where(has_lead, 0.5 * (v_lead + v_lead_next) * DT_S, 0.0)
         room = np.where(finite, np.maximum(gap + ds_lead - 0.3 * has_lead, 0.0), np.inf)
         clamp = ds > room
         ds = np.where(clamp, room, ds)
