@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Subset
 
+from tiwm_bench.diagnostics import ridge_fit
 from tiwm_bench.eval_run import load_tiwm_model
 from tiwm_bench.inference import LoaderPredictions, predict_loader
 from tiwm_bench.report import SPEED_BAND_EDGES_MPS
@@ -54,15 +55,6 @@ def mean_speed_mps(xy_m: np.ndarray) -> np.ndarray:
     """(..., T, 2) waypoints from the origin -> (...) path length over the horizon / HORIZON_S."""
     start = np.zeros_like(xy_m[..., :1, :])
     return np.linalg.norm(np.diff(np.concatenate([start, xy_m], axis=-2), axis=-2), axis=-1).sum(-1) / HORIZON_S
-
-
-def ridge_fit(features: np.ndarray, target: np.ndarray, alpha: float):
-    """A ridge regression on z-scored features (intercept unpenalised) -> predict(features)."""
-    mean, std = features.mean(axis=0), features.std(axis=0)
-    std[std < 1e-12] = 1.0
-    z = (features - mean) / std
-    weights = np.linalg.solve(z.T @ z + alpha * np.eye(z.shape[1]), z.T @ (target - target.mean()))
-    return lambda x: target.mean() + ((x - mean) / std) @ weights
 
 
 def main() -> None:

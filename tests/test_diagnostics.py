@@ -14,6 +14,7 @@ from tiwm_bench.diagnostics import (
     ego_speed_mps,
     map_registration_costs,
     mean_pairwise_cosine,
+    ridge_fit,
     ridge_probe_r2,
 )
 from tiwm_bench.intent_target import IntentTarget
@@ -157,3 +158,12 @@ def test_map_registration_is_flat_where_the_map_looks_the_same() -> None:
     previous, current = _map_frames(6.0, stop_line=False)
     costs = map_registration_costs(previous, current, np.array([-6.0, 0.0, 0.0]), pixel_from_ego(RasterConfig()), 128)
     assert np.all(costs == 0.0)  # a straight strip: every travel matches
+
+
+def test_ridge_fit_recovers_a_linear_target_and_shrinks_with_alpha() -> None:
+    x = np.array([[0.0, 1.0], [1.0, 0.0], [2.0, 1.0], [3.0, 0.0], [4.0, 1.0]])
+    y = 3.0 * x[:, 0] - 2.0 * x[:, 1] + 1.0
+    query = np.array([[5.0, 0.0], [0.5, 0.5]])
+    np.testing.assert_allclose(ridge_fit(x, y, alpha=0.0)(query), [16.0, 1.5], atol=1e-9)
+    shrunk = ridge_fit(x, y, alpha=1e9)(query)  # all weight penalized away: the mean of y
+    np.testing.assert_allclose(shrunk, [y.mean(), y.mean()], atol=1e-6)

@@ -2,6 +2,7 @@
 
     effective_rank(features)             (S, D) -> exp(entropy of the normalized singular values)
     mean_pairwise_cosine(features)       (S, D) -> mean cosine between different samples
+    ridge_fit(features, y, alpha)        a linear read-out of y from the features -> predict()
     ridge_probe_r2(features, y, groups)  how much of y a linear read-out of the features explains
     ego_speed_mps(history_poses, step_s) (S, H, 3) -> speed over the last history step
     map_registration_costs(...)          how well two frames' map agrees for each travel distance
@@ -13,13 +14,14 @@ a tokenizer that does not see the ego's speed has a speed-probe R² near 0.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Final
 
 import cv2
 import numpy as np
 
 __all__ = ["TRAVEL_GRID_M", "effective_rank", "ego_speed_mps", "map_registration_costs", "mean_pairwise_cosine",
-           "ridge_probe_r2"]
+           "ridge_fit", "ridge_probe_r2"]
 
 #: Travel distances (m) between two frames 0.5 s apart that `map_registration_costs` tries: 0 … 24 m/s.
 TRAVEL_GRID_M: Final[np.ndarray] = np.arange(0.0, 12.0 + 1e-9, 0.25)
@@ -59,6 +61,21 @@ def mean_pairwise_cosine(features: np.ndarray) -> float:
     return float(off_diagonal / (s * (s - 1)))
 
 
+def ridge_fit(features: np.ndarray, target: np.ndarray, alpha: float = 1.0) -> Callable[[np.ndarray], np.ndarray]:
+    """A ridge regression from z-scored (S, D) features to (S,) `target` (the intercept is not penalized).
+
+    Returns:
+        predict: (S', D) features -> (S',) predictions, z-scored with the fitting features' statistics.
+    """
+    x, y = _matrix(features), np.asarray(target, dtype=np.float64).reshape(-1)
+    mean, std = x.mean(axis=0), x.std(axis=0)
+    std[std < 1e-12] = 1.0
+    z = (x - mean) / std
+    y_mean = y.mean()
+    weights = np.linalg.solve(z.T @ z + alpha * np.eye(z.shape[1]), z.T @ (y - y_mean))
+    return lambda rows: y_mean + ((np.asarray(rows, dtype=np.float64) - mean) / std) @ weights
+
+
 def ridge_probe_r2(features: np.ndarray, target: np.ndarray, groups: np.ndarray, alpha: float = 1.0) -> float:
     """Held-out R² of a ridge regression from z-scored features to `target`.
 
@@ -81,13 +98,7 @@ def ridge_probe_r2(features: np.ndarray, target: np.ndarray, groups: np.ndarray,
     if unique.size < 2:
         raise ValueError("groups: need at least two groups to hold one half out")
     fit = inverse % 2 == 0
-    mean, std = x[fit].mean(axis=0), x[fit].std(axis=0)
-    std[std < 1e-12] = 1.0
-    z_fit, z_test = (x[fit] - mean) / std, (x[~fit] - mean) / std
-    y_mean = y[fit].mean()
-    gram = z_fit.T @ z_fit + alpha * np.eye(z_fit.shape[1])
-    weights = np.linalg.solve(gram, z_fit.T @ (y[fit] - y_mean))
-    residual = y[~fit] - (y_mean + z_test @ weights)
+    residual = y[~fit] - ridge_fit(x[fit], y[fit], alpha)(x[~fit])
     total = ((y[~fit] - y[~fit].mean()) ** 2).sum()
     if total <= 0:
         return float("nan")
