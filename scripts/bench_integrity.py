@@ -40,7 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from tiwm_data.build import build_dataset  # noqa: E402
 from tiwm_data.dataset import open_dataset  # noqa: E402
-from tiwm_data.raster_cache import validate_raster_caches  # noqa: E402
+from tiwm_data.raster.cache import validate_raster_caches  # noqa: E402
 from tiwm_data.schema import TABLE_NAMES  # noqa: E402
 from tiwm_data.synthetic.config import SyntheticConfig  # noqa: E402
 from tiwm_data.synthetic.source import SyntheticSource  # noqa: E402

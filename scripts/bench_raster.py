@@ -33,9 +33,9 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from tiwm_data.dataset import open_dataset  # noqa: E402
-from tiwm_data.raster import ScenarioRasterizer  # noqa: E402
-from tiwm_data.raster_cache import build_raster_cache, cache_path  # noqa: E402
-from tiwm_data.raster_config import RasterConfig  # noqa: E402
+from tiwm_data.raster.cache import build_raster_cache, cache_path  # noqa: E402
+from tiwm_data.raster.config import RasterConfig  # noqa: E402
+from tiwm_data.raster.rasterize import ScenarioRasterizer  # noqa: E402
 from tiwm_data.scenario import Scenario  # noqa: E402
 
 

@@ -35,7 +35,7 @@ from tiwm_bench.diagnostics import TRAVEL_GRID_M, map_registration_costs
 from tiwm_bench.metrics import l2_at_horizons_m, per_step_l2_m
 from tiwm_bench.report import SPEED_BAND_EDGES_MPS
 from tiwm_data.loaders import RasterSampleDataset
-from tiwm_data.raster import pixel_from_ego
+from tiwm_data.raster.rasterize import pixel_from_ego
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from split_fast_samples import view_group  # noqa: E402  (a sibling script, not a package)

@@ -8,8 +8,8 @@ import pytest
 from factories import synthetic_nuplan_scenario, write_nuplan_root
 
 from tiwm_data.build import build_dataset
-from tiwm_data.raster import RasterConfig
-from tiwm_data.raster_cache import build_raster_cache
+from tiwm_data.raster.cache import build_raster_cache
+from tiwm_data.raster.rasterize import RasterConfig
 from tiwm_data.scenario import Scenario
 from tiwm_data.synthetic.config import SyntheticConfig
 from tiwm_data.synthetic.source import SyntheticSource

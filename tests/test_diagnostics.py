@@ -21,8 +21,8 @@ from tiwm_bench.intent_target import IntentTarget
 from tiwm_bench.profiles import get_profile
 from tiwm_bench.train import lr_factor, strided_indices
 from tiwm_bench.variants import build_model
-from tiwm_data.raster import pixel_from_ego
-from tiwm_data.raster_config import RasterConfig
+from tiwm_data.raster.config import RasterConfig
+from tiwm_data.raster.rasterize import pixel_from_ego
 
 
 def test_effective_rank_closed_forms() -> None:

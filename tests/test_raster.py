@@ -28,8 +28,8 @@ from scipy.spatial.transform import Rotation
 from tiwm_data.constants import FRAME_INTERVAL_US, PACIFICA
 from tiwm_data.errors import ConfigError
 from tiwm_data.geometry import ego_from_world
-from tiwm_data.raster import ScenarioRasterizer, pixel_from_ego, rasterize_frame
-from tiwm_data.raster_config import NUPLAN4_CHANNELS, TIWM6_CHANNELS, RasterConfig
+from tiwm_data.raster.config import NUPLAN4_CHANNELS, TIWM6_CHANNELS, RasterConfig
+from tiwm_data.raster.rasterize import ScenarioRasterizer, pixel_from_ego, rasterize_frame
 from tiwm_data.scenario import AgentTracks, EgoTrack, MapFeature, Scenario, ScenarioMeta
 
 TIWM6 = RasterConfig()

@@ -14,8 +14,7 @@ from tiwm_data.build import build_dataset
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import ConfigError, DatasetError, OutputDirError
 from tiwm_data.loaders import RasterSampleDataset
-from tiwm_data.raster import RasterConfig
-from tiwm_data.raster_cache import (
+from tiwm_data.raster.cache import (
     build_raster_cache,
     cache_path,
     cached_frames,
@@ -23,6 +22,7 @@ from tiwm_data.raster_cache import (
     encode_frame,
     open_raster_cache,
 )
+from tiwm_data.raster.rasterize import RasterConfig
 from tiwm_data.synthetic.config import SyntheticConfig
 from tiwm_data.synthetic.source import SyntheticSource
 from tiwm_data.validate import validate_dataset

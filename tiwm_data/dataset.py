@@ -4,7 +4,7 @@ Layout:
     DIR/manifest.json                      written last; its presence means "complete"
     DIR/<table>/part-NNNNN.parquet         one file per table and source part
     DIR/_build/                            only while a build is in progress (see build.py)
-    DIR/rasters/<layout>-<config hash>/    raster caches (see raster_cache.py)
+    DIR/rasters/<layout>-<config hash>/    raster caches (see raster/cache.py)
     DIR/.tiwm-lock                         the lock of the command writing into DIR (see locking.py)
 
 Part k of every table holds the rows of the same scenarios (those of source part k). The manifest
@@ -31,7 +31,7 @@ import pyarrow as pa
 
 from tiwm_data.errors import DatasetError
 from tiwm_data.integrity import read_parquet, size_problem, verify_file
-from tiwm_data.raster_config import LAYOUTS
+from tiwm_data.raster.config import LAYOUTS
 from tiwm_data.safe_paths import inside
 from tiwm_data.scenario import Scenario
 from tiwm_data.schema import SCHEMA_VERSION, TABLE_NAMES, arrow_schema, check_version_compatible

@@ -33,7 +33,7 @@ import shapely
 
 from tiwm_data.boxes import box_corners
 from tiwm_data.geometry import ego_from_world, world_from_body
-from tiwm_data.raster_config import TIWM6_MAP_LAYERS, RasterConfig
+from tiwm_data.raster.config import TIWM6_MAP_LAYERS, RasterConfig
 from tiwm_data.scenario import MapFeature, Scenario
 
 #: Fractional bits of tiwm6 fixed-point vertices (1/4096 px, as nuPlan's roadmap).
