@@ -19,6 +19,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("foundation", ("tiwm_data.errors", "tiwm_data.checks", "tiwm_data.constants", "tiwm_data.geometry",
                     "tiwm_data.version",
                     "tiwm_data.boxes", "tiwm_data.safe_paths", "tiwm_data.locking", "tiwm_data.schema",
+                    "tiwm_data.schemas",
                     "tiwm_data.writer", "tiwm_data.integrity", "tiwm_data.executors", "tiwm_data.raster.config",
                     "tiwm_data.console")),
     ("scenario model", ("tiwm_data.scenario", "tiwm_data.tables", "tiwm_data.dataset")),

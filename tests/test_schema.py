@@ -104,12 +104,12 @@ def test_unknown_table() -> None:
 
 @pytest.mark.slow
 def test_regular_install_ships_the_schemas(tmp_path: Path) -> None:
-    """A non-editable wheel carries schemas/ as tiwm_data/schemas and finds it at run time."""
+    """A non-editable wheel carries tiwm_data/schemas and finds it at run time."""
     project = Path(__file__).resolve().parent.parent
     copy = tmp_path / "project"
     copy.mkdir()
     shutil.copy(project / "pyproject.toml", copy)
-    for name in ("tiwm_data", "tiwm_bench", "schemas", "README.md"):
+    for name in ("tiwm_data", "tiwm_bench", "README.md"):
         source = project / name
         if source.is_dir():
             shutil.copytree(source, copy / name, ignore=shutil.ignore_patterns("__pycache__"))

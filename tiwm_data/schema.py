@@ -1,8 +1,7 @@
-"""Shard schemas: load `schemas/*.json`, build pyarrow schemas, check tables and versions.
+"""Shard schemas: load `tiwm_data/schemas/*.json`, build pyarrow schemas, check tables and versions.
 
-The JSON files are the language-neutral source of truth; this module only reads them. They are
-installed as the package `tiwm_data.schemas` (pyproject maps it to `schemas/`); a source checkout
-that is not installed falls back to the `schemas/` folder next to the package.
+The JSON files are the language-neutral source of truth; this module only reads them, as package
+data of `tiwm_data.schemas` (the same whether installed or run from a checkout).
 """
 
 from __future__ import annotations
@@ -11,7 +10,6 @@ import json
 from dataclasses import dataclass
 from functools import cache
 from importlib import resources
-from pathlib import Path
 from typing import Final
 
 import pyarrow as pa
@@ -121,15 +119,10 @@ def _schema_text(table: str) -> tuple[str, str]:
     """(file label, JSON text) of a table's schema file."""
     name = f"{table}.json"
     try:
-        resource = resources.files("tiwm_data.schemas").joinpath(name)
-        return f"tiwm_data/schemas/{name}", resource.read_text(encoding="utf-8")
-    except (ModuleNotFoundError, FileNotFoundError):
-        # Running from an uninstalled checkout: schemas/ sits beside the package.
-        path = Path(__file__).resolve().parent.parent / "schemas" / name
-        try:
-            return str(path), path.read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise SchemaError(f"schema file for table {table!r} not found ({name})") from None
+        return f"tiwm_data/schemas/{name}", resources.files("tiwm_data.schemas").joinpath(name).read_text(
+            encoding="utf-8")
+    except FileNotFoundError:
+        raise SchemaError(f"schema file for table {table!r} not found ({name})") from None
 
 
 def _parse_schema(label: str, text: str, table: str) -> TableSchema:

@@ -1,1 +1,0 @@
-"""The versioned shard schemas, one JSON file per table (installed as `tiwm_data.schemas`)."""
