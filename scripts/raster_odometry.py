@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tiwm_bench.diagnostics import TRAVEL_GRID_M, map_registration_costs
+from tiwm_bench.diagnostics import TRAVEL_GRID_M, ego_speed_mps, map_registration_costs
 from tiwm_bench.metrics import l2_at_horizons_m, per_step_l2_m
 from tiwm_bench.report import SPEED_BAND_EDGES_MPS
 from tiwm_data.loaders import RasterSampleDataset
@@ -56,7 +56,7 @@ def main() -> None:
     dataset = RasterSampleDataset(args.data, split="val")
     step_s = dataset.spec.step_s
     matrix = pixel_from_ego(dataset.config)
-    speed, estimate, ambiguous, keys, cv_plans, targets = [], [], [], [], [], []
+    estimate, ambiguous = [], []
     for i in range(len(dataset)):
         sample = dataset[i]
         rasters = sample["rasters"].numpy()
@@ -65,19 +65,16 @@ def main() -> None:
         lo, hi = (rasters.shape[-1] - args.crop_px) // 2, (rasters.shape[-1] + args.crop_px) // 2
         map_pixels = max(1, int(np.count_nonzero(rasters[-2, MAP_CHANNELS, lo:hi, lo:hi])))
         as_good = TRAVEL_GRID_M[costs <= costs.min() + max(2.0, TOLERANCE_SHARE * map_pixels)]
-        speed.append(math.hypot(pose[0], pose[1]) / step_s)
         estimate.append((as_good.min() + as_good.max()) / 2 / step_s)
         ambiguous.append(as_good.max() - as_good.min() > AMBIGUOUS_SPAN_M)
-        cv_plans.append(-pose[:2].astype(np.float64))  # constant velocity's step: the last 0.5 s of travel
-        targets.append(sample["target_poses"].numpy()[:, :2].astype(np.float64))
-        keys.append((dataset.scenario_ids[i], int(dataset.anchor_frames[i])))
-    speed_a, estimate_a, ambiguous_a = np.array(speed), np.array(estimate), np.array(ambiguous)
+    speed_a = ego_speed_mps(dataset.history_poses, step_s)
+    estimate_a, ambiguous_a = np.array(estimate), np.array(ambiguous)
     error = np.abs(estimate_a - speed_a)
     steps = np.arange(1, dataset.spec.future_steps + 1, dtype=np.float64)[None, :, None]
-    cv_step = np.array(cv_plans)
+    cv_step = -dataset.history_poses[:, -2, :2].astype(np.float64)  # constant velocity's step: the last 0.5 s
     norm = np.linalg.norm(cv_step, axis=1, keepdims=True)
     direction = np.where(norm > 1e-6, cv_step / np.maximum(norm, 1e-12), np.array([[1.0, 0.0]]))
-    target_a = np.array(targets)
+    target_a = dataset.target_poses[:, :, :2].astype(np.float64)
 
     def max_ade(step_xy_m: np.ndarray) -> np.ndarray:
         return l2_at_horizons_m(per_step_l2_m(steps * step_xy_m[:, None], target_a), step_s=step_s).mean(axis=1)
@@ -123,10 +120,10 @@ def main() -> None:
 
         scenarios = {s.meta.scenario_id: s for s in open_dataset(args.data).iter_scenarios() if s.meta.split == "val"}
         groups: dict[str, list[int]] = defaultdict(list)
-        for i, (sid, anchor) in enumerate(keys):
-            if speed_a[i] >= 6.0:
-                groups[view_group(scenarios[sid], anchor, args.crop_px * dataset.config.resolution_m_per_px / 2)
-                       ].append(i)
+        half_extent_m = args.crop_px * dataset.config.resolution_m_per_px / 2
+        for i in np.flatnonzero(speed_a >= 6.0):
+            scenario = scenarios[dataset.scenario_ids[i]]
+            groups[view_group(scenario, int(dataset.anchor_frames[i]), half_extent_m)].append(int(i))
         print(f"\nsamples >= 6 m/s by what the window shows of a junction\n{'group':>40} {'n':>5} {'|err| m/s':>10} "
               f"{'ambig. %':>8} {'CV*':>8} {'raster CV*':>10}")
         for group in sorted(groups):

@@ -32,9 +32,10 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Subset
 
-from tiwm_bench.diagnostics import ridge_fit
+from tiwm_bench.diagnostics import ego_speed_mps, ridge_fit
 from tiwm_bench.eval_run import load_tiwm_model
 from tiwm_bench.inference import LoaderPredictions, predict_loader
+from tiwm_bench.metrics import per_mode_l2_m
 from tiwm_bench.report import SPEED_BAND_EDGES_MPS
 from tiwm_bench.train import strided_indices
 from tiwm_data.dataset import open_dataset
@@ -44,11 +45,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from split_fast_samples import view_group  # noqa: E402  (a sibling script, not a package)
 
 HORIZON_S = 3.0
-
-
-def last_step_speed_mps(predictions: LoaderPredictions, step_s: float) -> np.ndarray:
-    """(S,) ‖p_{t - step}‖ / step: the speed constant velocity extrapolates."""
-    return np.linalg.norm(predictions.history_poses[:, -2, :2], axis=1) / step_s
 
 
 def mean_speed_mps(xy_m: np.ndarray) -> np.ndarray:
@@ -78,12 +74,12 @@ def main() -> None:
     fit, train_set = predict("train", args.train_samples)
     val, val_set = predict("val", None)
     step_s = train_set.spec.step_s
-    train_speed = last_step_speed_mps(fit, step_s)
+    train_speed = ego_speed_mps(fit.history_poses, step_s)
     probe = ridge_fit(fit.belief_tokens.astype(np.float64), train_speed,
                       alpha=float(fit.belief_tokens.shape[1]))(val.belief_tokens.astype(np.float64))
-    speed = last_step_speed_mps(val, step_s)
+    speed = ego_speed_mps(val.history_poses, step_s)
     rows_idx = np.arange(len(speed))
-    per_mode_ade = np.linalg.norm(val.modes_xy_m - val.target_xy_m[:, None], axis=-1).mean(-1)  # (S, K)
+    per_mode_ade = per_mode_l2_m(val.modes_xy_m, val.target_xy_m).mean(axis=2)  # (S, K), all waypoints
     top1, best = val.mode_weights.argmax(1), per_mode_ade.argmin(1)
     mode_speeds = mean_speed_mps(val.modes_xy_m)  # (S, K)
     columns = {

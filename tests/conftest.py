@@ -9,7 +9,7 @@ from factories import synthetic_nuplan_scenario, write_nuplan_root
 
 from tiwm_data.build import build_dataset
 from tiwm_data.raster.cache import build_raster_cache
-from tiwm_data.raster.rasterize import RasterConfig
+from tiwm_data.raster.config import RasterConfig
 from tiwm_data.scenario import Scenario
 from tiwm_data.synthetic.config import SyntheticConfig
 from tiwm_data.synthetic.source import SyntheticSource

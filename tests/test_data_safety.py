@@ -29,7 +29,7 @@ from tiwm_data.executors import LocalProcessExecutor
 from tiwm_data.loaders import RasterSampleDataset
 from tiwm_data.locking import LOCK_FILE
 from tiwm_data.raster.cache import build_raster_cache, cache_path, open_raster_cache
-from tiwm_data.raster.rasterize import RasterConfig
+from tiwm_data.raster.config import RasterConfig
 from tiwm_data.scenario import Scenario
 from tiwm_data.validate import validate_dataset
 from tiwm_data.writer import discard_unfinished, sha256_file

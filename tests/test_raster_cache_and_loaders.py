@@ -22,7 +22,7 @@ from tiwm_data.raster.cache import (
     encode_frame,
     open_raster_cache,
 )
-from tiwm_data.raster.rasterize import RasterConfig
+from tiwm_data.raster.config import RasterConfig
 from tiwm_data.synthetic.config import SyntheticConfig
 from tiwm_data.synthetic.source import SyntheticSource
 from tiwm_data.validate import validate_dataset

@@ -20,6 +20,8 @@ from typing import Final
 import cv2
 import numpy as np
 
+from tiwm_data.geometry import ego_from_world
+
 __all__ = ["TRAVEL_GRID_M", "effective_rank", "ego_speed_mps", "map_registration_costs", "mean_pairwise_cosine",
            "ridge_fit", "ridge_probe_r2"]
 
@@ -112,11 +114,6 @@ def ego_speed_mps(history_poses: np.ndarray, step_s: float) -> np.ndarray:
     return np.linalg.norm(poses[:, -2, :2], axis=1) / float(step_s)
 
 
-def _rotation(angle_rad: float) -> np.ndarray:
-    c, s = math.cos(angle_rad), math.sin(angle_rad)
-    return np.array([[c, -s], [s, c]])
-
-
 def map_registration_costs(previous: np.ndarray, current: np.ndarray, pose_prev_in_cur: np.ndarray,
                            pixel_from_ego_m: np.ndarray, crop_px: int,
                            travel_grid_m: np.ndarray = TRAVEL_GRID_M) -> np.ndarray:
@@ -148,11 +145,9 @@ def map_registration_costs(previous: np.ndarray, current: np.ndarray, pose_prev_
     source = np.ascontiguousarray(np.moveaxis(previous, 0, -1), dtype=np.float32)  # (S, S, C) for OpenCV
     costs = np.empty(len(travel_grid_m))
     for i, d in enumerate(travel_grid_m):
-        # a point p of the later frame lies at q = R(-h) (p - d · direction) in the earlier one
-        prev_from_cur = np.eye(3)
-        prev_from_cur[:2, :2] = _rotation(-heading)
-        prev_from_cur[:2, 2] = -_rotation(-heading) @ (direction * d)
-        src_from_dst = pixel_from_ego_m @ prev_from_cur @ ego_from_pixel
+        # the earlier frame is the ego frame of the later one's pose d · direction, heading h
+        travel_x_m, travel_y_m = direction * d
+        src_from_dst = pixel_from_ego_m @ ego_from_world(travel_x_m, travel_y_m, heading) @ ego_from_pixel
         warped = cv2.warpAffine(source, src_from_dst[:2], (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                 borderMode=cv2.BORDER_CONSTANT, borderValue=0).reshape(size, size, -1)
         costs[i] = float(np.abs(np.moveaxis(warped, -1, 0)[:, lo:hi, lo:hi] - target).sum())

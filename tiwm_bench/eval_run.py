@@ -97,10 +97,11 @@ def _protocol(spec: SampleSpec) -> dict[str, Any]:
     return {"step_s": float(spec.step_s), "future_steps": spec.future_steps, "horizons_s": list(PROTOCOL_HORIZONS_S)}
 
 
-def load_tiwm_model(run_dir: str | Path, checkpoint: int | None = None,
-                    device: torch.device | str = "cpu") -> tuple[Any, dict[str, Any]]:
+def load_tiwm_model(run_dir: str | Path, checkpoint: int | None = None, device: torch.device | str = "cpu",
+                    identity: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
     """The TIWM model of a training run with the weights of `checkpoint` (None: last.pt), on `device`,
-    and the checkpoint it was loaded from.
+    and the checkpoint it was loaded from. `identity`: the run's run.json when the caller has read (and
+    checked) it already; None reads it.
 
     Raises:
         OutputDirError: run.json is not a tiwm training run, or the checkpoint does not fit its model.
@@ -108,7 +109,7 @@ def load_tiwm_model(run_dir: str | Path, checkpoint: int | None = None,
     from tiwm_bench.variants import VariantSpec, build_model
 
     run_dir = Path(run_dir)
-    identity = read_run_json(run_dir)
+    identity = read_run_json(run_dir) if identity is None else identity
     path = run_dir / (LAST_CHECKPOINT if checkpoint is None else f"{CHECKPOINT_DIR}/{checkpoint_name(checkpoint)}")
     try:
         config = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v
@@ -132,7 +133,7 @@ def _tiwm_planner(run_dir: Path, identity: dict[str, Any], data: Path, split: st
     from tiwm_bench.inference import predict_loader
     from tiwm_data.loaders import RasterSampleDataset
 
-    model, state = load_tiwm_model(run_dir, checkpoint, device)
+    model, state = load_tiwm_model(run_dir, checkpoint, device, identity)
     config = model.config
     dataset = RasterSampleDataset(data, split=split)
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers)

@@ -23,7 +23,7 @@ from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import ConfigError, TiwmError
 from tiwm_data.executors import EXECUTOR_NAMES
 from tiwm_data.raster.cache import build_raster_cache
-from tiwm_data.raster.rasterize import RasterConfig
+from tiwm_data.raster.config import RasterConfig
 from tiwm_data.sources import ScenarioSource
 from tiwm_data.synthetic.config import PRESETS, SyntheticConfig
 from tiwm_data.synthetic.source import SyntheticSource

@@ -15,7 +15,8 @@ from matplotlib.patches import Patch  # noqa: E402
 
 from tiwm_data.dataset import Dataset  # noqa: E402
 from tiwm_data.errors import ConfigError, DatasetError  # noqa: E402
-from tiwm_data.raster.rasterize import RasterConfig, ScenarioRasterizer, pixel_from_ego  # noqa: E402
+from tiwm_data.raster.config import RasterConfig  # noqa: E402
+from tiwm_data.raster.rasterize import ScenarioRasterizer, pixel_from_ego  # noqa: E402
 from tiwm_data.samples import SampleSpec, input_frame_indices, poses_in_anchor_frame  # noqa: E402
 from tiwm_data.scenario import Scenario  # noqa: E402
 from tiwm_data.tables import scenarios_from_tables  # noqa: E402

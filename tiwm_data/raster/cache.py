@@ -56,7 +56,8 @@ from tiwm_data.errors import ConfigError, DatasetError, OutputDirError
 from tiwm_data.executors import Executor, get_executor
 from tiwm_data.integrity import read_parquet, size_problem, verify_file
 from tiwm_data.locking import exclusive_lock
-from tiwm_data.raster.rasterize import RasterConfig, ScenarioRasterizer
+from tiwm_data.raster.config import RasterConfig
+from tiwm_data.raster.rasterize import ScenarioRasterizer
 from tiwm_data.samples import SampleSpec, input_frame_indices, sample_anchor_frames
 from tiwm_data.tables import scenarios_from_tables
 from tiwm_data.writer import (

@@ -54,7 +54,7 @@ _BASELINE_LANE_LAYERS: Final[tuple[str, ...]] = ("LANE", "LANE_CONNECTOR")
 
 __all__ = [
     "NUPLAN_AGENT_SHIFT_BITS", "NUPLAN_BASELINE_SHIFT_BITS", "NUPLAN_MAP_SHIFT_BITS", "TIWM6_SHIFT_BITS",
-    "RasterConfig", "ScenarioRasterizer", "pixel_from_ego", "rasterize_frame",
+    "ScenarioRasterizer", "pixel_from_ego", "rasterize_frame",
 ]
 
 
