@@ -34,6 +34,7 @@ from tiwm_bench.mlp_baseline import MLPBaselineConfig, train_mlp_baseline
 from tiwm_bench.profiles import get_profile
 from tiwm_bench.run_dir import owned_output_dir
 from tiwm_bench.train import CHECKPOINT_FORMAT, TrainingError, load_checkpoint, read_metrics, train_variant
+from tiwm_bench.training.resume import clear_run
 from tiwm_data.errors import ConfigError, DatasetError, OutputDirError
 from tiwm_data.locking import LOCK_FILE, directory_entries
 
@@ -409,7 +410,7 @@ def test_failure_in_the_first_epoch_leaves_nothing(small_synth: Path, tmp_path: 
     def fail(epoch: int, *args: Any, **kwargs: Any) -> dict[str, Any]:
         raise TrainingError(f"simulated: non-finite loss at epoch {epoch}")
 
-    monkeypatch.setattr(train, "_run_epoch", fail)
+    monkeypatch.setattr(train, "run_epoch", fail)
     with pytest.raises(TrainingError, match="simulated"):
         train_variant(small_synth, VARIANT, "smoke", tmp_path / "run", epochs=1, progress=False)
     assert not (tmp_path / "run").exists()
@@ -436,7 +437,7 @@ def test_overwrite_removes_only_run_files(tmp_path: Path) -> None:
     for name in ("run.json", "metrics.jsonl", "last.pt", "notes.txt", "checkpoints/epoch-001.pt",
                  "checkpoints/epoch-012.pt", "checkpoints/mine.pt"):
         (run / name).write_text("x")
-    train._clear_run(run)
+    clear_run(run)
     assert sorted(str(p.relative_to(run)) for p in run.rglob("*")) == ["checkpoints", "checkpoints/mine.pt",
                                                                       "notes.txt"]
 

@@ -29,6 +29,7 @@ from tiwm_bench.train import (
     read_metrics,
     train_variant,
 )
+from tiwm_bench.training import epoch as train_epoch
 from tiwm_bench.variants import build_model
 from tiwm_data.errors import ConfigError, OutputDirError
 from tiwm_data.locking import LOCK_FILE
@@ -124,15 +125,15 @@ def test_ego_motion_term_is_trained_and_logged(small_synth: Path, tmp_path: Path
 
 
 def _crash_in_epoch_2(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Make `train._run_epoch` raise in epoch 2 (undo with `monkeypatch.undo()`)."""
-    real_epoch = train._run_epoch
+    """Make `train.run_epoch` raise in epoch 2 (undo with `monkeypatch.undo()`)."""
+    real_epoch = train.run_epoch
 
     def crash(epoch: int, *args: Any, **kwargs: Any) -> dict[str, Any]:
         if epoch == 2:
             raise RuntimeError("simulated crash")
         return real_epoch(epoch, *args, **kwargs)
 
-    monkeypatch.setattr(train, "_run_epoch", crash)
+    monkeypatch.setattr(train, "run_epoch", crash)
 
 
 def test_resume_after_a_crash_matches_the_uninterrupted_run(straight_run: Path, small_synth: Path,
@@ -160,7 +161,7 @@ def test_grouped_batches_are_deterministic_resumable_and_share_frames(small_synt
     grouped = dataclasses.replace(smoke, train=dataclasses.replace(smoke.train, anchors_per_group=4))
     train_variant(small_synth, VARIANT, grouped, tmp_path / "a", epochs=2, seed=0, **LIMITS)
     encoded: list[int] = []
-    real_batch_frames = train._batch_frames
+    real_batch_frames = train_epoch.batch_frames
 
     def counting(*args: Any, **kwargs: Any) -> Any:
         frames, index = real_batch_frames(*args, **kwargs)
@@ -171,7 +172,7 @@ def test_grouped_batches_are_deterministic_resumable_and_share_frames(small_synt
     with pytest.raises(RuntimeError, match="simulated crash"):
         train_variant(small_synth, VARIANT, grouped, tmp_path / "b", epochs=2, seed=0, **LIMITS)
     monkeypatch.undo()
-    monkeypatch.setattr(train, "_batch_frames", counting)
+    monkeypatch.setattr(train_epoch, "batch_frames", counting)
     train_variant(small_synth, VARIANT, grouped, tmp_path / "b", epochs=2, seed=0, resume=True, **LIMITS)
     assert _without_wall_clock(read_metrics(tmp_path / "b")) == _without_wall_clock(read_metrics(tmp_path / "a"))
     _assert_same_weights(tmp_path / "a", tmp_path / "b")
@@ -189,7 +190,7 @@ def test_grouped_batches_are_deterministic_resumable_and_share_frames(small_synt
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(small_synth: Path, tmp_path: Path,
                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
     out = tmp_path / "nan"
-    real_loss = train.trajectory_loss
+    real_loss = train_epoch.trajectory_loss
     calls = {"n": 0}
 
     def poisoned(*args: Any, **kwargs: Any) -> TrajectoryLoss:
@@ -199,7 +200,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(small_synth: P
             return TrajectoryLoss(loss.total * float("nan"), loss.regression, loss.classification, loss.best_mode)
         return loss
 
-    monkeypatch.setattr(train, "trajectory_loss", poisoned)
+    monkeypatch.setattr(train_epoch, "trajectory_loss", poisoned)
     with pytest.raises(TrainingError, match=r"non-finite loss at epoch 2, step 2/2.*last good checkpoint is epoch 1"):
         train_variant(small_synth, VARIANT, "smoke", out, epochs=2, seed=0, **LIMITS)
     assert load_checkpoint(out / "last.pt")["epoch"] == 1
@@ -300,7 +301,7 @@ def test_non_finite_predictions_in_validation_stop_the_run(small_synth: Path, tm
     def diverged(*args: Any, **kwargs: Any) -> None:
         raise MetricInputError("pred_xy_m: not finite (NaN or inf) at index (0, 0, 0)")
 
-    monkeypatch.setattr(train, "evaluate_planning", diverged)
+    monkeypatch.setattr(train_epoch, "evaluate_planning", diverged)
     with pytest.raises(TrainingError, match=r"validation after epoch 1: pred_xy_m: not finite"):
         train_variant(small_synth, VARIANT, "smoke", tmp_path / "diverged", epochs=1, **LIMITS)
     assert not (tmp_path / "diverged").exists()  # failed before its first checkpoint: nothing left behind
