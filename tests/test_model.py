@@ -66,7 +66,9 @@ def test_forward_shapes_for_every_variant(variant: str) -> None:
 def test_every_parameter_trains_except_unused_queries(variant: str) -> None:
     """Backward through the variant's full loss reaches every parameter. In current-no-intent the
     future queries feed nothing the loss reads: they stay in the graph (so DDP needs no
-    find_unused_parameters) but their gradient is exactly zero."""
+    find_unused_parameters) but their gradient is exactly zero. The "query" mode head's last bias
+    adds one constant to every mode's logit, which the softmax ignores: its gradient is zero up to
+    rounding (exactly zero on some CPUs' kernels), so it is checked to be near zero instead."""
     spec = get_variant(variant)
     model = smoke_model(variant)
     frames = random_frames(4, SMOKE.history_frames + 1)
@@ -77,9 +79,12 @@ def test_every_parameter_trains_except_unused_queries(variant: str) -> None:
         loss = loss + intent_loss(out.intent, target, spec.intent_loss_weight)
     loss.backward()
     assert all(p.grad is not None for p in model.parameters())
-    zero = {name for name, p in model.named_parameters() if not p.grad.any()}
+    shift_invariant = "predictor.mode_head.2.bias" if SMOKE.mode_head == "query" else None
+    zero = {name for name, p in model.named_parameters() if not p.grad.any() and name != shift_invariant}
     expected = {"intent_chain.future_queries"} if variant == "current-no-intent" else set()
     assert zero == expected
+    if shift_invariant is not None:
+        assert float(dict(model.named_parameters())[shift_invariant].grad.abs().max()) < 1e-6
 
 
 @torch.no_grad()
