@@ -36,9 +36,8 @@ from tiwm_bench.report import write_report
 from tiwm_bench.run_dir import owned_output_dir, seed_run_dir
 from tiwm_bench.train import train_variant
 from tiwm_bench.variants import VARIANT_NAMES, VariantSpec, get_variant
-from tiwm_data.checks import is_int
+from tiwm_data.checks import require_int
 from tiwm_data.dataset import open_dataset
-from tiwm_data.errors import ConfigError
 
 __all__ = ["REFERENCE_BASELINES", "run_all_ablations", "run_directory"]
 
@@ -81,8 +80,7 @@ def run_all_ablations(data: str | Path, profile: str | Profile, out_dir: str | P
     """
     prof = get_profile(profile) if isinstance(profile, str) else profile
     specs = [get_variant(name) for name in variants]  # unknown names fail before any training
-    if not is_int(seeds) or seeds < 1:
-        raise ConfigError(f"seeds: must be an integer >= 1, got {seeds!r}")
+    require_int("seeds", seeds, 1)
     first_seed = prof.train.seed if seed is None else seed
     seed_list = [first_seed + i for i in range(seeds)]
     out = Path(out_dir)

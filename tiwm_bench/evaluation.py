@@ -269,7 +269,7 @@ def evaluate_planner(scenarios: Iterator[Scenario] | list[Scenario], planner: Pl
         speeds.append(anchor_speed_mps(scenario.ego, anchors, own))
         collides.append(ego_box_collisions(top1, planned_headings_rad(top1), *box_args))
         gt_collides.append(ego_box_collisions(gt[..., :2], gt[..., 2], *box_args))
-    if not ids:
+    if not ids or num_modes is None:
         needed = spec.history_span_frames + spec.future_span_frames + 1
         raise MetricInputError(f"scenarios: no samples to score in {num_scenarios} scenarios "
                                f"(a sample needs {needed} frames)")

@@ -63,8 +63,8 @@ class IntentTarget:
             return
         for target, online in zip(self._ema.parameters(), model.parameters()):
             target.lerp_(online, 1.0 - self.decay)
-        for target, online in zip(self._ema.buffers(), model.buffers()):
-            target.copy_(online)
+        for buffer, online_buffer in zip(self._ema.buffers(), model.buffers()):
+            buffer.copy_(online_buffer)
 
     def state_dict(self) -> dict[str, Any] | None:
         """The EMA weights for a checkpoint, a plain dict of tensors (None for "online")."""

@@ -58,6 +58,7 @@ from tiwm_bench.run_dir import (
 )
 from tiwm_bench.seeding import deterministic, epoch_seed
 from tiwm_bench.train import TrainingError
+from tiwm_data.checks import require_int_tuple, require_number
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import ConfigError, OutputDirError, one_line
 from tiwm_data.loaders import RasterSampleDataset
@@ -127,17 +128,6 @@ def load_sample_poses(path: str | Path, split: str, spec: SampleSpec = SampleSpe
 
 # --- config ----------------------------------------------------------------------------------
 
-def _check_number(name: str, value: object, *, integer: bool = False, minimum: float = 0.0,
-                  inclusive: bool = False) -> None:
-    kinds = (int,) if integer else (int, float)
-    ok = not isinstance(value, bool) and isinstance(value, kinds) and math.isfinite(value) and (
-        value >= minimum if inclusive else value > minimum)
-    if not ok:
-        bound = f">= {minimum:g}" if inclusive else f"> {minimum:g}"
-        raise ConfigError(f"MLPBaselineConfig.{name}: must be a finite {'integer' if integer else 'number'} "
-                          f"{bound}, got {value!r}")
-
-
 @dataclass(frozen=True)
 class MLPBaselineConfig:
     """Architecture and optimisation of the ego-history MLP. Frozen; validated on construction.
@@ -163,21 +153,17 @@ class MLPBaselineConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        widths = self.hidden_widths
-        if not isinstance(widths, tuple) or not widths or not all(
-                isinstance(w, int) and not isinstance(w, bool) and w >= 1 for w in widths):
-            raise ConfigError(f"MLPBaselineConfig.hidden_widths: must be a non-empty tuple of integers >= 1, "
-                              f"got {widths!r}")
+        require_int_tuple("MLPBaselineConfig.hidden_widths", self.hidden_widths)
         for name in ("epochs", "batch_size"):
-            _check_number(name, getattr(self, name), integer=True)
+            require_number(f"MLPBaselineConfig.{name}", getattr(self, name), inclusive=False, integer=True)
         for name in ("learning_rate", "smooth_l1_beta_m"):
-            _check_number(name, getattr(self, name))
+            require_number(f"MLPBaselineConfig.{name}", getattr(self, name), inclusive=False)
         for name in ("min_learning_rate", "weight_decay"):
-            _check_number(name, getattr(self, name), inclusive=True)
+            require_number(f"MLPBaselineConfig.{name}", getattr(self, name))
         if self.min_learning_rate > self.learning_rate:
             raise ConfigError(f"MLPBaselineConfig.min_learning_rate: {self.min_learning_rate} exceeds "
                               f"learning_rate {self.learning_rate}")
-        _check_number("seed", self.seed, integer=True, inclusive=True)
+        require_number("MLPBaselineConfig.seed", self.seed, integer=True)
 
     @classmethod
     def from_dict(cls, document: dict[str, Any]) -> MLPBaselineConfig:
@@ -206,6 +192,11 @@ class EgoHistoryMLP(nn.Module):
         future_steps: T, planned waypoints.
         hidden_widths: widths of the hidden Linear + ReLU layers.
     """
+
+    input_mean: torch.Tensor  # buffers (see fit_normalization)
+    input_std: torch.Tensor
+    output_mean_m: torch.Tensor
+    output_std_m: torch.Tensor
 
     def __init__(self, history_frames: int, future_steps: int, hidden_widths: tuple[int, ...] = (256, 256)) -> None:
         super().__init__()
@@ -412,8 +403,8 @@ def load_mlp(out_dir: str | Path) -> EgoHistoryMLP:
     state, config_fields = document.get("state_dict"), document.get("config")
     frames, steps = document.get("history_frames"), document.get("future_steps")
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()) or \
-            not isinstance(config_fields, dict) or not all(
-                isinstance(n, int) and not isinstance(n, bool) and 1 <= n <= 10_000 for n in (frames, steps)):
+            not isinstance(config_fields, dict) or not isinstance(frames, int) or not isinstance(steps, int) or \
+            not all(not isinstance(n, bool) and 1 <= n <= 10_000 for n in (frames, steps)):
         raise OutputDirError(f"{path}: not a {what}: state_dict, config, history_frames or future_steps "
                              "missing or of the wrong type")
     try:

@@ -29,12 +29,12 @@ hour for the four variants (docs/benchmarks.md). The same measurement gives 430-
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Final
+from typing import Any, Final
 
 from tiwm_bench.losses import INTENT_REDUCTIONS
 from tiwm_bench.model import ModelConfig, format_parameter_counts, parameter_counts
 from tiwm_bench.registry import lookup
-from tiwm_data.checks import is_int, is_number
+from tiwm_data.checks import require_choice, require_fraction, require_int, require_number
 from tiwm_data.errors import ConfigError
 
 __all__ = [
@@ -50,11 +50,6 @@ LR_SCHEDULES: Final[tuple[str, ...]] = ("cosine", "constant")
 #: average of the online tokenizer (BYOL / JEPA style), or "online", the online tokenizer itself;
 #: both run in eval mode (BatchNorm running statistics, untouched) under no_grad.
 INTENT_TARGETS: Final[tuple[str, ...]] = ("ema", "online")
-
-
-def _check_positive(owner: str, name: str, value: object, integer: bool = False) -> None:
-    if not (is_int(value) if integer else is_number(value)) or not value > 0 or value == float("inf"):
-        raise ConfigError(f"{owner}.{name}: must be a finite {'integer' if integer else 'number'} > 0, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -116,39 +111,30 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "anchors_per_group"):
-            _check_positive("TrainConfig", name, getattr(self, name), integer=True)
+            require_number(f"TrainConfig.{name}", getattr(self, name), inclusive=False, integer=True)
         for name in ("learning_rate", "adam_eps", "trajectory_loss_weight", "smooth_l1_beta_m"):
-            _check_positive("TrainConfig", name, getattr(self, name))
+            require_number(f"TrainConfig.{name}", getattr(self, name), inclusive=False)
         for name in ("min_learning_rate", "weight_decay", "top1_loss_weight", "ego_motion_loss_weight"):
-            value = getattr(self, name)
-            if not is_number(value) or not 0.0 <= value < float("inf"):
-                raise ConfigError(f"TrainConfig.{name}: must be a finite number >= 0, got {value!r}")
+            require_number(f"TrainConfig.{name}", getattr(self, name))
         if self.min_learning_rate > self.learning_rate:
             raise ConfigError(
                 f"TrainConfig.min_learning_rate: {self.min_learning_rate} exceeds learning_rate {self.learning_rate}"
             )
-        if self.lr_schedule not in LR_SCHEDULES:
-            raise ConfigError(f"TrainConfig.lr_schedule: unknown schedule {self.lr_schedule!r}; known: {LR_SCHEDULES}")
+        require_choice("TrainConfig.lr_schedule", self.lr_schedule, LR_SCHEDULES, "schedule")
         betas = self.adam_betas
         if not isinstance(betas, tuple) or len(betas) != 2 or not all(
                 isinstance(b, (int, float)) and not isinstance(b, bool) and 0.0 <= b < 1.0 for b in betas):
             raise ConfigError(f"TrainConfig.adam_betas: must be a tuple of two numbers in [0, 1), got {betas!r}")
         temperature = self.mode_label_temperature_m
         if temperature is not None:
-            _check_positive("TrainConfig", "mode_label_temperature_m", temperature)
+            require_number("TrainConfig.mode_label_temperature_m", temperature, inclusive=False)
         if self.grad_clip_norm is not None:
-            _check_positive("TrainConfig", "grad_clip_norm", self.grad_clip_norm)
+            require_number("TrainConfig.grad_clip_norm", self.grad_clip_norm, inclusive=False)
         for name in ("warmup_fraction", "intent_ema_decay"):
-            value = getattr(self, name)
-            if not is_number(value) or not 0.0 <= value < 1.0:
-                raise ConfigError(f"TrainConfig.{name}: must be a number in [0, 1), got {value!r}")
-        if self.intent_loss_reduction not in INTENT_REDUCTIONS:
-            raise ConfigError(f"TrainConfig.intent_loss_reduction: unknown {self.intent_loss_reduction!r}; "
-                              f"known: {INTENT_REDUCTIONS}")
-        if self.intent_target not in INTENT_TARGETS:
-            raise ConfigError(f"TrainConfig.intent_target: unknown {self.intent_target!r}; known: {INTENT_TARGETS}")
-        if not is_int(self.seed) or self.seed < 0:
-            raise ConfigError(f"TrainConfig.seed: must be an integer >= 0, got {self.seed!r}")
+            require_fraction(f"TrainConfig.{name}", getattr(self, name))
+        require_choice("TrainConfig.intent_loss_reduction", self.intent_loss_reduction, INTENT_REDUCTIONS)
+        require_choice("TrainConfig.intent_target", self.intent_target, INTENT_TARGETS)
+        require_int("TrainConfig.seed", self.seed, 0)
 
 
 @dataclass(frozen=True)
@@ -177,10 +163,10 @@ class Profile:
     max_val_samples: int | None = None
 
     def __post_init__(self) -> None:
-        _check_positive(f"Profile {self.name!r}", "raster_size_px", self.raster_size_px, integer=True)
+        require_number(f"Profile {self.name!r}.raster_size_px", self.raster_size_px, inclusive=False, integer=True)
         for name in ("max_train_samples", "max_val_samples"):
             if getattr(self, name) is not None:
-                _check_positive(f"Profile {self.name!r}", name, getattr(self, name), integer=True)
+                require_number(f"Profile {self.name!r}.{name}", getattr(self, name), inclusive=False, integer=True)
         crop = self.model.input_crop_px
         if crop is not None and (crop > self.raster_size_px or (self.raster_size_px - crop) % 2):
             raise ConfigError(
@@ -210,7 +196,7 @@ class Profile:
 
 
 #: The model choices every profile makes that the paper does not fix (see `ModelConfig`).
-RECIPE: Final[dict[str, object]] = {"target_normalization": True, "feature_position_encoding": True,
+RECIPE: Final[dict[str, Any]] = {"target_normalization": True, "feature_position_encoding": True,
                                     "mode_head": "query"}
 
 PROFILES: Final[dict[str, Profile]] = {

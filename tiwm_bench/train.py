@@ -70,7 +70,6 @@ from tiwm_bench.run_dir import METRICS_FILE, OwnedWrites, owned_output_dir, plan
 from tiwm_bench.seeding import deterministic, seed_everything
 from tiwm_bench.training.data import (
     base_and_indices,
-    check_limit,
     epoch_loader,
     limit_samples,
     strided_indices,
@@ -80,7 +79,7 @@ from tiwm_bench.training.distributed import DistContext, all_ranks_agree, barrie
 from tiwm_bench.training.epoch import EPOCH_FIELDS, TrainingError, TrainStep, run_epoch
 from tiwm_bench.training.resume import existing_epochs, resume_from, start_run
 from tiwm_bench.variants import VariantSpec, build_model, get_variant, variant_model_config
-from tiwm_data.checks import is_int
+from tiwm_data.checks import require_int
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import ConfigError, OutputDirError, TiwmError
 from tiwm_data.loaders import RasterSampleDataset
@@ -217,12 +216,11 @@ def train_variant(data: str | Path, variant: str | VariantSpec, profile: str | P
     prof = replace(prof, model=variant_model_config(prof.model, spec))  # the model this variant builds
     if resume and overwrite:
         raise ConfigError("resume and overwrite: pass one of them, not both")
-    check_limit("max_train_samples", max_train_samples)
-    check_limit("max_val_samples", max_val_samples)
+    require_int("max_train_samples", max_train_samples, 1, none_ok=True)
+    require_int("max_val_samples", max_val_samples, 1, none_ok=True)
     max_train_samples = prof.max_train_samples if max_train_samples is None else max_train_samples
     max_val_samples = prof.max_val_samples if max_val_samples is None else max_val_samples
-    if not is_int(num_workers) or num_workers < 0:
-        raise ConfigError(f"num_workers: must be an integer >= 0, got {num_workers!r}")
+    require_int("num_workers", num_workers, 0)
     run_dir = Path(out_dir)
     dataset = open_dataset(data)
     train_set = limit_samples(RasterSampleDataset(data, split="train"), max_train_samples, train.anchors_per_group)

@@ -22,8 +22,7 @@ from typing import Final
 from tiwm_bench.losses import PAPER_INTENT_LOSS_WEIGHT
 from tiwm_bench.model import TIWM, ModelConfig
 from tiwm_bench.registry import lookup
-from tiwm_data.checks import is_number
-from tiwm_data.errors import ConfigError
+from tiwm_data.checks import require_bool, require_number
 
 
 @dataclass(frozen=True)
@@ -46,14 +45,9 @@ class VariantSpec:
     uses_ego_status: bool = False
 
     def __post_init__(self) -> None:
-        if not isinstance(self.uses_intent_in_decoder, bool):
-            raise ConfigError(
-                f"VariantSpec.uses_intent_in_decoder: must be a bool, got {self.uses_intent_in_decoder!r}")
-        weight = self.intent_loss_weight
-        if not is_number(weight) or not 0.0 <= weight < float("inf"):
-            raise ConfigError(f"VariantSpec.intent_loss_weight: must be a finite number >= 0, got {weight!r}")
-        if not isinstance(self.uses_ego_status, bool):
-            raise ConfigError(f"VariantSpec.uses_ego_status: must be a bool, got {self.uses_ego_status!r}")
+        require_bool("VariantSpec.uses_intent_in_decoder", self.uses_intent_in_decoder)
+        require_number("VariantSpec.intent_loss_weight", self.intent_loss_weight)
+        require_bool("VariantSpec.uses_ego_status", self.uses_ego_status)
 
     @property
     def uses_intent_loss(self) -> bool:

@@ -148,7 +148,8 @@ def build_part(source: ScenarioSource, part_index: int, out_dir: str, on_error: 
     except TiwmError as exc:
         raise type(exc)(f"part {part_index}: {exc}") from None
     except BaseException as exc:
-        exc.add_note(f"while building part {part_index} of {out_dir}")
+        if hasattr(exc, "add_note"):  # Python 3.11+
+            exc.add_note(f"while building part {part_index} of {out_dir}")
         raise
 
 

@@ -106,7 +106,7 @@ def require_field(document: dict[str, Any], key: str, kind: type | tuple[type, .
     value = document[key]
     if not isinstance(value, kind) or isinstance(value, bool) and kind is int:
         raise DatasetError(f"{where}: field {key!r} has the wrong type ({type(value).__name__})")
-    if kind is int and value < 0:
+    if kind is int and isinstance(value, int) and value < 0:
         raise DatasetError(f"{where}: field {key!r} is negative ({value})")
     return value
 

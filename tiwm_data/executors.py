@@ -17,7 +17,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Final, Protocol, TypeVar
 
-from tiwm_data.checks import is_int
+from tiwm_data.checks import require_int
 from tiwm_data.errors import ConfigError, WorkerDiedError
 
 R = TypeVar("R")
@@ -141,8 +141,7 @@ def validate_workers(workers: int | None) -> int:
     """None -> all usable CPUs; otherwise an int in [1, MAX_WORKERS] or ConfigError."""
     if workers is None:
         return default_workers()
-    if not is_int(workers):
-        raise ConfigError(f"workers: must be an integer, got {workers!r}")
+    require_int("workers", workers)
     if not 1 <= workers <= MAX_WORKERS:
         raise ConfigError(f"workers: must be in [1, {MAX_WORKERS}], got {workers}")
     return workers

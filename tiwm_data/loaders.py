@@ -149,6 +149,7 @@ class RasterSampleDataset(TorchDataset):
 
     def _cached_rasters(self, state: dict[str, Any], scenario_id: str, frames: np.ndarray) -> np.ndarray:
         cache = self._cache
+        assert cache is not None  # source "cache"
         positions = []
         for frame in frames:
             position = state["index"].get((scenario_id, int(frame)))
@@ -185,6 +186,7 @@ class RasterSampleDataset(TorchDataset):
         if self._state is None or self._state["pid"] != os.getpid():
             state: dict[str, Any] = {"pid": os.getpid()}
             if self.source == "cache":
+                assert self._cache is not None
                 state["index"], state["blobs"] = self._cache.load()
             else:
                 state["dataset"] = open_dataset(self.path)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tiwm_data.checks import is_int, is_number
+from tiwm_data.checks import is_int, is_number, require_int
 from tiwm_data.constants import FRAME_INTERVAL_US, US_PER_S
 from tiwm_data.errors import ConfigError, ScenarioError
 from tiwm_data.geometry import to_ego_frame
@@ -60,8 +60,7 @@ class SampleSpec:
         for name in ("history_frames", "future_steps", "frame_interval_us"):
             value = getattr(self, name)
             # bool is an int subclass; True frames is a typo, not a count.
-            if not is_int(value, numpy=True) or value < 1:
-                raise ConfigError(f"SampleSpec.{name}: must be an integer >= 1, got {value!r}")
+            require_int(f"SampleSpec.{name}", value, 1, numpy=True)
         for name in ("step_s", "stride_s"):
             value = getattr(self, name)
             if not is_number(value) or not np.isfinite(value):

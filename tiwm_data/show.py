@@ -10,6 +10,7 @@ import matplotlib
 matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.artist import Artist  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
@@ -72,9 +73,9 @@ def colour_image(raster: np.ndarray, config: RasterConfig) -> np.ndarray:
     return image
 
 
-def _legend_handles(config: RasterConfig) -> list:
+def _legend_handles(config: RasterConfig) -> list[Artist]:
     style = _NUPLAN4_STYLE if config.layout == "nuplan4" else _TIWM6_STYLE
-    handles = [Patch(color=rgb, label=label) for label, rgb in style.values()]
+    handles: list[Artist] = [Patch(color=rgb, label=label) for label, rgb in style.values()]
     handles += [Line2D([], [], color=_PAST_COLOUR, marker="o", ms=3, label="ego past 1.5 s"),
                 Line2D([], [], color=_FUTURE_COLOUR, marker="o", ms=3, label="ego future 3 s")]
     return handles

@@ -35,6 +35,13 @@ from tiwm_data.writer import META_TABLE_KEY, META_VERSION_KEY
 MAX_PROBLEMS: Final[int] = 100
 
 
+def _frame(table: pa.Table) -> pl.DataFrame:
+    """A polars frame of a table (from_arrow gives a Series only for an array)."""
+    frame = pl.from_arrow(table)
+    assert isinstance(frame, pl.DataFrame)
+    return frame
+
+
 @dataclass
 class ValidationReport:
     """Result of `validate_dataset`.
@@ -153,7 +160,7 @@ class _PartChecker:
         return known
 
     def check_part(self, files: dict[str, str], tables: dict[str, pa.Table]) -> None:
-        frames = {name: pl.from_arrow(table).with_row_index("_row") for name, table in tables.items()}
+        frames = {name: _frame(table).with_row_index("_row") for name, table in tables.items()}
         scen, ego, agents = frames["scenarios"], frames["ego"], frames["agents"]
         lights, features = frames["traffic_lights"], frames["map_features"]
         for name in TABLE_NAMES:

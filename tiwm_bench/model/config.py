@@ -4,7 +4,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
-from tiwm_data.checks import is_int, is_number
+from tiwm_data.checks import (
+    is_int,
+    require_bool,
+    require_choice,
+    require_fraction,
+    require_int,
+    require_int_tuple,
+    require_number,
+)
 from tiwm_data.errors import ConfigError
 
 #: Mode-weight heads (see `ModelConfig.mode_head`).
@@ -91,15 +99,12 @@ class ModelConfig:
     def __post_init__(self) -> None:
         for field in fields(self):
             value = getattr(self, field.name)
-            if field.type == "int" and (not is_int(value) or value < 1):
-                raise ConfigError(f"ModelConfig.{field.name}: must be an integer >= 1, got {value!r}")
-            if field.type == "bool" and not isinstance(value, bool):
-                raise ConfigError(f"ModelConfig.{field.name}: must be a bool, got {value!r}")
+            if field.type == "int":
+                require_int(f"ModelConfig.{field.name}", value, 1)
+            if field.type == "bool":
+                require_bool(f"ModelConfig.{field.name}", value)
         for name in ("encoder_widths", "encoder_blocks"):
-            value = getattr(self, name)
-            if not isinstance(value, tuple) or not value or any(
-                    not is_int(v) or v < 1 for v in value):
-                raise ConfigError(f"ModelConfig.{name}: must be a non-empty tuple of integers >= 1, got {value!r}")
+            require_int_tuple(f"ModelConfig.{name}", getattr(self, name))
         if len(self.encoder_widths) != len(self.encoder_blocks):
             raise ConfigError(
                 f"ModelConfig: encoder_widths {self.encoder_widths} and encoder_blocks {self.encoder_blocks} "
@@ -123,14 +128,9 @@ class ModelConfig:
                 "ModelConfig.token_learner_kernel_px: must be odd (same-size padding), "
                 f"got {self.token_learner_kernel_px}"
             )
-        dropout = self.dropout
-        if not is_number(dropout) or not 0.0 <= dropout < 1.0:
-            raise ConfigError(f"ModelConfig.dropout: must be a number in [0, 1), got {self.dropout!r}")
-        scale = self.output_scale_m
-        if not is_number(scale) or not 0.0 < scale < float("inf"):
-            raise ConfigError(f"ModelConfig.output_scale_m: must be a finite number > 0, got {scale!r}")
-        if self.mode_head not in MODE_HEADS:
-            raise ConfigError(f"ModelConfig.mode_head: unknown {self.mode_head!r}; known: {MODE_HEADS}")
+        require_fraction("ModelConfig.dropout", self.dropout)
+        require_number("ModelConfig.output_scale_m", self.output_scale_m, inclusive=False)
+        require_choice("ModelConfig.mode_head", self.mode_head, MODE_HEADS)
         if self.motion_token and self.in_channels != 6:
             raise ConfigError(f"ModelConfig.motion_token: reads the tiwm6 map channels 2-5, needs in_channels 6, "
                               f"got {self.in_channels}")

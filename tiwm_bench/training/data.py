@@ -13,8 +13,6 @@ from tiwm_bench.batching import GroupedBatchSampler, scenario_groups
 from tiwm_bench.model import history_features
 from tiwm_bench.profiles import TrainConfig
 from tiwm_bench.training.distributed import DistContext
-from tiwm_data.checks import is_int
-from tiwm_data.errors import ConfigError
 from tiwm_data.loaders import RasterSampleDataset
 
 #: Floor of the per-step target spread σ (metres): the lateral offset at 0.5 s spreads by a few
@@ -77,11 +75,6 @@ def limit_samples(dataset: RasterSampleDataset, max_samples: int | None, anchors
     groups = scenario_groups(dataset.scenario_ids, anchors_per_group)
     picked = [groups[i] for i in strided_indices(len(groups), -(-max_samples // anchors_per_group))]
     return Subset(dataset, np.concatenate(picked)[:max_samples].tolist())
-
-
-def check_limit(name: str, value: int | None) -> None:
-    if value is not None and (not is_int(value) or value < 1):
-        raise ConfigError(f"{name}: must be None or an integer >= 1, got {value!r}")
 
 
 def epoch_loader(dataset: Dataset, train: TrainConfig, ctx: DistContext, shuffle: bool, num_workers: int,

@@ -166,6 +166,7 @@ def cache_part(dataset_root: str, config: RasterConfig, part_index: int, spec: S
     table = pa.table([pa.array(ids, pa.string()), pa.array(frames, pa.int32()), pa.array(blobs, pa.binary())],
                      schema=_SCHEMA)
     if frame_shape is not None:
+        assert frame_dtype is not None  # set with frame_shape
         table = table.replace_schema_metadata(_part_metadata(config, frame_shape, frame_dtype))
     sink = pa.BufferOutputStream()
     # the blobs are compressed already; a second zstd pass would only cost time
@@ -328,8 +329,8 @@ def read_cache_manifest(path: Path) -> dict[str, Any]:
         part_where = f"{where}: field parts[{i}]"
         if not isinstance(part, dict):
             raise DatasetError(f"{part_where}: must be an object")
-        for key, kind in (("path", str), ("num_rows", int), ("num_bytes", int), ("sha256", str)):
-            require_field(part, key, kind, part_where)
+        for part_key, part_kind in (("path", str), ("num_rows", int), ("num_bytes", int), ("sha256", str)):
+            require_field(part, part_key, part_kind, part_where)
         part_path(dataset_root, part["path"], f"{CACHE_ROOT}/{cache_dir}/{part_file_name(i)}", f"{part_where}.path")
     return document
 

@@ -24,7 +24,7 @@ from typing import Any, Final
 
 import numpy as np
 
-from tiwm_data.checks import is_int, is_number
+from tiwm_data.checks import is_int, is_number, require_bool, require_int
 from tiwm_data.constants import PACIFICA, POLYGON_LAYERS
 from tiwm_data.errors import ConfigError
 
@@ -98,8 +98,7 @@ class RasterConfig:
             raise ConfigError(f"RasterConfig.layout: unknown layout {self.layout!r}; known layouts are {LAYOUTS}")
         set_ = object.__setattr__  # frozen: defaults are resolved once, here
         size = DEFAULT_SIZE_PX[self.layout] if self.size_px is None else self.size_px
-        if not is_int(size, numpy=True):
-            raise ConfigError(f"RasterConfig.size_px: must be an integer, got {size!r}")
+        require_int("RasterConfig.size_px", size, numpy=True)
         if not _MIN_SIZE_PX <= size <= _MAX_SIZE_PX:
             raise ConfigError(f"RasterConfig.size_px: must lie in [{_MIN_SIZE_PX}, {_MAX_SIZE_PX}], got {size}")
         set_(self, "size_px", int(size))
@@ -126,8 +125,7 @@ class RasterConfig:
             set_(self, "baseline_thickness_px", int(thickness))
         else:
             flag = False if self.lane_includes_connectors is None else self.lane_includes_connectors
-            if not isinstance(flag, (bool, np.bool_)):
-                raise ConfigError(f"RasterConfig.lane_includes_connectors: must be a bool, got {flag!r}")
+            require_bool("RasterConfig.lane_includes_connectors", flag, numpy=True)
             set_(self, "lane_includes_connectors", bool(flag))
 
     @classmethod

@@ -329,7 +329,9 @@ class ScenarioRasterizer:
                     ring = polygons.homogeneous_world[polygons.starts[index]:polygons.starts[index + 1]]
                     points = _nuplan_map_fixed(ring, map_from_world, radius_m, res, NUPLAN_MAP_SHIFT_BITS)
                     # LINE_AA as nuPlan passes it; OpenCV draws LINE_8 on a float32 image anyway.
-                    cv2.fillPoly(roadmap, points[None], value, cv2.LINE_AA, NUPLAN_MAP_SHIFT_BITS)
+                    # (1, N, 2): the one-polygon array form; the stub types `pts` as a sequence only
+                    cv2.fillPoly(roadmap, points[None], value, cv2.LINE_AA,  # type: ignore[call-overload]
+                                 NUPLAN_MAP_SHIFT_BITS)
 
         if self._baseline_tree is not None:
             hits = np.sort(self._baseline_tree.query(patch, predicate="intersects"))
@@ -338,6 +340,7 @@ class ScenarioRasterizer:
                 for i in hits
             ]
             if lines:
+                assert config.baseline_thickness_px is not None  # nuplan4 sets it (RasterConfig)
                 # One call draws each path independently, the same as nuPlan's call per path.
                 cv2.polylines(baselines, lines, False, 1.0, config.baseline_thickness_px, cv2.LINE_AA,
                               NUPLAN_BASELINE_SHIFT_BITS)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.signal import savgol_filter
 
-from tiwm_data.checks import is_int
+from tiwm_data.checks import require_int
 from tiwm_data.constants import PACIFICA, VehicleParameters
 from tiwm_data.errors import ConfigError, ScenarioError
 from tiwm_data.scenario import EgoTrack
@@ -105,8 +105,7 @@ class ComfortFilterSpec:
     frame_step: int = 1
 
     def __post_init__(self) -> None:
-        if not is_int(self.frame_step) or self.frame_step < 1:
-            raise ConfigError(f"ComfortFilterSpec.frame_step: must be an integer >= 1, got {self.frame_step!r}")
+        require_int("ComfortFilterSpec.frame_step", self.frame_step, 1)
         for window, order, name in (
             (self.accel_window, self.accel_polyorder, "accel"),
             (self.deriv_window, self.deriv_polyorder, "deriv"),
