@@ -12,7 +12,7 @@ from tiwm_data.errors import ConfigError
 from tiwm_data.stats import compute_statistics
 from tiwm_data.synthetic.config import SyntheticConfig
 from tiwm_data.synthetic.log import generate_log
-from tiwm_data.synthetic.network import build_network
+from tiwm_data.synthetic.network_builder import build_network
 from tiwm_data.synthetic.source import SyntheticSource
 
 

@@ -8,6 +8,7 @@ log_index), never on the dataset size or the worker that builds it.
 from __future__ import annotations
 
 import hashlib
+from dataclasses import dataclass, fields
 
 import numpy as np
 import shapely
@@ -25,10 +26,13 @@ from tiwm_data.scenario import (
     with_linked_lanes,
 )
 from tiwm_data.synthetic.config import SyntheticConfig
-from tiwm_data.synthetic.network import Network, build_network
+from tiwm_data.synthetic.network import Network
+from tiwm_data.synthetic.network_builder import build_network
+from tiwm_data.synthetic.recording import Recording
 from tiwm_data.synthetic.signals import STATUS_NAMES
-from tiwm_data.synthetic.sim import DT_S, Recording, Simulation
+from tiwm_data.synthetic.sim import Simulation
 from tiwm_data.synthetic.tagging import EgoSignals, decision_events, scenario_type_and_tags, tag_frames
+from tiwm_data.synthetic.vehicles import DT_S
 
 WARMUP_S = 12.0
 RECORD_S = 26.0  # two 12 s windows per ego that stays in the city
@@ -116,19 +120,31 @@ class _Placement:
         return np.column_stack([x, y])
 
 
+@dataclass(frozen=True)
 class _Table:
-    """The recording as long arrays, one row per (step, vehicle)."""
+    """The recording as long arrays, one row per (step, vehicle): the step and `Frame`'s columns.
+    `ped` is one row per (step, pedestrian): the step, then `Frame.peds`' six columns."""
 
-    def __init__(self, **cols: np.ndarray) -> None:
-        self.__dict__.update(cols)
+    step: np.ndarray
+    ped: np.ndarray
+    vid: np.ndarray
+    x_m: np.ndarray
+    y_m: np.ndarray
+    heading_rad: np.ndarray
+    speed_mps: np.ndarray
+    accel_mps2: np.ndarray
+    length_m: np.ndarray
+    width_m: np.ndarray
+    rear_m: np.ndarray
+    seg: np.ndarray
+    is_ego: np.ndarray
 
     @classmethod
     def from_recording(cls, rec: Recording, network: Network) -> "_Table":
         frames = rec.frames
         step = np.concatenate([np.full(len(f.vid), i, np.int64) for i, f in enumerate(frames)])
-        cols = {name: np.concatenate([getattr(f, name) for f in frames])
-                for name in ("vid", "x_m", "y_m", "heading_rad", "speed_mps", "accel_mps2", "length_m",
-                             "width_m", "rear_m", "seg", "is_ego")}
+        cols = {f.name: np.concatenate([getattr(frame, f.name) for frame in frames])
+                for f in fields(cls) if f.name not in ("step", "ped")}
         peds = [np.column_stack([np.full(len(f.peds), i), f.peds]) for i, f in enumerate(frames) if len(f.peds)]
         ped = np.concatenate(peds) if peds else np.zeros((0, 7))
         return cls(step=step, ped=ped, **cols)
@@ -198,8 +214,9 @@ def _signals(table: _Table, rec: Recording, network: Network, vid: int, lo: int,
     for t, r in enumerate(rows):
         step = table.step[r]
         frame = rec.frames[step]
-        if infos[t] and infos[t].lead_vid >= 0:
-            hit = np.flatnonzero(frame.vid == infos[t].lead_vid)
+        info = infos[t]
+        if info and info.lead_vid >= 0:
+            hit = np.flatnonzero(frame.vid == info.lead_vid)
             if hit.size:
                 lead_speed[t], lead_len[t] = frame.speed_mps[hit[0]], frame.length_m[hit[0]]
         d = np.hypot(frame.x_m - table.x_m[r], frame.y_m - table.y_m[r])
@@ -216,7 +233,7 @@ def _map_features(network: Network, sim: Simulation, place: _Placement) -> list[
     """Every map feature of the city in the world frame, with its local geometry for proximity."""
     out: list[tuple[shapely.Geometry, MapFeature]] = []
     rbs = network.roadblocks
-    signalised = {int(c) for p in sim.programs.values() for c in p.connectors}
+    signalised = {int(c) for p in sim.junctions.programs.values() for c in p.connectors}
     for seg in network.segments:
         poly = seg.polygon
         ring = np.asarray(poly.exterior.coords)[:-1]
@@ -240,6 +257,7 @@ def _map_features(network: Network, sim: Simulation, place: _Placement) -> list[
             lane_connector_id=None if on_lane else seg.feature_id)))
     for j in network.junctions:
         kind = {"signal": "TRAFFIC_LIGHT", "all_way_stop": "STOP_SIGN", "two_way_stop": "STOP_SIGN"}[j.control]
+        assert j.polygon is not None  # every built junction has its box
         ring = np.asarray(j.polygon.exterior.coords)[:-1]
         out.append((j.polygon, MapFeature(j.feature_id, "INTERSECTION", place.coords(ring), intersection_type=kind,
                                           has_traffic_light=j.control == "signal")))

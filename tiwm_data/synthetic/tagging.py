@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tiwm_data.synthetic.sim import OBS_CROSSWALK, OBS_SIGNAL, OBS_STOP_SIGN, OBS_VEHICLE
+from tiwm_data.synthetic.recording import OBS_CROSSWALK, OBS_SIGNAL, OBS_STOP_SIGN, OBS_VEHICLE
 
 #: Scenario-type priority: rarer, decision-bearing types first.
 PRIORITY: tuple[str, ...] = (
@@ -55,7 +55,7 @@ class EgoSignals:
         control: control of the junction being traversed or approached ("signal", "stop", ...).
         lead_gap_m: bumper gap to the lead vehicle (inf: none within the look-ahead).
         lead_speed_mps, lead_length_m: of that lead vehicle (0 when none).
-        obstacle: what the ego is stopping for (sim.OBS_*).
+        obstacle: what the ego is stopping for (recording.OBS_*).
         lane_change_start: a lane change starts at this frame.
         vehicles_within_8m, moving_vehicles_within_8m: counts of other vehicles.
         pedestrian_within_8m: a pedestrian is within 8 m.
