@@ -274,8 +274,8 @@ def write_nuplan_root(root: Path, scenario: Scenario, split_dir: str = "mini") -
     root/maps/ (nuplan-maps-v1.0.json, <map>/<version>/map.gpkg), with no export markers. Returns (db, gpkg)."""
     import json
 
-    from tiwm_data.nuplan.logs import log_file_name, write_scenario_log
-    from tiwm_data.nuplan.maps import write_map_gpkg
+    from tiwm_data.nuplan.export.log_writer import log_file_name, write_scenario_log
+    from tiwm_data.nuplan.export.map_writer import write_map_gpkg
 
     meta = scenario.meta
     logs = root / "splits" / split_dir

@@ -1,4 +1,5 @@
-"""GeoPackage reader/writer (`tiwm_data.nuplan.gpkg`): round trips, determinism, GDAL interop, bad inputs.
+"""GeoPackage reader/writer (`tiwm_data.nuplan.gpkg`, `tiwm_data.nuplan.export.gpkg_writer`): round trips,
+determinism, GDAL interop, bad inputs.
 
 The GDAL tests (pyogrio, geopandas) read our files the way nuPlan's `GPKGMapsDB` does and write files for our reader;
 they are skipped when pyogrio is not installed.
@@ -20,17 +21,9 @@ import shapely
 from shapely.geometry import LineString, MultiPolygon, Point, Polygon
 
 from tiwm_data.errors import OutputDirError, SourceError
-from tiwm_data.nuplan.gpkg import (
-    GPKG_APPLICATION_ID,
-    GPKG_USER_VERSION,
-    GeoPackage,
-    LayerSpec,
-    SrsSpec,
-    list_layers,
-    read_layer,
-    read_meta,
-    write_geopackage,
-)
+from tiwm_data.nuplan.export.gpkg_writer import LayerSpec, write_geopackage
+from tiwm_data.nuplan.gpkg import GeoPackage, list_layers, read_layer, read_meta
+from tiwm_data.nuplan.gpkg_format import GPKG_APPLICATION_ID, GPKG_USER_VERSION, SrsSpec
 
 VEGAS_SRS = SrsSpec.utm_wgs84(11)  # EPSG:32611, nuPlan's us-nv-las-vegas-strip
 X0_M, Y0_M = 664_000.0, 3_997_000.0  # a point in Las Vegas, UTM 11N metres

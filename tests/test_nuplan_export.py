@@ -14,7 +14,8 @@ from factories import assert_one_line_error, copy_with_sql, run_cli
 from tiwm_data import cli
 from tiwm_data.dataset import open_dataset
 from tiwm_data.nuplan.export import NUPLAN_LOCATIONS
-from tiwm_data.nuplan.logs import log_file_name, read_log
+from tiwm_data.nuplan.export.log_writer import log_file_name
+from tiwm_data.nuplan.logs import read_log
 from tiwm_data.nuplan.maps import MapIndex
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
-from tiwm_data.nuplan.lane_graph import lane_boundaries, roadblock_connectors, route_roadblock_ids
+from tiwm_data.nuplan.export.lane_graph import lane_boundaries, roadblock_connectors, route_roadblock_ids
 from tiwm_data.scenario import MapFeature
 
 

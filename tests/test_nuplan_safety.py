@@ -28,9 +28,10 @@ from tiwm_data.errors import ConfigError, DatasetError, SourceError
 from tiwm_data.locking import LOCK_FILE, exclusive_lock
 from tiwm_data.nuplan.db_schema import NULLABLE_COLUMNS, READ_COLUMNS
 from tiwm_data.nuplan.export import EXPORT_FILE, EXPORT_MARKER, export_nuplan
+from tiwm_data.nuplan.export.map_writer import write_map_gpkg
 from tiwm_data.nuplan.gpkg import GeoPackage
 from tiwm_data.nuplan.logs import read_log
-from tiwm_data.nuplan.maps import MapIndex, write_map_gpkg
+from tiwm_data.nuplan.maps import MapIndex
 from tiwm_data.nuplan.source import NuPlanConfig, NuPlanSource
 from tiwm_data.nuplan.sqlite_ro import connect_read_only
 from tiwm_data.scenario import MapFeature, Scenario

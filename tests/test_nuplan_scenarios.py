@@ -13,8 +13,10 @@ from factories import placement_rotation_rad
 
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import ConfigError
-from tiwm_data.nuplan.logs import log_file_name, read_log, write_scenario_log
-from tiwm_data.nuplan.maps import MapIndex, write_map_gpkg
+from tiwm_data.nuplan.export.log_writer import log_file_name, write_scenario_log
+from tiwm_data.nuplan.export.map_writer import write_map_gpkg
+from tiwm_data.nuplan.logs import read_log
+from tiwm_data.nuplan.maps import MapIndex
 from tiwm_data.nuplan.scenarios import Window, WindowSpec, cut_windows, scenario_from_window
 from tiwm_data.scenario import MapFeature
 

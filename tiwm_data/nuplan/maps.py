@@ -1,86 +1,9 @@
-"""nuPlan `map.gpkg` files <-> `MapFeature` records: write a city's map, read the features near a scenario.
+"""nuPlan `map.gpkg` files -> `MapFeature` records: read a city's map, return the features near a scenario.
 
-A nuPlan map is a GeoPackage (`<location>/<version>/map.gpkg`, docs/nuplan.md) read by the devkit
-through GDAL: one feature layer per `SemanticMapLayer`, an attributes table `meta` whose `projectedCoordSystem`
-row names the city's UTM CRS. `write_map_gpkg` writes our features with nuPlan's layer and column names (through
-`tiwm_data.nuplan.gpkg`, so GDAL reads it back); `MapIndex` holds a map's layers in memory (as nuPlan's
-lru-cached `load_vector_layer` does) and returns the features near an ego path, by the rule the synthetic
-generator uses, so that a synthetic scenario exported and read back has exactly its own map features.
-
-Layers and columns. nuPlan columns are the devkit's names; columns starting `tiwm_` are ours: the devkit ignores
-columns it does not know, and they carry the `MapFeature` fields that nuPlan's maps have no column for (so every
-field survives a round trip exactly). fids are `int(feature_id)`; ids must be canonical integer text ("17", not
-"017" or "+17"), and so must every link, because they come back as `str(int)`.
-
-| MapFeature layer: field            | GPKG layer . column                                   | note |
-|------------------------------------|-------------------------------------------------------|------|
-| LANE: feature_id                   | lanes_polygons . fid, lane_fid (= fid)                |      |
-| LANE: coords_world_m               | lanes_polygons . geom (POLYGON)                       |      |
-| LANE: roadblock_id                 | lanes_polygons . lane_group_fid                       |      |
-| LANE: lane_index                   | lanes_polygons . lane_index                           |      |
-| LANE: speed_limit_mps              | lanes_polygons . speed_limit_mps                      | NULL = None |
-| LANE_CONNECTOR: feature_id         | lane_connectors . fid                                 |      |
-| LANE_CONNECTOR: coords_world_m     | gen_lane_connectors_scaled_width_polygons . geom      | (a)  |
-| (derived)                          | lane_connectors . geom (LINESTRING)                   | (b)  |
-| LANE_CONNECTOR: exit_lane_id       | lane_connectors . exit_lane_fid (upstream lane)       | (j)  |
-| LANE_CONNECTOR: entry_lane_id      | lane_connectors . entry_lane_fid (downstream lane)    | (j)  |
-| LANE_CONNECTOR: roadblock_id       | lane_connectors . lane_group_connector_fid            |      |
-| LANE_CONNECTOR: intersection_id    | lane_connectors . intersection_fid                    |      |
-| LANE_CONNECTOR: speed_limit_mps    | lane_connectors . speed_limit_mps                     |      |
-| LANE_CONNECTOR: has_traffic_light  | lane_connectors . tiwm_has_traffic_light (0/1/NULL)   | (c)  |
-| (derived)                          | lane_connectors . traffic_light_stop_line_fids (TEXT) | (c)  |
-| LANE_CONNECTOR: turn_type          | lane_connectors . tiwm_turn_type (TEXT)               | (d)  |
-| BASELINE_PATH: feature_id, coords  | baseline_paths . fid, geom (LINESTRING)               |      |
-| BASELINE_PATH: lane_id             | baseline_paths . lane_fid                             | (e)  |
-| BASELINE_PATH: lane_connector_id   | baseline_paths . lane_connector_fid                   | (e)  |
-| INTERSECTION: feature_id, coords   | intersections . fid, geom (POLYGON)                   |      |
-| INTERSECTION: intersection_type    | intersections . tiwm_intersection_type (TEXT)         | (f)  |
-| INTERSECTION: has_traffic_light    | intersections . tiwm_has_traffic_light (0/1/NULL)     |      |
-| STOP_LINE: feature_id, coords      | stop_polygons . fid, geom (POLYGON)                   |      |
-| STOP_LINE: stop_line_type          | stop_polygons . stop_polygon_type_fid                 | (g)  |
-| STOP_LINE: lane_id                 | stop_polygons . tiwm_lane_fid                         |      |
-| CROSSWALK: feature_id, coords      | crosswalks . fid, geom (POLYGON)                      |      |
-| (derived)                          | lane_groups_polygons . fid, geom (POLYGON)            | (h)  |
-| (derived)                          | road_segments . fid, geom (POLYGON): the same         | (h)  |
-| (derived)                          | lane_group_connectors . fid, from_lane_group_fid,     | (k)  |
-|                                    |   to_lane_group_fid, intersection_fid, geom (POLYGON) |      |
-| (derived)                          | boundaries . fid, geom (LINESTRING); left_boundary_fid| (l)  |
-|                                    |   / right_boundary_fid on lanes_polygons and (a)      |      |
-| (none)                             | walkways, carpark_areas, generic_drivable_areas: empty|      |
-| (map)                              | meta . key, value                                     | (i)  |
-
-(a) POLYGON; its lane_connector_fid (and its fid) is the connector's fid; the reader joins on lane_connector_fid.
-(b) The connector's baseline path when the map has one, else its polygon's exterior ring (closed). The devkit uses
-    this geometry only for proximity tests; the reader uses the polygon (a), as the synthetic generator does.
-(c) tiwm_has_traffic_light is the field. traffic_light_stop_line_fids is what the devkit's `has_traffic_lights()`
-    reads (truthy = signalised): the fids of the TRAFFIC_LIGHT stop lines whose lane is the connector's upstream
-    lane (exit_lane_id),
-    "a,b"; "" when not signalised (not NULL: GDAL reads NULL as NaN, and bool(NaN) is True); also "" when signalised
-    but the map holds no such stop line (then only tiwm_has_traffic_light says so).
-(d) A TURN_TYPES name. Real maps carry a `turn_type_fid` the devkit does not read; its numbering is not documented,
-    so we do not write it.
-(e) The link to the baseline's lane or connector, as the devkit joins them (`NuPlanLane.baseline_path`: the row
-    whose lane_fid is the lane's fid); the other column is NULL. A link naming no feature of the map is an error.
-(f) The devkit hard-codes IntersectionType.DEFAULT ("GPKG does not support intersection types yet").
-(g) nuPlan's StopLineType numbers: PED_CROSSING 0, STOP_SIGN 1, TRAFFIC_LIGHT 2, TURN_STOP 3, YIELD 4, UNKNOWN 5.
-(h) One row per LANE roadblock_id (fid = that id): the union of its lanes; if the lanes do not touch, the union
-    closed by 1 cm, and if still in pieces its convex hull. Read back as `MapIndex.roadblock_polygons`. Written
-    as road_segments too, so that the devkit's drivable area (road_segments + intersections + generic drivable
-    areas + car parks) covers the roads.
-(i) projectedCoordSystem = "EPSG:<utm_epsg>"; the layers are stored in that WGS 84 / UTM zone too, or with
-    storage="lonlat" in EPSG:4326 longitude/latitude, as the released nuPlan maps are said to be (then every
-    reader, ours included, reprojects them); tiwm_map_format = "2".
-(j) As the devkit's lane graph reads them (`NuPlanLaneConnector.incoming_edges` is the exit_lane_fid lane,
-    `outgoing_edges` the entry_lane_fid lane): a connector exits its upstream lane and enters its downstream one.
-(k) One row per LANE_CONNECTOR roadblock_id: the union of its connectors (as (h)), from the roadblock of their
-    upstream lanes to that of their downstream lanes; NULL where the map lacks those lanes (a partial map: the
-    devkit then reads the column as floats). `tiwm_data.nuplan.lane_graph`.
-(l) Two per lane and per connector, not shared between neighbours as nuPlan's are: the polygon's ring cut where
-    the baseline path starts and ends, each side in the driving direction (`lane_graph.lane_boundaries`).
-
-A field a layer does not store (e.g. a LANE with a turn_type) is refused on write rather than dropped; the derived
-layers are written for the devkit and not read back. Polygons are written with their exterior ring as given and come
-back without the repeated closing vertex; holes in a read polygon are dropped (MapFeature keeps the exterior only).
+`MapIndex` holds a map's layers in memory (as nuPlan's lru-cached `load_vector_layer` does) and returns the
+features near an ego path, by the rule the synthetic generator uses, so that a synthetic scenario exported and read
+back has exactly its own map features. The layers and columns it reads are `tiwm_data.nuplan.map_layers`' (whose
+names are importable from here too); the writer is `tiwm_data.nuplan.export.map_writer`.
 
 Reading a real nuPlan map: every layer is reprojected from the CRS the GeoPackage records for it
 (gpkg_geometry_columns.srs_id, resolved through gpkg_spatial_ref_sys as GDAL does) to meta's projectedCoordSystem,
@@ -108,8 +31,7 @@ import functools
 import math
 import os
 import re
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
@@ -117,272 +39,35 @@ import numpy as np
 import shapely
 from shapely.geometry.base import BaseGeometry
 
-from tiwm_data.constants import INTERSECTION_TYPES, MAP_LAYERS, MAP_MARGIN_M, STOP_LINE_TYPES, TURN_TYPES
+from tiwm_data.constants import INTERSECTION_TYPES, MAP_MARGIN_M, STOP_LINE_TYPES, TURN_TYPES
 from tiwm_data.errors import ScenarioError, SourceError, one_line
-from tiwm_data.nuplan.gpkg import WGS84_GEODETIC_SRS, GeoPackage, GpkgLayer, LayerSpec, SrsSpec, write_geopackage
-from tiwm_data.nuplan.lane_graph import lane_boundaries, roadblock_connectors, roadblock_polygons
+from tiwm_data.nuplan.gpkg import GeoPackage, GpkgLayer
+from tiwm_data.nuplan.map_layers import (
+    BOUNDARIES,
+    EMPTY_LAYERS,
+    GEN_CONNECTOR_POLYGONS,
+    GPKG_LAYERS,
+    LANE_GROUP_CONNECTORS,
+    LANE_GROUPS,
+    MAP_FORMAT_VERSION,
+    MAP_STORAGE_CRS,
+    META_LAYER,
+    REQUIRED_COLUMNS,
+    STORED_FIELDS,
+    TIWM_COLUMNS,
+    project_geometries,
+)
 from tiwm_data.scenario import MapFeature, with_linked_lanes
 
-#: GPKG layer of each MapFeature layer (the LANE_CONNECTOR polygon lives in GEN_CONNECTOR_POLYGONS).
-GPKG_LAYERS: Final[dict[str, str]] = {
-    "LANE": "lanes_polygons",
-    "LANE_CONNECTOR": "lane_connectors",
-    "INTERSECTION": "intersections",
-    "STOP_LINE": "stop_polygons",
-    "CROSSWALK": "crosswalks",
-    "BASELINE_PATH": "baseline_paths",
-}
-GEN_CONNECTOR_POLYGONS: Final[str] = "gen_lane_connectors_scaled_width_polygons"
-LANE_GROUPS: Final[str] = "lane_groups_polygons"
-LANE_GROUP_CONNECTORS: Final[str] = "lane_group_connectors"
-BOUNDARIES: Final[str] = "boundaries"
-#: Layers the devkit's map loader opens that our features have nothing for: written empty.
-EMPTY_LAYERS: Final[tuple[str, ...]] = ("walkways", "carpark_areas", "generic_drivable_areas")
-META_LAYER: Final[str] = "meta"
-MAP_FORMAT_VERSION: Final[str] = "2"
+__all__ = ["BOUNDARIES", "EMPTY_LAYERS", "GEN_CONNECTOR_POLYGONS", "GPKG_LAYERS", "LANE_GROUPS",
+           "LANE_GROUP_CONNECTORS", "MAP_FORMAT_VERSION", "MAP_STORAGE_CRS", "META_LAYER", "REQUIRED_COLUMNS",
+           "STORED_FIELDS", "TIWM_COLUMNS", "MapIndex", "load_map_index", "parse_projected_crs", "read_map_features"]
 
-#: nuPlan columns the reader needs, per GPKG layer.
-REQUIRED_COLUMNS: Final[dict[str, tuple[str, ...]]] = {
-    "lanes_polygons": ("lane_group_fid", "lane_index", "speed_limit_mps"),
-    "lane_connectors": ("entry_lane_fid", "exit_lane_fid", "lane_group_connector_fid", "intersection_fid",
-                        "speed_limit_mps", "traffic_light_stop_line_fids"),
-    GEN_CONNECTOR_POLYGONS: ("lane_connector_fid",),
-    "baseline_paths": ("lane_fid", "lane_connector_fid"),
-    "intersections": (),
-    "stop_polygons": ("stop_polygon_type_fid",),
-    "crosswalks": (),
-}
-#: Our optional columns, per GPKG layer.
-TIWM_COLUMNS: Final[dict[str, tuple[str, ...]]] = {
-    "lane_connectors": ("tiwm_turn_type", "tiwm_has_traffic_light"),
-    "intersections": ("tiwm_intersection_type", "tiwm_has_traffic_light"),
-    "stop_polygons": ("tiwm_lane_fid",),
-}
-#: The MapFeature fields (besides feature_id, layer, coords_world_m) each layer stores.
-STORED_FIELDS: Final[dict[str, frozenset[str]]] = {
-    "LANE": frozenset({"roadblock_id", "lane_index", "speed_limit_mps"}),
-    "LANE_CONNECTOR": frozenset({"roadblock_id", "entry_lane_id", "exit_lane_id", "intersection_id", "turn_type",
-                                 "speed_limit_mps", "has_traffic_light"}),
-    "INTERSECTION": frozenset({"intersection_type", "has_traffic_light"}),
-    "STOP_LINE": frozenset({"lane_id", "stop_line_type"}),
-    "CROSSWALK": frozenset(),
-    "BASELINE_PATH": frozenset({"lane_id", "lane_connector_id"}),
-}
 _POLYGON_GPKG_LAYERS: Final[frozenset[str]] = frozenset(
     {"lanes_polygons", GEN_CONNECTOR_POLYGONS, "intersections", "stop_polygons", "crosswalks"}
 )
-_FIELD_NAMES: Final[tuple[str, ...]] = tuple(f.name for f in fields(MapFeature))
-_LINK_FIELDS: Final[tuple[str, ...]] = ("lane_id", "lane_connector_id", "roadblock_id", "entry_lane_id", "exit_lane_id",
-                                        "intersection_id")
 _EPSG_RE: Final[re.Pattern[str]] = re.compile(r"\s*epsg:(\d+)\s*", re.IGNORECASE)
 _PROJ_UTM_RE: Final[re.Pattern[str]] = re.compile(r"\+proj=utm\b.*?\+zone=(\d+)", re.IGNORECASE)
-
-
-# ------------------------------------------------------------------------------------------------ writing
-
-
-def _fid(value: str | None, what: str) -> int | None:
-    """int(value) for canonical non-negative integer text; ScenarioError naming `what` otherwise."""
-    if value is None:
-        return None
-    if not isinstance(value, str) or not value.isascii() or not value.isdigit() or str(int(value)) != value:
-        raise ScenarioError(f"{what}: {value!r} is not a canonical non-negative integer id (the nuPlan fid)")
-    return int(value)
-
-
-def _same(a: MapFeature, b: MapFeature) -> str | None:
-    """The first field in which two records differ, or None."""
-    for name in _FIELD_NAMES:
-        x, y = getattr(a, name), getattr(b, name)
-        if name == "coords_world_m":
-            if x.shape != y.shape or not np.array_equal(x, y):
-                return name
-        elif x != y:
-            return name
-    return None
-
-
-def _dedupe(features: Iterable[MapFeature]) -> dict[str, dict[str, MapFeature]]:
-    by_layer: dict[str, dict[str, MapFeature]] = {layer: {} for layer in MAP_LAYERS}
-    for feature in features:
-        where = f"map feature {feature.layer}/{feature.feature_id}"
-        if feature.layer not in by_layer:
-            raise ScenarioError(f"{where}: layer {feature.layer!r} is not one of {MAP_LAYERS}")
-        feature.validate("write_map_gpkg")
-        _fid(feature.feature_id, f"{where}: feature_id")
-        for name in _LINK_FIELDS:
-            _fid(getattr(feature, name), f"{where}: {name}")
-        for name in _FIELD_NAMES[3:]:
-            if getattr(feature, name) is not None and name not in STORED_FIELDS[feature.layer]:
-                raise ScenarioError(f"{where}: field {name} is set but a {feature.layer} has no column for it")
-        seen = by_layer[feature.layer].get(feature.feature_id)
-        if seen is None:
-            by_layer[feature.layer][feature.feature_id] = feature
-        else:
-            differs = _same(seen, feature)
-            if differs is not None:
-                raise ScenarioError(f"{where}: two copies differ in {differs}")
-    return {layer: dict(sorted(items.items(), key=lambda kv: int(kv[0]))) for layer, items in by_layer.items()}
-
-
-def _polygon(feature: MapFeature) -> shapely.Polygon:
-    return shapely.Polygon(feature.coords_world_m)
-
-
-def _bool_int(value: Any) -> int | None:
-    return None if value is None else int(bool(value))
-
-
-def _srs_for_epsg(epsg: int) -> SrsSpec:
-    if 32601 <= epsg <= 32660:
-        return SrsSpec.utm_wgs84(epsg - 32600, north=True)
-    if 32701 <= epsg <= 32760:
-        return SrsSpec.utm_wgs84(epsg - 32700, north=False)
-    raise ValueError(f"utm_epsg must be a WGS 84 / UTM code (32601-32660 or 32701-32760), got {epsg}")
-
-
-#: The coordinate systems `write_map_gpkg` can store layers in: the map's own UTM zone, or longitude / latitude
-#: (EPSG:4326, how the released nuPlan maps are said to be stored; readers reproject to the UTM zone).
-MAP_STORAGE_CRS: Final[tuple[str, ...]] = ("utm", "lonlat")
-
-
-def write_map_gpkg(path: str | os.PathLike[str], features: Iterable[MapFeature], utm_epsg: int = 32611,
-                   storage: str = "utm") -> None:
-    """Write `features` as a nuPlan `map.gpkg` at `path` (atomically; see the module docstring for the layers).
-
-    `storage` (one of MAP_STORAGE_CRS) is the CRS the feature layers are stored in; meta's projectedCoordSystem is
-    EPSG:`utm_epsg` either way, and features come in and are read back in that UTM zone.
-
-    The same feature may come many times (once per scenario): identical copies are merged, copies that differ are
-    a ScenarioError naming the feature and field. Ids that are not canonical integer text, links that name no
-    feature of the right layer (baseline paths), and fields a layer cannot store are ScenarioErrors too.
-    """
-    srs = _srs_for_epsg(utm_epsg)
-    if storage not in MAP_STORAGE_CRS:
-        raise ValueError(f"storage must be one of {MAP_STORAGE_CRS}, got {storage!r}")
-    by_layer = _dedupe(features)
-    lanes = list(by_layer["LANE"].values())
-    conns = list(by_layer["LANE_CONNECTOR"].values())
-    paths = list(by_layer["BASELINE_PATH"].values())
-    stops = list(by_layer["STOP_LINE"].values())
-    lane_ids, conn_ids = set(by_layer["LANE"]), set(by_layer["LANE_CONNECTOR"])
-
-    def ids(items: Sequence[MapFeature]) -> list[int]:
-        return [int(f.feature_id) for f in items]
-
-    def link(items: Sequence[MapFeature], name: str) -> list[int | None]:
-        return [_fid(getattr(f, name), f"map feature {f.layer}/{f.feature_id}: {name}") for f in items]
-
-    path_of: dict[tuple[str, str], MapFeature] = {}
-    for bp in paths:
-        for name, layer, known in (("lane_id", "LANE", lane_ids), ("lane_connector_id", "LANE_CONNECTOR", conn_ids)):
-            value = getattr(bp, name)
-            if value is not None and value not in known:
-                raise ScenarioError(f"map feature BASELINE_PATH/{bp.feature_id}: {name} {value!r} names no {layer} "
-                                    "of this map")
-        owner = bp.baseline_owner()
-        if owner is not None:
-            path_of.setdefault(owner, bp)
-    light_lines: dict[str, list[int]] = {}
-    for sl in stops:
-        if sl.stop_line_type == "TRAFFIC_LIGHT" and sl.lane_id is not None:
-            light_lines.setdefault(sl.lane_id, []).append(int(sl.feature_id))
-    # "" rather than NULL when unsignalised: GDAL reads NULL as NaN, and the devkit's bool(NaN) is True
-    tl_fids = ["" if not c.has_traffic_light else ",".join(map(str, light_lines.get(c.exit_lane_id or "", [])))
-               for c in conns]
-    conn_lines = [shapely.LineString(path_of[("LANE_CONNECTOR", c.feature_id)].coords_world_m)
-                  if ("LANE_CONNECTOR", c.feature_id) in path_of else _polygon(c).exterior for c in conns]
-    conn_lines = [shapely.LineString(g.coords) for g in conn_lines]
-    roadblocks = roadblock_polygons(lanes)
-    roadblock_conns = roadblock_connectors(lanes, conns)
-    # one left and one right boundary per lane, then per connector (nuPlan shares them between neighbours)
-    sides = [lane_boundaries(f.coords_world_m, path_of[(f.layer, f.feature_id)].coords_world_m
-                             if (f.layer, f.feature_id) in path_of else None) for f in lanes + conns]
-    boundary_lines = [shapely.LineString(xy) for pair in sides for xy in pair]
-    left_fids, right_fids = list(range(1, 2 * len(sides), 2)), list(range(2, 2 * len(sides) + 1, 2))
-    intersections = list(by_layer["INTERSECTION"].values())
-    crosswalks = list(by_layer["CROSSWALK"].values())
-    layers = [
-        LayerSpec("lanes_polygons", "POLYGON",
-                  {"lane_fid": "INTEGER", "lane_group_fid": "INTEGER", "lane_index": "INTEGER",
-                   "speed_limit_mps": "REAL", "left_boundary_fid": "INTEGER", "right_boundary_fid": "INTEGER"},
-                  ids(lanes),
-                  {"lane_fid": ids(lanes), "lane_group_fid": link(lanes, "roadblock_id"),
-                   "lane_index": [f.lane_index for f in lanes], "speed_limit_mps": [f.speed_limit_mps for f in lanes],
-                   "left_boundary_fid": left_fids[:len(lanes)], "right_boundary_fid": right_fids[:len(lanes)]},
-                  [_polygon(f) for f in lanes]),
-        LayerSpec("lane_connectors", "LINESTRING",
-                  {"entry_lane_fid": "INTEGER", "exit_lane_fid": "INTEGER", "lane_group_connector_fid": "INTEGER",
-                   "intersection_fid": "INTEGER", "speed_limit_mps": "REAL", "traffic_light_stop_line_fids": "TEXT",
-                   "tiwm_turn_type": "TEXT", "tiwm_has_traffic_light": "INTEGER"},
-                  ids(conns),
-                  {"entry_lane_fid": link(conns, "entry_lane_id"), "exit_lane_fid": link(conns, "exit_lane_id"),
-                   "lane_group_connector_fid": link(conns, "roadblock_id"),
-                   "intersection_fid": link(conns, "intersection_id"),
-                   "speed_limit_mps": [f.speed_limit_mps for f in conns], "traffic_light_stop_line_fids": tl_fids,
-                   "tiwm_turn_type": [f.turn_type for f in conns],
-                   "tiwm_has_traffic_light": [_bool_int(f.has_traffic_light) for f in conns]},
-                  conn_lines),
-        LayerSpec(GEN_CONNECTOR_POLYGONS, "POLYGON",
-                  {"lane_connector_fid": "INTEGER", "left_boundary_fid": "INTEGER", "right_boundary_fid": "INTEGER"},
-                  ids(conns),
-                  {"lane_connector_fid": ids(conns), "left_boundary_fid": left_fids[len(lanes):],
-                   "right_boundary_fid": right_fids[len(lanes):]},
-                  [_polygon(f) for f in conns]),
-        LayerSpec(BOUNDARIES, "LINESTRING", {}, list(range(1, len(boundary_lines) + 1)), {}, boundary_lines),
-        LayerSpec("baseline_paths", "LINESTRING", {"lane_fid": "INTEGER", "lane_connector_fid": "INTEGER"},
-                  ids(paths),
-                  {"lane_fid": link(paths, "lane_id"), "lane_connector_fid": link(paths, "lane_connector_id")},
-                  [shapely.LineString(f.coords_world_m) for f in paths]),
-        LayerSpec("intersections", "POLYGON", {"tiwm_intersection_type": "TEXT", "tiwm_has_traffic_light": "INTEGER"},
-                  ids(intersections),
-                  {"tiwm_intersection_type": [f.intersection_type for f in intersections],
-                   "tiwm_has_traffic_light": [_bool_int(f.has_traffic_light) for f in intersections]},
-                  [_polygon(f) for f in intersections]),
-        LayerSpec("stop_polygons", "POLYGON", {"stop_polygon_type_fid": "INTEGER", "tiwm_lane_fid": "INTEGER"},
-                  ids(stops),
-                  {"stop_polygon_type_fid": [None if f.stop_line_type is None
-                                             else STOP_LINE_TYPES.index(f.stop_line_type) for f in stops],
-                   "tiwm_lane_fid": link(stops, "lane_id")},
-                  [_polygon(f) for f in stops]),
-        LayerSpec("crosswalks", "POLYGON", {}, ids(crosswalks), {}, [_polygon(f) for f in crosswalks]),
-        LayerSpec(LANE_GROUPS, "POLYGON", {}, list(roadblocks), {}, list(roadblocks.values())),
-        LayerSpec(LANE_GROUP_CONNECTORS, "POLYGON",
-                  {"from_lane_group_fid": "INTEGER", "to_lane_group_fid": "INTEGER", "intersection_fid": "INTEGER"},
-                  list(roadblock_conns),
-                  {"from_lane_group_fid": [c.from_roadblock for c in roadblock_conns.values()],
-                   "to_lane_group_fid": [c.to_roadblock for c in roadblock_conns.values()],
-                   "intersection_fid": [c.intersection for c in roadblock_conns.values()]},
-                  [c.polygon for c in roadblock_conns.values()]),
-        # the devkit's drivable area is road_segments + intersections + generic_drivable_areas + carpark_areas
-        LayerSpec("road_segments", "POLYGON", {}, list(roadblocks), {}, list(roadblocks.values())),
-        *(LayerSpec(name, "POLYGON", {}, [], {}, []) for name in EMPTY_LAYERS),
-        LayerSpec(META_LAYER, None, {"key": "TEXT", "value": "TEXT"}, [1, 2],
-                  {"key": ["projectedCoordSystem", "tiwm_map_format"],
-                   "value": [f"EPSG:{utm_epsg}", MAP_FORMAT_VERSION]}),
-    ]
-    if storage == "lonlat":
-        import pyproj
-
-        to_lonlat = pyproj.Transformer.from_crs(utm_epsg, 4326, always_xy=True)  # one for every layer
-        layers = [layer if layer.geometries is None
-                  else dataclasses.replace(layer, geometries=_projected(layer.geometries, to_lonlat))
-                  for layer in layers]
-        srs = WGS84_GEODETIC_SRS
-    write_geopackage(path, layers, srs)
-
-
-def _projected(geometries: Sequence[BaseGeometry | None], transformer: Any) -> list[BaseGeometry | None]:
-    """Every geometry's vertices through a pyproj `transformer` (always_xy); NULL geometries stay NULL.
-    Raises pyproj's ProjError for a vertex it cannot project."""
-
-    def project(xy: np.ndarray) -> np.ndarray:
-        return np.column_stack(transformer.transform(xy[:, 0], xy[:, 1], errcheck=True))
-
-    return [None if g is None else shapely.transform(g, project) for g in geometries]
-
-
-# ------------------------------------------------------------------------------------------------ reading
 
 
 def parse_projected_crs(value: str) -> int:
@@ -436,15 +121,17 @@ class _Reprojection:
                               f"CRS ({one_line(exc)})") from None
 
     def __call__(self, layer: GpkgLayer) -> GpkgLayer:
-        if layer.srs_id not in self._transformers:
+        srs_id = layer.srs_id
+        if srs_id is None or srs_id not in self._transformers:
             source = self._source_crs(layer)
-            self._transformers[layer.srs_id] = None if source == self._target else \
+            assert srs_id is not None  # _source_crs refuses a layer without one
+            self._transformers[srs_id] = None if source == self._target else \
                 self._pyproj.Transformer.from_crs(source, self._target, always_xy=True)
-        transformer = self._transformers[layer.srs_id]
+        transformer = self._transformers[srs_id]
         if transformer is None or layer.geometries is None:
             return layer
         try:
-            geometries = _projected(layer.geometries, transformer)
+            geometries = project_geometries(layer.geometries, transformer)
         except self._pyproj.exceptions.ProjError as exc:
             raise SourceError(f"{self._gpkg.path}: layer {layer.name!r}: coordinates cannot be projected to "
                               f"EPSG:{self._target.to_epsg()} ({one_line(exc)})") from None
@@ -523,6 +210,7 @@ class MapIndex:
             if roadblocks.geometries is None:
                 raise SourceError(f"{path}: layer {LANE_GROUPS!r} is an attributes table, expected a feature layer")
             roadblocks = to_map_crs(roadblocks)
+            assert roadblocks.geometries is not None  # a feature layer, checked above; reprojection keeps that
         built = _Builder(path, layers).build()
         built.sort(key=lambda item: (item[1].layer, item[1].feature_id))
         geometries = tuple(g for g, _ in built)
@@ -533,7 +221,8 @@ class MapIndex:
     @functools.cached_property
     def bounds_world_m(self) -> tuple[float, float, float, float]:
         """(min_x, min_y, max_x, max_y) of every feature, in the map's CRS (NaN for a map without any)."""
-        return tuple(float(v) for v in shapely.total_bounds(np.array(self._geometries, dtype=object)))
+        min_x, min_y, max_x, max_y = (float(v) for v in shapely.total_bounds(np.array(self._geometries, dtype=object)))
+        return min_x, min_y, max_x, max_y
 
     def features_near(self, x_world_m: np.ndarray, y_world_m: np.ndarray, margin_m: float = MAP_MARGIN_M,
                       frame_rotation_rad: float = 0.0) -> tuple[MapFeature, ...]:

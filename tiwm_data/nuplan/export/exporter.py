@@ -1,7 +1,7 @@
 """`tiwm-data export-nuplan`: a tiwm dataset as nuPlan's files, for nuPlan's own tools and back.
 
-    OUT/splits/<split_dir>/<logfile>.db        one log database per scenario window (`logs.py`)
-    OUT/maps/<map_name>/<map_version>/map.gpkg every map the scenarios use (`maps.py`)
+    OUT/splits/<split_dir>/<logfile>.db        one log database per scenario window (`log_writer.py`)
+    OUT/maps/<map_name>/<map_version>/map.gpkg every map the scenarios use (`map_writer.py`)
     OUT/maps/<location>/<version>/map.gpkg     an empty map for each of nuPlan's four locations the export
                                                 does not hold: the devkit's map loader opens all four
     OUT/maps/nuplan-maps-v1.0.json              nuPlan's map index: {map_name: {"version", "layers"}}
@@ -31,14 +31,16 @@ from typing import Any, Final
 from tiwm_data.dataset import Dataset, open_dataset
 from tiwm_data.errors import ConfigError, DatasetError, OutputDirError
 from tiwm_data.locking import directory_entries, exclusive_lock
+from tiwm_data.nuplan.export.log_writer import log_file_name, write_scenario_log
+from tiwm_data.nuplan.export.map_writer import write_map_gpkg
 from tiwm_data.nuplan.files import EXPORT_FILE, MAPS_INDEX_FILE
-from tiwm_data.nuplan.logs import log_file_name, write_scenario_log
-from tiwm_data.nuplan.maps import MAP_STORAGE_CRS, write_map_gpkg
+from tiwm_data.nuplan.map_layers import MAP_STORAGE_CRS
 from tiwm_data.safe_paths import check_name, inside
 from tiwm_data.scenario import MapFeature, Scenario
 from tiwm_data.writer import atomic_write_json
 
-__all__ = ["EXPORT_FILE", "EXPORT_FORMAT", "EXPORT_MARKER", "MAPS_INDEX_FILE", "export_nuplan"]
+__all__ = ["EXPORT_FILE", "EXPORT_FORMAT", "EXPORT_MARKER", "MAPS_INDEX_FILE", "NUPLAN_LOCATIONS", "SYNTHETIC_EPSG",
+           "export_nuplan"]
 
 EXPORT_FORMAT: Final[str] = "tiwm-nuplan-export-1"
 #: Written into maps/ and splits/<split_dir>/ before anything else: `overwrite` deletes only directories
@@ -115,7 +117,7 @@ def export_nuplan(data: str | Path, out_dir: str | Path, *, split_dir: str = "mi
         out_dir: the export root (created).
         split_dir: the directory under OUT/splits the logs go to (nuPlan: mini, trainval, test).
         overwrite: replace an earlier export in `out_dir` (one whose directories carry EXPORT_MARKER).
-        map_storage: the CRS the map layers are stored in (`maps.MAP_STORAGE_CRS`: "utm", or "lonlat" as the
+        map_storage: the CRS the map layers are stored in (`map_layers.MAP_STORAGE_CRS`: "utm", or "lonlat" as the
             released nuPlan maps are said to be, which makes a round trip go through the reader's reprojection).
         on_scenario: called with each scenario id once its log is written (progress).
 
