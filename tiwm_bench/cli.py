@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from tiwm_bench.baselines import BASELINE_NAMES
+from tiwm_bench.labels import TOP1_MAX_PROTOCOL
 from tiwm_bench.mlp_baseline import PLANNER as MLP_BASELINE
 from tiwm_bench.profiles import PROFILE_NAMES
 from tiwm_bench.run_dir import RUN_FILE
@@ -86,17 +87,17 @@ def _cmd_run(args: argparse.Namespace) -> int:
     seeds = [args.seed] if args.seeds == 1 else [first + i for i in range(args.seeds)]
     for seed in seeds:
         run_dir = seed_run_dir(args.out, seed, args.seeds)
-        result = train_variant(args.data, args.variant, args.profile, run_dir, epochs=args.epochs, seed=seed,
-                               resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress,
-                               num_workers=args.workers)
-        final = result.final
+        trained = train_variant(args.data, args.variant, args.profile, run_dir, epochs=args.epochs, seed=seed,
+                                resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress,
+                                num_workers=args.workers)
+        final = trained.final
         if "val_ade_m" not in final:  # a non-zero rank under torchrun: rank 0 reports
             continue
-        done = "already complete" if result.start_epoch >= result.epochs else (
-            f"resumed, epochs {result.start_epoch + 1}-{result.epochs}" if result.start_epoch
-            else f"{result.epochs} epoch{'s' if result.epochs != 1 else ''}")
-        print(f"run       {result.run_dir} ({result.variant}, profile {result.profile}, {done})")
-        print(f"val ADE   {final['val_ade_m']:.3f} m  (MAX protocol, highest-weight mode)")
+        done = "already complete" if trained.start_epoch >= trained.epochs else (
+            f"resumed, epochs {trained.start_epoch + 1}-{trained.epochs}" if trained.start_epoch
+            else f"{trained.epochs} epoch{'s' if trained.epochs != 1 else ''}")
+        print(f"run       {trained.run_dir} ({trained.variant}, profile {trained.profile}, {done})")
+        print(f"val ADE   {final['val_ade_m']:.3f} m  ({TOP1_MAX_PROTOCOL})")
         print(f"val FDE   {final['val_fde_m']:.3f} m")
     return 0
 

@@ -49,6 +49,7 @@ from tiwm_bench.evaluation import (
     split_scenarios,
     write_samples,
 )
+from tiwm_bench.labels import BASELINE_LABELS, COLLISION_LABELS, METRIC_LABELS
 from tiwm_bench.metrics import PROTOCOL_HORIZONS_S, MetricInputError
 from tiwm_bench.model import ModelConfig
 from tiwm_bench.run_dir import RUN_FILE, OwnedWrites, owned_output_dir
@@ -62,17 +63,6 @@ __all__ = ["EVAL_FILE", "EVAL_FORMAT", "BASELINE_LABELS", "evaluate_run", "evalu
 
 EVAL_FORMAT: Final[str] = "tiwm-eval-1"
 EVAL_FILE: Final[str] = "eval.json"
-
-#: Table I labels of the planners that are not TIWM variants.
-#: Their order is Table I's (`tiwm_bench.report.BASELINE_ORDER`).
-BASELINE_LABELS: Final[dict[str, str]] = {
-    "constant-velocity": "Constant velocity (last 0.5 s)",
-    "constant-acceleration": "Constant acceleration (last 1 s)",
-    "linear-fit": "Linear fit of past poses (1.5 s)",
-    "stationary": "Stationary",
-    "mean-trajectory": "Mean training trajectory (no information)",
-    "mlp-ego-history": "MLP on ego past poses",
-}
 
 
 def read_run_json(run_dir: str | Path) -> dict[str, Any]:
@@ -112,8 +102,10 @@ def load_tiwm_model(run_dir: str | Path, checkpoint: int | None = None, device: 
     identity = read_run_json(run_dir) if identity is None else identity
     path = run_dir / (LAST_CHECKPOINT if checkpoint is None else f"{CHECKPOINT_DIR}/{checkpoint_name(checkpoint)}")
     try:
-        config = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                for k, v in identity["model_config"].items()})
+        # run.json keeps tuples as JSON lists; ModelConfig validates every field itself.
+        fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v
+                                  for k, v in identity["model_config"].items()}
+        config = ModelConfig(**fields)
         variant = VariantSpec(**identity["variant"])
         model = build_model(config, variant)
     except (KeyError, TypeError, ValueError, AttributeError) as exc:  # ConfigError is a ValueError
@@ -260,6 +252,7 @@ def evaluate_reference(name: str, data: str | Path, *, split: str = "val", out_d
     if training_free is not None:
         baseline = training_free
     else:
+        assert fitted is not None  # a name is either training-free or fitted (get_baseline raised otherwise)
         baseline, parameters = _fit_on_train(fitted, dataset.path, spec)
         config.update({"fitted_on_split": "train", fitted.parameters_name: parameters.tolist()})
         num_parameters, trained_on = int(parameters.size), dataset.content_hash
@@ -298,27 +291,6 @@ def _score(planner: Any, dataset: Any, split: str, spec: SampleSpec,
     }, scores
 
 
-# (label, metrics field) in table order; metres, mean ± std over samples.
-EVAL_TABLE_ROWS: tuple[tuple[str, str], ...] = (
-    ("ADE  (MAX: mean of L2@1,2,3 s)", "ade_m"),
-    ("FDE  (MAX: L2@3 s)", "fde_m"),
-    ("L2@1s  MAX", "l2_1s_m"),
-    ("L2@2s  MAX", "l2_2s_m"),
-    ("L2@3s  MAX", "l2_3s_m"),
-    ("L2@1s  AVG", "l2_avg_1s_m"),
-    ("L2@2s  AVG", "l2_avg_2s_m"),
-    ("L2@3s  AVG", "l2_avg_3s_m"),
-    ("ADE  all steps", "ade_all_steps_m"),
-    ("minADE_K  (best of K)", "min_ade_m"),
-    ("minFDE_K  (best of K)", "min_fde_m"),
-)
-# (label, collision field): fractions of samples, printed in percent.
-EVAL_COLLISION_ROWS: tuple[tuple[str, str], ...] = (
-    ("collision@1s  MAX", "max_1s"), ("collision@2s  MAX", "max_2s"), ("collision@3s  MAX", "max_3s"),
-    ("collision@1s  AVG", "avg_1s"), ("collision@2s  AVG", "avg_2s"), ("collision@3s  AVG", "avg_3s"),
-)
-
-
 def format_eval(document: dict[str, Any]) -> list[str]:
     """An eval document (`evaluate_run`, `evaluate_reference`) as the small text table `tiwm-bench eval` prints."""
     metrics = document["metrics"]
@@ -331,8 +303,8 @@ def format_eval(document: dict[str, Any]) -> list[str]:
              f"top-1 by weight of {metrics['num_modes']} mode{'s' if metrics['num_modes'] != 1 else ''}",
              "",
              f"{'metric':<32} {'mean ± std [m]':>17}"]
-    for label, field in EVAL_TABLE_ROWS:
+    for field, label in METRIC_LABELS.items():
         lines.append(f"{label:<32} {metrics[field]['mean']:>8.3f} ± {metrics[field]['std']:.3f}")
-    for label, field in EVAL_COLLISION_ROWS:
+    for field, label in COLLISION_LABELS.items():
         lines.append(f"{label:<32} {100.0 * metrics['collision'][field]:>8.2f} %")
     return lines
