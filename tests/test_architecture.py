@@ -11,22 +11,25 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("tiwm_data", "tiwm_bench")
 
-#: Bottom first. A module belongs to the first layer with a prefix that names it or a package above it.
+#: Bottom first. A module belongs to the layer of the longest prefix that names it or a package above it.
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("foundation", ("tiwm_data.errors", "tiwm_data.checks", "tiwm_data.constants", "tiwm_data.geometry",
                     "tiwm_data.version",
                     "tiwm_data.boxes", "tiwm_data.safe_paths", "tiwm_data.locking", "tiwm_data.schema",
                     "tiwm_data.schemas",
-                    "tiwm_data.writer", "tiwm_data.integrity", "tiwm_data.executors", "tiwm_data.raster.config",
+                    "tiwm_data.writer", "tiwm_data.integrity", "tiwm_data.executors", "tiwm_data.ray_executor",
+                    "tiwm_data.raster.config",
                     "tiwm_data.console")),
     ("scenario model", ("tiwm_data.scenario", "tiwm_data.tables", "tiwm_data.dataset")),
     ("sources", ("tiwm_data.synthetic", "tiwm_data.nuplan.db_schema", "tiwm_data.nuplan.files",
-                 "tiwm_data.nuplan.gpkg", "tiwm_data.nuplan.lane_graph", "tiwm_data.nuplan.logs",
-                 "tiwm_data.nuplan.maps", "tiwm_data.nuplan.scenarios", "tiwm_data.nuplan.source",
-                 "tiwm_data.nuplan.sqlite_ro", "tiwm_data.nuplan")),
+                 "tiwm_data.nuplan.gpkg", "tiwm_data.nuplan.gpkg_format", "tiwm_data.nuplan.logs",
+                 "tiwm_data.nuplan.map_layers", "tiwm_data.nuplan.maps", "tiwm_data.nuplan.scenarios",
+                 "tiwm_data.nuplan.source", "tiwm_data.nuplan.sqlite_ro", "tiwm_data.nuplan")),
     ("exporter", ("tiwm_data.nuplan.export",)),
     ("build", ("tiwm_data.sources", "tiwm_data.build")),
     ("samples and rasters", ("tiwm_data.samples", "tiwm_data.raster", "tiwm_data.raster.rasterize",
@@ -36,11 +39,12 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("data commands", ("tiwm_data.cli", "tiwm_data")),
     ("bench foundation", ("tiwm_bench.registry", "tiwm_bench.metrics", "tiwm_bench.losses", "tiwm_bench.resnet",
                           "tiwm_bench.batching", "tiwm_bench.diagnostics", "tiwm_bench.checkpoint",
-                          "tiwm_bench.seeding", "tiwm_bench.run_dir", "tiwm_bench.significance")),
+                          "tiwm_bench.seeding", "tiwm_bench.run_dir", "tiwm_bench.significance",
+                          "tiwm_bench.labels")),
     ("model", ("tiwm_bench.model", "tiwm_bench.variants", "tiwm_bench.profiles", "tiwm_bench.intent_target",
                "tiwm_bench.inference")),
     ("planners and scoring", ("tiwm_bench.baselines", "tiwm_bench.collision", "tiwm_bench.evaluation")),
-    ("training", ("tiwm_bench.train", "tiwm_bench.mlp_baseline")),
+    ("training", ("tiwm_bench.training", "tiwm_bench.train", "tiwm_bench.mlp_baseline")),
     ("evaluation runs", ("tiwm_bench.eval_run",)),
     ("reports and ablations", ("tiwm_bench.report", "tiwm_bench.ablations")),
     ("bench commands", ("tiwm_bench.cli", "tiwm_bench")),
@@ -54,13 +58,13 @@ def _inside(module: str, prefix: str) -> bool:
 
 
 def layer_of(module: str) -> int:
-    for index, (_, prefixes) in enumerate(LAYERS):
-        if module in prefixes:
-            return index
-    for index, (_, prefixes) in enumerate(LAYERS):
-        if any(_inside(module, p) for p in prefixes):
-            return index
-    raise KeyError(f"{module}: in no layer of tests/test_architecture.py (add it, and to docs/architecture.md)")
+    """The layer of the longest prefix that names `module` or a package above it (a top-level package
+    names only its own `__init__`, so a new module must be placed)."""
+    matches = [(len(p), index) for index, (_, prefixes) in enumerate(LAYERS) for p in prefixes
+               if module == p or p not in PACKAGES and _inside(module, p)]
+    if not matches:
+        raise KeyError(f"{module}: in no layer of tests/test_architecture.py (add it, and to docs/architecture.md)")
+    return max(matches)[1]
 
 
 def source_of(module: str) -> str | None:
@@ -152,3 +156,13 @@ def test_the_check_catches_each_kind_of_violation(tmp_path: Path) -> None:
     assert any("source tiwm_data.synthetic imports source tiwm_data.nuplan" in f for f in found)
     assert any("imports from its package's __init__" in f for f in found)
     assert any("private names ['_check']" in f for f in found)
+
+
+def test_a_module_takes_the_layer_of_its_longest_prefix_and_a_new_one_must_be_placed() -> None:
+    names = [name for name, _ in LAYERS]
+    assert names[layer_of("tiwm_data.nuplan.export.some_writer")] == "exporter"  # not "sources" (tiwm_data.nuplan)
+    assert names[layer_of("tiwm_data.raster.config")] == "foundation"
+    assert names[layer_of("tiwm_data.raster.rasterize")] == "samples and rasters"
+    assert names[layer_of("tiwm_data")] == "data commands"
+    with pytest.raises(KeyError, match="tiwm_data.brand_new: in no layer"):
+        layer_of("tiwm_data.brand_new")
