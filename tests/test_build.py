@@ -283,8 +283,8 @@ def test_executors() -> None:
     assert sorted(SequentialExecutor().map_unordered(abs, tasks)) == list(range(7))
     assert sorted(LocalProcessExecutor(2).map_unordered(abs, tasks)) == list(range(7))
     assert get_executor("local").workers >= 1
-    with pytest.raises(ConfigError, match="unknown executor 'ray'"):
-        get_executor("ray")
+    with pytest.raises(ConfigError, match="unknown executor 'dask'; known executors: local, sequential, ray"):
+        get_executor("dask")
     for bad in (0, -1, 10**6, True):
         with pytest.raises(ConfigError, match="workers"):
             get_executor("local", bad)

@@ -21,7 +21,7 @@ from tiwm_data.build import build_dataset
 from tiwm_data.console import OneLineParser, report_error
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import ConfigError, TiwmError
-from tiwm_data.executors import EXECUTOR_NAMES
+from tiwm_data.executors import EXECUTOR_NAMES, Executor, get_executor
 from tiwm_data.raster.cache import build_raster_cache
 from tiwm_data.raster.config import RasterConfig
 from tiwm_data.sources import ScenarioSource
@@ -49,13 +49,28 @@ def make_source(args: argparse.Namespace) -> ScenarioSource:
     return SyntheticSource(config)
 
 
+def _executor(args: argparse.Namespace) -> Executor:
+    """The executor of --executor, --workers and --ray-address."""
+    return get_executor(args.executor, args.workers, args.ray_address)
+
+
+def executor_options(sub: argparse.ArgumentParser) -> None:
+    """--workers, --executor, --ray-address: where the parts of a command run."""
+    sub.add_argument("--workers", type=int, default=None,
+                     help="parallel tasks (default: all cores; with ray and --ray-address: the cluster's CPUs)")
+    sub.add_argument("--executor", choices=EXECUTOR_NAMES, default="local",
+                     help="where parts run: local processes (default), sequential in this process, or ray")
+    sub.add_argument("--ray-address", default=None, metavar="ADDR",
+                     help="with --executor ray: join the cluster at ADDR (host:port, or auto for the one "
+                          "`ray start` made on this node); default: start a local Ray instance")
+
+
 def _cmd_build(args: argparse.Namespace) -> int:
     source = make_source(args)
     result = build_dataset(
         source,
         args.out,
-        executor=args.executor,
-        workers=args.workers,
+        executor=_executor(args),
         overwrite=args.overwrite,
         progress=not args.no_progress,
         on_error=args.on_error,
@@ -89,8 +104,8 @@ def _raster_config(args: argparse.Namespace) -> RasterConfig:
 
 def _cmd_raster(args: argparse.Namespace) -> int:
     config = _raster_config(args)
-    result = build_raster_cache(args.dir, config, executor=args.executor, workers=args.workers,
-                                overwrite=args.overwrite, progress=not args.no_progress)
+    result = build_raster_cache(args.dir, config, executor=_executor(args), overwrite=args.overwrite,
+                                progress=not args.no_progress)
     frames = sum(p["num_rows"] for p in result.manifest["parts"])
     size_mb = sum(p["num_bytes"] for p in result.manifest["parts"]) / 1e6
     done = "already complete" if result.parts_built == 0 else f"cached {frames} frames"
@@ -161,8 +176,7 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--scenarios", type=int, default=720, help="number of scenarios (default 720)")
     build.add_argument("--seed", type=int, default=0, help="master seed (default 0)")
     build.add_argument("--preset", choices=sorted(PRESETS), default="nuplan-like", help="generator preset")
-    build.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
-    build.add_argument("--executor", choices=EXECUTOR_NAMES, default="local", help="where parts run")
+    executor_options(build)
     build.add_argument("--overwrite", action="store_true",
                        help="replace a different tiwm dataset or build in --out (never foreign files)")
     build.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -177,8 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
     raster = commands.add_parser("raster", help="cache the rasters of every sample frame (resumable)")
     raster.add_argument("dir", type=Path, help="dataset directory")
     raster_options(raster)
-    raster.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
-    raster.add_argument("--executor", choices=EXECUTOR_NAMES, default="local", help="where parts run")
+    executor_options(raster)
     raster.add_argument("--overwrite", action="store_true", help="rebuild a stale cache of the same config")
     raster.add_argument("--no-progress", action="store_true", help="no progress bar")
     raster.set_defaults(run=_cmd_raster)
@@ -209,6 +222,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="CRS of the map layers: the map's UTM zone (default) or longitude/latitude, as the "
                              "released nuPlan maps (readers reproject them to meta's UTM zone)")
     export.add_argument("--overwrite", action="store_true", help="replace an earlier export in --out")
+    executor_options(export)
     export.set_defaults(run=_cmd_export_nuplan)
     return parser
 
@@ -217,7 +231,7 @@ def _cmd_export_nuplan(args: argparse.Namespace) -> int:
     from tiwm_data.nuplan.export import export_nuplan
 
     document = export_nuplan(args.dir, args.out, split_dir=args.split_dir, overwrite=args.overwrite,
-                             map_storage=args.map_storage)
+                             map_storage=args.map_storage, executor=_executor(args))
     print(f"{args.out}: {len(document['logs'])} logs in splits/{args.split_dir}, {len(document['maps'])} maps in "
           f"maps/ (from {args.dir}, content hash {document['source_dataset']['content_hash'][:12]})")
     return 0

@@ -1,6 +1,7 @@
 """Pluggable executors: run a module-level function over argument tuples, yielding as tasks finish.
 
-An executor only needs `map_unordered`; a Ray executor is one more class with the same method.
+An executor only needs `map_unordered`: the local process pool and in-process runs live here, Ray tasks
+in `tiwm_data.ray_executor`.
 Results must be small (the build returns per-file metadata only), so nothing large reaches the
 parent process.
 """
@@ -22,7 +23,7 @@ from tiwm_data.errors import ConfigError, WorkerDiedError
 
 R = TypeVar("R")
 
-EXECUTOR_NAMES: Final[tuple[str, ...]] = ("local", "sequential")
+EXECUTOR_NAMES: Final[tuple[str, ...]] = ("local", "sequential", "ray")
 MAX_WORKERS: Final[int] = 1024
 _PR_SET_PDEATHSIG: Final[int] = 1
 
@@ -124,13 +125,16 @@ class LocalProcessExecutor:
             pool.shutdown(wait=True, cancel_futures=True)
 
 
+def describe_task(fn: Callable[..., Any], args: tuple[Any, ...],
+                  label: Callable[[tuple[Any, ...]], str] | None) -> str:
+    """How an error names a task: `label(args)`, else the function and its arguments (shortened)."""
+    return label(args) if label is not None else f"{getattr(fn, '__name__', 'task')}{args!r}"[:120]
+
+
 def _worker_died(fn: Callable[..., Any], running: list[tuple[Any, ...]],
                  label: Callable[[tuple[Any, ...]], str] | None) -> WorkerDiedError:
     # The pool cannot say which worker died, nor why: every task that was running is named.
-    def describe(args: tuple[Any, ...]) -> str:
-        return label(args) if label is not None else f"{getattr(fn, '__name__', 'task')}{args!r}"[:120]
-
-    names = ", ".join(describe(args) for args in running)
+    names = ", ".join(describe_task(fn, args, label) for args in running)
     return WorkerDiedError(
         f"a worker process died while running {names} (killed by a signal, e.g. by the OOM killer when "
         "memory ran out); re-run to resume, with fewer --workers if memory is short"
@@ -147,11 +151,18 @@ def validate_workers(workers: int | None) -> int:
     return workers
 
 
-def get_executor(name: str, workers: int | None = None) -> Executor:
-    """An executor by name: "local" (process pool, default all cores) or "sequential"."""
+def get_executor(name: str, workers: int | None = None, ray_address: str | None = None) -> Executor:
+    """An executor by name: "local" (process pool, default all cores), "sequential", or "ray" (a local
+    Ray instance, or the cluster at `ray_address`; `tiwm_data.ray_executor`)."""
+    if ray_address is not None and name != "ray":
+        raise ConfigError(f"ray address {ray_address!r}: only for executor ray, not {name}")
     if name == "local":
         return LocalProcessExecutor(workers)
     if name == "sequential":
         validate_workers(workers)
         return SequentialExecutor()
+    if name == "ray":
+        from tiwm_data.ray_executor import RayExecutor  # optional extra: imported only when asked for
+
+        return RayExecutor(workers, ray_address)
     raise ConfigError(f"executor: unknown executor {name!r}; known executors: {', '.join(EXECUTOR_NAMES)}")

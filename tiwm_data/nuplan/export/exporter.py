@@ -11,13 +11,15 @@
     OUT/maps/.tiwm-nuplan-export, OUT/splits/<split_dir>/.tiwm-nuplan-export
                                                 markers: these directories were made by an export
 
-The scenarios stream through (one in memory at a time); the map features of each map are merged as
-they come (bounded by the maps, not the dataset). Every file is written atomically, under the
-exclusive lock of OUT (`tiwm_data.locking`). The export refuses a non-empty directory unless
-`overwrite`, which replaces only what an export wrote: maps/ and splits/<split_dir>/ are deleted only
-when they carry the marker, so a real nuPlan root (or any other tree) is refused, never emptied. Every
-name that becomes a path (split_dir, log and map names, map versions, scenario ids) must be a safe
-file name (`tiwm_data.safe_paths`) and stay inside OUT.
+The dataset's parts are exported as tasks of an executor (`tiwm_data.executors`: in this process, a
+local pool or Ray): each task writes the logs of one part's scenarios and returns their index entries
+and the part's map features, deduplicated; the features of each map are merged in part order (so the
+maps do not depend on which task finished first) and every map is written as one more task. Every file
+is written atomically, under the exclusive lock of OUT (`tiwm_data.locking`). The export refuses a
+non-empty directory unless `overwrite`, which replaces only what an export wrote: maps/ and
+splits/<split_dir>/ are deleted only when they carry the marker, so a real nuPlan root (or any other
+tree) is refused, never emptied. Every name that becomes a path (split_dir, log and map names, map
+versions, scenario ids) must be a safe file name (`tiwm_data.safe_paths`) and stay inside OUT.
 """
 
 from __future__ import annotations
@@ -25,11 +27,13 @@ from __future__ import annotations
 import json
 import shutil
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
 
 from tiwm_data.dataset import Dataset, open_dataset
 from tiwm_data.errors import ConfigError, DatasetError, OutputDirError
+from tiwm_data.executors import Executor, get_executor
 from tiwm_data.locking import directory_entries, exclusive_lock
 from tiwm_data.nuplan.export.log_writer import log_file_name, write_scenario_log
 from tiwm_data.nuplan.export.map_writer import write_map_gpkg
@@ -37,6 +41,7 @@ from tiwm_data.nuplan.files import EXPORT_FILE, MAPS_INDEX_FILE
 from tiwm_data.nuplan.map_layers import MAP_STORAGE_CRS
 from tiwm_data.safe_paths import check_name, inside
 from tiwm_data.scenario import MapFeature, Scenario
+from tiwm_data.tables import scenarios_from_tables
 from tiwm_data.writer import atomic_write_json
 
 __all__ = ["EXPORT_FILE", "EXPORT_FORMAT", "EXPORT_MARKER", "MAPS_INDEX_FILE", "NUPLAN_LOCATIONS", "SYNTHETIC_EPSG",
@@ -109,7 +114,8 @@ def _prepare(out: Path, overwrite: bool, split_dir: str) -> tuple[Path, Path]:
 
 
 def export_nuplan(data: str | Path, out_dir: str | Path, *, split_dir: str = "mini", overwrite: bool = False,
-                  map_storage: str = "utm", on_scenario: Callable[[str], None] | None = None) -> dict[str, Any]:
+                  map_storage: str = "utm", on_scenario: Callable[[str], None] | None = None,
+                  executor: str | Executor = "sequential", workers: int | None = None) -> dict[str, Any]:
     """Export every scenario of the dataset at `data` to nuPlan's layout under `out_dir`.
 
     Args:
@@ -120,6 +126,9 @@ def export_nuplan(data: str | Path, out_dir: str | Path, *, split_dir: str = "mi
         map_storage: the CRS the map layers are stored in (`map_layers.MAP_STORAGE_CRS`: "utm", or "lonlat" as the
             released nuPlan maps are said to be, which makes a round trip go through the reader's reprojection).
         on_scenario: called with each scenario id once its log is written (progress).
+        executor: where the parts and maps are written: "sequential" (this process; the default here,
+            the command line's is "local"), "local", "ray", or an Executor instance.
+        workers: tasks in parallel for "local" / "ray".
 
     Returns:
         the tiwm-export.json document.
@@ -135,13 +144,14 @@ def export_nuplan(data: str | Path, out_dir: str | Path, *, split_dir: str = "mi
     check_name(split_dir, "--split-dir", ConfigError)
     if map_storage not in MAP_STORAGE_CRS:
         raise ConfigError(f"--map-storage: must be one of {', '.join(MAP_STORAGE_CRS)}, got {map_storage!r}")
+    runner = get_executor(executor, workers) if isinstance(executor, str) else executor
     dataset = open_dataset(data)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise OutputDirError(f"{out}: exists and is not a directory")
     with exclusive_lock(out):
         logs_dir, maps_dir = _prepare(out, overwrite, split_dir)
-        return _export(dataset, out, logs_dir, maps_dir, split_dir, map_storage, on_scenario)
+        return _export(dataset, out, logs_dir, maps_dir, split_dir, map_storage, on_scenario, runner)
 
 
 def _scenario_paths(dataset: Dataset, scenario: Scenario, logs_dir: Path, maps_dir: Path) -> tuple[Path, Path]:
@@ -155,26 +165,76 @@ def _scenario_paths(dataset: Dataset, scenario: Scenario, logs_dir: Path, maps_d
     return log_path, map_path
 
 
+@dataclass(frozen=True)
+class PartExport:
+    """What one part's task returns: its logs' index entries, its maps and their features (first copy of
+    each, in the order the part's scenarios hold them) and the part's scenario ids (in order)."""
+
+    part_index: int
+    logs: dict[str, dict[str, str]]
+    maps: dict[str, tuple[dict[str, Any], str]]  # map name -> ({"version", "location"}, map path)
+    features: dict[str, dict[tuple[str, str], MapFeature]]
+    scenario_ids: list[str]
+
+
+def export_part(dataset_path: str, part_index: int, logs_dir: str, maps_dir: str) -> PartExport:
+    """Write the log of every scenario of one dataset part (a task: it runs wherever the executor puts it)."""
+    dataset = open_dataset(dataset_path)
+    logs: dict[str, dict[str, str]] = {}
+    maps: dict[str, tuple[dict[str, Any], str]] = {}
+    features: dict[str, dict[tuple[str, str], MapFeature]] = {}
+    scenario_ids = []
+    for scenario in scenarios_from_tables(dataset.read_part(part_index)):
+        meta = scenario.meta
+        log_path, map_path = _scenario_paths(dataset, scenario, Path(logs_dir), Path(maps_dir))
+        write_scenario_log(log_path, scenario, epsg=SYNTHETIC_EPSG)
+        logs[log_path.stem] = {"scenario_id": meta.scenario_id, "split": meta.split, "map_name": meta.map_name}
+        merged = features.setdefault(meta.map_name, {})
+        for feature in scenario.map_features:
+            merged.setdefault((feature.layer, feature.feature_id), feature)  # write_map_gpkg checks copies agree
+        maps.setdefault(meta.map_name, ({"version": meta.map_version, "location": meta.location}, str(map_path)))
+        scenario_ids.append(meta.scenario_id)
+    return PartExport(part_index, logs, maps, features, scenario_ids)
+
+
+def _write_map(path: str, features: list[MapFeature], epsg: int, storage: str) -> str:
+    """Write one map.gpkg (a task)."""
+    directory = Path(path).parent
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputDirError(f"{directory}: cannot create ({exc.strerror or exc})") from None
+    write_map_gpkg(path, features, utm_epsg=epsg, storage=storage)
+    return path
+
+
 def _export(dataset: Dataset, out: Path, logs_dir: Path, maps_dir: Path, split_dir: str, map_storage: str,
-            on_scenario: Callable[[str], None] | None) -> dict[str, Any]:
+            on_scenario: Callable[[str], None] | None, runner: Executor) -> dict[str, Any]:
     config = dataset.build_config
     synthetic = config.get("source") == "synthetic"
     features: dict[str, dict[tuple[str, str], MapFeature]] = {}
     maps: dict[str, dict[str, Any]] = {}
     map_paths: dict[str, Path] = {}
     logs: dict[str, dict[str, str]] = {}
-    for scenario in dataset.iter_scenarios():
-        meta = scenario.meta
-        log_path, map_path = _scenario_paths(dataset, scenario, logs_dir, maps_dir)
-        write_scenario_log(log_path, scenario, epsg=SYNTHETIC_EPSG)
-        logs[log_path.stem] = {"scenario_id": meta.scenario_id, "split": meta.split, "map_name": meta.map_name}
-        merged = features.setdefault(meta.map_name, {})
-        for feature in scenario.map_features:
-            merged.setdefault((feature.layer, feature.feature_id), feature)  # write_map_gpkg checks copies agree
-        maps.setdefault(meta.map_name, {"version": meta.map_version, "location": meta.location})
-        map_paths.setdefault(meta.map_name, map_path)
+    waiting: dict[int, PartExport] = {}
+    next_part = 0
+    tasks = [(str(dataset.path), k, str(logs_dir), str(maps_dir)) for k in range(dataset.num_parts)]
+    for result in runner.map_unordered(export_part, tasks, label=lambda args: f"export of part {args[1]}"):
         if on_scenario is not None:
-            on_scenario(meta.scenario_id)
+            for scenario_id in result.scenario_ids:
+                on_scenario(scenario_id)
+        waiting[result.part_index] = result
+        while next_part in waiting:  # merged in part order: the first copy of a feature is the dataset's first
+            part = waiting.pop(next_part)
+            next_part += 1
+            logs.update(part.logs)
+            for name, part_features in part.features.items():
+                merged = features.setdefault(name, {})
+                for key, feature in part_features.items():
+                    merged.setdefault(key, feature)
+            for name, (entry, path) in part.maps.items():
+                maps.setdefault(name, entry)
+                map_paths.setdefault(name, Path(path))
     if synthetic:
         from tiwm_data.synthetic.config import SyntheticConfig
         from tiwm_data.synthetic.log import city_frame_rotation_rad
@@ -182,18 +242,15 @@ def _export(dataset: Dataset, out: Path, logs_dir: Path, maps_dir: Path, split_d
         synthetic_config = SyntheticConfig.from_dict(config)
         for name, entry in maps.items():
             entry["frame_rotation_rad"] = city_frame_rotation_rad(synthetic_config, name)
-    writes = [(path, list(features[name].values()), SYNTHETIC_EPSG) for name, path in map_paths.items()]
+    writes = [(str(path), list(features[name].values()), SYNTHETIC_EPSG, map_storage)
+              for name, path in map_paths.items()]
     index = {name: entry["version"] for name, entry in maps.items()}
     for location, (version, epsg) in NUPLAN_LOCATIONS.items():
         if location not in index:
-            writes.append((maps_dir / location / version / "map.gpkg", [], epsg))
+            writes.append((str(maps_dir / location / version / "map.gpkg"), [], epsg, map_storage))
             index[location] = version
-    for path, map_features, epsg in writes:
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise OutputDirError(f"{path.parent}: cannot create ({exc.strerror or exc})") from None
-        write_map_gpkg(path, map_features, utm_epsg=epsg, storage=map_storage)
+    for _ in runner.map_unordered(_write_map, writes, label=lambda args: f"map {args[0]}"):
+        pass
     # Vector layers only: nuPlan reads "layers" for raster layers, which an export has none of.
     atomic_write_json(maps_dir / MAPS_INDEX_FILE,
                       {name: {"version": version, "layers": {}} for name, version in sorted(index.items())})
