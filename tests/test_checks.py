@@ -16,6 +16,7 @@ from tiwm_data.checks import (
     require_choice,
     require_fraction,
     require_int,
+    require_int_in,
     require_int_tuple,
     require_number,
 )
@@ -77,3 +78,9 @@ def test_require_fraction_bool_tuple_and_choice() -> None:
     require_choice("A.c", "a", ("a", "b"))
     assert _message(require_choice, "A.c", "z", ("a", "b")) == "A.c: unknown 'z'; known: ('a', 'b')"
     assert _message(require_choice, "A.c", "z", ("a",), "mode") == "A.c: unknown mode 'z'; known: ('a',)"
+
+
+def test_require_int_in_names_the_type_first_then_the_range() -> None:
+    require_int_in("workers", 3, 1, 4)
+    assert _message(require_int_in, "workers", 2.5, 1, 4) == "workers: must be an integer, got 2.5"
+    assert _message(require_int_in, "workers", 9, 1, 4) == "workers: must be in [1, 4], got 9"

@@ -21,6 +21,7 @@ __all__ = [
     "require_choice",
     "require_fraction",
     "require_int",
+    "require_int_in",
     "require_int_tuple",
     "require_number",
 ]
@@ -50,6 +51,13 @@ def require_int(where: str, value: Any, minimum: int | None = None, *, none_ok: 
     if not is_int(value, numpy) or minimum is not None and value < minimum:
         raise ConfigError(f"{where}: must be {'None or ' if none_ok else ''}an integer{_bound(minimum, True)}, "
                           f"got {value!r}")
+
+
+def require_int_in(where: str, value: Any, low: int, high: int) -> None:
+    """"must be an integer" unless `value` is one, then "must be in [low, high]" unless it lies there."""
+    require_int(where, value)
+    if not low <= value <= high:
+        raise ConfigError(f"{where}: must be in [{low}, {high}], got {value}")
 
 
 def require_number(where: str, value: Any, minimum: float = 0.0, *, inclusive: bool = True,

@@ -18,7 +18,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Final, Protocol, TypeVar
 
-from tiwm_data.checks import require_int
+from tiwm_data.checks import require_int_in
 from tiwm_data.errors import ConfigError, WorkerDiedError
 
 R = TypeVar("R")
@@ -145,9 +145,7 @@ def validate_workers(workers: int | None) -> int:
     """None -> all usable CPUs; otherwise an int in [1, MAX_WORKERS] or ConfigError."""
     if workers is None:
         return default_workers()
-    require_int("workers", workers)
-    if not 1 <= workers <= MAX_WORKERS:
-        raise ConfigError(f"workers: must be in [1, {MAX_WORKERS}], got {workers}")
+    require_int_in("workers", workers, 1, MAX_WORKERS)
     return workers
 
 

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tiwm_data.checks import is_number
+from tiwm_data.checks import require_number
 from tiwm_data.constants import FRAME_INTERVAL_US, MAP_MARGIN_M
 from tiwm_data.errors import ConfigError, ScenarioError, SourceError
 from tiwm_data.nuplan.logs import LogContents
@@ -71,8 +71,7 @@ class WindowSpec:
             value = getattr(self, name)
             if value is None and name != "map_margin_m":
                 continue
-            if not is_number(value) or not 0 <= value < float("inf"):
-                raise ConfigError(f"WindowSpec.{name}: must be a finite number >= 0, got {value!r}")
+            require_number(f"WindowSpec.{name}", value)
         if self.min_interval_s is not None and self.selection != "nuplan":
             raise ConfigError("WindowSpec.min_interval_s: only the 'nuplan' selection has it (tiwm windows never "
                               "overlap)")

@@ -21,8 +21,8 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-from tiwm_data.checks import is_int, is_number
-from tiwm_data.errors import ConfigError, SourceError
+from tiwm_data.checks import is_number, require_int
+from tiwm_data.errors import SourceError
 from tiwm_data.nuplan.files import EXPORT_FILE, MAPS_INDEX_FILE
 from tiwm_data.nuplan.logs import read_log, read_log_tags
 from tiwm_data.nuplan.maps import load_map_index
@@ -57,9 +57,7 @@ class NuPlanConfig:
     min_interval_s: float | None = None
 
     def __post_init__(self) -> None:
-        if self.limit is not None and (not is_int(self.limit)
-                                       or self.limit < 1):
-            raise ConfigError(f"NuPlanConfig.limit: must be None or an integer >= 1, got {self.limit!r}")
+        require_int("NuPlanConfig.limit", self.limit, 1, none_ok=True)
         _ = self.window_spec  # validates the window fields
 
     @property

@@ -13,7 +13,7 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Any, Final
 
-from tiwm_data.checks import is_int
+from tiwm_data.checks import require_int_in
 from tiwm_data.errors import ConfigError
 
 #: Bumped whenever a change to the generator changes its output for the same config.
@@ -89,18 +89,10 @@ class SyntheticConfig:
     generator_version: str = field(default=GENERATOR_VERSION)
 
     def __post_init__(self) -> None:
-        def require_int(name: str, low: int, high: int) -> None:
-            value = getattr(self, name)
-            if not is_int(value):
-                raise ConfigError(f"{name}: must be an integer, got {value!r}")
-            if not low <= value <= high:
-                raise ConfigError(f"{name}: must be in [{low}, {high}], got {value}")
-
-        require_int("num_scenarios", 1, MAX_SCENARIOS)
-        require_int("seed", 0, MAX_SEED)
-        require_int("scenarios_per_log", 1, 64)
-        require_int("logs_per_part", 1, 1024)
-        require_int("val_every_n_logs", 2, 1000)
+        for name, low, high in (("num_scenarios", 1, MAX_SCENARIOS), ("seed", 0, MAX_SEED),
+                                ("scenarios_per_log", 1, 64), ("logs_per_part", 1, 1024),
+                                ("val_every_n_logs", 2, 1000)):
+            require_int_in(name, getattr(self, name), low, high)
         if self.preset not in PRESETS:
             raise ConfigError(f"preset: unknown preset {self.preset!r}; known presets: {', '.join(PRESETS)}")
         if not isinstance(self.scenario_duration_s, (int, float)) or not (
