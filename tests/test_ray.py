@@ -24,9 +24,10 @@ from tiwm_data.errors import ConfigError, WorkerDiedError
 from tiwm_data.executors import get_executor
 from tiwm_data.locking import LOCK_FILE
 from tiwm_data.scenario import Scenario
+from tiwm_data.version import package_code_sha256
 
 ray = pytest.importorskip("ray")
-from tiwm_data.ray_executor import RayExecutor  # noqa: E402  (needs ray)
+from tiwm_data.ray_executor import RayExecutor, run_checked  # noqa: E402  (needs ray)
 
 TESTS = Path(__file__).resolve().parent
 pytestmark = pytest.mark.slow  # each instance takes seconds to start
@@ -99,6 +100,34 @@ def test_cli_build_and_raster_through_ray_equal_the_local_pool(tmp_path: Path) -
         assert raster.returncode == 0, raster.stderr
         outputs[executor] = _tree(out)
     assert len(outputs["ray"]) > 10 and outputs["ray"] == outputs["local"]
+
+
+def test_cli_joins_a_running_cluster(tmp_path: Path) -> None:
+    """`--ray-address` joins a cluster started with `ray start --head` (one node here) and leaves it running."""
+    ray_cli = str(Path(sys.executable).parent / "ray")
+    port = "6391"
+    started = subprocess.run([ray_cli, "start", "--head", "--port", port, "--num-cpus", "2",
+                              "--include-dashboard=false", "--object-store-memory", str(128 * 1024 * 1024)],
+                             capture_output=True, text=True, env=_env(), timeout=120)
+    assert started.returncode == 0, started.stderr
+    try:
+        for executor in ("local", "ray"):
+            extra = ("--ray-address", f"127.0.0.1:{port}") if executor == "ray" else ()
+            build = _run_cli("build", "--source", "synthetic", "--scenarios", "20", "--out", str(tmp_path / executor),
+                             "--executor", executor, "--workers", "2", "--no-progress", *extra)
+            assert build.returncode == 0, build.stderr
+        status = subprocess.run([ray_cli, "status", "--address", f"127.0.0.1:{port}"], capture_output=True,
+                                text=True, timeout=60)
+        assert status.returncode == 0  # the cluster outlives the build that joined it
+    finally:
+        subprocess.run([ray_cli, "stop", "--force"], capture_output=True, timeout=120)
+    assert _tree(tmp_path / "ray") == _tree(tmp_path / "local")
+
+
+def test_a_task_runs_only_where_the_code_is_the_drivers() -> None:
+    assert run_checked(package_code_sha256(), abs, -3) == 3
+    with pytest.raises(ConfigError, match=r"runs other tiwm code .* install the same tiwm on every node"):
+        run_checked("0" * 64, abs, -3)
 
 
 def test_options_are_checked_before_ray_starts() -> None:

@@ -9,8 +9,10 @@ own files and returns small metadata); at most `workers` tasks are in flight (on
 re-raises the same exception here; a worker that dies (a node lost, the OOM killer) is retried
 `max_retries` times by Ray and then reported as a WorkerDiedError naming the task; leaving the
 loop (a failure) waits for the tasks in flight, and Ctrl-C kills them, so no task writes after the
-iterator is closed. Every node must see the output directory
-at the same path (a shared filesystem) and have tiwm installed (docs/cluster.md).
+iterator is closed. Every node must see the output directory at the same path (a shared filesystem)
+and have the same tiwm installed: each task first checks that its node's tiwm_data source hashes as
+this process's does, so a node with other code fails the task, named, instead of writing other bytes
+(docs/cluster.md).
 
 Ray is an optional extra (`pip install 'tiwm[ray]'`); it is imported only when this executor is built.
 """
@@ -18,6 +20,7 @@ Ray is an optional extra (`pip install 'tiwm[ray]'`); it is imported only when t
 from __future__ import annotations
 
 import logging
+import socket
 import sys
 from collections.abc import Callable, Iterable, Iterator
 from types import ModuleType
@@ -25,6 +28,7 @@ from typing import Any, Final, TypeVar
 
 from tiwm_data.errors import ConfigError, WorkerDiedError, one_line
 from tiwm_data.executors import default_workers, describe_task, validate_workers
+from tiwm_data.version import package_code_sha256
 
 R = TypeVar("R")
 
@@ -35,6 +39,16 @@ DEFAULT_MAX_RETRIES: Final[int] = 2
 LOCAL_OBJECT_STORE_BYTES: Final[int] = 256 * 1024 * 1024
 #: How long closing waits for cancelled or running tasks to end before it gives up on them.
 SETTLE_TIMEOUT_S: Final[float] = 600.0
+
+
+def run_checked(expected_code_sha256: str, fn: Callable[..., R], *args: Any) -> R:
+    """`fn(*args)` on a Ray worker, once its tiwm code is known to be the driver's."""
+    mine = package_code_sha256()
+    if mine != expected_code_sha256:
+        raise ConfigError(f"a Ray worker on {socket.gethostname()} runs other tiwm code (tiwm_data sha256 "
+                          f"{mine[:12]}) than the process that started the run ({expected_code_sha256[:12]}); "
+                          "install the same tiwm on every node")
+    return fn(*args)
 
 
 def import_ray() -> ModuleType:
@@ -94,7 +108,8 @@ class RayExecutor:
         started_here = self._connect()
         limit = self._requested_workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
         self.workers = limit
-        remote = ray.remote(num_cpus=1, max_retries=self.max_retries, retry_exceptions=False)(fn)
+        remote = ray.remote(num_cpus=1, max_retries=self.max_retries, retry_exceptions=False)(run_checked)
+        code = package_code_sha256()
         pending_args = iter(tasks)
         in_flight: dict[Any, tuple[Any, ...]] = {}
         try:
@@ -103,7 +118,7 @@ class RayExecutor:
                     args = next(pending_args, None)
                     if args is None:
                         return
-                    in_flight[remote.remote(*args)] = args
+                    in_flight[remote.remote(code, fn, *args)] = args
 
             refill()
             while in_flight:

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Iterator
-from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
 from tiwm_data.scenario import Scenario
 from tiwm_data.synthetic.config import GENERATOR_VERSION, SyntheticConfig
+from tiwm_data.version import code_sha256
 
 
 class SyntheticSource:
@@ -41,10 +40,6 @@ class SyntheticSource:
             yield from generate_log(self.config, log_index)
 
 
-@lru_cache(maxsize=1)
 def _generator_code_hash() -> str:
     """Hash of the generator's source, so that a resumed build refuses parts made by other code."""
-    digest = hashlib.sha256()
-    for path in sorted(Path(__file__).parent.glob("*.py")):
-        digest.update(path.name.encode() + b"\0" + path.read_bytes())
-    return digest.hexdigest()
+    return code_sha256(str(Path(__file__).parent))
