@@ -57,7 +57,7 @@ def _positive_int(text: str) -> int:
 def _note_raster_source(data: Path) -> None:
     """Say so when training or scoring will rasterize on the fly (slower) for want of a cache."""
     from tiwm_data.dataset import open_dataset
-    from tiwm_data.raster.cache import open_raster_cache
+    from tiwm_data.raster.cache_format import open_raster_cache
     from tiwm_data.raster.config import RasterConfig
 
     if open_raster_cache(open_dataset(data), RasterConfig()) is None:

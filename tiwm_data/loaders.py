@@ -24,7 +24,7 @@ from torch.utils.data import Dataset as TorchDataset
 
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import ConfigError, DatasetError
-from tiwm_data.raster.cache import decode_frames, open_raster_cache, packed_frames
+from tiwm_data.raster.cache_format import decode_frames, open_raster_cache, packed_frames
 from tiwm_data.raster.config import RasterConfig
 from tiwm_data.raster.rasterize import ScenarioRasterizer
 from tiwm_data.samples import (

@@ -303,7 +303,7 @@ def validate_dataset(path: str | Path) -> ValidationReport:
 
 def _check_raster_caches(report: ValidationReport, dataset: Dataset) -> None:
     """Raster caches inside the dataset: intact parts, matching config hash, made from this dataset."""
-    from tiwm_data.raster.cache import validate_raster_caches  # rasterizer only when needed
+    from tiwm_data.raster.cache_format import validate_raster_caches  # pyarrow readers only when needed
 
     names, problems = validate_raster_caches(dataset)
     for problem in problems:

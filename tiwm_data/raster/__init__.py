@@ -1,5 +1,5 @@
 """BEV rasters: their frozen config (`config`), the rasterizer (`rasterize`) and the Parquet raster cache
-(`cache`).
+(`cache_format`: its layout, encodings and reader; `cache`: building it).
 
     from tiwm_data.raster import RasterConfig, ScenarioRasterizer
 

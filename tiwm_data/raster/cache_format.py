@@ -1,0 +1,310 @@
+"""The raster cache's format and its reader: the layout, the frame encodings, cache.json, and
+`RasterCache` (a complete cache, each part checked as it is loaded). Building a cache is `cache.py`.
+
+The raster cache: every frame that a sample uses, rasterized once, stored as compressed Parquet.
+
+Layout, inside the dataset directory:
+
+    rasters/<layout>-<config hash[:12]>/
+        cache.json              format, cache version, raster config and its full hash, the
+                                dataset's content hash and schema version, the frame shape and
+                                encoding, per-part rows/size/sha256
+        part-NNNNN.parquet      one row per (scenario_id, frame_index), part k of the dataset
+        _parts/part-NNNNN.json  while a run is in progress: the record of each finished part, with
+                                the config and dataset it was made for
+
+Each row's `raster_zstd` is one frame, encoded losslessly and zstd-compressed on its own (so a
+loader can keep a whole cache compressed in memory and decode single frames):
+- encoding "packbits" (binary layers, tiwm6): `numpy.packbits` of the uint8 {0, 1} array in C order;
+- encoding "halves" (nuplan4, values {0, 0.5, 1}): the array times 2 as uint8.
+`frame_shape`, `frame_dtype` and `encoding` are in cache.json and in every part's footer. To read a
+frame without tiwm: zstd-decompress, then unpackbits (or divide by 2) and reshape.
+
+A run holds the lock of the dataset directory (a build or another raster run into it is refused).
+Parts are written atomically; a run that is interrupted resumes from the parts whose marker matches
+this config, this dataset and the part's bytes, and gives the same bytes. A cache is used only if its
+cache.json matches the whole raster config, the sample spec and the dataset's content hash, and each
+part's sha256 is checked as it is loaded. Only the frames samples read are cached (20 of the 241
+frames of a 12 s scenario).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+import pyarrow as pa
+
+from tiwm_data.dataset import (
+    CACHE_MANIFEST,
+    RASTERS_DIR_NAME,
+    Dataset,
+    file_record,
+    part_path,
+    require_field,
+)
+from tiwm_data.errors import ConfigError, DatasetError
+from tiwm_data.integrity import read_parquet, size_problem, verify_file
+from tiwm_data.raster.config import RasterConfig
+from tiwm_data.samples import SampleSpec, input_frame_indices, sample_anchor_frames
+from tiwm_data.writer import (
+    FileRecord,
+    part_file_name,
+)
+
+CACHE_ROOT: Final[str] = RASTERS_DIR_NAME
+
+
+CACHE_FORMAT: Final[str] = "tiwm-raster-cache"
+
+
+CACHE_VERSION: Final[str] = "1.0.0"
+
+
+REPAIR: Final[str] = "re-run `tiwm-data raster --overwrite` to rebuild the cache"
+
+
+CODEC = pa.Codec("zstd", compression_level=3)
+
+
+CACHE_SCHEMA = pa.schema([("scenario_id", pa.string()), ("frame_index", pa.int32()), ("raster_zstd", pa.binary())])
+
+
+def cache_path(dataset_root: str | Path, config: RasterConfig) -> Path:
+    """Where the cache of `config` lives; the config hash names it."""
+    return Path(dataset_root) / CACHE_ROOT / f"{config.layout}-{config.config_hash()[:12]}"
+
+
+def cached_frames(num_frames: int, spec: SampleSpec = SampleSpec()) -> np.ndarray:
+    """Frames any sample of a scenario reads: its 4 history frames and the frame at t + step."""
+    return np.unique(input_frame_indices(sample_anchor_frames(num_frames, spec), spec))
+
+
+def encoding_for(config: RasterConfig) -> str:
+    return "packbits" if config.layout == "tiwm6" else "halves"
+
+
+def encode_frame(frame: np.ndarray, encoding: str) -> bytes:
+    """Lossless, compressed bytes of one raster frame."""
+    if encoding == "packbits":
+        raw = np.packbits(frame.reshape(-1)).tobytes()
+    else:
+        raw = np.round(frame * 2.0).astype(np.uint8).tobytes()
+    return CODEC.compress(raw, asbytes=True)
+
+
+def decode_frames(blobs: list[bytes], encoding: str, shape: tuple[int, ...]) -> np.ndarray:
+    """Inverse of `encode_frame` for several frames at once: (len(blobs), *shape), uint8 {0, 1}
+    for "packbits", float32 for "halves". One output allocation: loaders call this per sample."""
+    count = int(np.prod(shape))
+    if encoding == "packbits":
+        packed = b"".join(CODEC.decompress(b, decompressed_size=(count + 7) // 8, asbytes=True) for b in blobs)
+        if count % 8 == 0:
+            return np.unpackbits(np.frombuffer(packed, np.uint8)).reshape(len(blobs), *shape)
+        frames = np.frombuffer(packed, np.uint8).reshape(len(blobs), -1)
+        return np.unpackbits(frames, axis=1, count=count).reshape(len(blobs), *shape)
+    raw = b"".join(CODEC.decompress(b, decompressed_size=count, asbytes=True) for b in blobs)
+    return (np.frombuffer(raw, np.uint8).astype(np.float32) * 0.5).reshape(len(blobs), *shape)
+
+
+def packed_frames(blobs: list[bytes], shape: tuple[int, ...]) -> np.ndarray:
+    """"packbits" frames without unpacking: uint8 (len(blobs), C, H, W // 8), bits MSB first along W
+    (what `numpy.packbits(frame, axis=-1)` gives; W must be a multiple of 8)."""
+    count = int(np.prod(shape))
+    if shape[-1] % 8:
+        raise ValueError(f"packed frames need a width that is a multiple of 8, got shape {shape}")
+    packed = b"".join(CODEC.decompress(b, decompressed_size=count // 8, asbytes=True) for b in blobs)
+    return np.frombuffer(packed, np.uint8).reshape(len(blobs), *shape[:-1], shape[-1] // 8).copy()
+
+
+def spec_dict(spec: SampleSpec) -> dict[str, Any]:
+    return {"history_frames": spec.history_frames, "future_steps": spec.future_steps, "step_s": spec.step_s,
+            "stride_s": spec.stride_s}
+
+
+def symlink_problem(root: Path) -> str | None:
+    """Why the cache directory `root` must not be used: rasters/ or itself is a symlink (reading or
+    writing through it would leave the dataset). None: it may."""
+    for directory in (root.parent, root):
+        if directory.is_symlink():
+            return f"{directory}: is a symbolic link; a raster cache is read and written only inside the dataset"
+    return None
+
+
+def read_cache_manifest(path: Path) -> dict[str, Any]:
+    """Parse and check a cache.json: format, version, field types, and part paths of our layout that
+    stay inside the dataset (DatasetError naming the file and field)."""
+    try:
+        document = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise DatasetError(f"{path}: not a readable raster cache manifest ({type(exc).__name__}: {exc})") from None
+    if not isinstance(document, dict) or document.get("format") != CACHE_FORMAT:
+        raise DatasetError(f"{path}: not a tiwm raster cache manifest (format is not {CACHE_FORMAT!r})")
+    if str(document.get("cache_version", "")).split(".")[0] != CACHE_VERSION.split(".")[0]:
+        raise DatasetError(f"{path}: raster cache version {document.get('cache_version')} is incompatible "
+                           f"with this tiwm (cache version {CACHE_VERSION})")
+    where = str(path)
+    for key, kind in (("raster_config", dict), ("raster_config_hash", str), ("dataset_content_hash", str),
+                      ("sample_spec", dict), ("encoding", str), ("frame_shape", list), ("frame_dtype", str)):
+        require_field(document, key, kind, where)
+    dataset_root, cache_dir = path.parents[2], path.parent.name
+    for i, part in enumerate(require_field(document, "parts", list, where)):
+        part_where = f"{where}: field parts[{i}]"
+        if not isinstance(part, dict):
+            raise DatasetError(f"{part_where}: must be an object")
+        for part_key, part_kind in (("path", str), ("num_rows", int), ("num_bytes", int), ("sha256", str)):
+            require_field(part, part_key, part_kind, part_where)
+        part_path(dataset_root, part["path"], f"{CACHE_ROOT}/{cache_dir}/{part_file_name(i)}", f"{part_where}.path")
+    return document
+
+
+@dataclass(frozen=True)
+class RasterCache:
+    """An opened, complete cache of one raster config for one dataset (its manifest checked by
+    `read_cache_manifest`; its parts checked as they are loaded)."""
+
+    path: Path
+    manifest: dict[str, Any]
+
+    @property
+    def frame_shape(self) -> tuple[int, ...]:
+        return tuple(self.manifest["frame_shape"])
+
+    @property
+    def encoding(self) -> str:
+        return str(self.manifest["encoding"])
+
+    def part_records(self) -> list[FileRecord]:
+        return [file_record(p) for p in self.manifest["parts"]]
+
+    def part_files(self) -> list[Path]:
+        return [self.path.parents[1] / record.path for record in self.part_records()]
+
+    def mismatch(self, dataset: Dataset, config: RasterConfig, spec: SampleSpec) -> str | None:
+        """Why this cache is not the cache of `config` and `spec` for `dataset` (None: it is).
+
+        The whole config is compared, not only the name: a cache of another config (a resolution, a
+        layer value) copied or renamed under this name is never used.
+        """
+        found = self.manifest
+        if found["dataset_content_hash"] != dataset.content_hash:
+            return (f"raster cache is stale (made for dataset {found['dataset_content_hash'][:12]}, this is "
+                    f"{dataset.content_hash[:12]})")
+        expected = {"raster_config": config.to_dict(), "raster_config_hash": config.config_hash(),
+                    "sample_spec": spec_dict(spec), "encoding": encoding_for(config),
+                    "frame_shape": list(config.shape), "frame_dtype": str(config.dtype)}
+        for key, value in expected.items():
+            if found[key] != value:
+                return f"field {key} is {found[key]!r}, not {value!r} as requested"
+        if len(found["parts"]) != dataset.num_parts:
+            return f"field parts has {len(found['parts'])} entries, the dataset {dataset.num_parts} parts"
+        return None
+
+    def size_problem(self) -> str | None:
+        """The first part that is missing or of another size than recorded (None: all are there)."""
+        for record, file in zip(self.part_records(), self.part_files()):
+            problem = size_problem(file, record, CACHE_MANIFEST)  # no hash: validate and loading do that
+            if problem is not None:
+                return problem
+        return None
+
+    def read_part(self, part_index: int, *, recheck: bool = False) -> pa.Table:
+        """One part, checked against cache.json (size, sha256, rows) and the cache schema."""
+        record, file = self.part_records()[part_index], self.part_files()[part_index]
+        table = read_parquet(file, record, CACHE_MANIFEST, recheck=recheck, repair=REPAIR)
+        if not table.schema.equals(CACHE_SCHEMA, check_metadata=False):
+            raise DatasetError(f"{file}: columns {table.schema.names} are not a raster cache part's "
+                               f"{CACHE_SCHEMA.names}")
+        return table
+
+    def verify(self) -> None:
+        """Check the sha256 of every part not yet checked by this process (DatasetError naming the file)."""
+        for record, file in zip(self.part_records(), self.part_files()):
+            verify_file(file, record, CACHE_MANIFEST, repair=REPAIR)
+
+    def load(self) -> tuple[dict[tuple[str, int], int], list[bytes]]:
+        """Every frame's compressed blob and an index (scenario_id, frame_index) -> position."""
+        index: dict[tuple[str, int], int] = {}
+        blobs: list[bytes] = []
+        for part_index in range(len(self.manifest["parts"])):
+            table = self.read_part(part_index)
+            for sid, frame, blob in zip(table["scenario_id"].to_pylist(), table["frame_index"].to_pylist(),
+                                        table["raster_zstd"].to_pylist()):
+                index[(sid, frame)] = len(blobs)
+                blobs.append(blob)
+        return index, blobs
+
+    def part_of_blob(self, position: int) -> Path:
+        """The part file that holds blob `position` of `load()` (for error messages)."""
+        for record, file in zip(self.part_records(), self.part_files()):
+            if position < record.num_rows:
+                return file
+            position -= record.num_rows
+        return self.path
+
+    def validate(self) -> list[str]:
+        """Problems found (empty when the cache is intact): checksums, sizes, config hash."""
+        problems = []
+        for part_index, file in enumerate(self.part_files()):
+            try:
+                table = self.read_part(part_index, recheck=True)
+            except DatasetError as exc:
+                problems.append(f"{exc} (raster cache part)")
+                continue
+            meta = table.schema.metadata or {}
+            if table.num_rows and meta.get(b"tiwm.raster_config_hash", b"").decode(errors="replace") != \
+                    self.manifest["raster_config_hash"]:
+                problems.append(f"{file}: tiwm.raster_config_hash does not match {CACHE_MANIFEST}")
+        try:
+            expected = cache_path(self.path.parents[1], RasterConfig.from_dict(self.manifest["raster_config"]))
+        except (ConfigError, TypeError) as exc:
+            problems.append(f"{self.path / CACHE_MANIFEST}: field raster_config is not a raster config ({exc})")
+        else:
+            if expected.name != self.path.name:
+                problems.append(f"{self.path}: directory name does not match the raster config hash")
+        return problems
+
+
+def open_raster_cache(dataset: Dataset, config: RasterConfig, spec: SampleSpec = SampleSpec()) -> RasterCache | None:
+    """The complete cache of `config` and `spec` for this dataset, or None if there is none.
+
+    Raises DatasetError if a cache is there but cannot be used: stale (made from another dataset
+    version), of another config or spec, or with a broken cache.json.
+    """
+    root = cache_path(dataset.path, config)
+    manifest_file = root / CACHE_MANIFEST
+    link = symlink_problem(root)
+    if link is not None:
+        raise DatasetError(link)
+    if not manifest_file.exists():
+        return None
+    cache = RasterCache(root, read_cache_manifest(manifest_file))
+    problem = cache.mismatch(dataset, config, spec)
+    if problem is not None:
+        raise DatasetError(f"{manifest_file}: {problem}; re-run `tiwm-data raster --overwrite`")
+    return cache
+
+
+def validate_raster_caches(dataset: Dataset) -> tuple[list[str], list[str]]:
+    """(names of the caches checked, problems) for every raster cache inside a dataset directory."""
+    names: list[str] = []
+    problems: list[str] = []
+    for manifest_file in sorted((dataset.path / CACHE_ROOT).glob(f"*/{CACHE_MANIFEST}")):
+        names.append(manifest_file.parent.name)
+        link = symlink_problem(manifest_file.parent)
+        if link is not None:
+            problems.append(link)
+            continue
+        try:
+            cache = RasterCache(manifest_file.parent, read_cache_manifest(manifest_file))
+        except DatasetError as exc:
+            problems.append(str(exc))
+            continue
+        problems.extend(cache.validate())
+        if cache.manifest["dataset_content_hash"] != dataset.content_hash:
+            problems.append(f"{manifest_file}: field dataset_content_hash is not this dataset's "
+                            "(stale cache: re-run `tiwm-data raster --overwrite`)")
+    return names, problems
