@@ -102,26 +102,17 @@ def test_cli_build_and_raster_through_ray_equal_the_local_pool(tmp_path: Path) -
     assert len(outputs["ray"]) > 10 and outputs["ray"] == outputs["local"]
 
 
-def test_cli_joins_a_running_cluster(tmp_path: Path) -> None:
-    """`--ray-address` joins a cluster started with `ray start --head` (one node here) and leaves it running."""
-    ray_cli = str(Path(sys.executable).parent / "ray")
-    port = "6391"
-    started = subprocess.run([ray_cli, "start", "--head", "--port", port, "--num-cpus", "2",
-                              "--include-dashboard=false", "--object-store-memory", str(128 * 1024 * 1024)],
-                             capture_output=True, text=True, env=_env(), timeout=120)
-    assert started.returncode == 0, started.stderr
-    try:
-        for executor in ("local", "ray"):
-            extra = ("--ray-address", f"127.0.0.1:{port}") if executor == "ray" else ()
-            build = _run_cli("build", "--source", "synthetic", "--scenarios", "20", "--out", str(tmp_path / executor),
-                             "--executor", executor, "--workers", "2", "--no-progress", *extra)
-            assert build.returncode == 0, build.stderr
-        status = subprocess.run([ray_cli, "status", "--address", f"127.0.0.1:{port}"], capture_output=True,
-                                text=True, timeout=60)
-        assert status.returncode == 0  # the cluster outlives the build that joined it
-    finally:
-        subprocess.run([ray_cli, "stop", "--force"], capture_output=True, timeout=120)
+def test_cli_joins_a_running_cluster(ray_instance: None, tmp_path: Path) -> None:
+    """`--ray-address` joins a running cluster (here this process's instance, by its GCS address), writes
+    the local pool's bytes and leaves the cluster running."""
+    address = ray.get_runtime_context().gcs_address
+    for executor in ("local", "ray"):
+        extra = ("--ray-address", address) if executor == "ray" else ()
+        build = _run_cli("build", "--source", "synthetic", "--scenarios", "20", "--out", str(tmp_path / executor),
+                         "--executor", executor, "--workers", "2", "--no-progress", *extra)
+        assert build.returncode == 0, build.stderr
     assert _tree(tmp_path / "ray") == _tree(tmp_path / "local")
+    assert ray.is_initialized() and ray.cluster_resources().get("CPU") == 2  # still up
 
 
 def test_a_task_runs_only_where_the_code_is_the_drivers() -> None:

@@ -93,8 +93,9 @@ class RayExecutor:
         common: dict[str, Any] = {"logging_level": logging.WARNING, "log_to_driver": True,
                                   "include_dashboard": False}
         try:
-            if self.address is None:
-                ray.init(num_cpus=self.workers, object_store_memory=LOCAL_OBJECT_STORE_BYTES, **common)
+            if self.address is None:  # "local": a new instance even where `ray start` runs or RAY_ADDRESS is set
+                ray.init(address="local", num_cpus=self.workers, object_store_memory=LOCAL_OBJECT_STORE_BYTES,
+                         **common)
             else:
                 ray.init(address=self.address, **common)
         except (ConnectionError, RuntimeError, ValueError) as exc:
@@ -112,13 +113,24 @@ class RayExecutor:
         code = package_code_sha256()
         pending_args = iter(tasks)
         in_flight: dict[Any, tuple[Any, ...]] = {}
+        # An argument object that many tasks share (a source with its list of 15,000 logs, a raster
+        # config) goes to the object store once, not pickled into every task: (object, ref) by id.
+        stored: dict[int, tuple[Any, Any]] = {}
+
+        def by_ref(value: Any) -> Any:
+            if value is None or isinstance(value, (str, bytes, int, float, bool)):
+                return value
+            if id(value) not in stored:
+                stored[id(value)] = (value, ray.put(value))
+            return stored[id(value)][1]
+
         try:
             def refill() -> None:
                 while len(in_flight) < limit:
                     args = next(pending_args, None)
                     if args is None:
                         return
-                    in_flight[remote.remote(code, fn, *args)] = args
+                    in_flight[remote.remote(code, fn, *(by_ref(a) for a in args))] = args
 
             refill()
             while in_flight:
