@@ -5,9 +5,11 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numpy as np
 import pytest
 import torch
 
+from tiwm_bench.inference import DeviceSettings, channels_last_frames
 from tiwm_bench.losses import (
     INTENT_REDUCTIONS,
     PAPER_INTENT_LOSS_WEIGHT,
@@ -25,7 +27,15 @@ from tiwm_bench.model import (
     position_encoding_2d,
     prepare_rasters,
 )
-from tiwm_bench.profiles import PROFILE_NAMES, Profile, TrainConfig, get_profile, parameter_counts
+from tiwm_bench.profiles import (
+    PRECISIONS,
+    PROFILE_NAMES,
+    PerformanceConfig,
+    Profile,
+    TrainConfig,
+    get_profile,
+    parameter_counts,
+)
 from tiwm_bench.variants import PAPER_VARIANT_NAMES, VARIANT_NAMES, build_model, get_variant
 from tiwm_data.errors import ConfigError
 
@@ -455,6 +465,90 @@ def test_train_config_validation() -> None:
                                ({"ego_motion_loss_weight": float("inf")}, "ego_motion_loss_weight")):
         with pytest.raises(ConfigError, match=message):
             TrainConfig(**overrides)
+
+
+# -- device performance settings -------------------------------------------------------------------
+
+
+def test_performance_config_validation_and_profile_defaults() -> None:
+    assert PRECISIONS == ("fp32", "bf16")
+    with pytest.raises(ConfigError, match=r"PerformanceConfig.precision: unknown precision 'fp16'; known: "
+                                          r"\('fp32', 'bf16'\)"):
+        PerformanceConfig(precision="fp16")
+    for name in ("channels_last", "packed_transfer", "compile"):
+        with pytest.raises(ConfigError, match=f"PerformanceConfig.{name}: must be a bool"):
+            PerformanceConfig(**{name: 1})
+    with pytest.raises(ConfigError, match="performance: must be a PerformanceConfig"):
+        dataclasses.replace(get_profile("smoke"), performance={"precision": "bf16"})
+    # the paper profile turns on what helps on a GPU; compile stays opt-in; the CPU profiles leave all off
+    assert get_profile("paper").performance == PerformanceConfig(precision="bf16", channels_last=True,
+                                                                 packed_transfer=True, compile=False)
+    assert get_profile("cpu").performance == get_profile("smoke").performance == PerformanceConfig()
+
+
+def test_performance_settings_resolve_to_off_on_cpu(monkeypatch: pytest.MonkeyPatch) -> None:
+    everything = PerformanceConfig(precision="bf16", channels_last=True, packed_transfer=True, compile=True)
+    cpu = DeviceSettings.resolve(everything, torch.device("cpu"))
+    assert cpu == DeviceSettings(torch.device("cpu"), "fp32", False, False, False)
+    with cpu.autocast():
+        assert not torch.is_autocast_enabled("cpu")
+    index = torch.arange(5)
+    assert cpu.to_device(index) is index  # no copy on CPU
+    # on CUDA every setting applies as configured; bf16 only where the GPU has it (resolving creates no tensor)
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *args, **kwargs: True)
+    cuda = torch.device("cuda")
+    assert DeviceSettings.resolve(everything, cuda) == DeviceSettings(cuda, "bf16", True, True, True)
+    assert DeviceSettings.resolve(PerformanceConfig(), cuda) == DeviceSettings(cuda)
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *args, **kwargs: False)
+    assert DeviceSettings.resolve(everything, cuda).precision == "fp32"
+
+
+def test_channels_last_frames_keep_values_and_make_flatten_a_channels_last_view() -> None:
+    frames = torch.rand(3, 5, 6, 8, 8)
+    out = channels_last_frames(frames)
+    assert torch.equal(out, frames) and out.stride()[2] == 1
+    flat = out.flatten(0, 1)
+    assert flat.data_ptr() == out.data_ptr() and flat.is_contiguous(memory_format=torch.channels_last)
+    four = channels_last_frames(frames[0])
+    assert torch.equal(four, frames[0]) and four.is_contiguous(memory_format=torch.channels_last)
+
+
+@pytest.mark.parametrize("crop_px, input_size_px", [(None, 64), (None, 256), (128, 128), (128, 32)])
+def test_device_frames_are_the_same_whatever_the_transfer_and_layout(crop_px: int | None, input_size_px: int) -> None:
+    """Packed transfer + unpack and channels-last give exactly the frames of the plain path
+    (run on CPU here, with the settings forced on), for picked positions and for slices."""
+    generator = torch.Generator().manual_seed(input_size_px)
+    raw = (torch.rand(4, 5, 6, 256, 256, generator=generator) > 0.7).to(torch.uint8)
+    packed = torch.from_numpy(np.packbits(raw.numpy(), axis=-1))
+    plain, cpu = DeviceSettings(torch.device("cpu")), torch.device("cpu")
+    positions = torch.tensor([7, 0, 19, 3, 3])
+    for pick in (None, positions, (slice(None), slice(None, -1))):
+        flat = pick is positions
+        expected = plain.frames(raw.flatten(0, 1) if flat else raw, input_size_px, crop_px, pick=pick)
+        assert expected.dtype == torch.float32
+        for settings in (DeviceSettings(cpu, packed=True), DeviceSettings(cpu, packed=True, channels_last=True),
+                         DeviceSettings(cpu, channels_last=True)):
+            source = packed if settings.packed else raw
+            got = settings.frames(source.flatten(0, 1) if flat else source, input_size_px, crop_px, pick=pick)
+            assert got.dtype == torch.float32 and torch.equal(got, expected), settings
+
+
+def test_bf16_autocast_forward_keeps_float32_weights_and_outputs_close() -> None:
+    """The autocast path run on CPU (where training never enables it): the model runs under bf16
+    autocast (attention masks, BatchNorm, token softmax), the weights stay float32 and the outputs,
+    cast back to float32 as the training step does, are near the float32 ones."""
+    model = smoke_model("future-intent").eval().requires_grad_(False)
+    frames, poses = random_frames(2, SMOKE.history_frames), torch.randn(2, SMOKE.history_frames, 3)
+    reference = model(frames, poses)
+    bf16 = DeviceSettings(torch.device("cpu"), precision="bf16")
+    with bf16.autocast():
+        assert torch.is_autocast_enabled("cpu")
+        out = model(frames, poses)
+    assert all(p.dtype == torch.float32 for p in model.parameters())
+    for name in ("trajectories", "mode_logits", "intent", "belief"):
+        value, expected = getattr(out, name).float(), getattr(reference, name)
+        assert torch.isfinite(value).all() and value.shape == expected.shape, name
+        assert torch.allclose(value, expected, rtol=0.1, atol=0.1 * float(expected.abs().max())), name
 
 
 # -- the ego-motion head (not in the paper) ---------------------------------------------------------

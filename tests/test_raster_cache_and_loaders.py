@@ -195,6 +195,43 @@ def test_packed_rasters_unpack_to_the_same_bits(dataset_dir: Path) -> None:
         RasterSampleDataset(dataset_dir, config=SMALL4, packed=True)
 
 
+@pytest.mark.parametrize("shape", [(1, 1, 8), (3, 5, 7, 24), (2, 6, 9, 40), (5, 6, 17, 264), (4, 6, 256, 256)],
+                         ids=lambda shape: "x".join(map(str, shape)))
+def test_unpack_rasters_is_numpy_unpackbits_for_random_bits(shape: tuple[int, ...]) -> None:
+    """Random bit patterns (and the all-0 / all-1 bytes), odd channel / row counts and odd byte
+    widths: unpacking gives exactly the bits numpy.packbits packed, as uint8 and as float."""
+    from tiwm_data.loaders import unpack_rasters
+
+    rng = np.random.default_rng(sum(shape))
+    bits = (rng.random(shape) < rng.uniform(0.05, 0.95)).astype(np.uint8)
+    bits[..., :8] = 1  # an all-ones byte
+    bits.reshape(-1, shape[-1])[0] = 0  # an all-zero row
+    packed = torch.from_numpy(np.packbits(bits, axis=-1))
+    assert packed.shape == (*shape[:-1], shape[-1] // 8)
+    unpacked = unpack_rasters(packed)
+    assert unpacked.dtype == torch.uint8 and unpacked.shape == shape
+    assert torch.equal(unpacked, torch.from_numpy(bits))
+    assert torch.equal(unpacked.float(), torch.from_numpy(bits.astype(np.float32)))
+    assert torch.equal(unpack_rasters(packed[..., ::2]), torch.from_numpy(np.unpackbits(packed.numpy()[..., ::2],
+                                                                                          axis=-1)))  # strided input
+
+
+def test_packed_batches_unpack_to_the_unpacked_and_float_batches(dataset_dir: Path) -> None:
+    """Whole DataLoader batches, as training ships them: packed, then unpacked, equal the uint8
+    batches and (as float) the float_rasters batches."""
+    from tiwm_data.loaders import unpack_rasters
+
+    loaders = [DataLoader(RasterSampleDataset(dataset_dir, split="all", **options), batch_size=7)
+               for options in ({"packed": True}, {}, {"float_rasters": True})]
+    for packed, plain, floats in zip(*loaders):
+        assert packed["rasters"].shape[-1] * 8 == plain["rasters"].shape[-1] == 256
+        unpacked = unpack_rasters(packed["rasters"])
+        assert torch.equal(unpacked, plain["rasters"]) and torch.equal(unpacked.float(), floats["rasters"])
+        assert torch.equal(packed["index"], plain["index"])
+    with pytest.raises(ConfigError, match="multiple of 8"):  # a width the bits cannot be packed along exactly
+        RasterSampleDataset(dataset_dir, config=RasterConfig(size_px=20), source="onthefly", packed=True)
+
+
 def test_float_rasters_on_request(dataset_dir: Path) -> None:
     ds = RasterSampleDataset(dataset_dir, split="all", float_rasters=True)
     item = ds[2]["rasters"]

@@ -17,6 +17,7 @@ import torch
 from factories import assert_one_line_error, run_cli
 
 from tiwm_bench import cli, train
+from tiwm_bench.inference import DeviceSettings
 from tiwm_bench.losses import TrajectoryLoss
 from tiwm_bench.metrics import MetricInputError
 from tiwm_bench.profiles import get_profile
@@ -305,6 +306,66 @@ def test_non_finite_predictions_in_validation_stop_the_run(small_synth: Path, tm
     with pytest.raises(TrainingError, match=r"validation after epoch 1: pred_xy_m: not finite"):
         train_variant(small_synth, VARIANT, "smoke", tmp_path / "diverged", epochs=1, **LIMITS)
     assert not (tmp_path / "diverged").exists()  # failed before its first checkpoint: nothing left behind
+
+
+# -- device performance settings, on CPU ------------------------------------------------------------
+
+
+def test_cpu_runs_record_no_precision_and_time_the_data_wait(straight_run: Path) -> None:
+    assert "precision" not in json.loads((straight_run / "run.json").read_text())  # fp32: run.json as before
+    assert "data_wait_s" in EPOCH_FIELDS and "data_wait_s" in WALL_CLOCK_FIELDS
+    for line in read_metrics(straight_run):
+        assert 0 <= line["data_wait_s"] <= line["train_wall_s"]
+    # whatever a profile asks of a GPU (the paper's bf16, channels-last, packed transfer) is off on CPU
+    cpu = torch.device("cpu")
+    assert train.resolve_settings(get_profile("paper"), cpu) == DeviceSettings(cpu)
+
+
+def test_packed_transfer_gives_the_same_run_bit_for_bit(straight_run: Path, small_synth: Path, tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The GPU's transfer path forced on CPU: the loader ships bit-packed rasters, the step and
+    validation unpack them before pooling; metrics, weights and run.json are the unpacked run's."""
+    monkeypatch.setattr(train, "resolve_settings", lambda prof, device: DeviceSettings(device, packed=True))
+    widths: set[int] = set()
+    real_batch_frames = train_epoch.batch_frames
+
+    def spying(batch: dict[str, torch.Tensor], *args: Any, **kwargs: Any) -> Any:
+        widths.add(batch["rasters"].shape[-1])
+        return real_batch_frames(batch, *args, **kwargs)
+
+    monkeypatch.setattr(train_epoch, "batch_frames", spying)
+    train_variant(small_synth, VARIANT, "smoke", tmp_path / "packed", epochs=2, seed=0, **LIMITS)
+    assert widths == {256 // 8}  # the batches did arrive packed
+    assert _without_wall_clock(read_metrics(tmp_path / "packed")) == _without_wall_clock(read_metrics(straight_run))
+    _assert_same_weights(straight_run, tmp_path / "packed")
+    assert (tmp_path / "packed" / "run.json").read_text() == (straight_run / "run.json").read_text()
+
+
+def test_bf16_run_records_its_precision_and_resumes_only_in_bf16(
+        straight_run: Path, small_synth: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The autocast path forced on CPU (where a real run never takes it): the losses run on the
+    bf16 forward's outputs cast to float32, the run says "precision": "bf16", and resuming it in
+    fp32 is refused; in bf16 it resumes."""
+    def bf16(prof: Any, device: torch.device) -> DeviceSettings:
+        return DeviceSettings(device, precision="bf16")
+
+    out = tmp_path / "bf16"
+    monkeypatch.setattr(train, "resolve_settings", bf16)
+    _crash_in_epoch_2(monkeypatch)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        train_variant(small_synth, VARIANT, "smoke", out, epochs=2, seed=0, **LIMITS)
+    monkeypatch.undo()
+    assert json.loads((out / "run.json").read_text())["precision"] == "bf16"
+    first, reference = read_metrics(out)[0], read_metrics(straight_run)[0]
+    assert first["train_loss"] != reference["train_loss"]  # autocast was on
+    assert first["train_loss"] == pytest.approx(reference["train_loss"], rel=0.05)
+    assert all(p.dtype == torch.float32 for p in load_checkpoint(out / "last.pt")["model"].values()
+               if p.is_floating_point())  # float32 master weights
+    with pytest.raises(OutputDirError, match="differs in precision"):
+        train_variant(small_synth, VARIANT, "smoke", out, epochs=2, seed=0, resume=True, **LIMITS)
+    monkeypatch.setattr(train, "resolve_settings", bf16)
+    result = train_variant(small_synth, VARIANT, "smoke", out, epochs=2, seed=0, resume=True, **LIMITS)
+    assert result.start_epoch == 1 and math.isfinite(result.final["val_ade_m"])
 
 
 @pytest.mark.slow

@@ -1,8 +1,10 @@
 """Batched TIWM inference over a raster loader: what validation during training and `tiwm-bench
-eval` both run, so the two score the same predictions."""
+eval` both run, so the two score the same predictions; and `DeviceSettings`, the path a batch takes
+to the device (copy, unpack, pool, memory format, autocast), which training and validation share."""
 
 from __future__ import annotations
 
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 
 import numpy as np
@@ -10,8 +12,92 @@ import torch
 from torch.utils.data import DataLoader
 
 from tiwm_bench.model import TIWM, prepare_rasters
+from tiwm_bench.profiles import PerformanceConfig
+from tiwm_data.loaders import unpack_rasters
 
-__all__ = ["LoaderPredictions", "predict_loader"]
+__all__ = ["DeviceSettings", "LoaderPredictions", "channels_last_frames", "predict_loader"]
+
+
+def channels_last_frames(frames: torch.Tensor) -> torch.Tensor:
+    """(..., C, H, W) with the same values, laid out with C innermost in memory: for 4-D tensors
+    `torch.channels_last`, and for (B, F, C, H, W) a layout whose `flatten(0, 1)` is a
+    channels-last view."""
+    return frames.movedim(-3, -1).contiguous().movedim(-1, -3)
+
+
+@dataclass(frozen=True)
+class DeviceSettings:
+    """A `PerformanceConfig` as it applies on one device (`resolve`): what the training step and
+    validation do with each batch.
+
+    Attributes:
+        device: where the model runs.
+        precision: "bf16" (autocast, CUDA only) or "fp32".
+        channels_last: frames (and the model's weights, `prepare_model`) in channels-last memory.
+        packed: the loader's rasters arrive bit-packed along W (`RasterSampleDataset(packed=True)`)
+            and are unpacked after the copy to the device.
+        compile: torch.compile the training step.
+    """
+
+    device: torch.device
+    precision: str = "fp32"
+    channels_last: bool = False
+    packed: bool = False
+    compile: bool = False
+
+    @classmethod
+    def resolve(cls, config: PerformanceConfig, device: torch.device) -> DeviceSettings:
+        """Every setting on CUDA as `config` says (bf16 only on GPUs that compute it natively,
+        compute capability 8.0 and up, not emulated); on any other device all off: fp32,
+        contiguous, unpacked, eager (CPU results stay as they were)."""
+        if device.type != "cuda":
+            return cls(device)
+        bf16 = config.precision == "bf16" and torch.cuda.is_bf16_supported(including_emulation=False)
+        return cls(device, "bf16" if bf16 else "fp32", config.channels_last, config.packed_transfer, config.compile)
+
+    def autocast(self) -> AbstractContextManager:
+        """The context the forward passes run in: bf16 autocast, or nothing for fp32."""
+        if self.precision == "bf16":
+            return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
+        return nullcontext()
+
+    def prepare_model(self, model: TIWM) -> TIWM:
+        """`model` on the device, its convolution weights in channels-last memory where set."""
+        model = model.to(self.device)
+        if self.channels_last:  # Module.to converts the 4-D parameters and buffers (the torch stubs omit the keyword)
+            model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+        return model
+
+    def to_device(self, tensor: torch.Tensor) -> torch.Tensor:
+        """`tensor` on the device, copied non-blocking; on a GPU, host memory that is not pinned
+        (an index made from numpy) goes through a pinned copy first, so that the transfer does not
+        wait for the work queued on the device. On CPU: `tensor` itself."""
+        if self.device.type == "cuda" and tensor.device.type == "cpu" and not tensor.is_pinned():
+            tensor = tensor.pin_memory()
+        return tensor.to(self.device, non_blocking=True)
+
+    def frames(self, rasters: torch.Tensor, input_size_px: int, crop_px: int | None = None,
+               pick: torch.Tensor | tuple[slice, ...] | None = None) -> torch.Tensor:
+        """Loader rasters (host memory, pinned where the loader pins) -> encoder-ready float32
+        frames on the device (`prepare_rasters`) of `rasters[pick]` (positions along dim 0, or
+        slices; None: all).
+
+        On CPU `pick` is applied before the (no-op) copy, as before these settings; on a GPU the
+        whole pinned batch is copied non-blocking (one contiguous transfer) and picked on the
+        device, then unpacked (`packed`) and laid out channels-last (`channels_last`).
+        """
+        if self.device.type == "cpu":
+            raw = (rasters if pick is None else rasters[pick]).to(self.device, non_blocking=True)
+        else:
+            raw = self.to_device(rasters)
+            if isinstance(pick, torch.Tensor):
+                raw = raw[self.to_device(pick)]
+            elif pick is not None:
+                raw = raw[pick]
+        if self.packed:
+            raw = unpack_rasters(raw)
+        frames = prepare_rasters(raw, input_size_px, crop_px)
+        return channels_last_frames(frames) if self.channels_last else frames
 
 
 @dataclass(frozen=True)
@@ -41,16 +127,25 @@ class LoaderPredictions:
 
 @torch.no_grad()
 def predict_loader(model: TIWM, loader: DataLoader, input_size_px: int, device: torch.device,
-                   with_tokens: bool = False) -> LoaderPredictions:
-    """Run `model` in eval mode over `loader` (frames t-1.5 … t only; t+0.5 s is not read)."""
+                   with_tokens: bool = False, settings: DeviceSettings | None = None) -> LoaderPredictions:
+    """Run `model` in eval mode over `loader` (frames t-1.5 … t only; t+0.5 s is not read).
+
+    `settings` (None: fp32, unpacked rasters, on `device`) is the training run's, so that
+    validation sees its batches as the training step does; its device must be `device`.
+    Predictions are float64 whatever the precision.
+    """
+    settings = DeviceSettings(device) if settings is None else settings
+    if settings.device != device:
+        raise ValueError(f"predict_loader: settings for {settings.device}, device {device}")
     was_training = model.training
     model.eval()
     index, modes, weights, targets, history, tokens = [], [], [], [], [], []
     try:
         for batch in loader:
-            frames = prepare_rasters(batch["rasters"].to(device, non_blocking=True), input_size_px,
-                                     model.config.input_crop_px)
-            out = model(frames[:, :-1], batch["history_poses"].to(device, non_blocking=True))
+            frames = settings.frames(batch["rasters"], input_size_px, model.config.input_crop_px,
+                                     pick=(slice(None), slice(None, -1)))  # t-1.5 … t
+            with settings.autocast():
+                out = model(frames, settings.to_device(batch["history_poses"]))
             index.append(batch["index"].numpy())
             modes.append(out.trajectories.double().cpu().numpy())
             weights.append(torch.softmax(out.mode_logits.double(), dim=1).cpu().numpy())

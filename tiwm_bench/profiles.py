@@ -24,6 +24,11 @@ frame t+1). Grouped batches (`anchors_per_group` 8) and no dropout later raised 
 samples/s, so that 6 epochs of the default synthetic dataset's 10 368 training samples fit the
 hour for the four variants (docs/benchmarks.md). The same measurement gives 430-470 samples/s for
 `smoke`. A half-width ResNet-18 (32 … 256) at 128² ran only ~9 samples/s there, hence quarter widths.
+
+How a profile uses a GPU is its `PerformanceConfig`: `paper` trains in bf16 autocast with
+channels-last convolutions and bit-packed raster transfer; `cpu` and `smoke` leave everything off.
+Every one of these settings applies on CUDA only, so a run on CPU computes exactly what it did
+before they existed, whatever the profile says.
 """
 
 from __future__ import annotations
@@ -34,12 +39,12 @@ from typing import Any, Final
 from tiwm_bench.losses import INTENT_REDUCTIONS
 from tiwm_bench.model import ModelConfig, format_parameter_counts, parameter_counts
 from tiwm_bench.registry import lookup
-from tiwm_data.checks import require_choice, require_fraction, require_int, require_number
+from tiwm_data.checks import require_bool, require_choice, require_fraction, require_int, require_number
 from tiwm_data.errors import ConfigError
 
 __all__ = [
-    "PROFILES", "PROFILE_NAMES", "LR_SCHEDULES", "INTENT_TARGETS", "Profile", "TrainConfig", "get_profile",
-    "parameter_counts", "format_parameter_counts",
+    "PROFILES", "PROFILE_NAMES", "LR_SCHEDULES", "INTENT_TARGETS", "PRECISIONS", "PerformanceConfig", "Profile",
+    "TrainConfig", "get_profile", "parameter_counts", "format_parameter_counts",
 ]
 
 #: Learning-rate schedules a `TrainConfig` may name. "cosine" decays from `learning_rate` to
@@ -50,6 +55,9 @@ LR_SCHEDULES: Final[tuple[str, ...]] = ("cosine", "constant")
 #: average of the online tokenizer (BYOL / JEPA style), or "online", the online tokenizer itself;
 #: both run in eval mode (BatchNorm running statistics, untouched) under no_grad.
 INTENT_TARGETS: Final[tuple[str, ...]] = ("ema", "online")
+
+#: Numerical precisions a `PerformanceConfig` may name: "fp32", or "bf16" autocast on CUDA.
+PRECISIONS: Final[tuple[str, ...]] = ("fp32", "bf16")
 
 
 @dataclass(frozen=True)
@@ -138,6 +146,48 @@ class TrainConfig:
 
 
 @dataclass(frozen=True)
+class PerformanceConfig:
+    """How a run uses a CUDA device. Frozen; validated on construction.
+
+    Every setting applies on CUDA only: on any other device each one resolves to off (fp32,
+    contiguous tensors, unpacked rasters, eager mode), so a CPU run gives the same metrics and
+    weights bit for bit whatever these say (`tiwm_bench.inference.DeviceSettings.resolve`).
+
+    Attributes:
+        precision: one of `PRECISIONS`. "bf16" runs the forward passes (the training step, the
+            intent target's encoder pass, validation) under
+            `torch.autocast("cuda", dtype=torch.bfloat16)`; the weights, gradients and optimizer
+            state stay float32 (fp32 master weights) and the losses are computed in float32 on
+            the outputs cast back to it. bf16 has float32's exponent range, so no GradScaler.
+            On CPU, and on a GPU without native bf16 (compute capability < 8.0), it is ignored
+            (fp32). The one setting that
+            changes results: run.json records it as run (a "precision" key, present only for
+            bf16) and a resume with another precision is refused.
+        channels_last: the model's convolution weights and the frames in channels-last (NHWC)
+            memory, the layout tensor-core convolutions run in without transposes.
+        packed_transfer: the loader ships tiwm6 rasters with their bits packed along W (uint8,
+            8x fewer bytes through pinned memory, copied non-blocking) and they are unpacked on
+            the device (`tiwm_data.loaders.unpack_rasters`: exactly the unpacked rasters, so
+            results do not depend on it).
+        compile: `torch.compile` the training step (model forward; its backward through
+            AOTAutograd; the gradient-ratio probe's steps run eagerly, since a compiled backward
+            cannot be differentiated three times). Off by default and untested on a GPU: the
+            first steps compile (tens of seconds) and the number of distinct frames per batch
+            changes, which recompiles once with dynamic shapes.
+    """
+
+    precision: str = "fp32"
+    channels_last: bool = False
+    packed_transfer: bool = False
+    compile: bool = False
+
+    def __post_init__(self) -> None:
+        require_choice("PerformanceConfig.precision", self.precision, PRECISIONS, "precision")
+        for name in ("channels_last", "packed_transfer", "compile"):
+            require_bool(f"PerformanceConfig.{name}", getattr(self, name))
+
+
+@dataclass(frozen=True)
 class Profile:
     """A named model + training setup.
 
@@ -152,6 +202,7 @@ class Profile:
         max_train_samples, max_val_samples: train / validate on this many samples of each split
             only, drawn with an even stride over the split so that every scenario contributes
             (None: all); `smoke` sets them so that a whole ablation takes a few minutes.
+        performance: how the run uses a CUDA device (no effect on CPU).
     """
 
     name: str
@@ -161,8 +212,12 @@ class Profile:
     raster_size_px: int = 256
     max_train_samples: int | None = None
     max_val_samples: int | None = None
+    performance: PerformanceConfig = field(default_factory=PerformanceConfig)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.performance, PerformanceConfig):
+            raise ConfigError(f"Profile {self.name!r}.performance: must be a PerformanceConfig, "
+                              f"got {self.performance!r}")
         require_number(f"Profile {self.name!r}.raster_size_px", self.raster_size_px, inclusive=False, integer=True)
         for name in ("max_train_samples", "max_val_samples"):
             if getattr(self, name) is not None:
@@ -207,6 +262,7 @@ PROFILES: Final[dict[str, Profile]] = {
             description="the paper's model: 256² input, ResNet-18, D=256, ~14.3 M parameters (GPU job)",
             model=ModelConfig(**{**RECIPE, "mode_head": "pooled"}),  # W_m · pool(I_{t+1}), as eq. (7)
             train=TrainConfig(epochs=100),
+            performance=PerformanceConfig(precision="bf16", channels_last=True, packed_transfer=True),
         ),
         Profile(
             name="cpu",

@@ -35,6 +35,13 @@ Under `torchrun` (WORLD_SIZE > 1) the run initialises `torch.distributed` (nccl 
 CPU), wraps the model in DistributedDataParallel and shards every epoch with a DistributedSampler;
 the profile's batch size is per process. Validation runs on rank 0 over the whole split.
 
+On CUDA the profile's `PerformanceConfig` applies (`tiwm_bench.inference.DeviceSettings`): bf16
+autocast around the forward passes with float32 master weights and losses, channels-last
+convolutions, bit-packed rasters copied from pinned memory non-blocking and unpacked on the device,
+optionally torch.compile of the training step; on CPU every one of them is off, so the results above
+hold unchanged. Only the precision changes results: a bf16 run's run.json says `"precision": "bf16"`
+(an fp32 run's has no such key, as before), so resuming it in another precision is refused.
+
 This module drives a run; its parts live in `tiwm_bench.training` (process group, samples and loaders,
 the run directory's start and resume, one epoch).
 """
@@ -45,7 +52,7 @@ import math
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, cast
 
 import torch
 import torch.distributed as dist
@@ -63,6 +70,7 @@ from tiwm_bench.checkpoint import (
     plain_state,
     rng_states,
 )
+from tiwm_bench.inference import DeviceSettings
 from tiwm_bench.intent_target import IntentTarget
 from tiwm_bench.model import TIWM
 from tiwm_bench.profiles import Profile, TrainConfig, get_profile
@@ -104,7 +112,7 @@ __all__ = [
 
 RUN_FORMAT: Final[str] = "tiwm-run-1"
 #: The fields that depend on the machine's speed, not on the computation.
-WALL_CLOCK_FIELDS: Final[frozenset[str]] = frozenset({"samples_per_s", "train_wall_s", "wall_s"})
+WALL_CLOCK_FIELDS: Final[frozenset[str]] = frozenset({"samples_per_s", "train_wall_s", "data_wait_s", "wall_s"})
 
 
 @dataclass(frozen=True)
@@ -132,9 +140,15 @@ class RunResult:
 
 def run_identity(variant: VariantSpec, profile: Profile, train: TrainConfig, dataset_path: Path,
                  content_hash: str, max_train_samples: int | None, max_val_samples: int | None,
-                 normalization: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The run.json document: everything that decides the run's result (JSON-ready)."""
-    return {
+                 normalization: dict[str, Any] | None = None, precision: str = "fp32") -> dict[str, Any]:
+    """The run.json document: everything that decides the run's result (JSON-ready).
+
+    `precision` is the one the run computes in (`DeviceSettings.precision`); it is written only
+    when it is not "fp32", so that fp32 runs keep the run.json they had before precisions existed
+    (and stay resumable). The other `PerformanceConfig` settings do not change results and are
+    not recorded.
+    """
+    identity = {
         "format": RUN_FORMAT,
         "variant": asdict(variant),
         "profile": profile.name,
@@ -149,6 +163,9 @@ def run_identity(variant: VariantSpec, profile: Profile, train: TrainConfig, dat
         "max_val_samples": max_val_samples,
         "normalization": normalization,
     }
+    if precision != "fp32":
+        identity["precision"] = precision
+    return identity
 
 
 def apply_normalization(model: TIWM, normalization: dict[str, Any] | None) -> None:
@@ -191,7 +208,8 @@ def train_variant(data: str | Path, variant: str | VariantSpec, profile: str | P
         resume: continue the run in `out_dir` from its last checkpoint (a finished run is just
             reported; an empty `out_dir` starts a fresh one).
         overwrite: replace whatever run `out_dir` holds.
-        device: torch device; None picks cuda when available, else cpu.
+        device: torch device; None picks cuda when available, else cpu. The profile's
+            `PerformanceConfig` applies on cuda only.
         progress: show a tqdm bar with samples/s on stderr (rank 0).
         num_workers: DataLoader worker processes.
         max_train_samples: train on the first this many training samples only (None: the
@@ -222,15 +240,20 @@ def train_variant(data: str | Path, variant: str | VariantSpec, profile: str | P
     max_val_samples = prof.max_val_samples if max_val_samples is None else max_val_samples
     require_int("num_workers", num_workers, 0)
     run_dir = Path(out_dir)
+    requested = torch.device(device) if device is not None else None
+    # the device type setup_distributed will pick, known before it starts a process group
+    planned = resolve_settings(prof, requested if requested is not None else torch.device(
+        "cuda" if torch.cuda.is_available() else "cpu"))
     dataset = open_dataset(data)
-    train_set = limit_samples(RasterSampleDataset(data, split="train"), max_train_samples, train.anchors_per_group)
-    val_set = limit_samples(RasterSampleDataset(data, split="val"), max_val_samples)
+    train_set = limit_samples(RasterSampleDataset(data, split="train", packed=planned.packed), max_train_samples,
+                              train.anchors_per_group)
+    val_set = limit_samples(RasterSampleDataset(data, split="val", packed=planned.packed), max_val_samples)
     normalization = training_statistics(train_set) if prof.model.target_normalization or prof.model.ego_status \
         or prof.model.ego_motion_head else None
     identity = run_identity(spec, prof, train, dataset.path, dataset.content_hash, max_train_samples,
-                            max_val_samples, normalization)
+                            max_val_samples, normalization, planned.precision)
 
-    ctx, dev = setup_distributed(torch.device(device) if device is not None else None)
+    ctx, dev = setup_distributed(requested)
     try:
         with ExitStack() as stack:
             failure: TiwmError | None = None
@@ -243,17 +266,27 @@ def train_variant(data: str | Path, variant: str | VariantSpec, profile: str | P
             except TiwmError as exc:
                 failure = exc
             all_ranks_agree(ctx, dev, failure, run_dir)  # every rank has looked before rank 0 writes
+            if dev.type != planned.device.type:  # setup_distributed keeps the type it was given or chose
+                raise ConfigError(f"device: planned for {planned.device.type}, got {dev}")
+            settings = replace(planned, device=dev)
             with deterministic(dev.type == "cpu"):
                 return _train(train_set, val_set, normalization, spec, prof, train, run_dir, identity, plan, owned,
-                              ctx, dev, progress, num_workers)
+                              ctx, settings, progress, num_workers)
     finally:
         if ctx.initialised_here:
             dist.destroy_process_group()
 
 
+def resolve_settings(prof: Profile, device: torch.device) -> DeviceSettings:
+    """The profile's `PerformanceConfig` on `device` (all off unless it is cuda)."""
+    return DeviceSettings.resolve(prof.performance, device)
+
+
 def _train(train_set: Dataset, val_set: Dataset, normalization: dict[str, Any] | None, spec: VariantSpec,
            prof: Profile, train: TrainConfig, run_dir: Path, identity: dict[str, Any], plan: str,
-           owned: OwnedWrites, ctx: DistContext, device: torch.device, progress: bool, num_workers: int) -> RunResult:
+           owned: OwnedWrites, ctx: DistContext, settings: DeviceSettings, progress: bool,
+           num_workers: int) -> RunResult:
+    device = settings.device
     train_loader, sampler, generator = epoch_loader(train_set, train, ctx, True, num_workers, device)
     base, _ = base_and_indices(train_set)
     frame_keys = sample_frame_keys(base.scenario_ids, input_frame_indices(base.anchor_frames, base.spec))
@@ -262,12 +295,14 @@ def _train(train_set: Dataset, val_set: Dataset, normalization: dict[str, Any] |
     seed_everything(train.seed)
     model = build_model(prof.model, spec)
     apply_normalization(model, normalization)
-    model = model.to(device)
+    model = settings.prepare_model(model)  # on the device (channels-last weights where set), before the EMA copy
     target = IntentTarget(model, train.intent_target, train.intent_ema_decay) if spec.uses_intent_loss else None
     step_module: nn.Module = TrainStep(model)
     if ctx.enabled:
         step_module = nn.parallel.DistributedDataParallel(
             step_module, device_ids=[device.index] if device.type == "cuda" else None)
+    if settings.compile:  # after DDP, as torch.compile's DDP support expects; `model` stays the eager module
+        step_module = cast(nn.Module, torch.compile(step_module))
     optimizer = torch.optim.AdamW(model.parameters(), lr=train.learning_rate, betas=train.adam_betas,
                                   eps=train.adam_eps, weight_decay=train.weight_decay)
     total_steps = len(train_loader) * train.epochs
@@ -295,7 +330,7 @@ def _train(train_set: Dataset, val_set: Dataset, normalization: dict[str, Any] |
     num_parameters = sum(p.numel() for p in model.parameters() if p.requires_grad)
     for epoch in range(start_epoch + 1, train.epochs + 1):
         record = run_epoch(epoch, step_module, model, target, frame_keys, optimizer, scheduler, train_loader,
-                            sampler, generator, val_loader, spec, prof, train, ctx, device, progress)
+                            sampler, generator, val_loader, spec, prof, train, ctx, settings, progress)
         history.append(record)
         if ctx.is_main:
             checkpoint = {

@@ -75,5 +75,7 @@ class IntentChain(nn.Module):
         x = torch.cat([history_tokens, queries], dim=1) + self.temporal_embedding[None, :, None, :]
         if self.token_embedding is not None:
             x = x + self.token_embedding[None, None]
-        out = self.encoder(x.reshape(b, (frames + 1) * n, d), mask=self.mask)
+        # is_causal=False says what PyTorch would otherwise find out by comparing the block mask with
+        # a square causal one on every call (a host-device sync, and a torch.compile graph break)
+        out = self.encoder(x.reshape(b, (frames + 1) * n, d), mask=self.mask, is_causal=False)
         return out.reshape(b, frames + 1, n, d)

@@ -1,5 +1,10 @@
 """One training epoch (forward, losses, backward, optimizer step; the gradient-ratio probe) and the
-validation that follows it on rank 0; `EPOCH_FIELDS` are the keys of the metrics line it returns."""
+validation that follows it on rank 0; `EPOCH_FIELDS` are the keys of the metrics line it returns.
+
+Batches reach the device along the run's `DeviceSettings` (`tiwm_bench.inference`): on CUDA,
+pinned copies issued non-blocking, bit-packed rasters unpacked on the device, channels-last
+frames, and the forward passes under bf16 autocast with the losses in float32; on CPU none of it.
+"""
 
 from __future__ import annotations
 
@@ -17,11 +22,11 @@ from tqdm import tqdm
 
 from tiwm_bench.batching import GroupedBatchSampler, dedupe_frames
 from tiwm_bench.diagnostics import effective_rank, ego_speed_mps, mean_pairwise_cosine, ridge_probe_r2
-from tiwm_bench.inference import predict_loader
+from tiwm_bench.inference import DeviceSettings, predict_loader
 from tiwm_bench.intent_target import IntentTarget
 from tiwm_bench.losses import ego_motion_loss, intent_loss, trajectory_loss
 from tiwm_bench.metrics import MetricInputError, evaluate_planning, per_mode_l2_m
-from tiwm_bench.model import TIWM, prepare_rasters
+from tiwm_bench.model import TIWM
 from tiwm_bench.profiles import Profile, TrainConfig
 from tiwm_bench.seeding import epoch_seed, seed_everything
 from tiwm_bench.training.data import base_and_indices, strided_indices
@@ -36,13 +41,16 @@ from tiwm_data.errors import TiwmError
 #: (encoder, projection, token learner), mean over `GRAD_PROBE_STEPS` steps of the epoch (None
 #: without intent loss or under DDP); token_* and speed_probe_r2 on the validation samples' T_t
 #: flattened to (S, N·D); val_mode_accuracy = share of samples whose highest-weight mode is the
-#: best-of-K mode.
+#: best-of-K mode. data_wait_s: seconds the host spent waiting for the loader during the epoch's
+#: training steps (from the end of one step to the loader handing over the next batch, summed; a
+#: wall-clock field). On CUDA the device may still be finishing the previous step's backward and
+#: optimizer step meanwhile, so it bounds the time the device stalled for data from above.
 EPOCH_FIELDS: Final[tuple[str, ...]] = (
     "epoch", "steps", "learning_rate", "train_loss", "train_traj_loss", "train_intent_loss",
     "train_intent_share", "intent_grad_ratio", "train_ego_motion_loss",
     "val_ade_m", "val_fde_m", "val_l2_1s_m", "val_l2_2s_m", "val_l2_3s_m", "val", "val_min_ade_m",
     "val_mode_accuracy", "token_mean_cosine", "token_effective_rank", "speed_probe_r2",
-    "train_samples", "samples_per_s", "train_wall_s", "wall_s",
+    "train_samples", "samples_per_s", "train_wall_s", "data_wait_s", "wall_s",
 )
 #: Steps per epoch (evenly spaced) at which the gradient-norm ratio is measured.
 GRAD_PROBE_STEPS: Final[int] = 4
@@ -70,10 +78,10 @@ class TrainStep(nn.Module):
         return out.trajectories, out.mode_logits, out.intent, motion
 
 
-def validate(model: TIWM, loader: DataLoader, input_size_px: int, device: torch.device) -> dict[str, Any]:
+def validate(model: TIWM, loader: DataLoader, input_size_px: int, settings: DeviceSettings) -> dict[str, Any]:
     """MAX/AVG metrics of the highest-weight mode over the loader's samples, best-of-K, mode
-    accuracy and the token diagnostics."""
-    predictions = predict_loader(model, loader, input_size_px, device, with_tokens=True)
+    accuracy and the token diagnostics (batches along the training's `settings`)."""
+    predictions = predict_loader(model, loader, input_size_px, settings.device, with_tokens=True, settings=settings)
     metrics = evaluate_planning(predictions.best_mode_xy_m(), predictions.target_xy_m).to_dict()
     per_mode_ade = per_mode_l2_m(predictions.modes_xy_m, predictions.target_xy_m).mean(axis=2)  # (S, K)
     tokens = predictions.belief_tokens
@@ -104,13 +112,12 @@ def _gradient_norm(term: torch.Tensor, parameters: list[nn.Parameter]) -> float:
 
 
 def batch_frames(batch: dict[str, torch.Tensor], frame_keys: np.ndarray, input_size_px: int,
-                 device: torch.device, crop_px: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """The batch's distinct frames, encoder-ready (U, C, S, S), and the index (B, F + 1) of each
-    sample's frames among them (history frames, then t+0.5 s)."""
+                 settings: DeviceSettings, crop_px: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The batch's distinct frames, encoder-ready (U, C, S, S) on the device, and the index (B, F + 1)
+    of each sample's frames among them (history frames, then t+0.5 s)."""
     positions, inverse = dedupe_frames(frame_keys[batch["index"].numpy()])
-    flat = batch["rasters"].flatten(0, 1)
-    frames = prepare_rasters(flat[torch.from_numpy(positions)].to(device, non_blocking=True), input_size_px, crop_px)
-    return frames, torch.from_numpy(inverse).to(device)
+    frames = settings.frames(batch["rasters"].flatten(0, 1), input_size_px, crop_px, pick=torch.from_numpy(positions))
+    return frames, settings.to_device(torch.from_numpy(inverse))
 
 
 def run_epoch(epoch: int, step_module: nn.Module, model: TIWM, target: IntentTarget | None,
@@ -118,9 +125,10 @@ def run_epoch(epoch: int, step_module: nn.Module, model: TIWM, target: IntentTar
               scheduler: torch.optim.lr_scheduler.LRScheduler, loader: DataLoader,
               sampler: DistributedSampler | GroupedBatchSampler | None, generator: torch.Generator,
               val_loader: DataLoader,
-              spec: VariantSpec, prof: Profile, train: TrainConfig, ctx: DistContext, device: torch.device,
+              spec: VariantSpec, prof: Profile, train: TrainConfig, ctx: DistContext, settings: DeviceSettings,
               progress: bool) -> dict[str, Any]:
     """Train one epoch, validate on rank 0, return its metrics line."""
+    device = settings.device
     started = time.perf_counter()
     seed_everything(epoch_seed(train.seed, epoch))
     generator.manual_seed(epoch_seed(train.seed, epoch))
@@ -132,26 +140,37 @@ def run_epoch(epoch: int, step_module: nn.Module, model: TIWM, target: IntentTar
     probe_steps = set(strided_indices(len(loader), GRAD_PROBE_STEPS)) \
         if spec.uses_intent_loss and not ctx.enabled else set()
     grad_ratios: list[float] = []
+    # The probe differentiates the graph three times (retain_graph), which a compiled backward does not
+    # allow (donated buffers): compiled runs take their probe steps eagerly.
+    eager_step = TrainStep(model) if settings.compile and probe_steps else None
     target_std = model.target_std_xy_m
     samples_per_rank = sampler.num_samples if isinstance(sampler, GroupedBatchSampler) else \
         len(base_and_indices(loader.dataset)[1]) if sampler is None else len(sampler)
     bar = tqdm(total=samples_per_rank * ctx.world_size,
                desc=f"{spec.name} epoch {epoch}/{train.epochs}", unit="sample", file=sys.stderr,
                disable=not progress or not ctx.is_main, leave=False, dynamic_ncols=True)
+    data_wait_s = 0.0
     try:
+        step_done = time.perf_counter()
         for step, batch in enumerate(loader, start=1):
-            frames, frame_index = batch_frames(batch, frame_keys, prof.input_size_px, device,
-                                                  prof.model.input_crop_px)
-            target_xy_m = batch["target_poses"][..., :2].to(device, non_blocking=True)
-            history_poses = batch["history_poses"].to(device, non_blocking=True)
-            trajectories, mode_logits, intent, motion = step_module(frames, frame_index[:, :-1], history_poses)
+            data_wait_s += time.perf_counter() - step_done  # this batch's wait for the loader
+            frames, frame_index = batch_frames(batch, frame_keys, prof.input_size_px, settings,
+                                               prof.model.input_crop_px)
+            target_xy_m = settings.to_device(batch["target_poses"])[..., :2]
+            history_poses = settings.to_device(batch["history_poses"])
+            module = eager_step if eager_step is not None and step - 1 in probe_steps else step_module
+            with settings.autocast():  # bf16 forward; the losses below run in float32 on float32 outputs
+                outputs = module(frames, frame_index[:, :-1], history_poses)
+            trajectories, mode_logits, intent = (t.float() for t in outputs[:3])  # no-ops in fp32
+            motion = None if outputs[3] is None else outputs[3].float()
             traj = trajectory_loss(trajectories, mode_logits, target_xy_m, weight=train.trajectory_loss_weight,
                                    smooth_l1_beta_m=train.smooth_l1_beta_m, target_std_xy_m=target_std,
                                    mode_label_temperature_m=train.mode_label_temperature_m,
                                    top1_weight=train.top1_loss_weight).total
             if target is not None:
                 next_frames, next_index = torch.unique(frame_index[:, -1], return_inverse=True)
-                target_tokens = target.tokens(frames[next_frames])[next_index]
+                with settings.autocast():
+                    target_tokens = target.tokens(frames[next_frames]).float()[next_index]
                 intent_term = intent_loss(intent, target_tokens, weight=spec.intent_loss_weight,
                                           reduction=train.intent_loss_reduction)
                 if step - 1 in probe_steps:
@@ -175,11 +194,14 @@ def run_epoch(epoch: int, step_module: nn.Module, model: TIWM, target: IntentTar
                 dist.all_reduce(checked)
             else:
                 checked = observed
-            if not bool(torch.isfinite(checked).all()):
+            # The step's host-device sync, before the backward: the losses read back once (also for the
+            # progress bar), so the host never waits for the backward and the optimizer step.
+            observed_host = observed.cpu()
+            if not bool(torch.isfinite(checked.cpu() if ctx.enabled else observed_host).all()):
                 raise TrainingError(
                     f"non-finite loss at epoch {epoch}, step {step}/{len(loader)} "
-                    f"(loss {observed[0].item()}, trajectory {observed[1].item()}, intent {observed[2].item()}, "
-                    f"ego motion {observed[3].item()}); "
+                    f"(loss {observed_host[0].item()}, trajectory {observed_host[1].item()}, "
+                    f"intent {observed_host[2].item()}, ego motion {observed_host[3].item()}); "
                     f"stopped, the last good checkpoint is epoch {epoch - 1}"
                     + ("" if epoch > 1 else " (none: the first epoch failed)")
                 )
@@ -191,12 +213,13 @@ def run_epoch(epoch: int, step_module: nn.Module, model: TIWM, target: IntentTar
             scheduler.step()
             if target is not None:
                 target.update(model)
-            sums += torch.cat([observed * batch_size, observed.new_tensor([batch_size])])
+            sums += torch.cat([observed * batch_size, observed.new_full((1,), batch_size)])  # no host copy
             elapsed = time.perf_counter() - started
             seen = bar.n + batch_size * ctx.world_size
-            bar.set_postfix(loss=f"{observed[0].item():.4f}",
+            bar.set_postfix(loss=f"{observed_host[0].item():.4f}",
                             samples_per_s=f"{seen / elapsed:.1f}" if elapsed > 0 else "-", refresh=False)
             bar.update(batch_size * ctx.world_size)
+            step_done = time.perf_counter()
     finally:
         bar.close()
     if ctx.enabled:
@@ -216,10 +239,11 @@ def run_epoch(epoch: int, step_module: nn.Module, model: TIWM, target: IntentTar
         "train_samples": int(samples),
         "samples_per_s": samples / train_wall_s if train_wall_s > 0 else math.inf,
         "train_wall_s": train_wall_s,
+        "data_wait_s": data_wait_s,
     }
     if ctx.is_main:
         try:
-            validation = validate(model, val_loader, prof.input_size_px, device)
+            validation = validate(model, val_loader, prof.input_size_px, settings)
         except MetricInputError as exc:  # non-finite predictions: the weights diverged in the last step
             raise TrainingError(f"validation after epoch {epoch}: {exc}; stopped, the last good checkpoint is "
                                 f"epoch {epoch - 1}") from None
