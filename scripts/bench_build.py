@@ -16,9 +16,9 @@ the shared-memory part of that RSS (Ray's object store), and its CPU seconds, sa
 (PSS every second and at each new RSS peak); benchlib's docstring says how each is counted. The
 ratios come from one run: compare within a run, and run it on a quiet machine.
 
-Ray runs start their own local instance (RAY_ADDRESS=local): nothing else may run `ray stop` meanwhile
-(tests/test_ray.py does: it kills every Ray process of the machine). The default sizes need about
-11 GB free under --work (the 7,200-scenario build, its nuPlan export and the conversion at once).
+Ray runs start their own local instance (the executor asks for a new one even where `ray start` left a
+cluster running). The default sizes need about 11 GB free under --work (the 7,200-scenario build, its
+nuPlan export and the conversion at once).
 
     python scripts/bench_build.py                                  # (a) at 720, (b) at 720 and 7200
     python scripts/bench_build.py --parts compare --compare-size 720 --compare-stages build
@@ -46,9 +46,6 @@ from benchlib import run_measured
 STAGES = ("build", "raster", "export", "convert")
 NEEDS: dict[str, str | None] = {"build": None, "raster": "build", "export": "build", "convert": "export"}
 EXECUTORS = ("local", "ray")
-#: Where the Ray runs start their own local instance: without it `ray.init()` joins a cluster that
-#: `ray start` left running on this machine (/tmp/ray/ray_current_cluster), and then fails.
-RAY_LOCAL_INSTANCE = {"RAY_ADDRESS": "local"}
 
 
 def tiwm_data(*args: str) -> list[str]:
@@ -105,7 +102,7 @@ def stage_output(stage: str, paths: dict[str, Path]) -> tuple[int, int, int]:
 def measure_stage(stage: str, paths: dict[str, Path], num_scenarios: int, seed: int, executor: str,
                   workers: int) -> dict:
     argv = stage_command(stage, paths, num_scenarios, seed, executor, workers)
-    run = run_measured(argv, env=RAY_LOCAL_INSTANCE if executor == "ray" else None)
+    run = run_measured(argv)
     if run.returncode != 0:
         raise SystemExit(f"{stage} ({executor}, {workers} workers, {num_scenarios} scenarios) failed "
                          f"({run.returncode}):\n{run.stderr.strip()[-2000:]}")
@@ -155,8 +152,7 @@ def warm_up(executors: list[str], workdir: Path) -> None:
     for executor in executors:
         out = workdir / f"warm-up-{executor}"
         run = run_measured(tiwm_data("build", "--source", "synthetic", "--scenarios", "8", "--out", str(out),
-                                     "--executor", executor, "--workers", "1", "--no-progress"),
-                           env=RAY_LOCAL_INSTANCE if executor == "ray" else None)
+                                     "--executor", executor, "--workers", "1", "--no-progress"))
         if run.returncode != 0:
             raise SystemExit(f"warm-up build with {executor} failed:\n{run.stderr.strip()[-2000:]}")
         shutil.rmtree(out)
