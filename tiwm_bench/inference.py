@@ -25,6 +25,15 @@ def channels_last_frames(frames: torch.Tensor) -> torch.Tensor:
     return frames.movedim(-3, -1).contiguous().movedim(-1, -3)
 
 
+def _native_bf16() -> bool:
+    """Whether the current GPU computes bf16 natively (torch releases without `including_emulation`
+    give their plain answer)."""
+    try:
+        return bool(torch.cuda.is_bf16_supported(including_emulation=False))
+    except TypeError:
+        return bool(torch.cuda.is_bf16_supported())
+
+
 @dataclass(frozen=True)
 class DeviceSettings:
     """A `PerformanceConfig` as it applies on one device (`resolve`): what the training step and
@@ -52,7 +61,7 @@ class DeviceSettings:
         contiguous, unpacked, eager (CPU results stay as they were)."""
         if device.type != "cuda":
             return cls(device)
-        bf16 = config.precision == "bf16" and torch.cuda.is_bf16_supported(including_emulation=False)
+        bf16 = config.precision == "bf16" and _native_bf16()
         return cls(device, "bf16" if bf16 else "fp32", config.channels_last, config.packed_transfer, config.compile)
 
     def autocast(self) -> AbstractContextManager:

@@ -26,6 +26,7 @@ from collections.abc import Callable, Iterable, Iterator
 from types import ModuleType
 from typing import Any, Final, TypeVar
 
+from tiwm_data.checks import require_int
 from tiwm_data.errors import ConfigError, WorkerDiedError, one_line
 from tiwm_data.executors import default_workers, describe_task, validate_workers
 from tiwm_data.version import package_code_sha256
@@ -80,8 +81,7 @@ class RayExecutor:
         if address is not None and (not isinstance(address, str) or not address.strip()):
             raise ConfigError(f"ray address: must be host:port or 'auto', got {address!r}")
         self.address = address
-        if isinstance(max_retries, bool) or not isinstance(max_retries, int) or max_retries < 0:
-            raise ConfigError(f"max_retries: must be an integer >= 0, got {max_retries!r}")
+        require_int("max_retries", max_retries, 0)
         self.max_retries = max_retries
         self.workers = self._requested_workers or (default_workers() if address is None else 0)
 
