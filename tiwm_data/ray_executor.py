@@ -140,9 +140,13 @@ class RayExecutor:
                     yield self._result(ref, fn, args, label)
                 refill()
         finally:
-            self._settle(list(in_flight), kill=sys.exc_info()[0] in (KeyboardInterrupt, SystemExit))
-            if started_here:
-                ray.shutdown()
+            interrupted = sys.exc_info()[0] in (KeyboardInterrupt, SystemExit)
+            if started_here and interrupted:
+                ray.shutdown()  # our own instance: stopping it kills its workers, no cancel needed
+            else:
+                self._settle(list(in_flight), kill=interrupted)
+                if started_here:
+                    ray.shutdown()
 
     def _result(self, ref: Any, fn: Callable[..., R], args: tuple[Any, ...],
                 label: Callable[[tuple[Any, ...]], str] | None) -> R:
@@ -162,7 +166,9 @@ class RayExecutor:
             ) from None
 
     def _settle(self, refs: list[Any], kill: bool) -> None:
-        """Wait for the tasks still in flight to end; with `kill` (Ctrl-C), kill them first.
+        """Wait for the tasks still in flight to end; with `kill` (Ctrl-C on a joined cluster), kill
+        them first. (A local instance of ours is shut down instead: force-cancelling and then stopping
+        it once made Ray's core abort with "an unexpected system state".)
 
         Without `kill` they run to the end, as the local pool lets its running tasks finish: Ray's
         gentle cancel would interrupt a running task mid-write, and at most `workers` are in flight.
