@@ -16,7 +16,8 @@ import sys
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from typing import Any, Final, Protocol, TypeVar
+from itertools import chain
+from typing import Any, Final, NamedTuple, Protocol, TypeVar
 
 from tiwm_data.checks import require_int_in
 from tiwm_data.errors import ConfigError, WorkerDiedError
@@ -38,7 +39,11 @@ class Executor(Protocol):
     """
 
     name: str
-    workers: int
+
+    @property
+    def workers(self) -> int:
+        """At most this many tasks run at a time."""
+        ...
 
     def map_unordered(self, fn: Callable[..., R], tasks: Iterable[tuple[Any, ...]], *,
                       label: Callable[[tuple[Any, ...]], str] | None = None) -> Iterator[R]:
@@ -65,8 +70,19 @@ def default_workers() -> int:
         return os.cpu_count() or 1
 
 
-def _init_worker(parent_pid: int) -> None:
-    """Worker start-up: leave Ctrl-C to the parent, and die with it (Linux) instead of lingering."""
+def worth_sharing(value: Any) -> bool:
+    """Whether an argument object that several tasks pass is sent once for all of them: anything but
+    None, str, bytes and numbers, which pickle in a few bytes and whose copies are interchangeable."""
+    return not (value is None or isinstance(value, (str, bytes, int, float, bool)))
+
+
+#: In a pool worker: the argument objects its tasks share, by slot (a spawned worker serves one pool).
+_worker_shared: dict[int, Any] = {}
+
+
+def _init_worker(parent_pid: int, shared: tuple[Any, ...] = ()) -> None:
+    """Worker start-up: leave Ctrl-C to the parent, and die with it (Linux) instead of lingering;
+    keep the pool's shared argument objects for `_call_with_shared`."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if sys.platform.startswith("linux"):
         try:
@@ -76,6 +92,30 @@ def _init_worker(parent_pid: int) -> None:
             pass
     if os.getppid() != parent_pid:
         os._exit(1)  # the parent died before prctl took effect
+    _worker_shared.clear()
+    _worker_shared.update(enumerate(shared))
+
+
+class _SharedArg(NamedTuple):
+    """Stands in a task's arguments for the shared object in `slot` (a few dozen bytes pickled)."""
+
+    slot: int
+
+
+def _call_with_shared(fn: Callable[..., R], *args: Any) -> R:
+    """In a pool worker: `fn` with every `_SharedArg` replaced by the object it stands for."""
+    return fn(*(_worker_shared[a.slot] if isinstance(a, _SharedArg) else a for a in args))
+
+
+def _shared_args(first: tuple[Any, ...], second: tuple[Any, ...]) -> tuple[Any, ...]:
+    """The argument objects worth sharing that both of the first two tasks pass (the same object):
+    those the tasks are taken to share. One the first task alone passes (its own list of map features,
+    say) is not sent to every worker."""
+    shared: dict[int, Any] = {}
+    for value in first:
+        if worth_sharing(value) and any(value is other for other in second):
+            shared.setdefault(id(value), value)
+    return tuple(shared.values())
 
 
 class LocalProcessExecutor:
@@ -84,6 +124,13 @@ class LocalProcessExecutor:
     At most `workers` tasks are submitted at a time: a million-part build holds no million futures,
     and on Ctrl-C/SIGTERM (workers ignore SIGINT; the parent stops the pool) only the tasks already
     running finish, at most one per worker. Workers are killed if the parent dies.
+
+    Argument objects that the first two tasks both pass (the build's source with its 15,000 log
+    names, the raster cache's config) are pickled once per worker, at its start-up, not into every
+    task (at 7,200 logs that was 1.7 ms and 389 kB a task through the pipes): a task passing the
+    same object sends a placeholder that the worker swaps back, so the tasks of one worker share one
+    copy, as a sequential run does. Objects first seen later go with their task; errors name tasks
+    by their real arguments.
     """
 
     name = "local"
@@ -94,19 +141,32 @@ class LocalProcessExecutor:
     def map_unordered(self, fn: Callable[..., R], tasks: Iterable[tuple[Any, ...]], *,
                       label: Callable[[tuple[Any, ...]], str] | None = None) -> Iterator[R]:
         pending_args = iter(tasks)
+        peeked = [args for args in (next(pending_args, None), next(pending_args, None)) if args is not None]
+        if not peeked:
+            return
+        shared = _shared_args(*peeked) if len(peeked) == 2 else ()
+        slots = {id(value): slot for slot, value in enumerate(shared)}  # ids stay valid: `shared` holds them
+        pending_args = chain(peeked, pending_args)
         context = multiprocessing.get_context("spawn")
         pool = ProcessPoolExecutor(
             max_workers=self.workers, mp_context=context, initializer=_init_worker,
-            initargs=(os.getpid(),),
+            initargs=(os.getpid(), shared),  # pickled once per worker process, when it starts
         )
         in_flight: dict[Future[R], tuple[Any, ...]] = {}
+
+        def submit(args: tuple[Any, ...]) -> Future[R]:
+            if not shared:
+                return pool.submit(fn, *args)
+            sent = (_SharedArg(slots[id(a)]) if id(a) in slots else a for a in args)
+            return pool.submit(_call_with_shared, fn, *sent)
+
         try:
             def refill() -> None:
                 while len(in_flight) < self.workers:
                     args = next(pending_args, None)
                     if args is None:
                         return
-                    in_flight[pool.submit(fn, *args)] = args
+                    in_flight[submit(args)] = args
 
             refill()
             while in_flight:

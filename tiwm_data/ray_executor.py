@@ -28,7 +28,7 @@ from typing import Any, Final, TypeVar
 
 from tiwm_data.checks import require_int
 from tiwm_data.errors import ConfigError, WorkerDiedError, one_line
-from tiwm_data.executors import default_workers, describe_task, validate_workers
+from tiwm_data.executors import default_workers, describe_task, validate_workers, worth_sharing
 from tiwm_data.version import package_code_sha256
 
 R = TypeVar("R")
@@ -83,7 +83,17 @@ class RayExecutor:
         self.address = address
         require_int("max_retries", max_retries, 0)
         self.max_retries = max_retries
-        self.workers = self._requested_workers or (default_workers() if address is None else 0)
+
+    @property
+    def workers(self) -> int:
+        """At most this many tasks in flight: `workers` if given, else the CPUs of the Ray instance this
+        process is connected to; not yet connected, those a local instance would get (all usable CPUs),
+        or 0 for a cluster not yet joined (its size is unknown until then)."""
+        if self._requested_workers is not None:
+            return self._requested_workers
+        if self._ray.is_initialized():
+            return max(1, int(self._ray.cluster_resources().get("CPU", 1)))
+        return default_workers() if self.address is None else 0
 
     def _connect(self) -> bool:
         """Start or join Ray unless this process already is connected; True if we did."""
@@ -107,8 +117,7 @@ class RayExecutor:
                       label: Callable[[tuple[Any, ...]], str] | None = None) -> Iterator[R]:
         ray = self._ray
         started_here = self._connect()
-        limit = self._requested_workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
-        self.workers = limit
+        limit = self.workers  # connected: asks the cluster once, not at every refill
         remote = ray.remote(num_cpus=1, max_retries=self.max_retries, retry_exceptions=False)(run_checked)
         code = package_code_sha256()
         pending_args = iter(tasks)
@@ -118,7 +127,7 @@ class RayExecutor:
         stored: dict[int, tuple[Any, Any]] = {}
 
         def by_ref(value: Any) -> Any:
-            if value is None or isinstance(value, (str, bytes, int, float, bool)):
+            if not worth_sharing(value):
                 return value
             if id(value) not in stored:
                 stored[id(value)] = (value, ray.put(value))
