@@ -293,3 +293,18 @@ def tree_snapshot(root: Path) -> dict[str, bytes | None]:
     """Every path under `root` (relative, sorted) with a file's bytes (None for a directory): to assert that
     a command changed nothing, or wrote nothing outside its output."""
     return {str(p.relative_to(root)): (None if p.is_dir() else p.read_bytes()) for p in sorted(root.rglob("*"))}
+
+
+def crash_in_epoch_2(monkeypatch: Any) -> None:
+    """Make `tiwm_bench.train.run_epoch` raise RuntimeError("simulated crash") in epoch 2 (a run
+    killed after its first checkpoint; undo with `monkeypatch.undo()`)."""
+    from tiwm_bench import train
+
+    real_epoch = train.run_epoch
+
+    def crash(epoch: int, *args: Any, **kwargs: Any) -> dict[str, Any]:
+        if epoch == 2:
+            raise RuntimeError("simulated crash")
+        return real_epoch(epoch, *args, **kwargs)
+
+    monkeypatch.setattr(train, "run_epoch", crash)

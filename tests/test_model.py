@@ -28,6 +28,7 @@ from tiwm_bench.model import (
     prepare_rasters,
 )
 from tiwm_bench.profiles import (
+    PERFORMANCE_FIELDS,
     PRECISIONS,
     PROFILE_NAMES,
     PerformanceConfig,
@@ -501,6 +502,20 @@ def test_performance_settings_resolve_to_off_on_cpu(monkeypatch: pytest.MonkeyPa
     assert DeviceSettings.resolve(PerformanceConfig(), cuda) == DeviceSettings(cuda)
     monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *args, **kwargs: False)
     assert DeviceSettings.resolve(everything, cuda).precision == "fp32"
+    assert DeviceSettings.resolve(everything, cuda, explicit={"precision"}).precision == "bf16"  # asked for
+
+
+def test_explicit_performance_settings_apply_on_cpu_too() -> None:
+    """Fields a user sets on purpose apply on any device; the others stay as a profile's would."""
+    everything = PerformanceConfig(precision="bf16", channels_last=True, packed_transfer=True, compile=True)
+    cpu = torch.device("cpu")
+    only = DeviceSettings.resolve(everything, cpu, explicit={"channels_last"})
+    assert only == DeviceSettings(cpu, channels_last=True)
+    assert DeviceSettings.resolve(everything, cpu, explicit=PERFORMANCE_FIELDS) == DeviceSettings(
+        cpu, "bf16", True, True, True)
+    assert DeviceSettings.resolve(PerformanceConfig(), cpu, explicit=PERFORMANCE_FIELDS) == DeviceSettings(cpu)
+    with pytest.raises(ConfigError, match=r"performance settings: unknown fp16; known: precision, channels_last"):
+        DeviceSettings.resolve(everything, cpu, explicit={"fp16"})
 
 
 def test_channels_last_frames_keep_values_and_make_flatten_a_channels_last_view() -> None:

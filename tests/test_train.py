@@ -14,9 +14,10 @@ from typing import Any
 
 import pytest
 import torch
-from factories import assert_one_line_error, run_cli
+from factories import assert_one_line_error, crash_in_epoch_2, run_cli
 
 from tiwm_bench import cli, train
+from tiwm_bench.eval_run import evaluate_run
 from tiwm_bench.inference import DeviceSettings
 from tiwm_bench.losses import TrajectoryLoss
 from tiwm_bench.metrics import MetricInputError
@@ -125,22 +126,10 @@ def test_ego_motion_term_is_trained_and_logged(small_synth: Path, tmp_path: Path
     assert any(k.startswith("ego_motion.") for k in load_checkpoint(tmp_path / "motion" / "last.pt")["model"])
 
 
-def _crash_in_epoch_2(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Make `train.run_epoch` raise in epoch 2 (undo with `monkeypatch.undo()`)."""
-    real_epoch = train.run_epoch
-
-    def crash(epoch: int, *args: Any, **kwargs: Any) -> dict[str, Any]:
-        if epoch == 2:
-            raise RuntimeError("simulated crash")
-        return real_epoch(epoch, *args, **kwargs)
-
-    monkeypatch.setattr(train, "run_epoch", crash)
-
-
 def test_resume_after_a_crash_matches_the_uninterrupted_run(straight_run: Path, small_synth: Path,
                                                           tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     out = tmp_path / "crashed"
-    _crash_in_epoch_2(monkeypatch)
+    crash_in_epoch_2(monkeypatch)
     with pytest.raises(RuntimeError, match="simulated crash"):
         train_variant(small_synth, VARIANT, "smoke", out, epochs=2, seed=0, **LIMITS)
     monkeypatch.undo()
@@ -169,7 +158,7 @@ def test_grouped_batches_are_deterministic_resumable_and_share_frames(small_synt
         encoded.append(len(frames))
         return frames, index
 
-    _crash_in_epoch_2(monkeypatch)
+    crash_in_epoch_2(monkeypatch)
     with pytest.raises(RuntimeError, match="simulated crash"):
         train_variant(small_synth, VARIANT, grouped, tmp_path / "b", epochs=2, seed=0, **LIMITS)
     monkeypatch.undo()
@@ -254,6 +243,10 @@ def test_bad_options(small_synth: Path, tmp_path: Path) -> None:
         train_variant(small_synth, VARIANT, "smoke", tmp_path / "a", resume=True, overwrite=True)
     with pytest.raises(ConfigError, match="max_train_samples"):
         train_variant(small_synth, VARIANT, "smoke", tmp_path / "a", max_train_samples=0)
+    with pytest.raises(ConfigError, match=r"performance: .*'fp16'; known: precision, channels_last"):
+        train_variant(small_synth, VARIANT, "smoke", tmp_path / "a", performance={"fp16": True})
+    with pytest.raises(ConfigError, match="PerformanceConfig.precision: unknown precision 'fp16'"):
+        train_variant(small_synth, VARIANT, "smoke", tmp_path / "a", performance={"precision": "fp16"})
     assert not (tmp_path / "a").exists()
 
 
@@ -291,6 +284,46 @@ def test_cli_bad_input_is_one_line(argv: tuple[str, ...], expected: str, capsys:
     assert_one_line_error(code, err, "tiwm-bench", expected)
 
 
+@pytest.mark.parametrize(
+    ("options", "expected"),
+    [
+        (("--device", "tpu9"), "device: 'tpu9' is not a torch device (cpu, cuda, cuda:N)"),
+        (("--device", "cuda:7"), "device: 'cuda:7', but this machine has"),
+        (("--precision", "fp16"), "argument --precision: invalid choice: 'fp16' (choose from 'fp32', 'bf16')"),
+        (("--compile", "yes"), "unrecognized arguments: yes"),
+    ],
+    ids=["unknown-device", "missing-gpu", "unknown-precision", "flag-with-value"],
+)
+def test_cli_device_and_performance_refusals(options: tuple[str, ...], expected: str, small_synth: Path,
+                                             tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, err = run_cli(cli.main, capsys, "run", VARIANT, "--data", str(small_synth), "--profile", "smoke",
+                           "--out", str(tmp_path / "o"), "--no-progress", *options)
+    assert_one_line_error(code, err, "tiwm-bench", expected)
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_performance_flags_apply_on_cpu(small_synth: Path, tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """--channels-last --packed-transfer on CPU: the flags reach the run (packed batches arrive), and
+    the results are the plain run's up to float rounding (unpacking is exact; channels-last changes
+    the order of the convolutions' sums: 6e-4 relative on the epoch's loss here, where a wrong layout
+    would be far off). `eval --device cpu` scores it."""
+    plain, flagged = tmp_path / "plain", tmp_path / "flagged"
+    common = ("run", "current-no-intent", "--data", str(small_synth), "--profile", "smoke", "--epochs", "1",
+              "--seed", "2", "--no-progress", "--device", "cpu")
+    assert run_cli(cli.main, capsys, *common, "--out", str(plain))[0] == 0
+    code, _, err = run_cli(cli.main, capsys, *common, "--out", str(flagged), "--channels-last", "--packed-transfer",
+                           "--no-compile")
+    assert code == 0, err
+    a, b = read_metrics(plain)[-1], read_metrics(flagged)[-1]
+    assert b["train_loss"] != a["train_loss"]  # channels-last did run
+    assert b["train_loss"] == pytest.approx(a["train_loss"], rel=1e-2)
+    assert b["val_ade_m"] == pytest.approx(a["val_ade_m"], rel=1e-2)
+    assert (flagged / "run.json").read_text() == (plain / "run.json").read_text().replace(str(plain), str(flagged))
+    code, stdout, err = run_cli(cli.main, capsys, "eval", str(flagged), "--data", str(small_synth), "--device", "cpu")
+    assert code == 0 and "ADE" in stdout, err
+
+
 def test_cli_missing_dataset_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     code, _, err = run_cli(cli.main, capsys, "run", "future-intent", "--data", str(tmp_path / "none"),
                            "--out", str(tmp_path / "o"), "--profile", "smoke", "--no-progress")
@@ -323,9 +356,8 @@ def test_cpu_runs_record_no_precision_and_time_the_data_wait(straight_run: Path)
 
 def test_packed_transfer_gives_the_same_run_bit_for_bit(straight_run: Path, small_synth: Path, tmp_path: Path,
                                                         monkeypatch: pytest.MonkeyPatch) -> None:
-    """The GPU's transfer path forced on CPU: the loader ships bit-packed rasters, the step and
+    """The GPU's transfer path asked for on CPU: the loader ships bit-packed rasters, the step and
     validation unpack them before pooling; metrics, weights and run.json are the unpacked run's."""
-    monkeypatch.setattr(train, "resolve_settings", lambda prof, device: DeviceSettings(device, packed=True))
     widths: set[int] = set()
     real_batch_frames = train_epoch.batch_frames
 
@@ -334,7 +366,8 @@ def test_packed_transfer_gives_the_same_run_bit_for_bit(straight_run: Path, smal
         return real_batch_frames(batch, *args, **kwargs)
 
     monkeypatch.setattr(train_epoch, "batch_frames", spying)
-    train_variant(small_synth, VARIANT, "smoke", tmp_path / "packed", epochs=2, seed=0, **LIMITS)
+    train_variant(small_synth, VARIANT, "smoke", tmp_path / "packed", epochs=2, seed=0,
+                  performance={"packed_transfer": True}, **LIMITS)
     assert widths == {256 // 8}  # the batches did arrive packed
     assert _without_wall_clock(read_metrics(tmp_path / "packed")) == _without_wall_clock(read_metrics(straight_run))
     _assert_same_weights(straight_run, tmp_path / "packed")
@@ -343,17 +376,14 @@ def test_packed_transfer_gives_the_same_run_bit_for_bit(straight_run: Path, smal
 
 def test_bf16_run_records_its_precision_and_resumes_only_in_bf16(
         straight_run: Path, small_synth: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """The autocast path forced on CPU (where a real run never takes it): the losses run on the
+    """The autocast path asked for on CPU (where a profile never takes it): the losses run on the
     bf16 forward's outputs cast to float32, the run says "precision": "bf16", and resuming it in
     fp32 is refused; in bf16 it resumes."""
-    def bf16(prof: Any, device: torch.device) -> DeviceSettings:
-        return DeviceSettings(device, precision="bf16")
-
+    bf16 = {"precision": "bf16"}
     out = tmp_path / "bf16"
-    monkeypatch.setattr(train, "resolve_settings", bf16)
-    _crash_in_epoch_2(monkeypatch)
+    crash_in_epoch_2(monkeypatch)
     with pytest.raises(RuntimeError, match="simulated crash"):
-        train_variant(small_synth, VARIANT, "smoke", out, epochs=2, seed=0, **LIMITS)
+        train_variant(small_synth, VARIANT, "smoke", out, epochs=2, seed=0, performance=bf16, **LIMITS)
     monkeypatch.undo()
     assert json.loads((out / "run.json").read_text())["precision"] == "bf16"
     first, reference = read_metrics(out)[0], read_metrics(straight_run)[0]
@@ -363,9 +393,13 @@ def test_bf16_run_records_its_precision_and_resumes_only_in_bf16(
                if p.is_floating_point())  # float32 master weights
     with pytest.raises(OutputDirError, match="differs in precision"):
         train_variant(small_synth, VARIANT, "smoke", out, epochs=2, seed=0, resume=True, **LIMITS)
-    monkeypatch.setattr(train, "resolve_settings", bf16)
-    result = train_variant(small_synth, VARIANT, "smoke", out, epochs=2, seed=0, resume=True, **LIMITS)
+    result = train_variant(small_synth, VARIANT, "smoke", out, epochs=2, seed=0, resume=True, performance=bf16,
+                           **LIMITS)
     assert result.start_epoch == 1 and math.isfinite(result.final["val_ade_m"])
+    # scoring uses the run's precision (eval.json says so), whatever the device
+    document = evaluate_run(out, small_synth, device="cpu", write=False)
+    assert document["precision"] == "bf16" and math.isfinite(document["metrics"]["ade_m"]["mean"])
+    assert "precision" not in evaluate_run(straight_run, small_synth, device="cpu", write=False)
 
 
 @pytest.mark.slow
@@ -386,3 +420,23 @@ def test_torchrun_two_processes_shard_every_epoch(small_synth: Path, tmp_path: P
     assert math.isfinite(lines[-1]["val_ade_m"])
     assert load_checkpoint(out / "last.pt")["epoch"] == 2
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["epoch-001.pt", "epoch-002.pt"]
+
+
+@pytest.mark.slow
+def test_torchrun_with_the_gpu_settings_on_cpu(small_synth: Path, tmp_path: Path) -> None:
+    """The paper profile's GPU settings under DDP, as far as CPU allows: two gloo processes with
+    bf16 autocast, channels-last weights and frames and packed rasters train an epoch; DDP's
+    gradient buckets match the channels-last gradients (no stride-mismatch warning, which would
+    mean a copy of every gradient on each step)."""
+    out = tmp_path / "ddp-gpu-settings"
+    done = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m",
+         "tiwm_bench.cli", "run", VARIANT, "--data", str(small_synth), "--profile", "smoke", "--epochs", "1",
+         "--out", str(out), "--no-progress", "--precision", "bf16", "--channels-last", "--packed-transfer"],
+        capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=300,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "strides do not match" not in done.stderr, done.stderr[-2000:]
+    assert json.loads((out / "run.json").read_text())["precision"] == "bf16"
+    (line,) = read_metrics(out)
+    assert (line["steps"], line["train_samples"]) == (2, 128) and math.isfinite(line["val_ade_m"])

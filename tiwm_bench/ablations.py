@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -60,6 +60,7 @@ def _say(message: str) -> None:
 def run_all_ablations(data: str | Path, profile: str | Profile, out_dir: str | Path, *, seeds: int = 1,
                       seed: int | None = None, epochs: int | None = None, variants: Sequence[str] = VARIANT_NAMES,
                       resume: bool = False, overwrite: bool = False, progress: bool = True, num_workers: int = 0,
+                      device: str | None = None, performance: Mapping[str, Any] | None = None,
                       log: Callable[[str], None] = _say) -> dict[str, Any]:
     """Train, score and report every variant and baseline; returns {"report_dir", "wall_s", "runs"}.
 
@@ -70,7 +71,8 @@ def run_all_ablations(data: str | Path, profile: str | Profile, out_dir: str | P
         seeds: how many seeds per planner; seed, seed + 1, … (seed defaults to the profile's).
         epochs: override the profile's epochs.
         variants: which TIWM variants (default all four, Table I order).
-        resume, overwrite: passed to every training run (see `train_variant`).
+        resume, overwrite, device, performance: passed to every training run (see `train_variant`);
+            `device` also scores the runs.
 
     Raises:
         ConfigError: unknown profile or variant, seeds < 1 (before anything is trained).
@@ -86,22 +88,23 @@ def run_all_ablations(data: str | Path, profile: str | Profile, out_dir: str | P
     out = Path(out_dir)
     open_dataset(data)  # a missing or foreign dataset fails here, before OUT exists
     with owned_output_dir(out):
-        return _run_all(data, prof, out, specs, seed_list, seeds, epochs, resume, overwrite, progress, num_workers,
-                        log)
+        return _run_all(data, prof, out, specs, seed_list, seeds, epochs,
+                        {"resume": resume, "overwrite": overwrite, "progress": progress, "num_workers": num_workers,
+                         "device": device, "performance": performance}, log)
 
 
 def _run_all(data: str | Path, prof: Profile, out: Path, specs: list[VariantSpec], seed_list: list[int], seeds: int,
-             epochs: int | None, resume: bool, overwrite: bool, progress: bool, num_workers: int,
-             log: Callable[[str], None]) -> dict[str, Any]:
+             epochs: int | None, options: dict[str, Any], log: Callable[[str], None]) -> dict[str, Any]:
+    """`options`: the keyword arguments every `train_variant` call takes."""
+    resume, overwrite = options["resume"], options["overwrite"]
     started = time.perf_counter()
     runs: list[dict[str, Any]] = []
     for s in seed_list:
         for spec in specs:
             run_dir = run_directory(out, spec.name, s, seeds)
             log(f"train {spec.name} (profile {prof.name}, seed {s}) -> {run_dir}")
-            train_variant(data, spec, prof, run_dir, epochs=epochs, seed=s, resume=resume, overwrite=overwrite,
-                          progress=progress, num_workers=num_workers)
-            document = evaluate_run(run_dir, data, num_workers=num_workers)
+            train_variant(data, spec, prof, run_dir, epochs=epochs, seed=s, **options)
+            document = evaluate_run(run_dir, data, num_workers=options["num_workers"], device=options["device"])
             log(f"{spec.name} seed {s}: val ADE {document['metrics']['ade_m']['mean']:.3f} m")
             runs.append({"planner": spec.name, "seed": s, "run_dir": str(run_dir)})
         mlp_dir = run_directory(out, MLP_BASELINE, s, seeds)

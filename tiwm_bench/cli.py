@@ -15,7 +15,7 @@ from pathlib import Path
 from tiwm_bench.baselines import BASELINE_NAMES
 from tiwm_bench.labels import TOP1_MAX_PROTOCOL
 from tiwm_bench.mlp_baseline import PLANNER as MLP_BASELINE
-from tiwm_bench.profiles import PROFILE_NAMES
+from tiwm_bench.profiles import PRECISIONS, PROFILE_NAMES
 from tiwm_bench.run_dir import RUN_FILE
 from tiwm_bench.variants import VARIANT_NAMES
 from tiwm_data.console import OneLineParser, report_error
@@ -74,7 +74,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
         result = run_all_ablations(args.data, args.profile, args.out, seeds=args.seeds, seed=args.seed,
                                    epochs=args.epochs, resume=args.resume, overwrite=args.overwrite,
-                                   progress=not args.no_progress, num_workers=args.workers)
+                                   progress=not args.no_progress, num_workers=args.workers, device=args.device,
+                                   performance=_performance(args))
         print((Path(result["report_dir"]) / "summary.txt").read_text(encoding="utf-8"), end="")
         print("MAX protocol on the validation split, highest-weight mode; ± over seeds where there are several.")
         print(f"report    {Path(result['report_dir']) / 'report.md'}  ({result['wall_s']:.0f} s)")
@@ -89,7 +90,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         run_dir = seed_run_dir(args.out, seed, args.seeds)
         trained = train_variant(args.data, args.variant, args.profile, run_dir, epochs=args.epochs, seed=seed,
                                 resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress,
-                                num_workers=args.workers)
+                                num_workers=args.workers, device=args.device, performance=_performance(args))
         final = trained.final
         if "val_ade_m" not in final:  # a non-zero rank under torchrun: rank 0 reports
             continue
@@ -133,7 +134,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     _note_raster_source(args.data)
     for index, run_dir in enumerate(_run_dirs(args.run_path)):
         document = evaluate_run(run_dir, args.data, split=args.split, checkpoint=args.checkpoint,
-                                num_workers=args.workers)
+                                num_workers=args.workers, device=args.device)
         if index:
             print()
         print(f"run       {run_dir}")
@@ -155,6 +156,18 @@ def _cmd_report(args: argparse.Namespace) -> int:
     print((Path(report_dir) / "report.md").read_text(encoding="utf-8"))
     print(f"report    {report_dir}")
     return 0
+
+
+def _add_device_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--device", default=None, metavar="DEVICE",
+                        help="torch device: cpu, cuda, cuda:N (default: cuda when available, else cpu)")
+
+
+def _performance(args: argparse.Namespace) -> dict[str, str | bool]:
+    """The performance settings given on the command line (`train_variant(performance=...)`)."""
+    given = {"precision": args.precision, "channels_last": args.channels_last,
+             "packed_transfer": args.packed_transfer, "compile": args.compile}
+    return {name: value for name, value in given.items() if value is not None}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -191,6 +204,16 @@ def build_parser() -> argparse.ArgumentParser:
     existing.add_argument("--overwrite", action="store_true", help="replace the run in --out")
     run.add_argument("--workers", type=_non_negative_int, default=0, help="DataLoader worker processes (default 0)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_device_argument(run)
+    gpu = run.add_argument_group(
+        "performance settings", "override the profile's (docs/cluster.md); the profile's own apply on CUDA only, "
+                                "these on any device (on CPU: bf16 is CPU autocast, often slower)")
+    gpu.add_argument("--precision", choices=PRECISIONS, default=None,
+                     help="forward passes in bf16 autocast (fp32 master weights) or fp32 (bf16: said in run.json)")
+    for name, text in (("channels-last", "channels-last (NHWC) convolutions and frames"),
+                       ("packed-transfer", "ship rasters bit-packed and unpack them on the device"),
+                       ("compile", "torch.compile the training step (experimental)")):
+        gpu.add_argument(f"--{name}", action=argparse.BooleanOptionalAction, default=None, help=text)
     run.set_defaults(run=_cmd_run)
 
     evaluate = commands.add_parser("eval", help="score a trained run (or every run below a directory): "
@@ -201,6 +224,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--checkpoint", type=_positive_int, default=None, metavar="EPOCH",
                           help="score this epoch's checkpoint (default the last; writes eval-epoch-NNN.json)")
     evaluate.add_argument("--workers", type=_non_negative_int, default=0, help="DataLoader worker processes")
+    _add_device_argument(evaluate)
     evaluate.set_defaults(run=_cmd_eval)
 
     report = commands.add_parser("report", help="Table I/II (md, csv, json) and Fig. 2/3 (png) from scored runs")

@@ -49,9 +49,11 @@ from tiwm_bench.evaluation import (
     split_scenarios,
     write_samples,
 )
+from tiwm_bench.inference import torch_device
 from tiwm_bench.labels import BASELINE_LABELS, COLLISION_LABELS, METRIC_LABELS
 from tiwm_bench.metrics import PROTOCOL_HORIZONS_S, MetricInputError
 from tiwm_bench.model import ModelConfig
+from tiwm_bench.profiles import PRECISIONS
 from tiwm_bench.run_dir import RUN_FILE, OwnedWrites, owned_output_dir
 from tiwm_data.dataset import open_dataset
 from tiwm_data.errors import OutputDirError, one_line
@@ -122,14 +124,16 @@ def _tiwm_planner(run_dir: Path, identity: dict[str, Any], data: Path, split: st
                   device: torch.device, batch_size: int, num_workers: int) -> tuple[Any, dict[str, Any]]:
     from torch.utils.data import DataLoader
 
-    from tiwm_bench.inference import predict_loader
+    from tiwm_bench.inference import DeviceSettings, predict_loader
     from tiwm_data.loaders import RasterSampleDataset
 
     model, state = load_tiwm_model(run_dir, checkpoint, device, identity)
     config = model.config
     dataset = RasterSampleDataset(data, split=split)
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers)
-    predictions = predict_loader(model, loader, config.input_size_px, device)
+    # The run's own precision (bf16 runs validated under autocast while training), on any device.
+    settings = DeviceSettings(device, precision=identity.get("precision", "fp32"))
+    predictions = predict_loader(model, loader, config.input_size_px, device, settings=settings)
     planner = lookup_planner([dataset.scenario_ids[i] for i in predictions.index],
                              dataset.anchor_frames[predictions.index], predictions.modes_xy_m,
                              predictions.mode_weights)
@@ -139,6 +143,8 @@ def _tiwm_planner(run_dir: Path, identity: dict[str, Any], data: Path, split: st
         "num_parameters": sum(p.numel() for p in model.parameters() if p.requires_grad),
         "raster_source": dataset.source,
     }
+    if settings.precision != "fp32":  # as run.json: fp32 eval files stay as they were
+        stamp["precision"] = settings.precision
     return planner, stamp
 
 
@@ -178,7 +184,7 @@ def evaluate_run(run_dir: str | Path, data: str | Path, *, split: str = "val", c
     run_dir = Path(run_dir)
     read_run_json(run_dir)  # before the lock: a directory that is not a run gets no lock file
     dataset = open_dataset(data)
-    dev = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch_device(device) or torch.device("cuda" if torch.cuda.is_available() else "cpu")
     with owned_output_dir(run_dir) if write else nullcontext() as owned:
         identity = _checked_identity(run_dir, read_run_json(run_dir))  # again, under the lock
         if identity["format"] == "tiwm-run-1":
@@ -224,6 +230,9 @@ def _checked_identity(run_dir: Path, identity: dict[str, Any]) -> dict[str, Any]
     if identity["format"] == "tiwm-run-1" and not all(
             isinstance(identity["variant"].get(key), str) for key in ("name", "table_label")):
         raise OutputDirError(f"{path}: not a usable tiwm run file (variant.name or variant.table_label)")
+    if identity.get("precision", "fp32") not in PRECISIONS:
+        raise OutputDirError(f"{path}: not a usable tiwm run file (precision {identity['precision']!r}; known: "
+                             f"{', '.join(PRECISIONS)})")
     return identity
 
 

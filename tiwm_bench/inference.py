@@ -4,6 +4,7 @@ to the device (copy, unpack, pool, memory format, autocast), which training and 
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 
@@ -12,10 +13,27 @@ import torch
 from torch.utils.data import DataLoader
 
 from tiwm_bench.model import TIWM, prepare_rasters
-from tiwm_bench.profiles import PerformanceConfig
+from tiwm_bench.profiles import PERFORMANCE_FIELDS, PerformanceConfig
+from tiwm_data.errors import ConfigError
 from tiwm_data.loaders import unpack_rasters
 
-__all__ = ["DeviceSettings", "LoaderPredictions", "channels_last_frames", "predict_loader"]
+__all__ = ["DeviceSettings", "LoaderPredictions", "channels_last_frames", "predict_loader", "torch_device"]
+
+
+def torch_device(device: str | torch.device | None) -> torch.device | None:
+    """`device` as a torch.device (None stays None: the caller's default), or ConfigError for a
+    name torch does not know or a CUDA device this machine does not have."""
+    if device is None or isinstance(device, torch.device):
+        return device
+    try:
+        parsed = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise ConfigError(f"device: {device!r} is not a torch device (cpu, cuda, cuda:N)") from None
+    if parsed.type == "cuda" and (not torch.cuda.is_available()
+                                  or (parsed.index or 0) >= torch.cuda.device_count()):
+        raise ConfigError(f"device: {device!r}, but this machine has "
+                          f"{torch.cuda.device_count()} CUDA device(s) torch can use")
+    return parsed
 
 
 def channels_last_frames(frames: torch.Tensor) -> torch.Tensor:
@@ -55,14 +73,30 @@ class DeviceSettings:
     compile: bool = False
 
     @classmethod
-    def resolve(cls, config: PerformanceConfig, device: torch.device) -> DeviceSettings:
-        """Every setting on CUDA as `config` says (bf16 only on GPUs that compute it natively,
-        compute capability 8.0 and up, not emulated); on any other device all off: fp32,
-        contiguous, unpacked, eager (CPU results stay as they were)."""
-        if device.type != "cuda":
-            return cls(device)
-        bf16 = config.precision == "bf16" and _native_bf16()
-        return cls(device, "bf16" if bf16 else "fp32", config.channels_last, config.packed_transfer, config.compile)
+    def resolve(cls, config: PerformanceConfig, device: torch.device,
+                explicit: Collection[str] = ()) -> DeviceSettings:
+        """`config` as it applies on `device`.
+
+        On CUDA every setting is as `config` says (bf16 only on GPUs that compute it natively,
+        compute capability 8.0 and up, not emulated, unless "precision" is `explicit`). On any
+        other device every setting is off (fp32, contiguous, unpacked, eager: CPU results stay
+        as they were) except the `PerformanceConfig` fields named in `explicit`, the ones a user
+        set on purpose (`tiwm-bench run --channels-last`): those apply as given everywhere, bf16
+        on CPU as CPU autocast.
+        """
+        unknown = sorted(set(explicit) - set(PERFORMANCE_FIELDS))
+        if unknown:
+            raise ConfigError(f"performance settings: unknown {', '.join(unknown)}; known: "
+                              f"{', '.join(PERFORMANCE_FIELDS)}")
+        if device.type == "cuda":
+            on = dict.fromkeys(PERFORMANCE_FIELDS, True)
+            native = "precision" in explicit or _native_bf16()
+        else:
+            on = {name: name in explicit for name in PERFORMANCE_FIELDS}
+            native = True
+        bf16 = on["precision"] and config.precision == "bf16" and native
+        return cls(device, "bf16" if bf16 else "fp32", on["channels_last"] and config.channels_last,
+                   on["packed_transfer"] and config.packed_transfer, on["compile"] and config.compile)
 
     def autocast(self) -> AbstractContextManager:
         """The context the forward passes run in: bf16 autocast, or nothing for fp32."""

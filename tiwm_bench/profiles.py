@@ -33,7 +33,7 @@ before they existed, whatever the profile says.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any, Final
 
 from tiwm_bench.losses import INTENT_REDUCTIONS
@@ -43,7 +43,8 @@ from tiwm_data.checks import require_bool, require_choice, require_fraction, req
 from tiwm_data.errors import ConfigError
 
 __all__ = [
-    "PROFILES", "PROFILE_NAMES", "LR_SCHEDULES", "INTENT_TARGETS", "PRECISIONS", "PerformanceConfig", "Profile",
+    "PROFILES", "PROFILE_NAMES", "LR_SCHEDULES", "INTENT_TARGETS", "PRECISIONS", "PERFORMANCE_FIELDS",
+    "PerformanceConfig", "Profile",
     "TrainConfig", "get_profile", "parameter_counts", "format_parameter_counts",
 ]
 
@@ -149,9 +150,11 @@ class TrainConfig:
 class PerformanceConfig:
     """How a run uses a CUDA device. Frozen; validated on construction.
 
-    Every setting applies on CUDA only: on any other device each one resolves to off (fp32,
+    A profile's settings apply on CUDA only: on any other device each one resolves to off (fp32,
     contiguous tensors, unpacked rasters, eager mode), so a CPU run gives the same metrics and
-    weights bit for bit whatever these say (`tiwm_bench.inference.DeviceSettings.resolve`).
+    weights bit for bit whatever these say (`tiwm_bench.inference.DeviceSettings.resolve`);
+    a setting the user gives explicitly (`train_variant(performance=...)`, `tiwm-bench run
+    --precision` etc.) applies on every device.
 
     Attributes:
         precision: one of `PRECISIONS`. "bf16" runs the forward passes (the training step, the
@@ -159,8 +162,8 @@ class PerformanceConfig:
             `torch.autocast("cuda", dtype=torch.bfloat16)`; the weights, gradients and optimizer
             state stay float32 (fp32 master weights) and the losses are computed in float32 on
             the outputs cast back to it. bf16 has float32's exponent range, so no GradScaler.
-            On CPU, and on a GPU without native bf16 (compute capability < 8.0), it is ignored
-            (fp32). The one setting that
+            From a profile it is ignored (fp32) on CPU and on a GPU without native bf16 (compute
+            capability < 8.0); given explicitly it applies there too. The one setting that
             changes results: run.json records it as run (a "precision" key, present only for
             bf16) and a resume with another precision is refused.
         channels_last: the model's convolution weights and the frames in channels-last (NHWC)
@@ -185,6 +188,10 @@ class PerformanceConfig:
         require_choice("PerformanceConfig.precision", self.precision, PRECISIONS, "precision")
         for name in ("channels_last", "packed_transfer", "compile"):
             require_bool(f"PerformanceConfig.{name}", getattr(self, name))
+
+
+#: The `PerformanceConfig` fields, in order (the names `DeviceSettings.resolve` takes as explicit).
+PERFORMANCE_FIELDS: Final[tuple[str, ...]] = tuple(f.name for f in fields(PerformanceConfig))
 
 
 @dataclass(frozen=True)

@@ -39,8 +39,9 @@ On CUDA the profile's `PerformanceConfig` applies (`tiwm_bench.inference.DeviceS
 autocast around the forward passes with float32 master weights and losses, channels-last
 convolutions, bit-packed rasters copied from pinned memory non-blocking and unpacked on the device,
 optionally torch.compile of the training step; on CPU every one of them is off, so the results above
-hold unchanged. Only the precision changes results: a bf16 run's run.json says `"precision": "bf16"`
-(an fp32 run's has no such key, as before), so resuming it in another precision is refused.
+hold unchanged (a setting given explicitly, `performance=`, applies on any device). Only the
+precision changes results: a bf16 run's run.json says `"precision": "bf16"` (an fp32 run's has no
+such key, as before), so resuming it in another precision is refused.
 
 This module drives a run; its parts live in `tiwm_bench.training` (process group, samples and loaders,
 the run directory's start and resume, one epoch).
@@ -49,6 +50,7 @@ the run directory's start and resume, one epoch).
 from __future__ import annotations
 
 import math
+from collections.abc import Collection, Mapping
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -70,10 +72,10 @@ from tiwm_bench.checkpoint import (
     plain_state,
     rng_states,
 )
-from tiwm_bench.inference import DeviceSettings
+from tiwm_bench.inference import DeviceSettings, torch_device
 from tiwm_bench.intent_target import IntentTarget
 from tiwm_bench.model import TIWM
-from tiwm_bench.profiles import Profile, TrainConfig, get_profile
+from tiwm_bench.profiles import PERFORMANCE_FIELDS, Profile, TrainConfig, get_profile
 from tiwm_bench.run_dir import METRICS_FILE, OwnedWrites, owned_output_dir, plan_run_dir, read_metrics, write_metrics
 from tiwm_bench.seeding import deterministic, seed_everything
 from tiwm_bench.training.data import (
@@ -89,7 +91,7 @@ from tiwm_bench.training.resume import existing_epochs, resume_from, start_run
 from tiwm_bench.variants import VariantSpec, build_model, get_variant, variant_model_config
 from tiwm_data.checks import require_int
 from tiwm_data.dataset import open_dataset
-from tiwm_data.errors import ConfigError, OutputDirError, TiwmError
+from tiwm_data.errors import ConfigError, OutputDirError, TiwmError, one_line
 from tiwm_data.loaders import RasterSampleDataset
 from tiwm_data.samples import input_frame_indices
 from tiwm_data.writer import atomic_write_bytes
@@ -195,7 +197,7 @@ def train_variant(data: str | Path, variant: str | VariantSpec, profile: str | P
                   epochs: int | None = None, seed: int | None = None, resume: bool = False,
                   overwrite: bool = False, device: str | torch.device | None = None, progress: bool = True,
                   num_workers: int = 0, max_train_samples: int | None = None,
-                  max_val_samples: int | None = None) -> RunResult:
+                  max_val_samples: int | None = None, performance: Mapping[str, Any] | None = None) -> RunResult:
     """Train `variant` with `profile` on the dataset at `data`, writing the run to `out_dir`.
 
     Args:
@@ -215,6 +217,9 @@ def train_variant(data: str | Path, variant: str | VariantSpec, profile: str | P
         max_train_samples: train on the first this many training samples only (None: the
             profile's limit, which is None = all except for `smoke`).
         max_val_samples: validate on the first this many validation samples only (likewise).
+        performance: `PerformanceConfig` fields to set on top of the profile's ({"precision":
+            "bf16"}, {"compile": True}); unlike the profile's own settings these apply on every
+            device, CPU included.
 
     Raises:
         ConfigError: unknown variant/profile or a bad option.
@@ -240,10 +245,15 @@ def train_variant(data: str | Path, variant: str | VariantSpec, profile: str | P
     max_val_samples = prof.max_val_samples if max_val_samples is None else max_val_samples
     require_int("num_workers", num_workers, 0)
     run_dir = Path(out_dir)
-    requested = torch.device(device) if device is not None else None
+    requested = torch_device(device)
     # the device type setup_distributed will pick, known before it starts a process group
+    explicit = dict(performance or {})
+    try:
+        prof = replace(prof, performance=replace(prof.performance, **explicit))
+    except TypeError as exc:  # an unknown field
+        raise ConfigError(f"performance: {one_line(exc)}; known: {', '.join(PERFORMANCE_FIELDS)}") from None
     planned = resolve_settings(prof, requested if requested is not None else torch.device(
-        "cuda" if torch.cuda.is_available() else "cpu"))
+        "cuda" if torch.cuda.is_available() else "cpu"), explicit)
     dataset = open_dataset(data)
     train_set = limit_samples(RasterSampleDataset(data, split="train", packed=planned.packed), max_train_samples,
                               train.anchors_per_group)
@@ -277,9 +287,9 @@ def train_variant(data: str | Path, variant: str | VariantSpec, profile: str | P
             dist.destroy_process_group()
 
 
-def resolve_settings(prof: Profile, device: torch.device) -> DeviceSettings:
-    """The profile's `PerformanceConfig` on `device` (all off unless it is cuda)."""
-    return DeviceSettings.resolve(prof.performance, device)
+def resolve_settings(prof: Profile, device: torch.device, explicit: Collection[str] = ()) -> DeviceSettings:
+    """The profile's `PerformanceConfig` on `device` (all off unless it is cuda, but the `explicit` fields)."""
+    return DeviceSettings.resolve(prof.performance, device, explicit)
 
 
 def _train(train_set: Dataset, val_set: Dataset, normalization: dict[str, Any] | None, spec: VariantSpec,

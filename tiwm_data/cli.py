@@ -27,7 +27,6 @@ from tiwm_data.raster.config import RasterConfig
 from tiwm_data.sources import ScenarioSource
 from tiwm_data.synthetic.config import PRESETS, SyntheticConfig
 from tiwm_data.synthetic.source import SyntheticSource
-from tiwm_data.validate import validate_dataset
 
 PROG = "tiwm-data"
 EXIT_INVALID = 1
@@ -132,6 +131,8 @@ def _cmd_show(args: argparse.Namespace) -> int:
 
 
 def _cmd_validate(args: argparse.Namespace) -> int:
+    from tiwm_data.validate import validate_dataset  # polars: ≈ 0.9 s to import, only this command needs it
+
     report = validate_dataset(args.dir)
     if report.ok:
         rows = ", ".join(f"{name} {n}" for name, n in report.num_rows.items())

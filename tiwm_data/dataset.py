@@ -24,9 +24,8 @@ import re
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Final
+from typing import TYPE_CHECKING, Any, Final
 
-import polars as pl
 import pyarrow as pa
 
 from tiwm_data.errors import DatasetError
@@ -38,6 +37,9 @@ from tiwm_data.schema import SCHEMA_VERSION, TABLE_NAMES, arrow_schema, check_ve
 from tiwm_data.tables import scenarios_from_tables
 from tiwm_data.version import __version__
 from tiwm_data.writer import FileRecord, OwnedTree, part_file_name
+
+if TYPE_CHECKING:
+    import polars as pl
 
 MANIFEST_NAME: Final[str] = "manifest.json"
 BUILD_DIR_NAME: Final[str] = "_build"
@@ -293,6 +295,8 @@ class Dataset:
 
     def scan(self, table: str) -> pl.LazyFrame:
         """A polars LazyFrame over every part of one table (each part verified first)."""
+        import polars as pl  # here only: nothing else of the dataset needs polars (a GPU box may lack it)
+
         self.verify((table,))
         files = [str(f) for f in self.table_files(table)]
         if not files:
