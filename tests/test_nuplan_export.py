@@ -3,20 +3,27 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
+import pickle
 import shutil
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 from factories import assert_one_line_error, copy_with_sql, run_cli
 
 from tiwm_data import cli
+from tiwm_data.build import build_dataset
 from tiwm_data.dataset import open_dataset
-from tiwm_data.nuplan.export import NUPLAN_LOCATIONS
+from tiwm_data.nuplan import source as nuplan_source
+from tiwm_data.nuplan.export import NUPLAN_LOCATIONS, export_nuplan, exporter
 from tiwm_data.nuplan.export.log_writer import log_file_name
+from tiwm_data.nuplan.export.map_writer import write_map_gpkg
 from tiwm_data.nuplan.logs import read_log
 from tiwm_data.nuplan.maps import MapIndex
+from tiwm_data.nuplan.source import NuPlanConfig, NuPlanSource
 
 
 @pytest.fixture(scope="module")
@@ -180,3 +187,98 @@ def test_bad_log_and_map_from_the_command_line(export_dir: Path, tmp_path: Path,
     code, _, err = run_cli(cli.main, capsys, *argv, "--map-root", str(maps), "--out", str(tmp_path / "b"))
     assert_one_line_error(code, err, "tiwm-data", "map.gpkg: layer 'crosswalks'")
     assert "CURVEPOLYGON" in err and not (tmp_path / "b" / "manifest.json").exists()
+
+
+def _scenario_rows(root: Path) -> list[list[tuple[str, int]]]:
+    """Each part's (scenario_id, start_timestamp_us), in the part's order."""
+    dataset = open_dataset(root)
+    return [list(zip(*dataset.read_file("scenarios", k, ["scenario_id", "start_timestamp_us"]).to_pydict().values()))
+            for k in range(dataset.num_parts)]
+
+
+def test_limit_takes_the_first_windows_in_file_order_and_reads_each_log_once(
+        export_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    db_root = tmp_path / "dbs"
+    db_root.mkdir()
+    logs = sorted((export_dir / "splits" / "mini").glob("*.db"))
+    for i, path in enumerate(logs):  # 1 to 4 windows a log: extra tags every 1 to 3 s
+        copy_with_sql(path, db_root / path.name, *([] if i % 4 == 0 else [
+            "INSERT INTO scenario_tag SELECT randomblob(16), token, 'extra', NULL FROM lidar_pc "
+            f"WHERE rowid % {20 * (i % 4)} = 0"]))
+    calls: list[Path] = []
+    read_log_tags = nuplan_source.read_log_tags
+    monkeypatch.setattr(nuplan_source, "read_log_tags", lambda path: calls.append(path) or read_log_tags(path))
+
+    def config(limit: int | None) -> NuPlanConfig:
+        return NuPlanConfig(str(db_root), str(export_dir / "maps"), limit=limit, selection="tiwm", history_s=0.5,
+                            duration_s=2.0)
+
+    def build(limit: int | None, name: str, on_error: str = "raise") -> list[list[tuple[str, int]]]:
+        build_dataset(NuPlanSource(config(limit)), tmp_path / name, executor="sequential", progress=False,
+                      on_error=on_error)
+        return _scenario_rows(tmp_path / name)
+
+    full = build(None, "all")
+    assert not calls  # no limit: no counting
+    counts = [len(part) for part in full]
+    assert len(set(counts)) > 1 and sum(counts) > len(logs)
+    for limit in (1, counts[0] + 1, sum(counts[:5]), sum(counts) - 1, sum(counts) + 5):
+        calls.clear()
+        got = build(limit, f"limit-{limit}")
+        assert len(calls) <= len(logs) - 1  # each log's tags once per build (it was once per later log)
+        left = limit
+        for part, (mine, whole) in enumerate(zip(got, full)):
+            first = sorted(sorted(whole, key=lambda row: row[1])[:max(0, left)])  # the earliest windows of the log
+            assert mine == first, (limit, part)
+            left -= len(whole)
+        assert sum(map(len, got)) == min(limit, sum(counts))
+
+    source = NuPlanSource(config(sum(counts[:3])))
+    calls.clear()
+    shipped = pickle.loads(pickle.dumps(source))  # as a task carries it: counted once, before it leaves
+    assert len(calls) == len(logs) - 1
+    assert [len(list(shipped.part_scenarios(k))) for k in range(len(logs))] == [*counts[:3], *[0] * (len(logs) - 3)]
+    assert len(calls) == len(logs) - 1  # the workers read no earlier log again
+
+    broken = db_root / f"{logs[4].stem}-broken.db"  # "-" sorts before ".": part 4, just before its original
+    broken.write_text("not sqlite")
+    build(sum(counts), "skip", on_error="skip")
+    dataset = open_dataset(tmp_path / "skip")  # the logs after an unreadable one cannot know their share
+    assert [entry["part"] for entry in dataset.manifest["skipped_parts"]] == list(range(4, len(logs) + 1))
+    assert all("-broken.db: not an SQLite database" in entry["error"] for entry in dataset.manifest["skipped_parts"])
+    assert dataset.num_scenarios == sum(counts[:4])
+
+
+def test_each_map_is_written_once_its_last_part_is_merged(small_synth: Path, export_dir: Path, tmp_path: Path,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    dataset = open_dataset(small_synth)
+    last_part = {name: k for k in range(dataset.num_parts)
+                 for name in dataset.read_file("scenarios", k, ["map_name"]).column("map_name").to_pylist()}
+    assert min(last_part.values()) < dataset.num_parts - 1  # a map the driver can let go of early
+    events: list[tuple[str, Any]] = []
+    export_part, write_map = exporter.export_part, exporter._write_map
+    monkeypatch.setattr(exporter, "export_part", lambda *args: events.append(("part", args[1])) or export_part(*args))
+    monkeypatch.setattr(exporter, "_write_map",
+                        lambda path, *args: events.append(("map", path)) or write_map(path, *args))
+    out = tmp_path / "export"
+    export_nuplan(small_synth, out, executor="sequential")
+    for name, last in last_part.items():
+        at = events.index(("map", str(out / "maps" / name / "1.0" / "map.gpkg")))
+        assert events.index(("part", last)) < at  # after the last part that uses it ...
+        assert last == dataset.num_parts - 1 or at < events.index(("part", last + 1))  # ... and before the next one
+    assert len(events) == dataset.num_parts + len(last_part) + len(NUPLAN_LOCATIONS)
+
+    def digests(root: Path) -> dict[str, str]:
+        return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+                for p in sorted(root.rglob("*")) if p.is_file() and p.name != ".tiwm-lock"}  # the lock: who held it
+
+    assert digests(out) == digests(export_dir)  # the same files as the default (local pool) export
+    merged: dict[str, dict[tuple[str, str], Any]] = {}  # every map's features in dataset order, first copy wins
+    for scenario in dataset.iter_scenarios():
+        for feature in scenario.map_features:
+            merged.setdefault(scenario.meta.map_name, {}).setdefault((feature.layer, feature.feature_id), feature)
+    for name, features in merged.items():
+        alone = tmp_path / name / "map.gpkg"
+        alone.parent.mkdir()
+        write_map_gpkg(alone, list(features.values()), utm_epsg=32611)
+        assert digests(alone.parent) == digests(out / "maps" / name / "1.0"), name

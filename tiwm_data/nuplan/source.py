@@ -4,7 +4,8 @@
 
 One part per log database (sorted by file name), so memory holds one log and one map at a time.
 Windows are cut by `tiwm_data.nuplan.scenarios` (filters: scenario types, log names, a limit on
-the number of scenarios, counted over the logs in file order). Splits: a `tiwm-export.json`
+the number of scenarios, counted over the logs in file order: each log's windows are counted once
+per build, in the process that ships the source to the workers). Splits: a `tiwm-export.json`
 written by `tiwm-data export-nuplan` two levels above the db root gives each log's split and each
 map's frame rotation; without it a log is "val" when the first byte of sha256(logfile) is below
 256 / 10 (≈ 10 % of logs), else "train", and frame rotations are 0.
@@ -22,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from tiwm_data.checks import is_number, require_int
-from tiwm_data.errors import SourceError
+from tiwm_data.errors import SourceError, TiwmError
 from tiwm_data.nuplan.files import EXPORT_FILE, MAPS_INDEX_FILE
 from tiwm_data.nuplan.logs import read_log, read_log_tags
 from tiwm_data.nuplan.maps import load_map_index
@@ -87,6 +88,15 @@ class NuPlanSource:
         # list of 7,200 Paths took 98 ms per task to pickle and unpickle, a tuple of their names 1.7 ms.
         self.log_root = root
         self.log_names = tuple(p.name for p in logs)
+        # With a limit: for each part, the windows of the logs before it (see `_windows_before`).
+        self._before: tuple[int | TiwmError, ...] | None = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        """What a task carries: with a limit, the counts of `_windows_before`, worked out here (in the process that
+        ships the source to the workers, once) so that no worker reads the earlier logs again."""
+        if self.config.limit is not None:
+            self._windows_before(0)
+        return dict(self.__dict__)
 
     @property
     def logs(self) -> list[Path]:
@@ -116,11 +126,7 @@ class NuPlanSource:
         spec = self.config.window_spec
         windows = cut_windows(log.ego.timestamp_us, log.tags, log.offered, spec)
         if self.config.limit is not None:
-            # Logs before this one in file order use up the limit first (deterministic in any worker);
-            # counting their windows needs only their timestamps and tags.
-            before = sum(len(cut_windows(*read_log_tags(self.log_root / name), spec))
-                         for name in self.log_names[:part_index])
-            windows = windows[:max(0, self.config.limit - before)]
+            windows = windows[:max(0, self.config.limit - self._windows_before(part_index))]
         if not windows:
             return
         gpkg, version = _map_file(Path(self.config.map_root), log.map_name, path)
@@ -135,6 +141,33 @@ class NuPlanSource:
         scenarios = [scenario_from_window(log, window, map_index, split=split, map_version=version, spec=spec,
                                           frame_rotation_rad=float(rotation)) for window in windows]
         yield from sorted(scenarios, key=lambda s: s.meta.scenario_id)
+
+    def _windows_before(self, part_index: int) -> int:
+        """The windows of the logs before part `part_index` in file order, which use up the limit first
+        (deterministic in any worker). They are counted once per source (a tuple of ints, small to pickle), from
+        each log's timestamps and tags only, so a build reads every log's tags once, not once per later part.
+        The error of the first earlier log that cannot be read is raised, as reading it here would."""
+        if self._before is None:
+            self._before = _count_windows_before(self.log_root, self.log_names, self.config.window_spec)
+        before = self._before[part_index]
+        if isinstance(before, TiwmError):
+            raise type(before)(*before.args)
+        return before
+
+
+def _count_windows_before(root: Path, log_names: tuple[str, ...], spec: WindowSpec) -> tuple[int | TiwmError, ...]:
+    """For each log, the number of windows the logs before it hold, or the error reading the first of them that
+    cannot be read (the last log's own windows are never needed)."""
+    before: list[int | TiwmError] = [0]
+    for name in log_names[:-1]:
+        total = before[-1]
+        if not isinstance(total, TiwmError):
+            try:
+                total += len(cut_windows(*read_log_tags(root / name), spec))
+            except TiwmError as exc:
+                total = exc
+        before.append(total)
+    return tuple(before)
 
 
 def _map_file(map_root: Path, map_name: str, log_path: Path) -> tuple[Path, str]:

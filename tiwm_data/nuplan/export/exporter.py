@@ -14,7 +14,9 @@
 The dataset's parts are exported as tasks of an executor (`tiwm_data.executors`: in this process, a
 local pool or Ray): each task writes the logs of one part's scenarios and returns their index entries
 and the part's map features, deduplicated; the features of each map are merged in part order (so the
-maps do not depend on which task finished first) and every map is written as one more task. Every file
+maps do not depend on which task finished first) and every map is written as one more task, in the same
+stream, as soon as the last part that uses it is merged (a first pass over the parts' map_name columns
+says which part that is), so the driver holds only the maps still open, not every map. Every file
 is written atomically, under the exclusive lock of OUT (`tiwm_data.locking`). The export refuses a
 non-empty directory unless `overwrite`, which replaces only what an export wrote: maps/ and
 splits/<split_dir>/ are deleted only when they carry the marker, so a real nuPlan root (or any other
@@ -26,10 +28,14 @@ from __future__ import annotations
 
 import json
 import shutil
-from collections.abc import Callable
+from collections import deque
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
+
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from tiwm_data.dataset import Dataset, open_dataset
 from tiwm_data.errors import ConfigError, DatasetError, OutputDirError
@@ -208,25 +214,73 @@ def _write_map(path: str, features: list[MapFeature], epsg: int, storage: str) -
     return path
 
 
+def _export_task(kind: str, *args: Any) -> PartExport | None:
+    """One task of the export: a part's logs ("part": `export_part`) or one map ("map": `_write_map`)."""
+    if kind == "part":
+        return export_part(*args)
+    _write_map(*args)
+    return None
+
+
+def _task_label(args: tuple[Any, ...]) -> str:
+    return f"export of part {args[2]}" if args[0] == "part" else f"map {args[1]}"
+
+
+def _maps_ending_at(dataset: Dataset) -> dict[int, list[str]]:
+    """Part index -> the maps no later part uses (their last scenario is in it), from the map_name column of each
+    part's scenarios table alone. The files are checked as every read of the dataset checks them, then read as
+    single Parquet files: `Dataset.read_file` goes through pyarrow.dataset, whose import (it brings pandas) would
+    add ~50 MB to the driver, which otherwise reads no table."""
+    dataset.verify(("scenarios",))
+    last: dict[str, int] = {}
+    for k, path in enumerate(dataset.table_files("scenarios")):
+        try:
+            names = pq.ParquetFile(path).read(columns=["map_name"]).column("map_name").to_pylist()
+        except (pa.ArrowException, OSError) as exc:
+            raise DatasetError(f"{path}: not a readable Parquet file ({' '.join(str(exc).split())})") from None
+        for name in names:
+            last[name] = k
+    ending: dict[int, list[str]] = {}
+    for name, k in last.items():
+        ending.setdefault(k, []).append(name)
+    return ending
+
+
 def _export(dataset: Dataset, out: Path, logs_dir: Path, maps_dir: Path, split_dir: str, map_storage: str,
             on_scenario: Callable[[str], None] | None, runner: Executor) -> dict[str, Any]:
     config = dataset.build_config
     synthetic = config.get("source") == "synthetic"
-    features: dict[str, dict[tuple[str, str], MapFeature]] = {}
+    features: dict[str, dict[tuple[str, str], MapFeature]] = {}  # the maps not yet handed to a write
     maps: dict[str, dict[str, Any]] = {}
     map_paths: dict[str, Path] = {}
     logs: dict[str, dict[str, str]] = {}
     waiting: dict[int, PartExport] = {}
     next_part = 0
-    tasks = [(str(dataset.path), k, str(logs_dir), str(maps_dir)) for k in range(dataset.num_parts)]
-    for result in runner.map_unordered(export_part, tasks, label=lambda args: f"export of part {args[1]}"):
+    ending = _maps_ending_at(dataset)
+    writes: deque[tuple[Any, ...]] = deque()  # ("map", path, features, epsg, storage) of complete maps
+
+    def tasks() -> Iterator[tuple[Any, ...]]:
+        # The executor draws a task as a worker frees up: the writes of the maps completed by then go first.
+        for k in range(dataset.num_parts):
+            while writes:
+                yield writes.popleft()
+            yield ("part", str(dataset.path), k, str(logs_dir), str(maps_dir))
+        while writes:
+            yield writes.popleft()
+
+    def complete(name: str) -> None:
+        # The same call as when every map was written at the end: the features in merge order.
+        writes.append(("map", str(map_paths[name]), list(features.pop(name).values()), SYNTHETIC_EPSG, map_storage))
+
+    for result in runner.map_unordered(_export_task, tasks(), label=_task_label):
+        if result is None:
+            continue  # a map written
         if on_scenario is not None:
             for scenario_id in result.scenario_ids:
                 on_scenario(scenario_id)
         waiting[result.part_index] = result
         while next_part in waiting:  # merged in part order: the first copy of a feature is the dataset's first
             part = waiting.pop(next_part)
-            next_part += 1
             logs.update(part.logs)
             for name, part_features in part.features.items():
                 merged = features.setdefault(name, {})
@@ -235,6 +289,12 @@ def _export(dataset: Dataset, out: Path, logs_dir: Path, maps_dir: Path, split_d
             for name, (entry, path) in part.maps.items():
                 maps.setdefault(name, entry)
                 map_paths.setdefault(name, Path(path))
+            for name in ending.get(next_part, ()):
+                if name in features:
+                    complete(name)
+            next_part += 1
+    for name in list(features):  # none, unless the map_name columns missed one: it decides when, not what
+        complete(name)
     if synthetic:
         from tiwm_data.synthetic.config import SyntheticConfig
         from tiwm_data.synthetic.log import city_frame_rotation_rad
@@ -242,14 +302,13 @@ def _export(dataset: Dataset, out: Path, logs_dir: Path, maps_dir: Path, split_d
         synthetic_config = SyntheticConfig.from_dict(config)
         for name, entry in maps.items():
             entry["frame_rotation_rad"] = city_frame_rotation_rad(synthetic_config, name)
-    writes = [(str(path), list(features[name].values()), SYNTHETIC_EPSG, map_storage)
-              for name, path in map_paths.items()]
     index = {name: entry["version"] for name, entry in maps.items()}
     for location, (version, epsg) in NUPLAN_LOCATIONS.items():
         if location not in index:
-            writes.append((str(maps_dir / location / version / "map.gpkg"), [], epsg, map_storage))
+            writes.append(("map", str(maps_dir / location / version / "map.gpkg"), [], epsg, map_storage))
             index[location] = version
-    for _ in runner.map_unordered(_write_map, writes, label=lambda args: f"map {args[0]}"):
+    # The writes the stream above had no turn left for (the maps of its last parts), and the empty maps.
+    for _ in runner.map_unordered(_export_task, writes, label=_task_label):
         pass
     # Vector layers only: nuPlan reads "layers" for raster layers, which an export has none of.
     atomic_write_json(maps_dir / MAPS_INDEX_FILE,
