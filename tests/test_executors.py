@@ -14,8 +14,8 @@ from tiwm_data.errors import WorkerDiedError
 from tiwm_data.executors import (
     LocalProcessExecutor,
     SequentialExecutor,
-    _shared_args,
     default_workers,
+    peek_shared,
     worth_sharing,
 )
 
@@ -91,8 +91,12 @@ def test_only_objects_both_first_tasks_pass_are_shared() -> None:
     source, config = object(), {"size": 64}
     first = (source, [1], 3, "out", None, 2.5, b"x", True, config)
     second = (source, [1], 4, "out", None, 2.5, b"x", True, config)
-    assert _shared_args(first, second) == (source, config)  # not the first task's own list, nor scalars
-    assert _shared_args((source, source), (source,)) == (source,)
+    third = (source, [2], 5, "out", None, 2.5, b"x", True, config)
+    shared, tasks = peek_shared(iter([first, second, third]))
+    assert shared == (source, config)  # not the first task's own list, nor scalars
+    assert list(tasks) == [first, second, third]  # the peeked tasks come back, in order
+    assert peek_shared([(source, source), (source,)])[0] == (source,)
+    assert peek_shared([first])[0] == () and list(peek_shared([])[1]) == []
     assert not any(worth_sharing(v) for v in (None, "s", b"b", 1, 1.5, False))
     assert all(worth_sharing(v) for v in ((1,), [1], {}, object()))
 

@@ -1,5 +1,8 @@
 """The Ray executor on a real local Ray instance (2 CPUs): the same bytes as the local pool, a failing
-part named, a killed worker retried or reported, Ctrl-C stops the tasks, a stopped build resumes.
+part named, a killed worker retried or reported, Ctrl-C stops the tasks, a stopped build resumes; and on
+a two-node cluster on this machine (Ray's `cluster_utils.Cluster`: a head and a second raylet): parts run
+on both nodes with the same bytes, and a node lost mid-build has its part re-run on the other node or,
+without retries, reported naming the part.
 
 Ray workers are separate processes that import the tasks' modules: the test sources (`factories`, this
 module) reach them through PYTHONPATH, set before the instance starts.
@@ -9,12 +12,14 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from factories import FakeSource
@@ -27,6 +32,8 @@ from tiwm_data.scenario import Scenario
 from tiwm_data.version import package_code_sha256
 
 ray = pytest.importorskip("ray")
+from ray.cluster_utils import Cluster  # noqa: E402
+
 from tiwm_data.ray_executor import RayExecutor, run_checked  # noqa: E402  (needs ray)
 
 TESTS = Path(__file__).resolve().parent
@@ -70,7 +77,9 @@ def ray_instance() -> Iterator[None]:
     """One local instance for the in-process tests; RayExecutor joins it (and leaves it running)."""
     saved = os.environ.get("PYTHONPATH")
     os.environ["PYTHONPATH"] = _env()["PYTHONPATH"]  # the raylet starts workers with this environment
-    ray.init(num_cpus=2, include_dashboard=False, object_store_memory=128 * 1024 * 1024,
+    # address="local": a new instance, never the cluster that RAY_ADDRESS or /tmp/ray/ray_current_cluster
+    # names (`two_nodes` below writes that file, and so may a test run beside this one).
+    ray.init(address="local", num_cpus=2, include_dashboard=False, object_store_memory=128 * 1024 * 1024,
              logging_level=logging.WARNING)
     try:
         yield
@@ -87,14 +96,28 @@ def _run_cli(*argv: str) -> subprocess.CompletedProcess[str]:
                           env=_env(), timeout=600)
 
 
-def test_cli_build_and_raster_through_ray_equal_the_local_pool(tmp_path: Path) -> None:
+@pytest.fixture(scope="module")
+def synthetic_local(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """`tiwm-data build` of 40 synthetic scenarios (2 parts) by the local pool: the bytes every Ray build of
+    them must write. Read only: a test that rasters it copies it."""
+    out = tmp_path_factory.mktemp("synthetic-local") / "ds"
+    build = _run_cli("build", "--source", "synthetic", "--scenarios", "40", "--out", str(out), "--executor", "local",
+                     "--workers", "2", "--no-progress")
+    assert build.returncode == 0, build.stderr
+    return out
+
+
+def test_cli_build_and_raster_through_ray_equal_the_local_pool(synthetic_local: Path, tmp_path: Path) -> None:
     """`--executor ray` starts its own local instance (and stops it) and writes the local pool's bytes."""
     outputs = {}
     for executor in ("local", "ray"):
         out = tmp_path / executor
-        build = _run_cli("build", "--source", "synthetic", "--scenarios", "40", "--out", str(out),
-                         "--executor", executor, "--workers", "2", "--no-progress")
-        assert build.returncode == 0, build.stderr
+        if executor == "local":
+            shutil.copytree(synthetic_local, out)
+        else:
+            build = _run_cli("build", "--source", "synthetic", "--scenarios", "40", "--out", str(out),
+                             "--executor", executor, "--workers", "2", "--no-progress")
+            assert build.returncode == 0, build.stderr
         raster = _run_cli("raster", str(out), "--size", "64", "--executor", executor, "--workers", "2",
                           "--no-progress")
         assert raster.returncode == 0, raster.stderr
@@ -128,6 +151,24 @@ def test_options_are_checked_before_ray_starts() -> None:
         RayExecutor(workers=0)
     with pytest.raises(ConfigError, match="max_retries: must be an integer >= 0"):
         RayExecutor(max_retries=-1)
+
+
+def _size_and_total(shared: dict[str, int], own: list[int]) -> tuple[int, int]:
+    return len(shared), sum(own)
+
+
+def test_only_the_shared_arguments_go_to_the_object_store(ray_instance: None,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """The object every task passes is put once; each task's own list goes with its task (Ray frees it
+    when the task ends), so the driver does not keep every task's arguments until the last one."""
+    puts: list[Any] = []
+    real_put = ray.put
+    monkeypatch.setattr(ray, "put", lambda value, **kwargs: puts.append(value) or real_put(value, **kwargs))
+    shared = {f"log-{i}": i for i in range(100)}
+    tasks = [(shared, [i, i]) for i in range(6)]
+    results = sorted(RayExecutor(2).map_unordered(_size_and_total, tasks))
+    assert results == [(100, 2 * i) for i in range(6)]
+    assert len(puts) == 1 and puts[0] is shared
 
 
 def test_a_failing_part_is_named_and_the_build_resumes(ray_instance: None, reference: Path, tmp_path: Path) -> None:
@@ -188,3 +229,157 @@ def test_ctrl_c_stops_the_tasks_and_the_build_resumes(reference: Path, tmp_path:
     result = build_dataset(FakeSource(num_parts=6), out, executor="local", workers=2, progress=False)
     assert result.parts_reused == len(done)
     assert _tree(out) == _tree(reference)
+
+
+# --- Two nodes: Ray's test cluster, a head and a second raylet on this machine ------------------------
+
+class NodeMarkingSource(FakeSource):
+    """Leaves `<marks>/part-<i>-on-<node id>` on the shared filesystem as each part starts, so a test
+    sees which Ray node ran a part (and ran it again, after its first node was lost)."""
+
+    def __init__(self, marks: str, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.marks = marks
+
+    def part_scenarios(self, part_index: int) -> Iterator[Scenario]:
+        node = ray.get_runtime_context().get_node_id()
+        Path(self.marks, f"part-{part_index}-on-{node}").touch()
+        yield from super().part_scenarios(part_index)
+
+
+def _build_on_cluster(address: str, out: str, marks: str, delay_s: str, max_retries: str) -> None:
+    """What a driver process runs (`_start_driver`): `build_dataset` of the reference's 6 parts with a
+    RayExecutor that joins the cluster at `address` (2 parts in flight)."""
+    build_dataset(NodeMarkingSource(marks, num_parts=6, delay_s=float(delay_s)), out,
+                  executor=RayExecutor(2, address=address, max_retries=int(max_retries)), progress=False)
+
+
+def _start_driver(cluster: Cluster, out: Path, marks: Path, delay_s: float, max_retries: int) -> subprocess.Popen[str]:
+    marks.mkdir()
+    return subprocess.Popen(
+        [sys.executable, "-c", "import sys, test_ray; test_ray._build_on_cluster(*sys.argv[1:])", cluster.address,
+         str(out), str(marks), str(delay_s), str(max_retries)],
+        env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def _nodes_by_part(marks: Path) -> dict[int, list[str]]:
+    """Part index -> the ids of the nodes that started it."""
+    runs: dict[int, list[str]] = {}
+    for mark in sorted(marks.iterdir()):
+        _, part, _, node = mark.name.split("-", 3)
+        runs.setdefault(int(part), []).append(node)
+    return runs
+
+
+@pytest.fixture(scope="module")
+def two_nodes() -> Iterator[Cluster]:
+    """A head and a worker node of 1 CPU each, as `ray start --head` and `ray start --address` make them on
+    two machines (they share this one's filesystem, as the cluster's nodes share one).
+
+    This process only runs the cluster: every build is driven by a process of its own that joins it by
+    its address, as `tiwm-data build --ray-address ADDR` does (RayExecutor(address=...) connects, and
+    disconnects at the end). A driver is one per process, and this one may still be connected to
+    `ray_instance`, which RayExecutor would then reuse instead of joining the cluster. Drivers attach to
+    the head's raylet (Ray prefers the head among the nodes of one host), so removing the worker node
+    never takes a driver with it. Token authentication, Ray's default, as for `ray_instance` (the
+    cluster sets RAY_AUTH_MODE=token in this environment, which the drivers inherit, and uses the token in
+    ~/.ray, made if missing): a cluster without it would switch this process's mode and cut off its
+    connection to `ray_instance` ("InvalidAuthToken" in Ray's log thread). The GCS checks
+    every node's health each 0.5 s and declares it dead after 3 failures (Ray's default: 5 of 3 s), so a
+    node that vanishes without a word is known to be lost in about 2 s, not 15 s."""
+    saved = os.environ.get("PYTHONPATH")
+    os.environ["PYTHONPATH"] = _env()["PYTHONPATH"]  # each raylet starts its workers with this environment
+    cluster = None
+    try:
+        health = {"health_check_period_ms": 500, "health_check_failure_threshold": 3}
+        cluster = Cluster(initialize_head=True,
+                          head_node_args={"num_cpus": 1, "include_dashboard": False, "_system_config": health})
+        cluster.add_node(num_cpus=1)
+        cluster.wait_for_nodes()
+        yield cluster
+    finally:
+        if cluster is not None:
+            cluster.shutdown()
+        if saved is None:
+            os.environ.pop("PYTHONPATH", None)
+        else:
+            os.environ["PYTHONPATH"] = saved
+
+
+@pytest.fixture
+def worker_node(two_nodes: Cluster) -> Any:
+    """The cluster's non-head node; a new one where an earlier test removed it."""
+    if not two_nodes.worker_nodes:
+        two_nodes.add_node(num_cpus=1)
+        two_nodes.wait_for_nodes()
+    return next(iter(two_nodes.worker_nodes))
+
+
+def test_cli_build_on_a_two_node_cluster_equals_the_local_pool(two_nodes: Cluster, worker_node: Any,
+                                                               synthetic_local: Path, tmp_path: Path) -> None:
+    """`--ray-address` of a two-node cluster: 40 scenarios are 2 parts, both in flight at once (no
+    --workers: the cluster's 2 CPUs), so one runs on each node's single CPU (the next test sees that
+    happen); the bytes are the local pool's."""
+    out = tmp_path / "ds"
+    build = _run_cli("build", "--source", "synthetic", "--scenarios", "40", "--out", str(out), "--executor", "ray",
+                     "--ray-address", two_nodes.address, "--no-progress")
+    assert build.returncode == 0, build.stderr
+    assert len(_tree(out)) > 3 and _tree(out) == _tree(synthetic_local)
+
+
+def test_a_build_on_two_nodes_runs_parts_on_both_and_writes_the_reference_bytes(
+        two_nodes: Cluster, worker_node: Any, reference: Path, tmp_path: Path) -> None:
+    """A driver joining by address: with 2 parts in flight and 1 CPU a node, the head and the worker node
+    each run parts, every part runs once, and the bytes are the sequential reference's."""
+    driver = _start_driver(two_nodes, tmp_path / "ds", tmp_path / "marks", delay_s=0.3, max_retries=2)
+    _, stderr = driver.communicate(timeout=120)
+    assert driver.returncode == 0, stderr
+    runs = _nodes_by_part(tmp_path / "marks")
+    assert sorted(runs) == list(range(6)) and all(len(nodes) == 1 for nodes in runs.values())  # each ran once
+    assert {nodes[0] for nodes in runs.values()} == {two_nodes.head_node.node_id, worker_node.node_id}
+    assert _tree(tmp_path / "ds") == _tree(reference)
+
+
+def _lose_the_worker_mid_part(cluster: Cluster, worker: Any, out: Path, marks: Path,
+                              max_retries: int) -> tuple[subprocess.Popen[str], str, int]:
+    """Start a build of 1 s parts, kill the worker node (SIGKILL to its raylet and workers, no goodbye to
+    the cluster) once a part has started on it, and let the build end: (driver, its stderr, that part)."""
+    driver = _start_driver(cluster, out, marks, delay_s=1.0, max_retries=max_retries)
+    try:
+        deadline = time.monotonic() + 60
+        lost = []
+        while not lost and driver.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+            lost = [part for part, nodes in _nodes_by_part(marks).items() if worker.node_id in nodes]
+        assert lost, "no part started on the worker node"
+        cluster.remove_node(worker, allow_graceful=False)
+        _, stderr = driver.communicate(timeout=120)
+    finally:
+        driver.kill()
+    return driver, stderr, lost[0]
+
+
+def test_a_lost_nodes_part_is_retried_on_the_other_node(two_nodes: Cluster, worker_node: Any, reference: Path,
+                                                        tmp_path: Path) -> None:
+    """Ray re-runs the lost node's part on the head (max_retries=1): the build completes and its bytes
+    are the reference's, whatever the lost run had begun to write."""
+    driver, stderr, lost = _lose_the_worker_mid_part(two_nodes, worker_node, tmp_path / "ds", tmp_path / "marks",
+                                                     max_retries=1)
+    assert driver.returncode == 0, stderr
+    runs = _nodes_by_part(tmp_path / "marks")
+    assert runs[lost] == sorted([worker_node.node_id, two_nodes.head_node.node_id])  # on the worker, then the head
+    assert sorted(runs) == list(range(6))
+    assert _tree(tmp_path / "ds") == _tree(reference)
+
+
+def test_a_lost_node_without_retries_is_reported_naming_its_part(two_nodes: Cluster, worker_node: Any,
+                                                                 tmp_path: Path) -> None:
+    """max_retries=0: the part the lost node ran is reported as one WorkerDiedError naming it (Ray raises
+    NodeDiedError, which the executor catches), the build stops and writes no manifest."""
+    out = tmp_path / "ds"
+    driver, stderr, lost = _lose_the_worker_mid_part(two_nodes, worker_node, out, tmp_path / "marks", max_retries=0)
+    assert driver.returncode != 0
+    died = [line for line in stderr.splitlines() if line.startswith("tiwm_data.errors.WorkerDiedError: ")]
+    assert len(died) == 1, stderr
+    assert f"a Ray worker died while running part {lost} (" in died[0] and "0 retries spent" in died[0]
+    assert not (out / "manifest.json").exists()

@@ -107,15 +107,19 @@ def _call_with_shared(fn: Callable[..., R], *args: Any) -> R:
     return fn(*(_worker_shared[a.slot] if isinstance(a, _SharedArg) else a for a in args))
 
 
-def _shared_args(first: tuple[Any, ...], second: tuple[Any, ...]) -> tuple[Any, ...]:
-    """The argument objects worth sharing that both of the first two tasks pass (the same object):
-    those the tasks are taken to share. One the first task alone passes (its own list of map features,
-    say) is not sent to every worker."""
+def peek_shared(tasks: Iterable[tuple[Any, ...]]) -> tuple[tuple[Any, ...], Iterator[tuple[Any, ...]]]:
+    """(the argument objects the tasks share, every task): the objects worth sharing that both of the
+    first two tasks pass (the same object) are taken to be shared by all, so an executor sends them once;
+    one the first task alone passes (its own list of map features, say) is not. Draws the first two
+    tasks early; one task or none share nothing."""
+    pending = iter(tasks)
+    peeked = [args for args in (next(pending, None), next(pending, None)) if args is not None]
     shared: dict[int, Any] = {}
-    for value in first:
-        if worth_sharing(value) and any(value is other for other in second):
-            shared.setdefault(id(value), value)
-    return tuple(shared.values())
+    if len(peeked) == 2:
+        for value in peeked[0]:
+            if worth_sharing(value) and any(value is other for other in peeked[1]):
+                shared.setdefault(id(value), value)
+    return tuple(shared.values()), chain(peeked, pending)
 
 
 class LocalProcessExecutor:
@@ -140,13 +144,12 @@ class LocalProcessExecutor:
 
     def map_unordered(self, fn: Callable[..., R], tasks: Iterable[tuple[Any, ...]], *,
                       label: Callable[[tuple[Any, ...]], str] | None = None) -> Iterator[R]:
-        pending_args = iter(tasks)
-        peeked = [args for args in (next(pending_args, None), next(pending_args, None)) if args is not None]
-        if not peeked:
-            return
-        shared = _shared_args(*peeked) if len(peeked) == 2 else ()
+        shared, pending_args = peek_shared(tasks)
+        first = next(pending_args, None)
+        if first is None:
+            return  # no tasks: no pool
+        pending_args = chain([first], pending_args)
         slots = {id(value): slot for slot, value in enumerate(shared)}  # ids stay valid: `shared` holds them
-        pending_args = chain(peeked, pending_args)
         context = multiprocessing.get_context("spawn")
         pool = ProcessPoolExecutor(
             max_workers=self.workers, mp_context=context, initializer=_init_worker,

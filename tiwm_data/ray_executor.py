@@ -28,7 +28,7 @@ from typing import Any, Final, TypeVar
 
 from tiwm_data.checks import require_int
 from tiwm_data.errors import ConfigError, WorkerDiedError, one_line
-from tiwm_data.executors import default_workers, describe_task, validate_workers, worth_sharing
+from tiwm_data.executors import default_workers, describe_task, peek_shared, validate_workers
 from tiwm_data.version import package_code_sha256
 
 R = TypeVar("R")
@@ -120,18 +120,15 @@ class RayExecutor:
         limit = self.workers  # connected: asks the cluster once, not at every refill
         remote = ray.remote(num_cpus=1, max_retries=self.max_retries, retry_exceptions=False)(run_checked)
         code = package_code_sha256()
-        pending_args = iter(tasks)
+        shared, pending_args = peek_shared(tasks)
         in_flight: dict[Any, tuple[Any, ...]] = {}
-        # An argument object that many tasks share (a source with its list of 15,000 logs, a raster
-        # config) goes to the object store once, not pickled into every task: (object, ref) by id.
-        stored: dict[int, tuple[Any, Any]] = {}
+        # The argument objects the tasks share (a source with its list of 15,000 logs, a raster config) go
+        # to the object store once, not pickled into every task; any other argument goes with its task, so
+        # that Ray frees it when the task ends (the export's per-map feature lists, say).
+        refs = {id(value): ray.put(value) for value in shared}  # ids stay valid: `shared` holds the objects
 
         def by_ref(value: Any) -> Any:
-            if not worth_sharing(value):
-                return value
-            if id(value) not in stored:
-                stored[id(value)] = (value, ray.put(value))
-            return stored[id(value)][1]
+            return refs.get(id(value), value)
 
         try:
             def refill() -> None:
@@ -168,6 +165,7 @@ class RayExecutor:
                 raise cause from None
             raise
         except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError, ray.exceptions.ObjectLostError,
+                ray.exceptions.OutOfMemoryError,  # Ray's own memory monitor killed the task
                 ray.exceptions.RaySystemError) as exc:
             raise WorkerDiedError(
                 f"a Ray worker died while running {describe_task(fn, args, label)} ({one_line(exc)}; "
