@@ -9,6 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from factories import FakeSource, values_equal
@@ -46,6 +48,11 @@ def test_layout_and_manifest(reference: Path) -> None:
     assert manifest["format"] == "tiwm-dataset" and manifest["schema_version"] == "2.0.0"
     assert manifest["build_config"] == FakeSource().config_dict()
     assert manifest["num_parts"] == 3 and manifest["num_scenarios"] == 6
+    # what wrote it: tiwm and every library that can change the bytes, with its installed version
+    assert manifest["written_by"]["tiwm"] == "0.1.0"
+    assert (manifest["written_by"]["pyarrow"], manifest["written_by"]["numpy"]) == (pa.__version__,
+                                                                                    np.__version__)
+    assert set(manifest["written_by"]) == {"tiwm", "pyarrow", "numpy", "shapely", "pyproj"}
     for name in TABLE_NAMES:
         parts = manifest["tables"][name]["parts"]
         assert [p["path"] for p in parts] == [f"{name}/part-{k:05d}.parquet" for k in range(3)]

@@ -35,7 +35,7 @@ from tiwm_data.safe_paths import inside
 from tiwm_data.scenario import Scenario
 from tiwm_data.schema import SCHEMA_VERSION, TABLE_NAMES, arrow_schema, check_version_compatible
 from tiwm_data.tables import scenarios_from_tables
-from tiwm_data.version import __version__
+from tiwm_data.version import written_by
 from tiwm_data.writer import FileRecord, OwnedTree, part_file_name
 
 if TYPE_CHECKING:
@@ -96,7 +96,7 @@ def make_manifest(
         "num_scenarios": num_scenarios,
         "build_config": build_config,
         "source_fingerprint": source_fingerprint,
-        "written_by": {"tiwm": __version__, "pyarrow": pa.__version__},
+        "written_by": written_by(),
         "tables": tables,
     }
 

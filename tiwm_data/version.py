@@ -8,11 +8,28 @@ Keep `__version__` equal to pyproject.toml's `version`.
 from __future__ import annotations
 
 import hashlib
+import importlib.metadata
 from functools import lru_cache
 from pathlib import Path
 from typing import Final
 
 __version__: Final[str] = "0.1.0"
+
+#: The libraries whose versions can change a build's bytes (the Parquet writer, the simulation's and
+#: the maps' float arithmetic and geometry), recorded in the manifest beside tiwm's own version.
+WRITING_LIBRARIES: Final[tuple[str, ...]] = ("pyarrow", "numpy", "shapely", "pyproj")
+
+
+def written_by() -> dict[str, str | None]:
+    """{"tiwm": version, library: installed version or None}: what wrote a build (two builds of one
+    config are byte-identical when these agree)."""
+    versions: dict[str, str | None] = {"tiwm": __version__}
+    for name in WRITING_LIBRARIES:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions
 
 
 @lru_cache(maxsize=8)
