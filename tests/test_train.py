@@ -440,3 +440,15 @@ def test_torchrun_with_the_gpu_settings_on_cpu(small_synth: Path, tmp_path: Path
     assert json.loads((out / "run.json").read_text())["precision"] == "bf16"
     (line,) = read_metrics(out)
     assert (line["steps"], line["train_samples"]) == (2, 128) and math.isfinite(line["val_ade_m"])
+
+
+def test_eval_refuses_a_run_json_with_an_unknown_precision(straight_run: Path, small_synth: Path,
+                                                           tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    shutil.copytree(straight_run, run)
+    identity = json.loads((run / "run.json").read_text())
+    (run / "run.json").write_text(json.dumps({**identity, "precision": "fp16"}))
+    with pytest.raises(OutputDirError, match=r"run.json: not a usable tiwm run file \(precision 'fp16'; known: "
+                                             r"fp32, bf16\)"):
+        evaluate_run(run, small_synth, device="cpu")
+    assert not (run / "eval.json").exists()
