@@ -145,10 +145,6 @@ class LocalProcessExecutor:
     def map_unordered(self, fn: Callable[..., R], tasks: Iterable[tuple[Any, ...]], *,
                       label: Callable[[tuple[Any, ...]], str] | None = None) -> Iterator[R]:
         shared, pending_args = peek_shared(tasks)
-        first = next(pending_args, None)
-        if first is None:
-            return  # no tasks: no pool
-        pending_args = chain([first], pending_args)
         slots = {id(value): slot for slot, value in enumerate(shared)}  # ids stay valid: `shared` holds them
         context = multiprocessing.get_context("spawn")
         pool = ProcessPoolExecutor(
