@@ -19,8 +19,8 @@ import tempfile
 from dataclasses import replace
 from pathlib import Path
 
-from tiwm_bench.profiles import PROFILE_NAMES, get_profile
-from tiwm_bench.train import train_variant
+from tiwm_bench.model.profiles import PROFILE_NAMES, get_profile
+from tiwm_bench.training.train import train_variant
 
 
 def main() -> None:

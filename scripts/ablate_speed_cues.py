@@ -25,8 +25,8 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
-from tiwm_bench.profiles import PROFILE_NAMES, Profile, get_profile
-from tiwm_bench.train import train_variant
+from tiwm_bench.model.profiles import PROFILE_NAMES, Profile, get_profile
+from tiwm_bench.training.train import train_variant
 
 CUES = ("recipe", "ego-motion-head", "stride-16", "motion-token")
 

@@ -38,10 +38,10 @@ import pyarrow.parquet as pq
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from tiwm_data.build import build_dataset  # noqa: E402
-from tiwm_data.dataset import open_dataset  # noqa: E402
-from tiwm_data.raster.cache import validate_raster_caches  # noqa: E402
-from tiwm_data.schema import TABLE_NAMES  # noqa: E402
+from tiwm_data.build.builder import build_dataset  # noqa: E402
+from tiwm_data.dataset.reader import open_dataset  # noqa: E402
+from tiwm_data.raster.cache_format import validate_raster_caches  # noqa: E402
+from tiwm_data.storage.schema import TABLE_NAMES  # noqa: E402
 from tiwm_data.synthetic.config import SyntheticConfig  # noqa: E402
 from tiwm_data.synthetic.source import SyntheticSource  # noqa: E402
 

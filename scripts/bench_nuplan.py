@@ -20,7 +20,7 @@ from pathlib import Path
 
 from benchlib import run_measured
 
-from tiwm_data.dataset import open_dataset
+from tiwm_data.dataset.reader import open_dataset
 
 
 def run_step(argv: list[str]) -> dict[str, float]:

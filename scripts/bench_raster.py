@@ -32,11 +32,12 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from tiwm_data.dataset import open_dataset  # noqa: E402
-from tiwm_data.raster.cache import build_raster_cache, cache_path  # noqa: E402
+from tiwm_data.dataset.reader import open_dataset  # noqa: E402
+from tiwm_data.dataset.scenario import Scenario  # noqa: E402
+from tiwm_data.raster.cache import build_raster_cache  # noqa: E402
+from tiwm_data.raster.cache_format import cache_path  # noqa: E402
 from tiwm_data.raster.config import RasterConfig  # noqa: E402
 from tiwm_data.raster.rasterize import ScenarioRasterizer  # noqa: E402
-from tiwm_data.scenario import Scenario  # noqa: E402
 
 
 def pin_to_one_core() -> int | None:
@@ -125,7 +126,7 @@ def bench_dataset(data: Path, source: str, num_workers: int, num_samples: int, p
     """Samples/s through a shuffled DataLoader (the first batch, which loads the files, excluded)."""
     from torch.utils.data import DataLoader
 
-    from tiwm_data.loaders import RasterSampleDataset
+    from tiwm_data.raster.loader import RasterSampleDataset
 
     ds = RasterSampleDataset(data, split="train", source=source, packed=packed)
     loader = DataLoader(ds, batch_size=batch_size, shuffle=True, num_workers=num_workers,

@@ -43,10 +43,11 @@ from typing import Any
 
 import torch
 
-from tiwm_bench.inference import DeviceSettings
-from tiwm_bench.profiles import PROFILE_NAMES, get_profile
-from tiwm_bench.train import read_metrics, train_variant
-from tiwm_data.errors import ConfigError
+from tiwm_bench.core.run_dir import read_metrics
+from tiwm_bench.model.inference import DeviceSettings
+from tiwm_bench.model.profiles import PROFILE_NAMES, get_profile
+from tiwm_bench.training.train import train_variant
+from tiwm_data.core.errors import ConfigError
 
 #: Training samples per measurement, per device: enough steps to amortise the first batch's warm-up
 #: on CPU; on CUDA 256 steps of 32 per epoch (the default synthetic dataset has 10,368).

@@ -31,10 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
-from tiwm_bench.diagnostics import TRAVEL_GRID_M, ego_speed_mps, map_registration_costs
-from tiwm_bench.metrics import l2_at_horizons_m, per_step_l2_m
-from tiwm_bench.report import SPEED_BAND_EDGES_MPS
-from tiwm_data.loaders import RasterSampleDataset
+from tiwm_bench.metrics.open_loop import l2_at_horizons_m, per_step_l2_m
+from tiwm_bench.report.breakdowns import SPEED_BAND_EDGES_MPS
+from tiwm_bench.training.diagnostics import TRAVEL_GRID_M, ego_speed_mps, map_registration_costs
+from tiwm_data.raster.loader import RasterSampleDataset
 from tiwm_data.raster.rasterize import pixel_from_ego
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -116,7 +116,7 @@ def main() -> None:
               f"{cell(row['pinned_ade_raster_cv_m'], 10)}")
     views = {}
     if args.by_view:
-        from tiwm_data.dataset import open_dataset
+        from tiwm_data.dataset.reader import open_dataset
 
         scenarios = {s.meta.scenario_id: s for s in open_dataset(args.data).iter_scenarios() if s.meta.split == "val"}
         groups: dict[str, list[int]] = defaultdict(list)

@@ -15,7 +15,7 @@ import argparse
 import shutil
 from pathlib import Path
 
-from tiwm_bench.report import write_report
+from tiwm_bench.report.write import write_report
 
 READING_MARKER = "<!-- hand-written reading below: kept when this file is regenerated -->"
 

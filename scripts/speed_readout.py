@@ -32,14 +32,14 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Subset
 
-from tiwm_bench.diagnostics import ego_speed_mps, ridge_fit
-from tiwm_bench.eval_run import load_tiwm_model
-from tiwm_bench.inference import LoaderPredictions, predict_loader
-from tiwm_bench.metrics import per_mode_l2_m
-from tiwm_bench.report import SPEED_BAND_EDGES_MPS
-from tiwm_bench.train import strided_indices
-from tiwm_data.dataset import open_dataset
-from tiwm_data.loaders import RasterSampleDataset
+from tiwm_bench.evaluation.run import load_tiwm_model
+from tiwm_bench.metrics.open_loop import per_mode_l2_m
+from tiwm_bench.model.inference import LoaderPredictions, predict_loader
+from tiwm_bench.report.breakdowns import SPEED_BAND_EDGES_MPS
+from tiwm_bench.training.data import strided_indices
+from tiwm_bench.training.diagnostics import ego_speed_mps, ridge_fit
+from tiwm_data.dataset.reader import open_dataset
+from tiwm_data.raster.loader import RasterSampleDataset
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from split_fast_samples import view_group  # noqa: E402  (a sibling script, not a package)

@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 import shapely
 
-from tiwm_bench.evaluation import read_samples
-from tiwm_data.dataset import open_dataset
-from tiwm_data.scenario import Scenario
+from tiwm_bench.evaluation.scoring import read_samples
+from tiwm_data.dataset.reader import open_dataset
+from tiwm_data.dataset.scenario import Scenario
 
 HISTORY_OFFSETS_FRAMES = (-30, -20, -10, 0)
 JUNCTION_LAYERS = ("INTERSECTION", "STOP_LINE", "CROSSWALK")

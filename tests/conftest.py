@@ -7,10 +7,10 @@ from pathlib import Path
 import pytest
 from factories import synthetic_nuplan_scenario, write_nuplan_root
 
-from tiwm_data.build import build_dataset
+from tiwm_data.build.builder import build_dataset
+from tiwm_data.dataset.scenario import Scenario
 from tiwm_data.raster.cache import build_raster_cache
 from tiwm_data.raster.config import RasterConfig
-from tiwm_data.scenario import Scenario
 from tiwm_data.synthetic.config import SyntheticConfig
 from tiwm_data.synthetic.source import SyntheticSource
 

@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from tiwm_data.constants import FRAME_INTERVAL_US, MAP_LAYERS
-from tiwm_data.scenario import AgentTracks, EgoTrack, MapFeature, Scenario, ScenarioMeta, TrafficLights
+from tiwm_data.core.constants import FRAME_INTERVAL_US, MAP_LAYERS
+from tiwm_data.dataset.scenario import AgentTracks, EgoTrack, MapFeature, Scenario, ScenarioMeta, TrafficLights
 from tiwm_data.synthetic.config import SyntheticConfig
 from tiwm_data.synthetic.log import city_frame_rotation_rad
 
@@ -234,7 +234,7 @@ def run_cli(main, capsys, *argv: str) -> tuple[int, str, str]:
 
 def assert_one_line_error(code: int, err: str, program: str, expected: str) -> None:
     """The error contract of every command line: exit 2 and one line `<program>: error: ...`."""
-    from tiwm_data.console import EXIT_ERROR
+    from tiwm_data.commands.console import EXIT_ERROR
 
     assert code == EXIT_ERROR, err
     lines = err.strip().splitlines()
@@ -274,8 +274,8 @@ def write_nuplan_root(root: Path, scenario: Scenario, split_dir: str = "mini") -
     root/maps/ (nuplan-maps-v1.0.json, <map>/<version>/map.gpkg), with no export markers. Returns (db, gpkg)."""
     import json
 
-    from tiwm_data.nuplan.export.log_writer import log_file_name, write_scenario_log
-    from tiwm_data.nuplan.export.map_writer import write_map_gpkg
+    from tiwm_data.export.log_writer import log_file_name, write_scenario_log
+    from tiwm_data.export.map_writer import write_map_gpkg
 
     meta = scenario.meta
     logs = root / "splits" / split_dir
@@ -296,9 +296,9 @@ def tree_snapshot(root: Path) -> dict[str, bytes | None]:
 
 
 def crash_in_epoch_2(monkeypatch: Any) -> None:
-    """Make `tiwm_bench.train.run_epoch` raise RuntimeError("simulated crash") in epoch 2 (a run
+    """Make `tiwm_bench.training.train.run_epoch` raise RuntimeError("simulated crash") in epoch 2 (a run
     killed after its first checkpoint; undo with `monkeypatch.undo()`)."""
-    from tiwm_bench import train
+    from tiwm_bench.training import train
 
     real_epoch = train.run_epoch
 

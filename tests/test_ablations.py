@@ -12,10 +12,10 @@ import pytest
 from factories import assert_one_line_error
 
 from tiwm_bench import cli
-from tiwm_bench.ablations import run_all_ablations
-from tiwm_bench.eval_run import evaluate_run
-from tiwm_bench.train import train_variant
-from tiwm_bench.variants import VARIANT_NAMES
+from tiwm_bench.evaluation.run import evaluate_run
+from tiwm_bench.experiments.ablations import run_all_ablations
+from tiwm_bench.model.variants import VARIANT_NAMES
+from tiwm_bench.training.train import train_variant
 
 BASELINE_DIRS = ("mean-trajectory", "stationary", "constant-velocity", "constant-acceleration", "linear-fit",
                  "mlp-ego-history")

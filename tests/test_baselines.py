@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from tiwm_bench.baselines import (
+from tiwm_bench.planners.baselines import (
     BASELINE_NAMES,
     BASELINES,
     FITTED_BASELINES,
@@ -19,10 +19,10 @@ from tiwm_bench.baselines import (
     mean_trajectory,
     stationary,
 )
-from tiwm_data.errors import ConfigError, ScenarioError
-from tiwm_data.geometry import wrap_angle_rad
-from tiwm_data.samples import SampleSpec, future_poses_in_ego_frame_batch, sample_anchor_frames
-from tiwm_data.scenario import EgoTrack
+from tiwm_data.core.errors import ConfigError, ScenarioError
+from tiwm_data.core.geometry import wrap_angle_rad
+from tiwm_data.dataset.samples import SampleSpec, future_poses_in_ego_frame_batch, sample_anchor_frames
+from tiwm_data.dataset.scenario import EgoTrack
 
 DT_S = 0.05  # 20 Hz
 SPEC = SampleSpec()

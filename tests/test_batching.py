@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from tiwm_bench.batching import GroupedBatchSampler, dedupe_frames, sample_frame_keys, scenario_groups
-from tiwm_bench.profiles import get_profile
-from tiwm_bench.variants import build_model
-from tiwm_data.samples import SampleSpec, input_frame_indices
+from tiwm_bench.model.profiles import get_profile
+from tiwm_bench.model.variants import build_model
+from tiwm_bench.training.batching import GroupedBatchSampler, dedupe_frames, sample_frame_keys, scenario_groups
+from tiwm_data.dataset.samples import SampleSpec, input_frame_indices
 
 
 def _samples(anchors_per_scenario: int = 16, scenarios: int = 3) -> tuple[list[str], np.ndarray]:

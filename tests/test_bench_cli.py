@@ -11,7 +11,7 @@ import pytest
 from factories import FakeSource, assert_one_line_error, run_cli
 
 from tiwm_bench import cli
-from tiwm_data.build import build_dataset
+from tiwm_data.build.builder import build_dataset
 
 
 @pytest.fixture(scope="module")

@@ -28,15 +28,25 @@ import pytest
 import torch
 from factories import assert_one_line_error, run_cli
 
-from tiwm_bench import cli, mlp_baseline, train
-from tiwm_bench.checkpoint import check_plain, checkpoint_bytes, load_plain_file, restore_rng_states, rng_states
-from tiwm_bench.mlp_baseline import MLPBaselineConfig, train_mlp_baseline
-from tiwm_bench.profiles import get_profile
-from tiwm_bench.run_dir import owned_output_dir
-from tiwm_bench.train import CHECKPOINT_FORMAT, TrainingError, load_checkpoint, read_metrics, train_variant
+from tiwm_bench import cli
+from tiwm_bench.core.checkpoint import (
+    CHECKPOINT_FORMAT,
+    check_plain,
+    checkpoint_bytes,
+    load_checkpoint,
+    load_plain_file,
+    restore_rng_states,
+    rng_states,
+)
+from tiwm_bench.core.run_dir import owned_output_dir, read_metrics
+from tiwm_bench.model.profiles import get_profile
+from tiwm_bench.training import mlp_baseline, train
+from tiwm_bench.training.epoch import TrainingError
+from tiwm_bench.training.mlp_baseline import MLPBaselineConfig, train_mlp_baseline
 from tiwm_bench.training.resume import clear_run
-from tiwm_data.errors import ConfigError, DatasetError, OutputDirError
-from tiwm_data.locking import LOCK_FILE, directory_entries
+from tiwm_bench.training.train import train_variant
+from tiwm_data.core.errors import ConfigError, DatasetError, OutputDirError
+from tiwm_data.storage.locking import LOCK_FILE, directory_entries
 
 VARIANT = "current-no-intent"  # the cheapest variant
 #: The CLI arguments that reproduce `trained_run` (same identity, so --resume applies).
@@ -285,7 +295,7 @@ def test_eval_refuses_an_unusable_run_json(trained_run: Path, small_synth: Path,
 
 _HOLD = textwrap.dedent("""
     import sys
-    from tiwm_data.locking import exclusive_lock
+    from tiwm_data.storage.locking import exclusive_lock
     with exclusive_lock(sys.argv[1]):
         print("held", flush=True)
         sys.stdin.readline()
@@ -360,7 +370,7 @@ def test_mlp_and_all_ablations_are_refused_while_held(small_synth: Path, tmp_pat
 
 
 def test_eval_reference_into_a_held_directory_is_refused(small_synth: Path, tmp_path: Path) -> None:
-    from tiwm_bench.eval_run import evaluate_reference
+    from tiwm_bench.evaluation.run import evaluate_reference
 
     out = tmp_path / "cv"
     with _held(out) as pid, pytest.raises(OutputDirError, match=f"in use by pid {pid}"):

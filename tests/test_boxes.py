@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import shapely
 
-from tiwm_data.boxes import box_circumradius_m, box_corners, boxes_overlap
+from tiwm_data.core.boxes import box_circumradius_m, box_corners, boxes_overlap
 
 
 def overlap(a: tuple[float, ...], b: tuple[float, ...], **kwargs: float) -> bool:

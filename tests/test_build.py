@@ -15,12 +15,14 @@ import pyarrow.parquet as pq
 import pytest
 from factories import FakeSource, values_equal
 
-from tiwm_data.build import build_dataset
-from tiwm_data.dataset import open_dataset
-from tiwm_data.errors import ConfigError, DatasetError, OutputDirError, SchemaError
-from tiwm_data.executors import LocalProcessExecutor, SequentialExecutor, get_executor
-from tiwm_data.locking import LOCK_FILE, directory_entries
-from tiwm_data.schema import TABLE_NAMES
+from tiwm_data.build.builder import build_dataset
+from tiwm_data.core.errors import ConfigError, DatasetError, OutputDirError, SchemaError
+from tiwm_data.dataset.reader import open_dataset
+from tiwm_data.executors.factory import get_executor
+from tiwm_data.executors.local import LocalProcessExecutor
+from tiwm_data.executors.sequential import SequentialExecutor
+from tiwm_data.storage.locking import LOCK_FILE, directory_entries
+from tiwm_data.storage.schema import TABLE_NAMES
 
 
 def _build(source: FakeSource, out: Path, **kwargs):
@@ -114,7 +116,7 @@ def test_kill_9_then_resume_is_byte_identical(tmp_path: Path) -> None:
     out = tmp_path / "ds"
     script = (
         "import sys; sys.path.insert(0, sys.argv[1]);"
-        "from factories import FakeSource; from tiwm_data.build import build_dataset;"
+        "from factories import FakeSource; from tiwm_data.build.builder import build_dataset;"
         "build_dataset(FakeSource(num_parts=8, delay_s=0.3), sys.argv[2], workers=2, progress=False)"
     )
     process = subprocess.Popen([sys.executable, "-c", script, str(Path(__file__).parent), str(out)])

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tiwm_data.checks import (
+from tiwm_data.core.checks import (
     is_int,
     is_number,
     require_bool,
@@ -20,7 +20,7 @@ from tiwm_data.checks import (
     require_int_tuple,
     require_number,
 )
-from tiwm_data.errors import ConfigError
+from tiwm_data.core.errors import ConfigError
 
 
 def test_is_int() -> None:

@@ -139,7 +139,7 @@ def test_validate_failure_exit_code(built: Path, capsys: pytest.CaptureFixture[s
 
 def test_info(built: Path, capsys: pytest.CaptureFixture[str]) -> None:
     pytest.importorskip("tiwm_data.stats")
-    pytest.importorskip("tiwm_data.samples")
+    pytest.importorskip("tiwm_data.dataset.samples")
     code, out, _ = _run(capsys, "info", str(built), "--json")
     assert code == 0
     info = json.loads(out)

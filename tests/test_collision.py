@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from tiwm_bench.collision import CollisionRates, collision_rates, ego_box_collisions, planned_headings_rad
-from tiwm_bench.metrics import MetricInputError
-from tiwm_data.constants import PACIFICA
+from tiwm_bench.metrics.collision import CollisionRates, collision_rates, ego_box_collisions, planned_headings_rad
+from tiwm_bench.metrics.open_loop import MetricInputError
+from tiwm_data.core.constants import PACIFICA
 
 T = 6
 SPEED_MPS = 10.0  # 5 m between waypoints: a 1 m box at one step's ego centre is clear of the others.

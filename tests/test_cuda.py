@@ -15,11 +15,12 @@ import torch
 from factories import crash_in_epoch_2
 from torch.utils.data import DataLoader
 
-from tiwm_bench.eval_run import evaluate_run
-from tiwm_bench.inference import DeviceSettings
-from tiwm_bench.profiles import get_profile
-from tiwm_bench.train import read_metrics, resolve_settings, train_variant
-from tiwm_data.loaders import RasterSampleDataset
+from tiwm_bench.core.run_dir import read_metrics
+from tiwm_bench.evaluation.run import evaluate_run
+from tiwm_bench.model.inference import DeviceSettings
+from tiwm_bench.model.profiles import get_profile
+from tiwm_bench.training.train import resolve_settings, train_variant
+from tiwm_data.raster.loader import RasterSampleDataset
 
 pytestmark = [pytest.mark.cuda,
               pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")]

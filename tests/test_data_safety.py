@@ -22,23 +22,24 @@ from factories import FakeSource, assert_one_line_error, run_cli
 from test_raster_cache_and_loaders import StopAfterFirst
 
 from tiwm_data import cli
-from tiwm_data.build import build_dataset
-from tiwm_data.dataset import open_dataset
-from tiwm_data.errors import DatasetError, OutputDirError, WorkerDiedError
-from tiwm_data.executors import LocalProcessExecutor
-from tiwm_data.loaders import RasterSampleDataset
-from tiwm_data.locking import LOCK_FILE
-from tiwm_data.raster.cache import build_raster_cache, cache_path, open_raster_cache
+from tiwm_data.build.builder import build_dataset
+from tiwm_data.commands.validate import validate_dataset
+from tiwm_data.core.errors import DatasetError, OutputDirError, WorkerDiedError
+from tiwm_data.dataset.reader import open_dataset
+from tiwm_data.dataset.scenario import Scenario
+from tiwm_data.executors.local import LocalProcessExecutor
+from tiwm_data.raster.cache import build_raster_cache
+from tiwm_data.raster.cache_format import cache_path, open_raster_cache
 from tiwm_data.raster.config import RasterConfig
-from tiwm_data.scenario import Scenario
-from tiwm_data.validate import validate_dataset
-from tiwm_data.writer import discard_unfinished, sha256_file
+from tiwm_data.raster.loader import RasterSampleDataset
+from tiwm_data.storage.locking import LOCK_FILE
+from tiwm_data.storage.writer import discard_unfinished, sha256_file
 
 TESTS_DIR = Path(__file__).parent
 
 _HOLD_LOCK = textwrap.dedent("""
     import sys
-    from tiwm_data.locking import exclusive_lock
+    from tiwm_data.storage.locking import exclusive_lock
     with exclusive_lock(sys.argv[1]):
         print("held", flush=True)
         sys.stdin.readline()
@@ -107,7 +108,7 @@ def test_second_build_is_refused_while_one_runs_and_the_first_completes(
     build_dataset(FakeSource(num_parts=6), reference, executor="sequential", progress=False)
     out = tmp_path / "ds"
     script = ("import sys; sys.path.insert(0, sys.argv[1]); from factories import FakeSource;"
-              "from tiwm_data.build import build_dataset;"
+              "from tiwm_data.build.builder import build_dataset;"
               "build_dataset(FakeSource(num_parts=6, delay_s=0.4), sys.argv[2], executor='sequential', progress=False)")
     first = subprocess.Popen([sys.executable, "-c", script, str(TESTS_DIR), str(out)])
     try:

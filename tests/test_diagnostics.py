@@ -8,7 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from tiwm_bench.diagnostics import (
+from tiwm_bench.model.profiles import get_profile
+from tiwm_bench.model.variants import build_model
+from tiwm_bench.training.data import strided_indices
+from tiwm_bench.training.diagnostics import (
     TRAVEL_GRID_M,
     effective_rank,
     ego_speed_mps,
@@ -17,10 +20,8 @@ from tiwm_bench.diagnostics import (
     ridge_fit,
     ridge_probe_r2,
 )
-from tiwm_bench.intent_target import IntentTarget
-from tiwm_bench.profiles import get_profile
-from tiwm_bench.train import lr_factor, strided_indices
-from tiwm_bench.variants import build_model
+from tiwm_bench.training.intent_target import IntentTarget
+from tiwm_bench.training.train import lr_factor
 from tiwm_data.raster.config import RasterConfig
 from tiwm_data.raster.rasterize import pixel_from_ego
 

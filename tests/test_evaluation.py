@@ -16,9 +16,8 @@ import pyarrow.parquet as pq
 import pytest
 from factories import make_scenario
 
-from tiwm_bench.baselines import constant_velocity, stationary
-from tiwm_bench.eval_run import evaluate_reference
-from tiwm_bench.evaluation import (
+from tiwm_bench.evaluation.run import evaluate_reference
+from tiwm_bench.evaluation.scoring import (
     SAMPLES_FORMAT,
     STOPPED_SPEED_MPS,
     anchor_speed_mps,
@@ -31,11 +30,12 @@ from tiwm_bench.evaluation import (
     samples_path,
     write_samples,
 )
-from tiwm_bench.metrics import MetricInputError
-from tiwm_data.build import build_dataset
-from tiwm_data.errors import OutputDirError
-from tiwm_data.locking import directory_entries
-from tiwm_data.scenario import AgentTracks
+from tiwm_bench.metrics.open_loop import MetricInputError
+from tiwm_bench.planners.baselines import constant_velocity, stationary
+from tiwm_data.build.builder import build_dataset
+from tiwm_data.core.errors import OutputDirError
+from tiwm_data.dataset.scenario import AgentTracks
+from tiwm_data.storage.locking import directory_entries
 from tiwm_data.synthetic.config import SyntheticConfig
 from tiwm_data.synthetic.source import SyntheticSource
 

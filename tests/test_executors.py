@@ -10,14 +10,10 @@ from typing import Any
 
 import pytest
 
-from tiwm_data.errors import WorkerDiedError
-from tiwm_data.executors import (
-    LocalProcessExecutor,
-    SequentialExecutor,
-    default_workers,
-    peek_shared,
-    worth_sharing,
-)
+from tiwm_data.core.errors import WorkerDiedError
+from tiwm_data.executors.base import default_workers, peek_shared, worth_sharing
+from tiwm_data.executors.local import LocalProcessExecutor
+from tiwm_data.executors.sequential import SequentialExecutor
 
 
 def _count(log: str, event: str) -> None:
@@ -112,7 +108,7 @@ def test_a_dead_worker_names_its_tasks_by_their_real_arguments(tmp_path: Path) -
 
 def test_ray_workers_is_derived_from_the_request_or_the_instance() -> None:
     pytest.importorskip("ray")
-    from tiwm_data.ray_executor import RayExecutor
+    from tiwm_data.executors.ray import RayExecutor
 
     assert RayExecutor(3).workers == 3
     executor = RayExecutor()

@@ -27,12 +27,12 @@ from factories import FakeSource
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from tiwm_data.build import build_dataset
-from tiwm_data.dataset import open_dataset
-from tiwm_data.errors import TiwmError
-from tiwm_data.integrity import forget_verified
-from tiwm_data.schema import TABLE_NAMES
-from tiwm_data.validate import validate_dataset
+from tiwm_data.build.builder import build_dataset
+from tiwm_data.commands.validate import validate_dataset
+from tiwm_data.core.errors import TiwmError
+from tiwm_data.dataset.reader import open_dataset
+from tiwm_data.storage.integrity import forget_verified
+from tiwm_data.storage.schema import TABLE_NAMES
 
 _EXAMPLES = int(os.environ.get("TIWM_FUZZ_EXAMPLES", "40"))
 _FUZZ = settings(max_examples=_EXAMPLES, deadline=None, database=None,

@@ -25,13 +25,14 @@ from factories import tree_snapshot
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from tiwm_data.errors import TiwmError
+from tiwm_data.core.errors import TiwmError
+from tiwm_data.dataset.scenario import Scenario
 from tiwm_data.nuplan.db_schema import READ_COLUMNS
 from tiwm_data.nuplan.gpkg import GeoPackage
 from tiwm_data.nuplan.logs import read_log, read_log_tags
-from tiwm_data.nuplan.maps import GEN_CONNECTOR_POLYGONS, GPKG_LAYERS, LANE_GROUPS, META_LAYER, MapIndex
+from tiwm_data.nuplan.map_layers import GEN_CONNECTOR_POLYGONS, GPKG_LAYERS, LANE_GROUPS, META_LAYER
+from tiwm_data.nuplan.maps import MapIndex
 from tiwm_data.nuplan.source import NuPlanConfig, NuPlanSource
-from tiwm_data.scenario import Scenario
 
 _EXAMPLES = int(os.environ.get("TIWM_FUZZ_EXAMPLES", "30"))
 _FUZZ = settings(max_examples=_EXAMPLES, deadline=None, database=None,

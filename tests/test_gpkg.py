@@ -1,4 +1,4 @@
-"""GeoPackage reader/writer (`tiwm_data.nuplan.gpkg`, `tiwm_data.nuplan.export.gpkg_writer`): round trips,
+"""GeoPackage reader/writer (`tiwm_data.nuplan.gpkg`, `tiwm_data.export.gpkg_writer`): round trips,
 determinism, GDAL interop, bad inputs.
 
 The GDAL tests (pyogrio, geopandas) read our files the way nuPlan's `GPKGMapsDB` does and write files for our reader;
@@ -20,8 +20,8 @@ import pytest
 import shapely
 from shapely.geometry import LineString, MultiPolygon, Point, Polygon
 
-from tiwm_data.errors import OutputDirError, SourceError
-from tiwm_data.nuplan.export.gpkg_writer import LayerSpec, write_geopackage
+from tiwm_data.core.errors import OutputDirError, SourceError
+from tiwm_data.export.gpkg_writer import LayerSpec, write_geopackage
 from tiwm_data.nuplan.gpkg import GeoPackage, list_layers, read_layer, read_meta
 from tiwm_data.nuplan.gpkg_format import GPKG_APPLICATION_ID, GPKG_USER_VERSION, SrsSpec
 

@@ -9,12 +9,12 @@ import textwrap
 
 import pytest
 
-from tiwm_data.errors import OutputDirError
-from tiwm_data.locking import LOCK_FILE, directory_entries, exclusive_lock
+from tiwm_data.core.errors import OutputDirError
+from tiwm_data.storage.locking import LOCK_FILE, directory_entries, exclusive_lock
 
 _HOLD = textwrap.dedent("""
     import sys, time
-    from tiwm_data.locking import exclusive_lock
+    from tiwm_data.storage.locking import exclusive_lock
     with exclusive_lock(sys.argv[1]):
         print("held", flush=True)
         sys.stdin.readline()
@@ -68,7 +68,7 @@ def test_unwritable_parent_is_one_line(tmp_path):
 def test_a_lock_file_removed_by_its_holder_is_not_trusted(tmp_path, monkeypatch):
     """A process that opened the lock file before its holder deleted it (a failed run cleaning up)
     must not hold the orphaned inode: it locks the file now at the path instead."""
-    import tiwm_data.locking as locking
+    import tiwm_data.storage.locking as locking
 
     directory = tmp_path / "d"
     directory.mkdir()

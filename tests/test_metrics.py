@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from tiwm_bench.metrics import (
+from tiwm_bench.metrics.open_loop import (
     MeanStd,
     MetricInputError,
     ade_all_steps_m,
@@ -22,7 +22,7 @@ from tiwm_bench.metrics import (
     per_step_l2_m,
     summarize_l2,
 )
-from tiwm_data.errors import TiwmError
+from tiwm_data.core.errors import TiwmError
 
 STEP_S = 0.5
 MEAN_STD_FIELDS = ("l2_1s_m", "l2_2s_m", "l2_3s_m", "ade_m", "fde_m", "l2_avg_1s_m", "l2_avg_2s_m",
@@ -194,7 +194,7 @@ def test_best_of_k() -> None:
 
 
 def _reference_metrics(pred: np.ndarray, gt: np.ndarray) -> dict[str, tuple[float, float]]:
-    """Straightforward loops with math only, written independently of tiwm_bench.metrics."""
+    """Straightforward loops with math only, written independently of tiwm_bench.metrics.open_loop."""
     per_sample: dict[str, list[float]] = {name: [] for name in MEAN_STD_FIELDS}
     for p_traj, g_traj in zip(pred.tolist(), gt.tolist(), strict=True):
         e = [math.sqrt((p[0] - g[0]) ** 2 + (p[1] - g[1]) ** 2) for p, g in zip(p_traj, g_traj, strict=True)]

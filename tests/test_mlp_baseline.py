@@ -9,29 +9,29 @@ import numpy as np
 import pytest
 import torch
 
-from tiwm_bench.metrics import evaluate_planning
-from tiwm_bench.mlp_baseline import (
+from tiwm_bench.core.run_dir import read_metrics
+from tiwm_bench.metrics.open_loop import evaluate_planning
+from tiwm_bench.model.inputs import history_features
+from tiwm_bench.training.mlp_baseline import (
     EPOCH_FIELDS,
     PLANNER,
     RUN_FORMAT,
     EgoHistoryMLP,
     MLPBaselineConfig,
-    history_features,
     load_sample_poses,
     num_parameters,
     predict_mlp,
     train_mlp_baseline,
 )
-from tiwm_bench.run_dir import read_metrics
-from tiwm_data.dataset import open_dataset
-from tiwm_data.errors import ConfigError, OutputDirError
-from tiwm_data.locking import directory_entries
-from tiwm_data.samples import (
+from tiwm_data.core.errors import ConfigError, OutputDirError
+from tiwm_data.dataset.reader import open_dataset
+from tiwm_data.dataset.samples import (
     SampleSpec,
     future_poses_in_ego_frame_batch,
     history_poses_in_ego_frame_batch,
     sample_anchor_frames,
 )
+from tiwm_data.storage.locking import directory_entries
 
 # Tiny and fast (4 steps of 32 per epoch, ~0.3 s a run): enough epochs at a higher rate for the loss to drop 5x.
 SMALL = MLPBaselineConfig(hidden_widths=(32, 32), epochs=20, learning_rate=3e-3)

@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from tiwm_bench.inference import DeviceSettings, channels_last_frames
-from tiwm_bench.losses import (
+from tiwm_bench.model.config import ModelConfig
+from tiwm_bench.model.inference import DeviceSettings, channels_last_frames
+from tiwm_bench.model.inputs import history_features, position_encoding_2d, prepare_rasters
+from tiwm_bench.model.losses import (
     INTENT_REDUCTIONS,
     PAPER_INTENT_LOSS_WEIGHT,
     best_mode_by_ade,
@@ -18,16 +20,7 @@ from tiwm_bench.losses import (
     intent_loss,
     trajectory_loss,
 )
-from tiwm_bench.model import (
-    TIWM,
-    ModelConfig,
-    causal_block_mask,
-    format_parameter_counts,
-    history_features,
-    position_encoding_2d,
-    prepare_rasters,
-)
-from tiwm_bench.profiles import (
+from tiwm_bench.model.profiles import (
     PERFORMANCE_FIELDS,
     PRECISIONS,
     PROFILE_NAMES,
@@ -35,10 +28,11 @@ from tiwm_bench.profiles import (
     Profile,
     TrainConfig,
     get_profile,
-    parameter_counts,
 )
-from tiwm_bench.variants import PAPER_VARIANT_NAMES, VARIANT_NAMES, build_model, get_variant
-from tiwm_data.errors import ConfigError
+from tiwm_bench.model.tiwm import TIWM, format_parameter_counts, parameter_counts
+from tiwm_bench.model.tokens import causal_block_mask
+from tiwm_bench.model.variants import PAPER_VARIANT_NAMES, VARIANT_NAMES, build_model, get_variant
+from tiwm_data.core.errors import ConfigError
 
 SMOKE = get_profile("smoke").model
 PAPER_PARAMETERS = 14.2e6  # paper Table I

@@ -7,7 +7,7 @@ import sqlite3
 
 import pytest
 
-from tiwm_data.errors import SourceError
+from tiwm_data.core.errors import SourceError
 from tiwm_data.nuplan.db_schema import READ_COLUMNS, TABLES, check_schema, create_tables
 
 

@@ -15,12 +15,13 @@ import pytest
 from factories import assert_one_line_error, copy_with_sql, run_cli
 
 from tiwm_data import cli
-from tiwm_data.build import build_dataset
-from tiwm_data.dataset import open_dataset
+from tiwm_data.build.builder import build_dataset
+from tiwm_data.dataset.reader import open_dataset
+from tiwm_data.export import exporter
+from tiwm_data.export.exporter import NUPLAN_LOCATIONS, export_nuplan
+from tiwm_data.export.log_writer import log_file_name
+from tiwm_data.export.map_writer import write_map_gpkg
 from tiwm_data.nuplan import source as nuplan_source
-from tiwm_data.nuplan.export import NUPLAN_LOCATIONS, export_nuplan, exporter
-from tiwm_data.nuplan.export.log_writer import log_file_name
-from tiwm_data.nuplan.export.map_writer import write_map_gpkg
 from tiwm_data.nuplan.logs import read_log
 from tiwm_data.nuplan.maps import MapIndex
 from tiwm_data.nuplan.source import NuPlanConfig, NuPlanSource

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
-from tiwm_data.nuplan.export.lane_graph import lane_boundaries, roadblock_connectors, route_roadblock_ids
-from tiwm_data.scenario import MapFeature
+from tiwm_data.dataset.scenario import MapFeature
+from tiwm_data.export.lane_graph import lane_boundaries, roadblock_connectors, route_roadblock_ids
 
 
 def _box(x0: float, y0: float, x1: float, y1: float) -> np.ndarray:

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from factories import copy_with_sql
 
-from tiwm_data.dataset import open_dataset
-from tiwm_data.errors import SourceError
+from tiwm_data.core.errors import SourceError
+from tiwm_data.dataset.reader import open_dataset
+from tiwm_data.export.log_writer import log_file_name, write_scenario_log
 from tiwm_data.nuplan.db_schema import create_tables
-from tiwm_data.nuplan.export.log_writer import log_file_name, write_scenario_log
 from tiwm_data.nuplan.logs import quaternion_yaw_rad, read_log, read_log_tags
 from tiwm_data.nuplan.scenarios import Window, cut_windows
 

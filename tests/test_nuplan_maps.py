@@ -1,4 +1,4 @@
-"""nuPlan map.gpkg export and import (tiwm_data.nuplan.export.map_writer, tiwm_data.nuplan.maps): synthetic maps
+"""nuPlan map.gpkg export and import (tiwm_data.export.map_writer, tiwm_data.nuplan.maps): synthetic maps
 round trip exactly, GDAL reads them the way nuPlan's GPKGMapsDB does, and bad files get errors naming the file,
 layer and column."""
 
@@ -14,13 +14,13 @@ import pytest
 import shapely
 from factories import copy_with_sql, placement_rotation_rad
 
-from tiwm_data.constants import MAP_MARGIN_M
-from tiwm_data.dataset import open_dataset
-from tiwm_data.errors import ScenarioError, SourceError
-from tiwm_data.nuplan.export.map_writer import write_map_gpkg
+from tiwm_data.core.constants import MAP_MARGIN_M
+from tiwm_data.core.errors import ScenarioError, SourceError
+from tiwm_data.dataset.reader import open_dataset
+from tiwm_data.dataset.scenario import MapFeature, Scenario
+from tiwm_data.export.map_writer import write_map_gpkg
 from tiwm_data.nuplan.gpkg import GeoPackage
 from tiwm_data.nuplan.maps import MapIndex, load_map_index, parse_projected_crs, read_map_features
-from tiwm_data.scenario import MapFeature, Scenario
 
 NUPLAN_LAYERS = ("lanes_polygons", "lane_connectors", "gen_lane_connectors_scaled_width_polygons", "baseline_paths",
                  "intersections", "stop_polygons", "crosswalks", "lane_groups_polygons")

@@ -23,18 +23,19 @@ from factories import (
 )
 
 from tiwm_data import cli
-from tiwm_data.build import build_dataset
-from tiwm_data.errors import ConfigError, DatasetError, SourceError
-from tiwm_data.locking import LOCK_FILE, exclusive_lock
+from tiwm_data.build.builder import build_dataset
+from tiwm_data.core.errors import ConfigError, DatasetError, SourceError
+from tiwm_data.dataset.scenario import MapFeature, Scenario
+from tiwm_data.export.exporter import EXPORT_MARKER, export_nuplan
+from tiwm_data.export.map_writer import write_map_gpkg
 from tiwm_data.nuplan.db_schema import NULLABLE_COLUMNS, READ_COLUMNS
-from tiwm_data.nuplan.export import EXPORT_FILE, EXPORT_MARKER, export_nuplan
-from tiwm_data.nuplan.export.map_writer import write_map_gpkg
+from tiwm_data.nuplan.files import EXPORT_FILE
 from tiwm_data.nuplan.gpkg import GeoPackage
 from tiwm_data.nuplan.logs import read_log
 from tiwm_data.nuplan.maps import MapIndex
 from tiwm_data.nuplan.source import NuPlanConfig, NuPlanSource
 from tiwm_data.nuplan.sqlite_ro import connect_read_only
-from tiwm_data.scenario import MapFeature, Scenario
+from tiwm_data.storage.locking import LOCK_FILE, exclusive_lock
 
 
 @pytest.fixture(scope="module")

@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 from factories import placement_rotation_rad
 
-from tiwm_data.dataset import open_dataset
-from tiwm_data.errors import ConfigError
-from tiwm_data.nuplan.export.log_writer import log_file_name, write_scenario_log
-from tiwm_data.nuplan.export.map_writer import write_map_gpkg
+from tiwm_data.core.errors import ConfigError
+from tiwm_data.dataset.reader import open_dataset
+from tiwm_data.dataset.scenario import MapFeature
+from tiwm_data.export.log_writer import log_file_name, write_scenario_log
+from tiwm_data.export.map_writer import write_map_gpkg
 from tiwm_data.nuplan.logs import read_log
 from tiwm_data.nuplan.maps import MapIndex
 from tiwm_data.nuplan.scenarios import Window, WindowSpec, cut_windows, scenario_from_window
-from tiwm_data.scenario import MapFeature
 
 
 @pytest.mark.parametrize("storage", ["utm", "lonlat"])

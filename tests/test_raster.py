@@ -25,12 +25,12 @@ import pytest
 import shapely
 from scipy.spatial.transform import Rotation
 
-from tiwm_data.constants import FRAME_INTERVAL_US, PACIFICA
-from tiwm_data.errors import ConfigError
-from tiwm_data.geometry import ego_from_world
+from tiwm_data.core.constants import FRAME_INTERVAL_US, PACIFICA
+from tiwm_data.core.errors import ConfigError
+from tiwm_data.core.geometry import ego_from_world
+from tiwm_data.dataset.scenario import AgentTracks, EgoTrack, MapFeature, Scenario, ScenarioMeta
 from tiwm_data.raster.config import NUPLAN4_CHANNELS, TIWM6_CHANNELS, RasterConfig
 from tiwm_data.raster.rasterize import ScenarioRasterizer, pixel_from_ego, rasterize_frame
-from tiwm_data.scenario import AgentTracks, EgoTrack, MapFeature, Scenario, ScenarioMeta
 
 TIWM6 = RasterConfig()
 NUPLAN4 = RasterConfig(layout="nuplan4")

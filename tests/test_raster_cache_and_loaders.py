@@ -10,22 +10,16 @@ import pytest
 import torch
 from torch.utils.data import DataLoader, DistributedSampler
 
-from tiwm_data.build import build_dataset
-from tiwm_data.dataset import open_dataset
-from tiwm_data.errors import ConfigError, DatasetError, OutputDirError
-from tiwm_data.loaders import RasterSampleDataset
-from tiwm_data.raster.cache import (
-    build_raster_cache,
-    cache_path,
-    cached_frames,
-    decode_frames,
-    encode_frame,
-    open_raster_cache,
-)
+from tiwm_data.build.builder import build_dataset
+from tiwm_data.commands.validate import validate_dataset
+from tiwm_data.core.errors import ConfigError, DatasetError, OutputDirError
+from tiwm_data.dataset.reader import open_dataset
+from tiwm_data.raster.cache import build_raster_cache
+from tiwm_data.raster.cache_format import cache_path, cached_frames, decode_frames, encode_frame, open_raster_cache
 from tiwm_data.raster.config import RasterConfig
+from tiwm_data.raster.loader import RasterSampleDataset
 from tiwm_data.synthetic.config import SyntheticConfig
 from tiwm_data.synthetic.source import SyntheticSource
-from tiwm_data.validate import validate_dataset
 
 TIWM6 = RasterConfig()
 SMALL4 = RasterConfig(layout="nuplan4", size_px=64)
@@ -183,7 +177,7 @@ def test_pictures(dataset_dir: Path, tmp_path: Path) -> None:
 
 
 def test_packed_rasters_unpack_to_the_same_bits(dataset_dir: Path) -> None:
-    from tiwm_data.loaders import unpack_rasters
+    from tiwm_data.raster.loader import unpack_rasters
 
     full = RasterSampleDataset(dataset_dir, split="all")
     for source in ("cache", "onthefly"):
@@ -200,7 +194,7 @@ def test_packed_rasters_unpack_to_the_same_bits(dataset_dir: Path) -> None:
 def test_unpack_rasters_is_numpy_unpackbits_for_random_bits(shape: tuple[int, ...]) -> None:
     """Random bit patterns (and the all-0 / all-1 bytes), odd channel / row counts and odd byte
     widths: unpacking gives exactly the bits numpy.packbits packed, as uint8 and as float."""
-    from tiwm_data.loaders import unpack_rasters
+    from tiwm_data.raster.loader import unpack_rasters
 
     rng = np.random.default_rng(sum(shape))
     bits = (rng.random(shape) < rng.uniform(0.05, 0.95)).astype(np.uint8)
@@ -219,7 +213,7 @@ def test_unpack_rasters_is_numpy_unpackbits_for_random_bits(shape: tuple[int, ..
 def test_packed_batches_unpack_to_the_unpacked_and_float_batches(dataset_dir: Path) -> None:
     """Whole DataLoader batches, as training ships them: packed, then unpacked, equal the uint8
     batches and (as float) the float_rasters batches."""
-    from tiwm_data.loaders import unpack_rasters
+    from tiwm_data.raster.loader import unpack_rasters
 
     loaders = [DataLoader(RasterSampleDataset(dataset_dir, split="all", **options), batch_size=7)
                for options in ({"packed": True}, {}, {"float_rasters": True})]

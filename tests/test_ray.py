@@ -24,17 +24,17 @@ from typing import Any
 import pytest
 from factories import FakeSource
 
-from tiwm_data.build import build_dataset
-from tiwm_data.errors import ConfigError, WorkerDiedError
-from tiwm_data.executors import get_executor
-from tiwm_data.locking import LOCK_FILE
-from tiwm_data.scenario import Scenario
-from tiwm_data.version import package_code_sha256
+from tiwm_data.build.builder import build_dataset
+from tiwm_data.core.errors import ConfigError, WorkerDiedError
+from tiwm_data.core.version import package_code_sha256
+from tiwm_data.dataset.scenario import Scenario
+from tiwm_data.executors.factory import get_executor
+from tiwm_data.storage.locking import LOCK_FILE
 
 ray = pytest.importorskip("ray")
 from ray.cluster_utils import Cluster  # noqa: E402
 
-from tiwm_data.ray_executor import RayExecutor, run_checked  # noqa: E402  (needs ray)
+from tiwm_data.executors.ray import RayExecutor, run_checked  # noqa: E402  (needs ray)
 
 TESTS = Path(__file__).resolve().parent
 pytestmark = pytest.mark.slow  # each instance takes seconds to start
@@ -205,7 +205,7 @@ def test_ctrl_c_stops_the_tasks_and_the_build_resumes(reference: Path, tmp_path:
     """SIGINT to a `build_dataset` on Ray (its own local instance) once parts are done: it exits, no part
     is written after it has gone, and a re-run completes the reference's bytes."""
     out = tmp_path / "ds"
-    script = ("import sys; from factories import FakeSource; from tiwm_data.build import build_dataset;"
+    script = ("import sys; from factories import FakeSource; from tiwm_data.build.builder import build_dataset;"
               "build_dataset(FakeSource(num_parts=6, delay_s=1.0), sys.argv[1], executor='ray', workers=2, "
               "progress=False)")
     process = subprocess.Popen([sys.executable, "-c", script, str(out)], env=_env(), stderr=subprocess.PIPE,
@@ -379,7 +379,7 @@ def test_a_lost_node_without_retries_is_reported_naming_its_part(two_nodes: Clus
     out = tmp_path / "ds"
     driver, stderr, lost = _lose_the_worker_mid_part(two_nodes, worker_node, out, tmp_path / "marks", max_retries=0)
     assert driver.returncode != 0
-    died = [line for line in stderr.splitlines() if line.startswith("tiwm_data.errors.WorkerDiedError: ")]
+    died = [line for line in stderr.splitlines() if line.startswith("tiwm_data.core.errors.WorkerDiedError: ")]
     assert len(died) == 1, stderr
     assert f"a Ray worker died while running part {lost} (" in died[0] and "0 retries spent" in died[0]
     assert not (out / "manifest.json").exists()

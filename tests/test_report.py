@@ -14,24 +14,15 @@ import polars as pl
 import pytest
 from PIL import Image
 
-from tiwm_bench.evaluation import SampleScores, samples_parquet_bytes, write_samples
-from tiwm_bench.report import (
-    REPORT_FILES,
-    collect,
-    collect_run,
-    default_table2_epochs,
-    figure3,
-    mode_table,
-    select_long_run,
-    significance_tables,
-    speed_band_table,
-    speed_table,
-    summary_lines,
-    table1,
-    table2,
-    write_report,
-)
-from tiwm_data.errors import ConfigError, OutputDirError
+from tiwm_bench.evaluation.scoring import SampleScores, samples_parquet_bytes, write_samples
+from tiwm_bench.report.breakdowns import mode_table, speed_band_table, speed_table
+from tiwm_bench.report.claims import significance_tables
+from tiwm_bench.report.figures import figure3, select_long_run
+from tiwm_bench.report.records import collect, collect_run
+from tiwm_bench.report.render import summary_lines
+from tiwm_bench.report.tables import default_table2_epochs, table1, table2
+from tiwm_bench.report.write import REPORT_FILES, write_report
+from tiwm_data.core.errors import ConfigError, OutputDirError
 
 HASH = "f3ec4cc2e5e5003694b680585aff7c6b4c3aa621767e74714ce15f46f2addd49"
 OTHER_HASH = "ab12cd34ef56ab12cd34ef56ab12cd34ef56ab12cd34ef56ab12cd34ef56ab12"

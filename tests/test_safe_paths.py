@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from tiwm_data.errors import DatasetError, SourceError
-from tiwm_data.safe_paths import check_name, check_relative_path, inside
+from tiwm_data.core.errors import DatasetError, SourceError
+from tiwm_data.storage.safe_paths import check_name, check_relative_path, inside
 
 
 @pytest.mark.parametrize("name", ["2021.05.12.22.00.38_veh-35_01008_01518", "9.12.1817", "us-nv-las-vegas-strip", "a"])

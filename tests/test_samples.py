@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from tiwm_data.errors import ConfigError, ScenarioError
-from tiwm_data.geometry import wrap_angle_rad
-from tiwm_data.samples import (
+from tiwm_data.core.errors import ConfigError, ScenarioError
+from tiwm_data.core.geometry import wrap_angle_rad
+from tiwm_data.dataset.samples import (
     SampleSpec,
     future_frame_indices,
     future_poses_in_ego_frame,
@@ -17,7 +17,7 @@ from tiwm_data.samples import (
     history_frame_indices,
     sample_anchor_frames,
 )
-from tiwm_data.scenario import EgoTrack
+from tiwm_data.dataset.scenario import EgoTrack
 
 DT_S = 0.05
 

@@ -15,8 +15,9 @@ import pyarrow as pa
 import pytest
 from factories import make_scenario
 
-from tiwm_data.errors import SchemaError
-from tiwm_data.schema import (
+from tiwm_data.core.errors import SchemaError
+from tiwm_data.dataset.tables import scenarios_to_tables
+from tiwm_data.storage.schema import (
     SCHEMA_VERSION,
     TABLE_NAMES,
     arrow_schema,
@@ -24,7 +25,6 @@ from tiwm_data.schema import (
     load_schema,
     validate_table,
 )
-from tiwm_data.tables import scenarios_to_tables
 
 
 @pytest.mark.parametrize("table", TABLE_NAMES)
@@ -42,7 +42,7 @@ def test_every_schema_file_loads_and_documents_its_columns(table: str) -> None:
 
 @pytest.mark.parametrize("table", TABLE_NAMES)
 def test_schema_files_are_package_resources(table: str) -> None:
-    text = resources.files("tiwm_data.schemas").joinpath(f"{table}.json").read_text()
+    text = resources.files("tiwm_data.storage.schemas").joinpath(f"{table}.json").read_text()
     assert json.loads(text)["table"] == table
 
 
@@ -120,13 +120,13 @@ def test_regular_install_ships_the_schemas(tmp_path: Path) -> None:
     subprocess.run([*pip, "wheel", "--no-deps", "-w", str(wheels), str(copy)], check=True, capture_output=True)
     (wheel,) = wheels.glob("*.whl")
     names = zipfile.ZipFile(wheel).namelist()
-    assert {f"tiwm_data/schemas/{t}.json" for t in TABLE_NAMES} <= set(names)
+    assert {f"tiwm_data/storage/schemas/{t}.json" for t in TABLE_NAMES} <= set(names)
     target = tmp_path / "site"
     subprocess.run([*pip, "install", "--no-deps", "--target", str(target), str(wheel)], check=True,
                    capture_output=True)
     code = (
-        "from importlib import resources; import tiwm_data.schema as s;"
-        f"assert str(resources.files('tiwm_data.schemas')).startswith({str(target)!r});"
+        "from importlib import resources; import tiwm_data.storage.schema as s;"
+        f"assert str(resources.files('tiwm_data.storage.schemas')).startswith({str(target)!r});"
         "print(len(s.load_schema('map_features').columns))"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path,

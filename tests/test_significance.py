@@ -8,8 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from tiwm_bench.metrics import MetricInputError
-from tiwm_bench.significance import (
+from tiwm_bench.metrics.open_loop import MetricInputError
+from tiwm_bench.report.significance import (
     DEFAULT_NUM_RESAMPLES,
     DEFAULT_SEED,
     PairedDifference,

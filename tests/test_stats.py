@@ -9,31 +9,29 @@ import numpy as np
 import pytest
 from scipy.signal import savgol_filter
 
-from tiwm_data.constants import PACIFICA
-from tiwm_data.errors import ConfigError, ScenarioError
-from tiwm_data.geometry import wrap_angle_rad
-from tiwm_data.samples import SampleSpec, sample_anchor_frames
-from tiwm_data.scenario import AgentTracks, EgoTrack, MapFeature, Scenario, ScenarioMeta
-from tiwm_data.stats import (
+from tiwm_data.core.constants import PACIFICA
+from tiwm_data.core.errors import ConfigError, ScenarioError
+from tiwm_data.core.geometry import wrap_angle_rad
+from tiwm_data.dataset.samples import SampleSpec, sample_anchor_frames
+from tiwm_data.dataset.scenario import AgentTracks, EgoTrack, MapFeature, Scenario, ScenarioMeta
+from tiwm_data.stats.accumulator import StatisticsAccumulator, compute_statistics
+from tiwm_data.stats.agents import agents_within_radius_per_frame
+from tiwm_data.stats.comfort import (
     COMFORT_QUANTITIES,
     NUPLAN_COMFORT_BOUNDS,
     ComfortFilterSpec,
-    IntegerCounter,
-    StatisticsAccumulator,
-    StreamingHistogram,
-    agents_within_radius_per_frame,
-    build_drivable_area,
-    build_lane_lookup,
     comfort_within_bounds,
-    compute_statistics,
-    ego_box_centre_world_m,
-    ego_speed_mps,
-    format_statistics,
-    lane_change_flags,
-    moving_vehicles_off_drivable,
     nuplan_comfort_quantities,
+)
+from tiwm_data.stats.formatting import format_statistics
+from tiwm_data.stats.histograms import IntegerCounter, StreamingHistogram
+from tiwm_data.stats.lanes import build_lane_lookup, lane_change_flags
+from tiwm_data.stats.motion import ego_speed_mps, sample_motion_events
+from tiwm_data.stats.physical import (
+    build_drivable_area,
+    ego_box_centre_world_m,
+    moving_vehicles_off_drivable,
     outside_drivable_area,
-    sample_motion_events,
     vehicle_overlaps,
 )
 

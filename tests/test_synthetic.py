@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import shapely
 
-from tiwm_data.errors import ConfigError
-from tiwm_data.stats import compute_statistics
+from tiwm_data.core.errors import ConfigError
+from tiwm_data.stats.accumulator import compute_statistics
 from tiwm_data.synthetic.config import SyntheticConfig
 from tiwm_data.synthetic.log import generate_log
 from tiwm_data.synthetic.network_builder import build_network

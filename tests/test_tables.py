@@ -9,9 +9,9 @@ import pyarrow as pa
 import pytest
 from factories import make_scenario, values_equal
 
-from tiwm_data.errors import SchemaError
-from tiwm_data.scenario import AgentTracks, MapFeature, TrafficLights
-from tiwm_data.tables import scenarios_from_tables, scenarios_to_tables
+from tiwm_data.core.errors import SchemaError
+from tiwm_data.dataset.scenario import AgentTracks, MapFeature, TrafficLights
+from tiwm_data.dataset.tables import scenarios_from_tables, scenarios_to_tables
 
 
 def test_round_trip_is_exact() -> None:

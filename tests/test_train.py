@@ -16,25 +16,21 @@ import pytest
 import torch
 from factories import assert_one_line_error, crash_in_epoch_2, run_cli
 
-from tiwm_bench import cli, train
-from tiwm_bench.eval_run import evaluate_run
-from tiwm_bench.inference import DeviceSettings
-from tiwm_bench.losses import TrajectoryLoss
-from tiwm_bench.metrics import MetricInputError
-from tiwm_bench.profiles import get_profile
-from tiwm_bench.train import (
-    EPOCH_FIELDS,
-    WALL_CLOCK_FIELDS,
-    TrainingError,
-    checkpoint_name,
-    load_checkpoint,
-    read_metrics,
-    train_variant,
-)
+from tiwm_bench import cli
+from tiwm_bench.core.checkpoint import checkpoint_name, load_checkpoint
+from tiwm_bench.core.run_dir import read_metrics
+from tiwm_bench.evaluation.run import evaluate_run
+from tiwm_bench.metrics.open_loop import MetricInputError
+from tiwm_bench.model.inference import DeviceSettings
+from tiwm_bench.model.losses import TrajectoryLoss
+from tiwm_bench.model.profiles import get_profile
+from tiwm_bench.model.variants import build_model
 from tiwm_bench.training import epoch as train_epoch
-from tiwm_bench.variants import build_model
-from tiwm_data.errors import ConfigError, OutputDirError
-from tiwm_data.locking import LOCK_FILE
+from tiwm_bench.training import train
+from tiwm_bench.training.epoch import EPOCH_FIELDS, TrainingError
+from tiwm_bench.training.train import WALL_CLOCK_FIELDS, train_variant
+from tiwm_data.core.errors import ConfigError, OutputDirError
+from tiwm_data.storage.locking import LOCK_FILE
 
 # Small enough for seconds per run: 2 steps of 32 per epoch, 16 validation samples.
 LIMITS: dict[str, Any] = {"max_train_samples": 64, "max_val_samples": 16, "progress": False}

@@ -14,12 +14,12 @@ import pyarrow.parquet as pq
 import pytest
 from factories import FakeSource
 
-from tiwm_data.build import build_dataset
-from tiwm_data.dataset import content_hash
-from tiwm_data.errors import DatasetError
-from tiwm_data.schema import TABLE_NAMES
-from tiwm_data.validate import validate_dataset
-from tiwm_data.writer import FileRecord
+from tiwm_data.build.builder import build_dataset
+from tiwm_data.commands.validate import validate_dataset
+from tiwm_data.core.errors import DatasetError
+from tiwm_data.dataset.manifest import content_hash
+from tiwm_data.storage.schema import TABLE_NAMES
+from tiwm_data.storage.writer import FileRecord
 
 
 @pytest.fixture(scope="module")

@@ -1,5 +1,5 @@
 """`tiwm-bench`: score planners on a dataset and train TIWM variants. A thin layer over
-`tiwm_bench.baselines`, `.metrics` and `.train`.
+`tiwm_bench.planners.baselines`, `.metrics` and `.train`.
 
 Exit codes: 0 success; 2 bad input (any TiwmError or bad option), printed as one line
 `tiwm-bench: error: <message>` on stderr.
@@ -12,15 +12,15 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from tiwm_bench.baselines import BASELINE_NAMES
-from tiwm_bench.labels import TOP1_MAX_PROTOCOL
-from tiwm_bench.mlp_baseline import PLANNER as MLP_BASELINE
-from tiwm_bench.profiles import PRECISIONS, PROFILE_NAMES
-from tiwm_bench.run_dir import RUN_FILE
-from tiwm_bench.variants import VARIANT_NAMES
-from tiwm_data.console import OneLineParser, report_error
-from tiwm_data.errors import OutputDirError, TiwmError
-from tiwm_data.writer import atomic_write_json
+from tiwm_bench.core.labels import TOP1_MAX_PROTOCOL
+from tiwm_bench.core.run_dir import RUN_FILE
+from tiwm_bench.model.profiles import PRECISIONS, PROFILE_NAMES
+from tiwm_bench.model.variants import VARIANT_NAMES
+from tiwm_bench.planners.baselines import BASELINE_NAMES
+from tiwm_bench.training.mlp_baseline import PLANNER as MLP_BASELINE
+from tiwm_data.commands.console import OneLineParser, report_error
+from tiwm_data.core.errors import OutputDirError, TiwmError
+from tiwm_data.storage.writer import atomic_write_json
 
 PROG = "tiwm-bench"
 SPLIT_CHOICES = ("val", "train", "all")
@@ -28,7 +28,7 @@ ALL_ABLATIONS = "all-ablations"
 RUN_CHOICES = (*VARIANT_NAMES, ALL_ABLATIONS, MLP_BASELINE)
 
 def _cmd_baseline(args: argparse.Namespace) -> int:
-    from tiwm_bench.eval_run import evaluate_reference, format_eval
+    from tiwm_bench.evaluation.run import evaluate_reference, format_eval
 
     document = evaluate_reference(args.name, args.data, split=args.split)
     if args.json is not None:
@@ -56,7 +56,7 @@ def _positive_int(text: str) -> int:
 
 def _note_raster_source(data: Path) -> None:
     """Say so when training or scoring will rasterize on the fly (slower) for want of a cache."""
-    from tiwm_data.dataset import open_dataset
+    from tiwm_data.dataset.reader import open_dataset
     from tiwm_data.raster.cache_format import open_raster_cache
     from tiwm_data.raster.config import RasterConfig
 
@@ -70,7 +70,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         return _run_mlp(args)
     _note_raster_source(args.data)
     if args.variant == ALL_ABLATIONS:
-        from tiwm_bench.ablations import run_all_ablations
+        from tiwm_bench.experiments.ablations import run_all_ablations
 
         result = run_all_ablations(args.data, args.profile, args.out, seeds=args.seeds, seed=args.seed,
                                    epochs=args.epochs, resume=args.resume, overwrite=args.overwrite,
@@ -80,9 +80,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
         print("MAX protocol on the validation split, highest-weight mode; ± over seeds where there are several.")
         print(f"report    {Path(result['report_dir']) / 'report.md'}  ({result['wall_s']:.0f} s)")
         return 0
-    from tiwm_bench.profiles import get_profile
-    from tiwm_bench.run_dir import seed_run_dir
-    from tiwm_bench.train import train_variant
+    from tiwm_bench.core.run_dir import seed_run_dir
+    from tiwm_bench.model.profiles import get_profile
+    from tiwm_bench.training.train import train_variant
 
     first = args.seed if args.seed is not None else get_profile(args.profile).train.seed
     seeds = [args.seed] if args.seeds == 1 else [first + i for i in range(args.seeds)]
@@ -106,7 +106,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _run_mlp(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from tiwm_bench.mlp_baseline import MLPBaselineConfig, train_mlp_baseline
+    from tiwm_bench.training.mlp_baseline import MLPBaselineConfig, train_mlp_baseline
 
     config = MLPBaselineConfig()
     overrides = {k: v for k, v in (("seed", args.seed), ("epochs", args.epochs)) if v is not None}
@@ -129,7 +129,7 @@ def _run_dirs(root: Path) -> list[Path]:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from tiwm_bench.eval_run import evaluate_run, format_eval
+    from tiwm_bench.evaluation.run import evaluate_run, format_eval
 
     _note_raster_source(args.data)
     for index, run_dir in enumerate(_run_dirs(args.run_path)):
@@ -143,7 +143,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    from tiwm_bench.report import write_report
+    from tiwm_bench.report.write import write_report
 
     epochs = None
     if args.epochs is not None:

@@ -17,14 +17,15 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from tiwm_data.build import build_dataset
-from tiwm_data.console import OneLineParser, report_error
-from tiwm_data.dataset import open_dataset
-from tiwm_data.errors import ConfigError, TiwmError
-from tiwm_data.executors import EXECUTOR_NAMES, Executor, get_executor
+from tiwm_data.build.builder import build_dataset
+from tiwm_data.build.sources import ScenarioSource
+from tiwm_data.commands.console import OneLineParser, report_error
+from tiwm_data.core.errors import ConfigError, TiwmError
+from tiwm_data.dataset.reader import open_dataset
+from tiwm_data.executors.base import Executor
+from tiwm_data.executors.factory import EXECUTOR_NAMES, get_executor
 from tiwm_data.raster.cache import build_raster_cache
 from tiwm_data.raster.config import RasterConfig
-from tiwm_data.sources import ScenarioSource
 from tiwm_data.synthetic.config import PRESETS, SyntheticConfig
 from tiwm_data.synthetic.source import SyntheticSource
 
@@ -90,7 +91,7 @@ def _cmd_build(args: argparse.Namespace) -> int:
 
 def _cmd_info(args: argparse.Namespace) -> int:
     # Imported here so that the other commands do not load the statistics modules (scipy).
-    from tiwm_data.info import collect_info, format_info
+    from tiwm_data.commands.info import collect_info, format_info
 
     info = collect_info(open_dataset(args.dir))
     print(json.dumps(info, indent=2, sort_keys=True) if args.json else "\n".join(format_info(info)))
@@ -115,7 +116,7 @@ def _cmd_raster(args: argparse.Namespace) -> int:
 
 
 def _cmd_show(args: argparse.Namespace) -> int:
-    from tiwm_data.show import (  # matplotlib: only here, render_frame, render_sample_strip, save_png
+    from tiwm_data.commands.show import (  # matplotlib: only here, render_frame, render_sample_strip, save_png
         find_scenario,
         render_frame,
         render_sample_strip,
@@ -131,7 +132,7 @@ def _cmd_show(args: argparse.Namespace) -> int:
 
 
 def _cmd_validate(args: argparse.Namespace) -> int:
-    from tiwm_data.validate import validate_dataset  # polars: ≈ 0.9 s to import, only this command needs it
+    from tiwm_data.commands.validate import validate_dataset  # polars: ≈ 0.9 s to import, only this command needs it
 
     report = validate_dataset(args.dir)
     if report.ok:
@@ -229,7 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_export_nuplan(args: argparse.Namespace) -> int:
-    from tiwm_data.nuplan.export import export_nuplan
+    from tiwm_data.export.exporter import export_nuplan
 
     document = export_nuplan(args.dir, args.out, split_dir=args.split_dir, overwrite=args.overwrite,
                              map_storage=args.map_storage, executor=_executor(args))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
-from tiwm_data.checks import (
+from tiwm_data.core.checks import (
     is_int,
     require_bool,
     require_choice,
@@ -13,7 +13,7 @@ from tiwm_data.checks import (
     require_int_tuple,
     require_number,
 )
-from tiwm_data.errors import ConfigError
+from tiwm_data.core.errors import ConfigError
 
 #: Mode-weight heads (see `ModelConfig.mode_head`).
 MODE_HEADS: tuple[str, ...] = ("pooled", "query")

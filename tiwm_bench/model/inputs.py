@@ -7,7 +7,7 @@ import math
 
 import torch
 
-from tiwm_data.errors import ConfigError
+from tiwm_data.core.errors import ConfigError
 
 
 def prepare_rasters(rasters: torch.Tensor, input_size_px: int, crop_px: int | None = None) -> torch.Tensor:

@@ -11,8 +11,8 @@ from tiwm_bench.model.config import ModelConfig
 from tiwm_bench.model.ego_cues import EgoMotionHead, EgoStatusEncoder, RasterMotionEncoder
 from tiwm_bench.model.inputs import position_encoding_2d
 from tiwm_bench.model.predictor import TrajectoryPredictor
+from tiwm_bench.model.resnet import ResNetEncoder
 from tiwm_bench.model.tokens import IntentChain, SparseTokenLearner
-from tiwm_bench.resnet import ResNetEncoder
 
 
 @dataclass
@@ -125,7 +125,7 @@ class TIWM(nn.Module):
 
         Args:
             history_frames: float (B, F, C, H, W); or, with `frame_index`, the batch's distinct
-                frames (U, C, H, W), each encoded once (`tiwm_bench.batching`).
+                frames (U, C, H, W), each encoded once (`tiwm_bench.training.batching`).
             history_poses: (B, F, 3) ego-frame history poses, read only with `ego_status`.
             frame_index: int64 (B, F) position of each sample's history frame in
                 `history_frames` (None: `history_frames` is (B, F, C, H, W)).

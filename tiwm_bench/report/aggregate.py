@@ -13,8 +13,6 @@ from typing import Any, Final, TypedDict
 
 from tiwm_bench.report.records import PlannerRecord, seeds_of
 
-__all__ = ["DASH", "MeanStd", "aggregate", "mean_std", "row_head", "unique"]
-
 #: What every table, figure footer and summary shows for a value that is missing (`aggregate`'s None).
 DASH: Final[str] = "—"
 

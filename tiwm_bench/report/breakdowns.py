@@ -12,22 +12,21 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Final
 
-from tiwm_bench.evaluation import STOPPED_SPEED_MPS
+from tiwm_bench.evaluation.scoring import STOPPED_SPEED_MPS
 from tiwm_bench.report.aggregate import aggregate, mean_std, row_head, unique
 from tiwm_bench.report.records import PlannerRecord, as_object, planner_groups
 from tiwm_bench.report.samples import PlannerSamples, load_samples
 from tiwm_bench.report.tables import STD_NOTE
-
-__all__ = ["SPEED_BAND_EDGES_MPS", "mode_table", "speed_band_table", "speed_table"]
 
 _MODE_NOTE: Final[str] = (
     "Both ADEs are over all waypoints (0.5 … 3 s): top-1 is the highest-weight mode, minADE_K the best of the K "
     "modes per sample (an oracle). Mode accuracy is the fraction of samples whose highest-weight mode is the "
     "best-of-K mode (smallest all-step ADE); — for K = 1, where it means nothing.")
 _SPEED_NOTE: Final[str] = (
-    f"Stopped: ego speed at the anchor t below {STOPPED_SPEED_MPS} m/s (tiwm_bench.evaluation.STOPPED_SPEED_MPS), "
-    "taken from the logged rear-axle displacement between t - 0.5 s and t; moving: all others. n is the number "
-    "of validation samples in each group. ADE and FDE are the MAX protocol's, of the highest-weight mode.")
+    f"Stopped: ego speed at the anchor t below {STOPPED_SPEED_MPS} m/s "
+    "(tiwm_bench.evaluation.scoring.STOPPED_SPEED_MPS), taken from the logged rear-axle displacement between "
+    "t - 0.5 s and t; moving: all others. n is the number of validation samples in each group. ADE and FDE "
+    "are the MAX protocol's, of the highest-weight mode.")
 #: Edges (m/s) of `speed_band_table`'s bands: stopped, urban speeds, arterial speeds, faster.
 SPEED_BAND_EDGES_MPS: Final[tuple[float, ...]] = (STOPPED_SPEED_MPS, 6.0, 12.0)
 _BAND_NOTE: Final[str] = (

@@ -14,12 +14,10 @@ from typing import Any, Final
 
 import numpy as np
 
-from tiwm_bench.labels import TOP1_MAX_PROTOCOL
+from tiwm_bench.core.labels import TOP1_MAX_PROTOCOL
 from tiwm_bench.report.records import PlannerRecord, planner_groups, seeds_of
 from tiwm_bench.report.samples import PlannerSamples, load_group_samples
-from tiwm_bench.significance import DEFAULT_CONFIDENCE, DEFAULT_NUM_RESAMPLES, DEFAULT_SEED, paired_bootstrap
-
-__all__ = ["PAPER_CLAIMS", "SIGNIFICANCE_REFERENCES", "significance_tables"]
+from tiwm_bench.report.significance import DEFAULT_CONFIDENCE, DEFAULT_NUM_RESAMPLES, DEFAULT_SEED, paired_bootstrap
 
 #: The planners every TIWM variant is compared with in the significance table.
 SIGNIFICANCE_REFERENCES: Final[tuple[str, ...]] = ("future-no-intent", "constant-velocity")
@@ -53,7 +51,7 @@ _SIGNIFICANCE_NOTES: Final[tuple[str, ...]] = (
     f"({TOP1_MAX_PROTOCOL}). Negative: the planner is better.",
     f"95 % interval: percentile interval of a paired bootstrap that resamples whole scenarios with replacement "
     f"(samples of one scenario are correlated), {DEFAULT_NUM_RESAMPLES} resamples, numpy seed {DEFAULT_SEED}; "
-    "each scenario weighs its number of samples, as the mean over samples does (tiwm_bench.significance).",
+    "each scenario weighs its number of samples, as the mean over samples does (tiwm_bench.report.significance).",
     "Several seeds: each sample's ADE is averaged over the planner's seeds first; the interval then shows the "
     "scenario-to-scenario variation of the seed-averaged model, not the spread between seeds (Table I's ± "
     "across seeds).",

@@ -17,13 +17,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Final
 
+from tiwm_bench.model.variants import VARIANT_NAMES
 from tiwm_bench.report.aggregate import DASH, aggregate, mean_std
 from tiwm_bench.report.records import BASELINE_ORDER, PlannerRecord, planner_groups, seeds_of, trained_groups
-from tiwm_bench.variants import VARIANT_NAMES
-from tiwm_data.errors import ConfigError
-from tiwm_data.writer import atomic_write_bytes
-
-__all__ = ["FIGURE_DPI", "LOG_EPOCH_AXIS_ABOVE", "figure2", "figure3", "figure_footer", "select_long_run"]
+from tiwm_data.core.errors import ConfigError
+from tiwm_data.storage.writer import atomic_write_bytes
 
 #: Figures switch to a log epoch axis beyond this many epochs (long runs, paper Fig. 3).
 LOG_EPOCH_AXIS_ABOVE: Final[int] = 50

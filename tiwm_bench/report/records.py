@@ -14,15 +14,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
 
-from tiwm_bench.eval_run import EVAL_FILE, EVAL_FORMAT, read_run_json
-from tiwm_bench.labels import BASELINE_LABELS
-from tiwm_bench.run_dir import METRICS_FILE, RUN_FILE, read_metrics
-from tiwm_bench.variants import VARIANT_NAMES
-from tiwm_data.checks import is_int
-from tiwm_data.errors import OutputDirError
-
-__all__ = ["BASELINE_ORDER", "PlannerRecord", "as_object", "collect", "collect_run", "planner_groups", "seeds_of",
-           "trained_groups"]
+from tiwm_bench.core.labels import BASELINE_LABELS
+from tiwm_bench.core.run_dir import METRICS_FILE, RUN_FILE, read_metrics
+from tiwm_bench.evaluation.run import EVAL_FILE, EVAL_FORMAT, read_run_json
+from tiwm_bench.model.variants import VARIANT_NAMES
+from tiwm_data.core.checks import is_int
+from tiwm_data.core.errors import OutputDirError
 
 #: Baselines in Table I order; any other baseline follows them by name.
 BASELINE_ORDER: Final[tuple[str, ...]] = tuple(BASELINE_LABELS)

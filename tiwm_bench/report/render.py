@@ -12,11 +12,8 @@ import io
 from collections.abc import Sequence
 from typing import Any
 
-from tiwm_bench.labels import COLLISION_KEYS, METRIC_KEYS_M
+from tiwm_bench.core.labels import COLLISION_KEYS, METRIC_KEYS_M
 from tiwm_bench.report.aggregate import DASH
-
-__all__ = ["bands_md_body", "claims_md_body", "md_bytes", "modes_md_body", "significance_md_body", "speed_md_body",
-           "stamp_md", "summary_lines", "table1_csv", "table1_md_body", "table2_csv", "table2_md_body"]
 
 
 def _fmt(value: float | None, scale: float, decimals: int) -> str:

@@ -15,12 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from tiwm_bench.evaluation import read_samples
+from tiwm_bench.evaluation.scoring import read_samples
 from tiwm_bench.report.records import PlannerRecord, planner_groups
-from tiwm_bench.significance import mean_over_seeds
-from tiwm_data.errors import OutputDirError
-
-__all__ = ["PlannerSamples", "load_group_samples", "load_samples", "shown_path"]
+from tiwm_bench.report.significance import mean_over_seeds
+from tiwm_data.core.errors import OutputDirError
 
 
 @dataclass(frozen=True)

@@ -13,14 +13,11 @@ import math
 from collections.abc import Sequence
 from typing import Any, Final
 
-from tiwm_bench.labels import COLLISION_KEYS, METRIC_KEYS_M, TOP1_MAX_PROTOCOL
+from tiwm_bench.core.labels import COLLISION_KEYS, METRIC_KEYS_M, TOP1_MAX_PROTOCOL
 from tiwm_bench.report.aggregate import DASH, MeanStd, aggregate, mean_std, row_head, unique
 from tiwm_bench.report.records import PlannerRecord, as_object, planner_groups, seeds_of
-from tiwm_data.checks import is_int
-from tiwm_data.errors import ConfigError
-
-__all__ = ["STD_NOTE", "TABLE2_MAX_COLUMNS", "TRAIN_CONFIG_KEYS", "default_table2_epochs", "stamp", "table1",
-           "table2"]
+from tiwm_data.core.checks import is_int
+from tiwm_data.core.errors import ConfigError
 
 #: The training settings the stamp shows per planner.
 TRAIN_CONFIG_KEYS: Final[tuple[str, ...]] = ("epochs", "learning_rate", "batch_size", "weight_decay")
@@ -59,7 +56,7 @@ def stamp(records: Sequence[PlannerRecord]) -> dict[str, Any]:
 
 
 def table1(records: Sequence[PlannerRecord]) -> dict[str, Any]:
-    """Table I: one row per planner, every metric of `tiwm_bench.metrics` (see `tiwm_bench.report` for ± and seeds).
+    """Table I: one row per planner, every metric of `tiwm_bench.metrics.open_loop` (± and seeds: docs/report.md).
 
     Returns:
         {"caption", "units", "notes", "stamp", "metric_keys_m", "collision_keys", "rows"}; each row has planner,

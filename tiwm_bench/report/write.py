@@ -10,6 +10,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Final
 
+from tiwm_bench.core.run_dir import METRICS_FILE
 from tiwm_bench.report.breakdowns import mode_table, speed_band_table, speed_table
 from tiwm_bench.report.claims import significance_tables
 from tiwm_bench.report.figures import figure2, figure3, figure_footer, select_long_run
@@ -30,11 +31,8 @@ from tiwm_bench.report.render import (
 )
 from tiwm_bench.report.samples import load_samples
 from tiwm_bench.report.tables import table1, table2
-from tiwm_bench.run_dir import METRICS_FILE
-from tiwm_data.errors import OutputDirError
-from tiwm_data.writer import atomic_write_bytes, atomic_write_json
-
-__all__ = ["REPORT_FILES", "write_report"]
+from tiwm_data.core.errors import OutputDirError
+from tiwm_data.storage.writer import atomic_write_bytes, atomic_write_json
 
 #: The files `write_report` writes, each replaced if it is there.
 REPORT_FILES: Final[tuple[str, ...]] = (

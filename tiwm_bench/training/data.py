@@ -9,11 +9,11 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Subset
 
-from tiwm_bench.batching import GroupedBatchSampler, scenario_groups
-from tiwm_bench.model import history_features
-from tiwm_bench.profiles import TrainConfig
+from tiwm_bench.model.inputs import history_features
+from tiwm_bench.model.profiles import TrainConfig
+from tiwm_bench.training.batching import GroupedBatchSampler, scenario_groups
 from tiwm_bench.training.distributed import DistContext
-from tiwm_data.loaders import RasterSampleDataset
+from tiwm_data.raster.loader import RasterSampleDataset
 
 #: Floor of the per-step target spread σ (metres): the lateral offset at 0.5 s spreads by a few
 #: centimetres on straight roads; dividing errors by that would make them dominate the loss.

@@ -10,7 +10,7 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
-from tiwm_data.errors import ConfigError, OutputDirError, TiwmError
+from tiwm_data.core.errors import ConfigError, OutputDirError, TiwmError
 
 
 @dataclass(frozen=True)

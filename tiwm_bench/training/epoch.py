@@ -1,7 +1,7 @@
 """One training epoch (forward, losses, backward, optimizer step; the gradient-ratio probe) and the
 validation that follows it on rank 0; `EPOCH_FIELDS` are the keys of the metrics line it returns.
 
-Batches reach the device along the run's `DeviceSettings` (`tiwm_bench.inference`): on CUDA,
+Batches reach the device along the run's `DeviceSettings` (`tiwm_bench.model.inference`): on CUDA,
 pinned copies issued non-blocking, bit-packed rasters unpacked on the device, channels-last
 frames, and the forward passes under bf16 autocast with the losses in float32; on CPU none of it.
 """
@@ -20,23 +20,23 @@ from torch import nn
 from torch.utils.data import DataLoader, DistributedSampler
 from tqdm import tqdm
 
-from tiwm_bench.batching import GroupedBatchSampler, dedupe_frames
-from tiwm_bench.diagnostics import effective_rank, ego_speed_mps, mean_pairwise_cosine, ridge_probe_r2
-from tiwm_bench.inference import DeviceSettings, predict_loader
-from tiwm_bench.intent_target import IntentTarget
-from tiwm_bench.losses import ego_motion_loss, intent_loss, trajectory_loss
-from tiwm_bench.metrics import MetricInputError, evaluate_planning, per_mode_l2_m
-from tiwm_bench.model import TIWM
-from tiwm_bench.profiles import Profile, TrainConfig
-from tiwm_bench.seeding import epoch_seed, seed_everything
+from tiwm_bench.core.seeding import epoch_seed, seed_everything
+from tiwm_bench.metrics.open_loop import MetricInputError, evaluate_planning, per_mode_l2_m
+from tiwm_bench.model.inference import DeviceSettings, predict_loader
+from tiwm_bench.model.losses import ego_motion_loss, intent_loss, trajectory_loss
+from tiwm_bench.model.profiles import Profile, TrainConfig
+from tiwm_bench.model.tiwm import TIWM
+from tiwm_bench.model.variants import VariantSpec
+from tiwm_bench.training.batching import GroupedBatchSampler, dedupe_frames
 from tiwm_bench.training.data import base_and_indices, strided_indices
+from tiwm_bench.training.diagnostics import effective_rank, ego_speed_mps, mean_pairwise_cosine, ridge_probe_r2
 from tiwm_bench.training.distributed import DistContext
-from tiwm_bench.variants import VariantSpec
-from tiwm_data.errors import TiwmError
+from tiwm_bench.training.intent_target import IntentTarget
+from tiwm_data.core.errors import TiwmError
 
 #: Keys of every metrics.jsonl line. val_* are the MAX protocol on the highest-weight mode
 #: (means over validation samples, metres); "val" holds every protocol's mean and std.
-#: Diagnostics (see `tiwm_bench.diagnostics`): train_intent_share = intent / total loss;
+#: Diagnostics (see `tiwm_bench.training.diagnostics`): train_intent_share = intent / total loss;
 #: intent_grad_ratio = ‖∇ intent term‖ / ‖∇ trajectory term‖ on the tokenizer's parameters
 #: (encoder, projection, token learner), mean over `GRAD_PROBE_STEPS` steps of the epoch (None
 #: without intent loss or under DDP); token_* and speed_probe_r2 on the validation samples' T_t

@@ -8,12 +8,18 @@ from typing import Any
 
 import torch
 
-from tiwm_bench.checkpoint import CHECKPOINT_DIR, CHECKPOINT_FILE, LAST_CHECKPOINT, load_checkpoint, restore_rng_states
-from tiwm_bench.intent_target import IntentTarget
-from tiwm_bench.model import TIWM
-from tiwm_bench.run_dir import METRICS_FILE, RUN_FILE, OwnedWrites, write_metrics
-from tiwm_data.errors import OutputDirError, one_line
-from tiwm_data.writer import atomic_write_json
+from tiwm_bench.core.checkpoint import (
+    CHECKPOINT_DIR,
+    CHECKPOINT_FILE,
+    LAST_CHECKPOINT,
+    load_checkpoint,
+    restore_rng_states,
+)
+from tiwm_bench.core.run_dir import METRICS_FILE, RUN_FILE, OwnedWrites, write_metrics
+from tiwm_bench.model.tiwm import TIWM
+from tiwm_bench.training.intent_target import IntentTarget
+from tiwm_data.core.errors import OutputDirError, one_line
+from tiwm_data.storage.writer import atomic_write_json
 
 
 def existing_epochs(run_dir: Path) -> int:

@@ -11,10 +11,7 @@ from __future__ import annotations
 import sqlite3
 from typing import Final
 
-from tiwm_data.errors import SourceError
-
-__all__ = ["NULLABLE_COLUMNS", "TABLES", "READ_COLUMNS", "TOKEN_BYTES", "check_schema", "check_values",
-           "create_tables"]
+from tiwm_data.core.errors import SourceError
 
 #: nuPlan tokens are 8 random bytes; in Python they appear as 16 hex characters.
 TOKEN_BYTES: Final[int] = 8

@@ -5,8 +5,6 @@ Here, not in the exporter, so that the reader (`tiwm_data.nuplan.source`) needs 
 
 from typing import Final
 
-__all__ = ["EXPORT_FILE", "MAPS_INDEX_FILE"]
-
 #: What `tiwm-data export-nuplan` writes at the root of its output; the reader takes each exported log's
 #: split and each map's frame rotation from it.
 EXPORT_FILE: Final[str] = "tiwm-export.json"

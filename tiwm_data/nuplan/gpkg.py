@@ -1,9 +1,9 @@
 """GeoPackage vector reader on sqlite3, struct, numpy and shapely; no GDAL at runtime.
 
-Reads nuPlan's `map.gpkg` files (and ours, from `tiwm_data.nuplan.export.gpkg_writer`) as GDAL does: the layers
+Reads nuPlan's `map.gpkg` files (and ours, from `tiwm_data.export.gpkg_writer`) as GDAL does: the layers
 `gpkg_contents` lists, their fids, attribute columns and geometries, and the `gpkg_spatial_ref_sys` rows they
 name. The format facts both sides share, and the scope (geometry types, columns, errors), are in
-`tiwm_data.nuplan.gpkg_format`; its names are importable from here too.
+`tiwm_data.nuplan.gpkg_format`.
 """
 
 from __future__ import annotations
@@ -21,24 +21,9 @@ import shapely
 import shapely.errors
 from shapely.geometry.base import BaseGeometry
 
-from tiwm_data.errors import SourceError
-from tiwm_data.nuplan.gpkg_format import (
-    FID_COLUMN,
-    GEOMETRY_COLUMN,
-    GEOMETRY_TYPE_NAMES,
-    GPKG_APPLICATION_ID,
-    GPKG_USER_VERSION,
-    UNDEFINED_CARTESIAN_SRS,
-    UNDEFINED_GEOGRAPHIC_SRS,
-    WGS84_GEODETIC_SRS,
-    SrsSpec,
-    quote_identifier,
-)
+from tiwm_data.core.errors import SourceError
+from tiwm_data.nuplan.gpkg_format import GEOMETRY_TYPE_NAMES, SrsSpec, quote_identifier
 from tiwm_data.nuplan.sqlite_ro import READ_ERRORS, connect_read_only
-
-__all__ = ["FID_COLUMN", "GEOMETRY_COLUMN", "GEOMETRY_TYPE_NAMES", "GPKG_APPLICATION_ID", "GPKG_USER_VERSION",
-           "UNDEFINED_CARTESIAN_SRS", "UNDEFINED_GEOGRAPHIC_SRS", "WGS84_GEODETIC_SRS", "GeoPackage", "GpkgLayer",
-           "LayerInfo", "SrsSpec", "list_layers", "read_layer", "read_meta"]
 
 _SQLITE_MAGIC: Final[bytes] = b"SQLite format 3\x00"
 _LAYER_DATA_TYPES: Final[tuple[str, ...]] = ("features", "attributes", "aspatial")  # "aspatial": GDAL < 2.2

@@ -3,7 +3,7 @@
 nuPlan ships each city map as `<location>/<version>/map.gpkg`: feature layers (`lanes_polygons`, `baseline_paths`,
 ...) whose geometry column is `geom`, and an attributes table `meta` (key/value) whose `projectedCoordSystem` row
 names the city's UTM CRS. nuPlan reads them through GDAL (`pyogrio`); `tiwm_data.nuplan.gpkg` reads the same files
-on sqlite3, struct, numpy and shapely (no GDAL at runtime), and `tiwm_data.nuplan.export.gpkg_writer` writes files
+on sqlite3, struct, numpy and shapely (no GDAL at runtime), and `tiwm_data.export.gpkg_writer` writes files
 that GDAL reads back with the same fids, attributes, geometries and CRS.
 
 Scope and choices:
@@ -25,10 +25,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Final
-
-__all__ = ["FID_COLUMN", "GEOMETRY_COLUMN", "GEOMETRY_TYPE_NAMES", "GPKG_APPLICATION_ID", "GPKG_USER_VERSION",
-           "MANDATORY_SRS", "UNDEFINED_CARTESIAN_SRS", "UNDEFINED_GEOGRAPHIC_SRS", "WGS84_GEODETIC_SRS", "SrsSpec",
-           "quote_identifier"]
 
 #: PRAGMA application_id of a GeoPackage: the ASCII bytes "GPKG".
 GPKG_APPLICATION_ID: Final[int] = 0x47504B47

@@ -1,5 +1,5 @@
 """nuPlan log databases (docs/nuplan.md): read a log `.db` back into frames, agents, traffic lights and
-scenario tags. The writer, and the conventions an exported log follows, are `tiwm_data.nuplan.export.log_writer`.
+scenario tags. The writer, and the conventions an exported log follows, are `tiwm_data.export.log_writer`.
 
 Reading returns the log's frames as arrays (struct of arrays, one row per lidar_pc in timestamp
 order) so that a scenario builder can cut windows from them; tokens come back as hex strings.
@@ -14,15 +14,13 @@ from typing import Final
 
 import numpy as np
 
-from tiwm_data.constants import AGENT_CATEGORIES
-from tiwm_data.errors import SourceError
-from tiwm_data.geometry import wrap_angle_rad
+from tiwm_data.core.constants import AGENT_CATEGORIES
+from tiwm_data.core.errors import SourceError
+from tiwm_data.core.geometry import wrap_angle_rad
+from tiwm_data.dataset.scenario import AgentTracks, EgoTrack, TrafficLights
 from tiwm_data.nuplan.db_schema import check_schema, check_values
 from tiwm_data.nuplan.sqlite_ro import READ_ERRORS, connect_read_only
-from tiwm_data.safe_paths import check_name
-from tiwm_data.scenario import AgentTracks, EgoTrack, TrafficLights
-
-__all__ = ["LIDAR_CHANNEL", "LogContents", "quaternion_yaw_rad", "read_log", "read_log_tags"]
+from tiwm_data.storage.safe_paths import check_name
 
 #: nuPlan's merged lidar channel: its scenario queries filter lidar_pc by this sensor.
 LIDAR_CHANNEL: Final[str] = "MergedPointCloud"

@@ -2,7 +2,7 @@
 
 A nuPlan map is a GeoPackage (`<location>/<version>/map.gpkg`, docs/nuplan.md) read by the devkit
 through GDAL: one feature layer per `SemanticMapLayer`, an attributes table `meta` whose `projectedCoordSystem`
-row names the city's UTM CRS. The writer (`tiwm_data.nuplan.export.map_writer.write_map_gpkg`) and the reader
+row names the city's UTM CRS. The writer (`tiwm_data.export.map_writer.write_map_gpkg`) and the reader
 (`tiwm_data.nuplan.maps.MapIndex`) both follow the table below.
 
 Layers and columns. nuPlan columns are the devkit's names; columns starting `tiwm_` are ours: the devkit ignores
@@ -72,7 +72,7 @@ field survives a round trip exactly). fids are `int(feature_id)`; ids must be ca
     `outgoing_edges` the entry_lane_fid lane): a connector exits its upstream lane and enters its downstream one.
 (k) One row per LANE_CONNECTOR roadblock_id: the union of its connectors (as (h)), from the roadblock of their
     upstream lanes to that of their downstream lanes; NULL where the map lacks those lanes (a partial map: the
-    devkit then reads the column as floats). `tiwm_data.nuplan.export.lane_graph`.
+    devkit then reads the column as floats). `tiwm_data.export.lane_graph`.
 (l) Two per lane and per connector, not shared between neighbours as nuPlan's are: the polygon's ring cut where
     the baseline path starts and ends, each side in the driving direction (`export.lane_graph.lane_boundaries`).
 
@@ -89,10 +89,6 @@ from typing import Any, Final
 import numpy as np
 import shapely
 from shapely.geometry.base import BaseGeometry
-
-__all__ = ["BOUNDARIES", "EMPTY_LAYERS", "GEN_CONNECTOR_POLYGONS", "GPKG_LAYERS", "LANE_GROUPS",
-           "LANE_GROUP_CONNECTORS", "MAP_FORMAT_VERSION", "MAP_STORAGE_CRS", "META_LAYER", "REQUIRED_COLUMNS",
-           "STORED_FIELDS", "TIWM_COLUMNS", "project_geometries"]
 
 #: GPKG layer of each MapFeature layer (the LANE_CONNECTOR polygon lives in GEN_CONNECTOR_POLYGONS).
 GPKG_LAYERS: Final[dict[str, str]] = {

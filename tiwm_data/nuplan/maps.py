@@ -2,8 +2,8 @@
 
 `MapIndex` holds a map's layers in memory (as nuPlan's lru-cached `load_vector_layer` does) and returns the
 features near an ego path, by the rule the synthetic generator uses, so that a synthetic scenario exported and read
-back has exactly its own map features. The layers and columns it reads are `tiwm_data.nuplan.map_layers`' (whose
-names are importable from here too); the writer is `tiwm_data.nuplan.export.map_writer`.
+back has exactly its own map features. The layers and columns it reads are `tiwm_data.nuplan.map_layers`'; the writer is
+`tiwm_data.export.map_writer`.
 
 Reading a real nuPlan map: every layer is reprojected from the CRS the GeoPackage records for it
 (gpkg_geometry_columns.srs_id, resolved through gpkg_spatial_ref_sys as GDAL does) to meta's projectedCoordSystem,
@@ -39,29 +39,18 @@ import numpy as np
 import shapely
 from shapely.geometry.base import BaseGeometry
 
-from tiwm_data.constants import INTERSECTION_TYPES, MAP_MARGIN_M, STOP_LINE_TYPES, TURN_TYPES
-from tiwm_data.errors import ScenarioError, SourceError, one_line
+from tiwm_data.core.constants import INTERSECTION_TYPES, MAP_MARGIN_M, STOP_LINE_TYPES, TURN_TYPES
+from tiwm_data.core.errors import ScenarioError, SourceError, one_line
+from tiwm_data.dataset.scenario import MapFeature, with_linked_lanes
 from tiwm_data.nuplan.gpkg import GeoPackage, GpkgLayer
 from tiwm_data.nuplan.map_layers import (
-    BOUNDARIES,
-    EMPTY_LAYERS,
     GEN_CONNECTOR_POLYGONS,
-    GPKG_LAYERS,
-    LANE_GROUP_CONNECTORS,
     LANE_GROUPS,
     MAP_FORMAT_VERSION,
-    MAP_STORAGE_CRS,
     META_LAYER,
     REQUIRED_COLUMNS,
-    STORED_FIELDS,
-    TIWM_COLUMNS,
     project_geometries,
 )
-from tiwm_data.scenario import MapFeature, with_linked_lanes
-
-__all__ = ["BOUNDARIES", "EMPTY_LAYERS", "GEN_CONNECTOR_POLYGONS", "GPKG_LAYERS", "LANE_GROUPS",
-           "LANE_GROUP_CONNECTORS", "MAP_FORMAT_VERSION", "MAP_STORAGE_CRS", "META_LAYER", "REQUIRED_COLUMNS",
-           "STORED_FIELDS", "TIWM_COLUMNS", "MapIndex", "load_map_index", "parse_projected_crs", "read_map_features"]
 
 _POLYGON_GPKG_LAYERS: Final[frozenset[str]] = frozenset(
     {"lanes_polygons", GEN_CONNECTOR_POLYGONS, "intersections", "stop_polygons", "crosswalks"}

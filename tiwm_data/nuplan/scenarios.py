@@ -31,14 +31,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tiwm_data.checks import require_number
-from tiwm_data.constants import FRAME_INTERVAL_US, MAP_MARGIN_M
-from tiwm_data.errors import ConfigError, ScenarioError, SourceError
+from tiwm_data.core.checks import require_number
+from tiwm_data.core.constants import FRAME_INTERVAL_US, MAP_MARGIN_M
+from tiwm_data.core.errors import ConfigError, ScenarioError, SourceError
+from tiwm_data.dataset.scenario import AgentTracks, EgoTrack, Scenario, ScenarioMeta, TrafficLights
 from tiwm_data.nuplan.logs import LogContents
 from tiwm_data.nuplan.maps import MapIndex
-from tiwm_data.scenario import AgentTracks, EgoTrack, Scenario, ScenarioMeta, TrafficLights
-
-__all__ = ["SELECTIONS", "Window", "WindowSpec", "cut_windows", "scenario_from_window"]
 
 #: Window selections and their (history_s, duration_s) defaults.
 SELECTIONS: dict[str, tuple[float, float]] = {"nuplan": (3.0, 15.0), "tiwm": (1.5, 12.0)}

@@ -22,16 +22,14 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-from tiwm_data.checks import is_number, require_int
-from tiwm_data.errors import SourceError, TiwmError
+from tiwm_data.core.checks import is_number, require_int
+from tiwm_data.core.errors import SourceError, TiwmError
+from tiwm_data.dataset.scenario import Scenario
 from tiwm_data.nuplan.files import EXPORT_FILE, MAPS_INDEX_FILE
 from tiwm_data.nuplan.logs import read_log, read_log_tags
 from tiwm_data.nuplan.maps import load_map_index
 from tiwm_data.nuplan.scenarios import WindowSpec, cut_windows, scenario_from_window
-from tiwm_data.safe_paths import check_name, inside
-from tiwm_data.scenario import Scenario
-
-__all__ = ["NuPlanConfig", "NuPlanSource"]
+from tiwm_data.storage.safe_paths import check_name, inside
 
 
 @dataclass(frozen=True)

@@ -6,8 +6,6 @@ import sqlite3
 from pathlib import Path
 from typing import Final
 
-__all__ = ["READ_ERRORS", "connect_read_only"]
-
 #: What reading a corrupt file can raise: SQLite's errors, and text (a value, a quick_check answer) that
 #: is not UTF-8, which Python's sqlite3 does not always turn into an sqlite3.Error.
 READ_ERRORS: Final[tuple[type[Exception], ...]] = (sqlite3.Error, UnicodeDecodeError)

@@ -1,7 +1,6 @@
 """Building the raster cache (`tiwm-data raster`): every dataset part rasterized as a task of an
 executor into one cache part, with a marker a resume checks, then cache.json. The format and the
-reader are `cache_format.py`; the names users import from here (`open_raster_cache`, `cache_path`, …)
-are re-exported.
+reader are `cache_format`.
 """
 
 from __future__ import annotations
@@ -17,19 +16,20 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
-from tiwm_data.dataset import (
+from tiwm_data.core.errors import DatasetError, OutputDirError
+from tiwm_data.dataset.manifest import (
     CACHE_MANIFEST,
     CACHE_MARKERS_DIR,
     MARKER_FILE_PATTERN,
     PART_FILE_PATTERN,
     RASTER_CACHE_TREE,
-    Dataset,
     file_record,
-    open_dataset,
 )
-from tiwm_data.errors import DatasetError, OutputDirError
-from tiwm_data.executors import Executor, get_executor
-from tiwm_data.locking import exclusive_lock
+from tiwm_data.dataset.reader import Dataset, open_dataset
+from tiwm_data.dataset.samples import SampleSpec
+from tiwm_data.dataset.tables import scenarios_from_tables
+from tiwm_data.executors.base import Executor
+from tiwm_data.executors.factory import get_executor
 from tiwm_data.raster.cache_format import (
     CACHE_FORMAT,
     CACHE_ROOT,
@@ -38,21 +38,16 @@ from tiwm_data.raster.cache_format import (
     RasterCache,
     cache_path,
     cached_frames,
-    decode_frames,
     encode_frame,
     encoding_for,
-    open_raster_cache,
-    packed_frames,
     read_cache_manifest,
     spec_dict,
     symlink_problem,
-    validate_raster_caches,
 )
 from tiwm_data.raster.config import RasterConfig
 from tiwm_data.raster.rasterize import ScenarioRasterizer
-from tiwm_data.samples import SampleSpec
-from tiwm_data.tables import scenarios_from_tables
-from tiwm_data.writer import (
+from tiwm_data.storage.locking import exclusive_lock
+from tiwm_data.storage.writer import (
     FileRecord,
     atomic_write_bytes,
     atomic_write_json,
@@ -61,12 +56,6 @@ from tiwm_data.writer import (
     part_file_name,
     sha256_file,
 )
-
-__all__ = [
-    "CACHE_FORMAT", "CACHE_ROOT", "CACHE_VERSION", "CacheResult", "RasterCache", "build_raster_cache", "cache_part",
-    "cache_path", "cached_frames", "decode_frames", "encode_frame", "encoding_for", "open_raster_cache",
-    "packed_frames", "read_cache_manifest", "validate_raster_caches",
-]
 
 
 def _part_metadata(config: RasterConfig, frame_shape: tuple[int, ...], frame_dtype: str) -> dict[bytes, bytes]:

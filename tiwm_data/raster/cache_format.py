@@ -38,22 +38,13 @@ from typing import Any, Final
 import numpy as np
 import pyarrow as pa
 
-from tiwm_data.dataset import (
-    CACHE_MANIFEST,
-    RASTERS_DIR_NAME,
-    Dataset,
-    file_record,
-    part_path,
-    require_field,
-)
-from tiwm_data.errors import ConfigError, DatasetError
-from tiwm_data.integrity import read_parquet, size_problem, verify_file
+from tiwm_data.core.errors import ConfigError, DatasetError
+from tiwm_data.dataset.manifest import CACHE_MANIFEST, RASTERS_DIR_NAME, file_record, part_path, require_field
+from tiwm_data.dataset.reader import Dataset
+from tiwm_data.dataset.samples import SampleSpec, input_frame_indices, sample_anchor_frames
 from tiwm_data.raster.config import RasterConfig
-from tiwm_data.samples import SampleSpec, input_frame_indices, sample_anchor_frames
-from tiwm_data.writer import (
-    FileRecord,
-    part_file_name,
-)
+from tiwm_data.storage.integrity import read_parquet, size_problem, verify_file
+from tiwm_data.storage.writer import FileRecord, part_file_name
 
 CACHE_ROOT: Final[str] = RASTERS_DIR_NAME
 

@@ -24,15 +24,13 @@ from typing import Any, Final
 
 import numpy as np
 
-from tiwm_data.checks import is_int, is_number, require_bool, require_int
-from tiwm_data.constants import PACIFICA, POLYGON_LAYERS
-from tiwm_data.errors import ConfigError
+from tiwm_data.core.checks import is_int, is_number, require_bool, require_int
+from tiwm_data.core.constants import LAYOUTS, PACIFICA, POLYGON_LAYERS
+from tiwm_data.core.errors import ConfigError
 
 #: Bump when a code change alters the pixels produced for an unchanged config: it is part of the
 #: hash, so raster caches written by older code are not mistaken for current ones.
 RASTER_FORMAT_VERSION: Final[int] = 1
-
-LAYOUTS: Final[tuple[str, ...]] = ("tiwm6", "nuplan4")
 
 #: Channel names per layout, in array order.
 TIWM6_CHANNELS: Final[tuple[str, ...]] = ("ego", "agents", "LANE", "INTERSECTION", "STOP_LINE", "CROSSWALK")

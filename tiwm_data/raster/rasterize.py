@@ -31,10 +31,10 @@ import cv2
 import numpy as np
 import shapely
 
-from tiwm_data.boxes import box_corners
-from tiwm_data.geometry import ego_from_world, world_from_body
+from tiwm_data.core.boxes import box_corners
+from tiwm_data.core.geometry import ego_from_world, world_from_body
+from tiwm_data.dataset.scenario import MapFeature, Scenario
 from tiwm_data.raster.config import TIWM6_MAP_LAYERS, RasterConfig
-from tiwm_data.scenario import MapFeature, Scenario
 
 #: Fractional bits of tiwm6 fixed-point vertices (1/4096 px, as nuPlan's roadmap).
 TIWM6_SHIFT_BITS: Final[int] = 12
@@ -51,11 +51,6 @@ _NUPLAN_MAP_ALIGN: Final[np.ndarray] = np.array(
 )
 
 _BASELINE_LANE_LAYERS: Final[tuple[str, ...]] = ("LANE", "LANE_CONNECTOR")
-
-__all__ = [
-    "NUPLAN_AGENT_SHIFT_BITS", "NUPLAN_BASELINE_SHIFT_BITS", "NUPLAN_MAP_SHIFT_BITS", "TIWM6_SHIFT_BITS",
-    "ScenarioRasterizer", "pixel_from_ego", "rasterize_frame",
-]
 
 
 # -- transforms ----------------------------------------------------------------------------------

@@ -10,10 +10,10 @@ from typing import Any
 
 import numpy as np
 
-from tiwm_data.constants import PACIFICA, US_PER_S, VehicleParameters
-from tiwm_data.errors import ScenarioError
-from tiwm_data.samples import SampleSpec, sample_anchor_frames
-from tiwm_data.scenario import Scenario
+from tiwm_data.core.constants import PACIFICA, US_PER_S, VehicleParameters
+from tiwm_data.core.errors import ScenarioError
+from tiwm_data.dataset.samples import SampleSpec, sample_anchor_frames
+from tiwm_data.dataset.scenario import Scenario
 from tiwm_data.stats.agents import AGENT_RADIUS_M, agents_within_radius_per_frame
 from tiwm_data.stats.comfort import (
     COMFORT_QUANTITIES,

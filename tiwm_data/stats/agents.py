@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from tiwm_data.scenario import AgentTracks, EgoTrack
+from tiwm_data.dataset.scenario import AgentTracks, EgoTrack
 
 #: Agents nearer than this to the ego rear axle are counted per frame.
 AGENT_RADIUS_M: float = 50.0

@@ -11,10 +11,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.signal import savgol_filter
 
-from tiwm_data.checks import require_int
-from tiwm_data.constants import PACIFICA, VehicleParameters
-from tiwm_data.errors import ConfigError, ScenarioError
-from tiwm_data.scenario import EgoTrack
+from tiwm_data.core.checks import require_int
+from tiwm_data.core.constants import PACIFICA, VehicleParameters
+from tiwm_data.core.errors import ConfigError, ScenarioError
+from tiwm_data.dataset.scenario import EgoTrack
 
 #: The quantities of nuPlan's comfort metric, in the order they are reported.
 COMFORT_QUANTITIES: tuple[str, ...] = (

@@ -8,8 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
-from tiwm_data.samples import SampleSpec
-from tiwm_data.scenario import EgoTrack, MapFeature
+from tiwm_data.dataset.samples import SampleSpec
+from tiwm_data.dataset.scenario import EgoTrack, MapFeature
 from tiwm_data.stats.polygons import polygons_of
 
 

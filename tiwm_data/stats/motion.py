@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 
-from tiwm_data.samples import SampleSpec, future_poses_in_ego_frame_batch
-from tiwm_data.scenario import EgoTrack
+from tiwm_data.dataset.samples import SampleSpec, future_poses_in_ego_frame_batch
+from tiwm_data.dataset.scenario import EgoTrack
 
 #: Below this speed the ego counts as stopped (nuPlan's `low_magnitude_speed` lower edge).
 STOPPED_SPEED_MPS: float = 0.3

@@ -8,9 +8,9 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
-from tiwm_data.boxes import DEFAULT_MIN_PENETRATION_M, box_circumradius_m, boxes_overlap
-from tiwm_data.constants import PACIFICA, VehicleParameters
-from tiwm_data.scenario import EgoTrack, MapFeature, Scenario
+from tiwm_data.core.boxes import DEFAULT_MIN_PENETRATION_M, box_circumradius_m, boxes_overlap
+from tiwm_data.core.constants import PACIFICA, VehicleParameters
+from tiwm_data.dataset.scenario import EgoTrack, MapFeature, Scenario
 from tiwm_data.stats.motion import ego_speed_mps
 from tiwm_data.stats.polygons import polygons_of
 

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 import numpy as np
 import shapely
 
-from tiwm_data.scenario import MapFeature
+from tiwm_data.dataset.scenario import MapFeature
 
 
 def polygons_of(features: Sequence[MapFeature]) -> np.ndarray:

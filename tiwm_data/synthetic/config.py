@@ -13,8 +13,8 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Any, Final
 
-from tiwm_data.checks import require_int_in
-from tiwm_data.errors import ConfigError
+from tiwm_data.core.checks import require_int_in
+from tiwm_data.core.errors import ConfigError
 
 #: Bumped whenever a change to the generator changes its output for the same config.
 GENERATOR_VERSION: Final[str] = "1.0.0"

@@ -13,10 +13,10 @@ from dataclasses import dataclass, fields
 import numpy as np
 import shapely
 
-from tiwm_data.constants import FRAME_INTERVAL_US, MAP_MARGIN_M
-from tiwm_data.errors import ConfigError
-from tiwm_data.geometry import wrap_angle_rad
-from tiwm_data.scenario import (
+from tiwm_data.core.constants import FRAME_INTERVAL_US, MAP_MARGIN_M
+from tiwm_data.core.errors import ConfigError
+from tiwm_data.core.geometry import wrap_angle_rad
+from tiwm_data.dataset.scenario import (
     AgentTracks,
     EgoTrack,
     MapFeature,

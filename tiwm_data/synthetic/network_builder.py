@@ -20,8 +20,8 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Point, Polygon
 
-from tiwm_data.boxes import box_corners
-from tiwm_data.geometry import wrap_angle_rad
+from tiwm_data.core.boxes import box_corners
+from tiwm_data.core.geometry import wrap_angle_rad
 from tiwm_data.synthetic.geometry import (
     arc_lengths,
     cubic_bezier,

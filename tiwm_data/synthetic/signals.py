@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tiwm_data.geometry import wrap_angle_rad
+from tiwm_data.core.geometry import wrap_angle_rad
 from tiwm_data.synthetic.network import Junction, Network
 
 GREEN, YELLOW, RED = 0, 1, 2

@@ -6,9 +6,9 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from tiwm_data.scenario import Scenario
+from tiwm_data.core.version import code_sha256
+from tiwm_data.dataset.scenario import Scenario
 from tiwm_data.synthetic.config import GENERATOR_VERSION, SyntheticConfig
-from tiwm_data.version import code_sha256
 
 
 class SyntheticSource:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tiwm_data.constants import PACIFICA
+from tiwm_data.core.constants import PACIFICA
 from tiwm_data.synthetic.recording import OBS_NONE
 
 DT_S = 0.05

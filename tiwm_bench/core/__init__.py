@@ -1,0 +1,1 @@
+"""Bench foundation: registries, labels, seeding, run directories and checkpoint files."""

@@ -1,0 +1,1 @@
+"""Scoring planners and runs: per-sample scores of any planner, and eval.json for a run."""

@@ -1,0 +1,1 @@
+"""Experiments that chain training, evaluation and the report: the paper's ablation."""

@@ -1,0 +1,1 @@
+"""Open-loop metrics as pure numpy functions: displacement errors and collision rates."""

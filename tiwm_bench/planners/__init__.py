@@ -1,0 +1,1 @@
+"""Planners that need no training: the reference baselines every table is compared with."""

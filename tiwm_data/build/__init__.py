@@ -1,0 +1,1 @@
+"""Building a dataset: the source registry and the build that writes shards part by part."""

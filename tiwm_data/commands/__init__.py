@@ -1,0 +1,1 @@
+"""What the `tiwm-data` commands do beyond parsing: info, show, validate and one-line errors."""

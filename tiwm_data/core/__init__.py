@@ -1,0 +1,1 @@
+"""Foundation: errors, config checks, constants, geometry, boxes and version, known to every layer."""

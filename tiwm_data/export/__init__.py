@@ -1,0 +1,1 @@
+"""nuPlan writers: a tiwm dataset as nuPlan's log databases and map GeoPackages."""

@@ -1,1 +1,0 @@
-"""The versioned shard schemas, one JSON file per table (package data of `tiwm_data.schemas`)."""

@@ -1,0 +1,1 @@
+"""The versioned shard schemas, one JSON file per table (package data of `tiwm_data.storage.schemas`)."""
