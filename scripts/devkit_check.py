@@ -136,7 +136,7 @@ def main() -> int:
                 ego_vehicle_parameters=get_pacifica_parameters(), sensor_root=None))
             if scenario is not None:
                 checks.run(f"{db.name}: scenario queries",
-                           lambda scenario=scenario: _scenario(scenario, apis.get(map_of[db]), SemanticMapLayer))
+                           lambda scenario=scenario, db=db: _scenario(scenario, apis.get(map_of[db]), SemanticMapLayer))
     failed = [r for r in checks.results if not r["ok"]]
     print(f"{len(checks.results) - len(failed)} passed, {len(failed)} failed")
     if args.json is not None:

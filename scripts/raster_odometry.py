@@ -27,6 +27,7 @@ import json
 import math
 import sys
 from collections import defaultdict
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
@@ -102,7 +103,7 @@ def main() -> None:
           f"raster constant velocity {ade_raster_cv[pinned].mean():.3f} m")
     print("|err|, median, CV*, raster CV*: on the samples of the row that are not ambiguous (CV*: MAX ADE, m)")
     print(f"{'band m/s':>10} {'n':>5} {'|err| m/s':>10} {'median':>8} {'ambig. %':>8} {'CV*':>8} {'raster CV*':>10}")
-    for low, high in zip(edges, edges[1:]):
+    for low, high in pairwise(edges):
         mask = (speed_a >= low) & (speed_a < high)
         row = {"low_mps": low, "high_mps": None if math.isinf(high) else high, "num_samples": int(mask.sum()),
                "ambiguous_share": float(ambiguous_a[mask].mean())}

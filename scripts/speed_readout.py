@@ -26,6 +26,7 @@ import json
 import math
 import sys
 from collections import defaultdict
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
@@ -95,7 +96,7 @@ def main() -> None:
 
     edges = (0.0, *SPEED_BAND_EDGES_MPS, math.inf)
     table = [{"low_mps": low, "high_mps": None if math.isinf(high) else high, **means((speed >= low) & (speed < high))}
-             for low, high in zip(edges, edges[1:])]
+             for low, high in pairwise(edges)]
     views: dict[str, dict[str, float | None]] = {}
     if args.by_view:
         scenarios = {s.meta.scenario_id: s for s in open_dataset(args.data).iter_scenarios() if s.meta.split == "val"}

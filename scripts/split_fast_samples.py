@@ -40,7 +40,7 @@ def seed_averaged(run: Path) -> dict[str, dict[tuple[str, int], tuple[float, flo
         for path in paths:
             scores = read_samples(path)
             for sid, anchor, ade, speed in zip(scores.scenario_ids, scores.anchor_frames, scores.ade_m,
-                                               scores.speed_mps):
+                                               scores.speed_mps, strict=True):
                 values[(str(sid), int(anchor))].append((float(ade), float(speed)))
         out[planner] = {k: (float(np.mean([a for a, _ in v])), v[0][1]) for k, v in values.items()}
     return out

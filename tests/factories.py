@@ -217,7 +217,7 @@ def values_equal(a: Any, b: Any) -> bool:
         return a_arr.dtype == b_arr.dtype and a_arr.shape == b_arr.shape and bool(np.all(a_arr == b_arr))
     if isinstance(a, (tuple, list)):
         return (
-            isinstance(b, type(a)) and len(a) == len(b) and all(values_equal(x, y) for x, y in zip(a, b))
+            isinstance(b, type(a)) and len(a) == len(b) and all(values_equal(x, y) for x, y in zip(a, b, strict=True))
         )
     return type(a) is type(b) and a == b
 

@@ -190,7 +190,7 @@ def layout_problems(root: Path, layers: Layers) -> list[str]:
         else:
             problems.append(f"{path.relative_to(root)}: a module at the package root (only __init__.py and "
                             f"{', '.join(m + '.py' for m in ROOT_MODULES)} belong there)")
-    for module, path in modules(root).items():
+    for _module, path in modules(root).items():
         if path.name != "__init__.py":
             continue
         body = ast.parse(path.read_text(encoding="utf-8")).body

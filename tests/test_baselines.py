@@ -159,8 +159,8 @@ def test_stationary_is_zeros() -> None:
 
 
 def test_registry() -> None:
-    assert BASELINES == {"constant-velocity": constant_velocity, "constant-acceleration": constant_acceleration,
-                         "linear-fit": linear_fit, "stationary": stationary}
+    assert {"constant-velocity": constant_velocity, "constant-acceleration": constant_acceleration,
+                         "linear-fit": linear_fit, "stationary": stationary} == BASELINES
     assert list(FITTED_BASELINES) == ["mean-trajectory"]
     fitted = FITTED_BASELINES["mean-trajectory"]
     assert fitted.fit is fit_mean_trajectory and fitted.build is mean_trajectory

@@ -252,7 +252,7 @@ def test_dataset_reader_api(reference: Path) -> None:
     expected = [s for k in range(source.num_parts()) for s in source.part_scenarios(k)]
     restored = list(dataset.iter_scenarios())
     assert len(restored) == len(expected)
-    assert all(values_equal(a, b) for a, b in zip(expected, restored))
+    assert all(values_equal(a, b) for a, b in zip(expected, restored, strict=True))
     assert dataset.read_table("agents").num_rows == dataset.num_rows("agents")
     frame = dataset.scan("ego").collect()
     assert frame.height == sum(s.meta.num_frames for s in expected)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from itertools import pairwise
 
 import numpy as np
 import pytest
@@ -81,7 +82,7 @@ def test_ema_target_gets_no_gradient_and_follows_the_online_model() -> None:
         for p in model.parameters():
             p.add_(1.0)
     target.update(model)
-    for (name, param), online in zip(ema.named_parameters(), model.parameters()):
+    for (name, param), online in zip(ema.named_parameters(), model.parameters(), strict=True):
         # tau * old + (1 - tau) * new, new = old + 1 (the copy started equal)
         torch.testing.assert_close(param, before[name] + 0.25, msg=name)
         assert not torch.equal(param, online)
@@ -89,7 +90,7 @@ def test_ema_target_gets_no_gradient_and_follows_the_online_model() -> None:
     stats = [m.running_mean.clone() for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d)]
     target.tokens(frames)
     assert all(torch.equal(m.running_mean, s) for m, s in
-               zip([m for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d)], stats))
+               zip([m for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d)], stats, strict=True))
     restored = IntentTarget(model, "ema", decay=0.75)
     restored.load_state_dict(target.state_dict())
     torch.testing.assert_close(restored.tokens(frames), target.tokens(frames))
@@ -108,7 +109,7 @@ def test_online_target_uses_eval_mode_and_leaves_the_model_training() -> None:
     torch.testing.assert_close(target.tokens(frames), expected)
     assert model.training and target.state_dict() is None
     after = [m.running_mean for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d)]
-    assert all(torch.equal(a, b) for a, b in zip(stats, after))
+    assert all(torch.equal(a, b) for a, b in zip(stats, after, strict=True))
 
 
 def test_warmup_then_cosine() -> None:
@@ -116,7 +117,7 @@ def test_warmup_then_cosine() -> None:
     assert factors[:2] == [0.5, 1.0]
     assert factors[2] == pytest.approx(1.0)
     assert factors[-1] == pytest.approx(0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * 7 / 8)))
-    assert all(a >= b for a, b in zip(factors[1:], factors[2:]))
+    assert all(a >= b for a, b in pairwise(factors[1:]))
     assert lr_factor(5, 10, 0, "constant", 0.0) == 1.0
     assert lr_factor(0, 10, 0, "cosine", 0.0) == 1.0
 

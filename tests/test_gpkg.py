@@ -108,7 +108,7 @@ def _expected(spec: LayerSpec) -> tuple[list[int], dict[str, list], list]:
 
 def _assert_same_geometries(got: list, expected: list) -> None:
     assert len(got) == len(expected)
-    for g, e in zip(got, expected):
+    for g, e in zip(got, expected, strict=True):
         if e is None:
             assert g is None
         elif e.is_empty:

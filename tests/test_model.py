@@ -388,7 +388,7 @@ def test_trajectory_loss_normalised_divides_the_error_by_the_step_spread() -> No
 
 def test_variant_registry() -> None:
     assert PAPER_VARIANT_NAMES == ("current-no-intent", "current-intent", "future-no-intent", "future-intent")
-    assert VARIANT_NAMES == (*PAPER_VARIANT_NAMES, "future-no-intent-ego-status")
+    assert (*PAPER_VARIANT_NAMES, "future-no-intent-ego-status") == VARIANT_NAMES
     specs = {name: get_variant(name) for name in VARIANT_NAMES}
     assert [s.uses_intent_in_decoder for s in specs.values()] == [False, False, True, True, True]
     assert [s.intent_loss_weight for s in specs.values()] == [0.0, 100.0, 0.0, 100.0, 0.0]

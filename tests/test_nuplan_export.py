@@ -101,7 +101,7 @@ def test_round_trip_build_gives_the_same_scenarios(export_dir: Path, small_synth
                         np.testing.assert_array_equal(a, b, err_msg=f"{sid} {table}.{name}")
             assert [(f.layer, f.feature_id) for f in got.map_features] == \
                 [(f.layer, f.feature_id) for f in want.map_features]
-            for a, b in zip(got.map_features, want.map_features):
+            for a, b in zip(got.map_features, want.map_features, strict=True):
                 np.testing.assert_allclose(a.coords_world_m, b.coords_world_m, rtol=0, atol=map_tolerance_m)
 
     code, _, err = run_cli(cli.main, capsys, "build", "--source", "nuplan", "--db-root", str(export_dir / "splits"
@@ -193,7 +193,8 @@ def test_bad_log_and_map_from_the_command_line(export_dir: Path, tmp_path: Path,
 def _scenario_rows(root: Path) -> list[list[tuple[str, int]]]:
     """Each part's (scenario_id, start_timestamp_us), in the part's order."""
     dataset = open_dataset(root)
-    return [list(zip(*dataset.read_file("scenarios", k, ["scenario_id", "start_timestamp_us"]).to_pydict().values()))
+    columns = ["scenario_id", "start_timestamp_us"]
+    return [list(zip(*dataset.read_file("scenarios", k, columns).to_pydict().values(), strict=True))
             for k in range(dataset.num_parts)]
 
 
@@ -228,7 +229,7 @@ def test_limit_takes_the_first_windows_in_file_order_and_reads_each_log_once(
         got = build(limit, f"limit-{limit}")
         assert len(calls) <= len(logs) - 1  # each log's tags once per build (it was once per later log)
         left = limit
-        for part, (mine, whole) in enumerate(zip(got, full)):
+        for part, (mine, whole) in enumerate(zip(got, full, strict=True)):
             first = sorted(sorted(whole, key=lambda row: row[1])[:max(0, left)])  # the earliest windows of the log
             assert mine == first, (limit, part)
             left -= len(whole)

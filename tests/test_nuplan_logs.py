@@ -4,6 +4,7 @@ scene rule hold; bad files are named."""
 from __future__ import annotations
 
 import sqlite3
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +31,7 @@ def exported(scenarios: list, tmp_path_factory: pytest.TempPathFactory) -> list[
 
 
 def test_round_trip_is_exact(scenarios: list, exported: list[Path]) -> None:
-    for scenario, path in zip(scenarios, exported):
+    for scenario, path in zip(scenarios, exported, strict=True):
         log = read_log(path)
         assert log.logfile == path.stem and log.map_name == scenario.meta.map_name
         assert log.location == scenario.meta.location
@@ -79,7 +80,7 @@ def test_nuplan_layout_and_scene_rule(scenarios: list, exported: list[Path]) -> 
     (route,) = routes
     ids = route.split(" ")
     known = {f.roadblock_id for f in scenarios[0].map_features if f.layer in ("LANE", "LANE_CONNECTOR")}
-    assert ids and set(ids) <= known and all(a != b for a, b in zip(ids, ids[1:]))
+    assert ids and set(ids) <= known and all(a != b for a, b in pairwise(ids))
     # The devkit's sensor queries join camera and image: present, empty.
     assert connection.execute("SELECT (SELECT COUNT(*) FROM camera) + (SELECT COUNT(*) FROM image)").fetchone() == (0,)
     connection.close()

@@ -44,7 +44,7 @@ def exported(small_synth: Path, tmp_path_factory: pytest.TempPathFactory) -> tup
 def _assert_same_features(got: tuple[MapFeature, ...], want: tuple[MapFeature, ...], where: str,
                           atol_m: float = 1e-9) -> None:
     assert [(f.layer, f.feature_id) for f in got] == [(f.layer, f.feature_id) for f in want], where
-    for g, w in zip(got, want):
+    for g, w in zip(got, want, strict=True):
         for f in fields(MapFeature):
             a, b = getattr(g, f.name), getattr(w, f.name)
             if f.name == "coords_world_m":
@@ -101,7 +101,7 @@ def test_maps_without_tiwm_columns_read_as_nuplan(exported, tmp_path: Path) -> N
                   "ALTER TABLE stop_polygons DROP COLUMN tiwm_lane_fid")
     full, bare = MapIndex.open(source).features, MapIndex.open(plain).features
     assert [(f.layer, f.feature_id) for f in full] == [(f.layer, f.feature_id) for f in bare]
-    for f, g in zip(full, bare):
+    for f, g in zip(full, bare, strict=True):
         np.testing.assert_array_equal(f.coords_world_m, g.coords_world_m)
         assert (g.turn_type, g.intersection_type) == (None, None)
         if f.layer == "LANE_CONNECTOR":
@@ -327,7 +327,7 @@ def _stored_in_lonlat(source: Path, target: Path, layers: tuple[str, ...] = NUPL
     with GeoPackage.open(source) as gpkg:
         for name in layers:
             layer = gpkg.read_layer(name, columns=[])
-            for fid, geometry in zip(layer.fids, layer.geometries):
+            for fid, geometry in zip(layer.fids, layer.geometries, strict=True):
                 lonlat = shapely.transform(
                     geometry, lambda xy: np.column_stack(to_lonlat.transform(xy[:, 0], xy[:, 1])))
                 blob = b"GP" + bytes([0, 1]) + struct.pack("<i", 4326) + shapely.to_wkb(lonlat, byte_order=1)
@@ -347,7 +347,7 @@ def test_layers_stored_in_another_crs_are_reprojected_to_the_maps(exported, tmp_
     utm, projected = MapIndex.open(source), MapIndex.open(lonlat)
     assert projected.epsg == 32611
     assert [(f.layer, f.feature_id) for f in projected.features] == [(f.layer, f.feature_id) for f in utm.features]
-    for f, g in zip(utm.features, projected.features):
+    for f, g in zip(utm.features, projected.features, strict=True):
         np.testing.assert_allclose(g.coords_world_m, f.coords_world_m, rtol=0, atol=1e-6)
     for fid, polygon in utm.roadblock_polygons.items():
         assert shapely.equals_exact(projected.roadblock_polygons[fid], polygon, tolerance=1e-6)
@@ -357,7 +357,7 @@ def test_layers_stored_in_another_crs_are_reprojected_to_the_maps(exported, tmp_
     _assert_same_features(near, scenario.map_features, "lon/lat map", atol_m=1e-6)  # measured: ~1.4e-9 m
     # a map already in its own CRS is read without a transform: the round trip stays exact
     assert all(np.array_equal(f.coords_world_m, g.coords_world_m)
-               for f, g in zip(utm.features, MapIndex.open(source).features))
+               for f, g in zip(utm.features, MapIndex.open(source).features, strict=True))
 
 
 @pytest.mark.parametrize(

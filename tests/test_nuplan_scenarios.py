@@ -51,7 +51,7 @@ def test_round_trip_gives_the_same_scenarios(small_synth: Path, tmp_path: Path, 
                     np.testing.assert_array_equal(a, b, err_msg=f"{table}.{name}")
         assert [(f.layer, f.feature_id) for f in got.map_features] == \
             [(f.layer, f.feature_id) for f in original.map_features]
-        for a, b in zip(got.map_features, original.map_features):
+        for a, b in zip(got.map_features, original.map_features, strict=True):
             np.testing.assert_allclose(a.coords_world_m, b.coords_world_m, rtol=0,
                                        atol=1e-9 if storage == "utm" else 1e-6)
             assert dataclasses.replace(a, coords_world_m=None) == dataclasses.replace(b, coords_world_m=None)

@@ -151,7 +151,7 @@ def test_dataloader_workers_and_distributed_sampler(dataset_dir: Path) -> None:
     ds = RasterSampleDataset(dataset_dir, split="train")
     serial = [b["index"] for b in DataLoader(ds, batch_size=16, num_workers=0)]
     parallel = [b["index"] for b in DataLoader(ds, batch_size=16, num_workers=2)]
-    assert all(torch.equal(a, b) for a, b in zip(serial, parallel))
+    assert all(torch.equal(a, b) for a, b in zip(serial, parallel, strict=True))
     batch = next(iter(DataLoader(ds, batch_size=4, num_workers=2)))
     assert torch.equal(batch["rasters"][1], ds[1]["rasters"])
     seen = []
@@ -217,7 +217,7 @@ def test_packed_batches_unpack_to_the_unpacked_and_float_batches(dataset_dir: Pa
 
     loaders = [DataLoader(RasterSampleDataset(dataset_dir, split="all", **options), batch_size=7)
                for options in ({"packed": True}, {}, {"float_rasters": True})]
-    for packed, plain, floats in zip(*loaders):
+    for packed, plain, floats in zip(*loaders, strict=True):
         assert packed["rasters"].shape[-1] * 8 == plain["rasters"].shape[-1] == 256
         unpacked = unpack_rasters(packed["rasters"])
         assert torch.equal(unpacked, plain["rasters"]) and torch.equal(unpacked.float(), floats["rasters"])

@@ -86,7 +86,7 @@ def build_tree(root: Path) -> Path:
     write_run(root / "baselines" / "mlp-ego-history", eval_doc("mlp-ego-history", "mlp-baseline", 0, 1.1, 0.04),
               history(8, 2.0))
     write_run(root / "future-no-intent", eval_doc("future-no-intent", "tiwm", 0, 0.7, 0.02), history(6, 1.6))
-    for seed, (ade, coll) in enumerate(zip(FI_ADE_M, FI_COLLISION)):
+    for seed, (ade, coll) in enumerate(zip(FI_ADE_M, FI_COLLISION, strict=True)):
         write_run(root / "future-intent" / f"seed-{seed}", eval_doc("future-intent", "tiwm", seed, ade, coll),
                   history(12 if seed < 2 else 10, 1.0 + 0.1 * seed, intent=True))
     return root

@@ -99,7 +99,7 @@ def make_agents(rows: list[tuple]) -> AgentTracks:
     if not rows:
         return AgentTracks.empty()
     rows = sorted(rows, key=lambda r: (r[0], r[1]))
-    columns = list(zip(*rows))
+    columns = list(zip(*rows, strict=True))
     return AgentTracks(
         frame_index=np.array(columns[0], dtype=np.int32),
         track_token=np.array(columns[1], dtype=object),

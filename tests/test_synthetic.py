@@ -27,7 +27,7 @@ def _equal(a: object, b: object) -> bool:
             np.all(a == b)
         )
     if isinstance(a, (tuple, list)):
-        return len(a) == len(b) and all(_equal(x, y) for x, y in zip(a, b))
+        return len(a) == len(b) and all(_equal(x, y) for x, y in zip(a, b, strict=True))
     return a == b
 
 

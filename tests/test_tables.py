@@ -18,7 +18,7 @@ def test_round_trip_is_exact() -> None:
     scenarios = [make_scenario(f"s-{i}", num_frames=6 + i, seed=i) for i in range(3)]
     back = scenarios_from_tables(scenarios_to_tables(scenarios))
     assert len(back) == 3
-    for original, restored in zip(scenarios, back):
+    for original, restored in zip(scenarios, back, strict=True):
         assert values_equal(original, restored)
     # Restored arrays are independent copies with the model's dtypes.
     assert back[0].agents.frame_index.dtype == np.int32
@@ -67,7 +67,7 @@ def test_rows_are_sorted_by_schema_keys() -> None:
         "traffic_lights": ["scenario_id", "frame_index", "lane_connector_id"],
         "map_features": ["scenario_id", "layer", "feature_id"],
     }.items():
-        rows = list(zip(*(tables[name].column(k).to_pylist() for k in keys)))
+        rows = list(zip(*(tables[name].column(k).to_pylist() for k in keys), strict=True))
         assert rows == sorted(rows), name
     back = {s.meta.scenario_id: s for s in scenarios_from_tables(tables)}
     assert values_equal(back["s-b"], scenarios[0])

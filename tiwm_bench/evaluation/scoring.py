@@ -412,7 +412,7 @@ def lookup_planner(scenario_ids: list[str], anchor_frames: np.ndarray, modes_xy_
 
     The planner raises MetricInputError for a sample that has no prediction.
     """
-    position = {(sid, int(a)): i for i, (sid, a) in enumerate(zip(scenario_ids, anchor_frames))}
+    position = {(sid, int(a)): i for i, (sid, a) in enumerate(zip(scenario_ids, anchor_frames, strict=True))}
 
     def planner(scenario: Scenario, anchors: np.ndarray, spec: SampleSpec) -> tuple[np.ndarray, np.ndarray]:
         sid = scenario.meta.scenario_id

@@ -133,7 +133,8 @@ def ego_box_collisions(
         raise MetricInputError(f"agent_valid: expected shape (N, T, A) with (N, T) = {(n, t)}, got {valid.shape}")
     agent_names = ("agent_x_m", "agent_y_m", "agent_heading_rad", "agent_length_m", "agent_width_m")
     agents = []
-    for name, values in zip(agent_names, (agent_x_m, agent_y_m, agent_heading_rad, agent_length_m, agent_width_m)):
+    agent_values = (agent_x_m, agent_y_m, agent_heading_rad, agent_length_m, agent_width_m)
+    for name, values in zip(agent_names, agent_values, strict=True):
         array = as_float_array(values, name)
         _check_shape(array, valid.shape, name, "(N, T, A) of agent_valid")
         check_finite(array, name, where=valid)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from itertools import pairwise
 from pathlib import Path
 from typing import Any, Final
 
@@ -102,7 +103,7 @@ def speed_band_table(records: Sequence[PlannerRecord], root: str | Path | None =
             row["reason"] = planner_samples
         else:
             row["bands"] = []
-            for low, high in zip(edges, edges[1:]):
+            for low, high in pairwise(edges):
                 mask = (planner_samples.speed_mps >= low) & (planner_samples.speed_mps < high)
                 row["bands"].append({"low_mps": low, "high_mps": None if math.isinf(high) else high,
                                      "num_samples": int(mask.sum()),

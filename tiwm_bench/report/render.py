@@ -276,7 +276,7 @@ def summary_lines(table1_doc: dict[str, Any], reference: str = "constant-velocit
         ade, fde = row["metrics"]["ade_m"], row["metrics"]["fde_m"]
         spread = row["std_over"] == "seeds"
 
-        def cell(value: dict[str, Any] | None) -> str:
+        def cell(value: dict[str, Any] | None, spread: bool = spread) -> str:
             if value is None or value["mean"] is None:
                 return DASH
             return f"{value['mean']:.3f} ± {value['std']:.3f}" if spread and value["std"] is not None \

@@ -72,7 +72,8 @@ def table1(records: Sequence[PlannerRecord]) -> dict[str, Any]:
         rows.append({
             **row_head(group),
             "num_parameters": unique([d.get("num_parameters") for d in docs]),
-            "num_samples": unique([d.get("num_samples", m.get("num_samples")) for d, m in zip(docs, metrics)]),
+            "num_samples": unique([d.get("num_samples", m.get("num_samples"))
+                                   for d, m in zip(docs, metrics, strict=True)]),
             "num_modes": unique([m.get("num_modes") for m in metrics]),
             "sources": [str(r.path) for r in group],
             "metrics": {key: aggregate([mean_std(m.get(key)) for m in metrics]) for key in METRIC_KEYS_M},

@@ -41,7 +41,7 @@ def scenario_groups(scenario_ids: list[str], anchors_per_group: int) -> list[np.
     ids = np.asarray(scenario_ids)
     bounds = np.r_[0, np.flatnonzero(ids[1:] != ids[:-1]) + 1, len(ids)]
     return [np.arange(first, min(first + anchors_per_group, stop))
-            for start, stop in zip(bounds[:-1], bounds[1:])
+            for start, stop in zip(bounds[:-1], bounds[1:], strict=True)
             for first in range(int(start), int(stop), anchors_per_group)]
 
 

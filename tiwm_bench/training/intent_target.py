@@ -59,9 +59,9 @@ class IntentTarget:
         such as BatchNorm statistics copied). No-op for "online"."""
         if self._ema is None:
             return
-        for target, online in zip(self._ema.parameters(), model.parameters()):
+        for target, online in zip(self._ema.parameters(), model.parameters(), strict=True):
             target.lerp_(online, 1.0 - self.decay)
-        for buffer, online_buffer in zip(self._ema.buffers(), model.buffers()):
+        for buffer, online_buffer in zip(self._ema.buffers(), model.buffers(), strict=True):
             buffer.copy_(online_buffer)
 
     def state_dict(self) -> dict[str, Any] | None:

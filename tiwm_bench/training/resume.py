@@ -3,6 +3,7 @@ epoch, and loading a checkpoint back into the model, optimizer, scheduler and ge
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 from typing import Any
 
@@ -40,10 +41,8 @@ def clear_run(run_dir: Path) -> None:
         for path in checkpoints.iterdir():
             if CHECKPOINT_FILE.fullmatch(path.name) and path.is_file() and not path.is_symlink():
                 path.unlink()
-        try:
+        with contextlib.suppress(OSError):  # it holds files of someone else: they stay
             checkpoints.rmdir()
-        except OSError:
-            pass  # it holds files of someone else: they stay
 
 
 def start_run(run_dir: Path, identity: dict[str, Any], plan: str, owned: OwnedWrites,
@@ -86,7 +85,7 @@ def resume_from(path: Path, checkpoint: dict[str, Any], model: TIWM, optimizer: 
         if not isinstance(groups, list) or len(groups) != len(current_optimizer["param_groups"]) or not all(
                 isinstance(group, dict) for group in groups):
             raise ValueError("optimizer param_groups do not match the run's")
-        for group, current in zip(groups, current_optimizer["param_groups"]):
+        for group, current in zip(groups, current_optimizer["param_groups"], strict=True):
             _check_state_keys("optimizer param group", group, current)
         states = saved_optimizer["state"]
         if not isinstance(states, dict) or not all(

@@ -130,7 +130,7 @@ def render_sample_strip(scenario: Scenario, anchor: int, config: RasterConfig,
     _check_frames(scenario, np.concatenate([frames, [anchor + spec.future_span_frames]]))
     rasters = ScenarioRasterizer(scenario, config).frames(frames)
     fig, axes = plt.subplots(1, len(frames), figsize=(3.0 * len(frames) + 1.6, 3.4), dpi=120)
-    for ax, raster, f in zip(axes, rasters, frames):
+    for ax, raster, f in zip(axes, rasters, frames, strict=True):
         ax.imshow(colour_image(raster, config), interpolation="nearest")
         offset_s = (f - anchor) * scenario.meta.frame_interval_us / 1e6
         ax.set_title(("t" if f == anchor else f"t{offset_s:+.1f} s") + (" (target)" if f > anchor else ""), fontsize=9)

@@ -181,7 +181,7 @@ class AgentTracks:
         return len(self.frame_index)
 
     @classmethod
-    def empty(cls) -> "AgentTracks":
+    def empty(cls) -> AgentTracks:
         f64 = np.zeros(0, np.float64)
         obj = np.zeros(0, object)
         return cls(np.zeros(0, np.int32), obj, obj.copy(), *(f64.copy() for _ in range(7)))
@@ -321,7 +321,7 @@ class TrafficLights:
         return len(self.frame_index)
 
     @classmethod
-    def empty(cls) -> "TrafficLights":
+    def empty(cls) -> TrafficLights:
         return cls(np.zeros(0, np.int32), np.zeros(0, object), np.zeros(0, object))
 
     def validate(self, num_frames: int, where: str = "traffic_lights") -> None:

@@ -9,6 +9,7 @@ dropped on read. Map features come back in (layer, feature_id) order.
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
+from itertools import pairwise
 from typing import Any
 
 import numpy as np
@@ -81,7 +82,7 @@ def agents_table(scenarios: Sequence[Scenario]) -> pa.Table:
     columns: dict[str, Any] = {
         "scenario_id": _ids(scenarios, counts),
         "frame_index": _concat(frames, np.int32),
-        "timestamp_us": _concat([s.ego.timestamp_us[f] for s, f in zip(scenarios, frames)], np.int64),
+        "timestamp_us": _concat([s.ego.timestamp_us[f] for s, f in zip(scenarios, frames, strict=True)], np.int64),
         "track_token": _concat([s.agents.track_token for s in scenarios], object),
         "category": _concat([s.agents.category for s in scenarios], object),
     }
@@ -157,7 +158,7 @@ def scenarios_to_tables(scenarios: Iterable[Scenario], validate: bool = True) ->
     Scenarios are ordered by scenario_id; duplicate ids raise SchemaError.
     """
     ordered = sorted(scenarios, key=lambda s: s.meta.scenario_id)
-    for previous, current in zip(ordered, ordered[1:]):
+    for previous, current in pairwise(ordered):
         if previous.meta.scenario_id == current.meta.scenario_id:
             raise SchemaError(f"table scenarios: scenario_id {current.meta.scenario_id!r} appears twice")
     tables = {
@@ -184,7 +185,7 @@ def _slices(table: pa.Table, name: str) -> dict[str, slice]:
         return {}
     starts = np.flatnonzero(np.concatenate([[True], ids[1:] != ids[:-1]]))
     stops = np.append(starts[1:], len(ids))
-    slices = {str(ids[a]): slice(int(a), int(b)) for a, b in zip(starts, stops)}
+    slices = {str(ids[a]): slice(int(a), int(b)) for a, b in zip(starts, stops, strict=True)}
     if len(slices) != len(starts):
         raise SchemaError(f"table {name}: rows are not grouped by scenario_id")
     return slices

@@ -77,10 +77,9 @@ def _is_ours(directory: Path) -> bool:
 def _refuse_foreign(out: Path, directories: tuple[Path, ...]) -> None:
     """OutputDirError unless every export directory and document that exists in `out` is an export's."""
     for directory in directories:
-        if directory.exists() or directory.is_symlink():
-            if not _is_ours(directory):
-                raise OutputDirError(f"{directory}: not written by export-nuplan (no {EXPORT_MARKER}); --overwrite "
-                                     "replaces only an earlier export, so choose another --out")
+        if (directory.exists() or directory.is_symlink()) and not _is_ours(directory):
+            raise OutputDirError(f"{directory}: not written by export-nuplan (no {EXPORT_MARKER}); --overwrite "
+                                 "replaces only an earlier export, so choose another --out")
     document = out / EXPORT_FILE
     if document.exists() or document.is_symlink():
         try:

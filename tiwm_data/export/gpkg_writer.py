@@ -191,10 +191,10 @@ def _encode_layer(spec: LayerSpec, srs_id: int) -> _EncodedLayer:
     ]
     bounds = None
     if spec.geometries is None:
-        rows = list(zip(fids, *columns))
+        rows = list(zip(fids, *columns, strict=True))
     else:
         blobs, bounds = _encode_geometries(spec, fids, srs_id)
-        rows = list(zip(fids, blobs, *columns))
+        rows = list(zip(fids, blobs, *columns, strict=True))
     return _EncodedLayer(spec, rows, bounds)
 
 
@@ -204,7 +204,7 @@ def _fid_list(fids: Sequence[int] | np.ndarray, where: str) -> list[int]:
         as_ints = [int(v) for v in values]
     except (TypeError, ValueError):
         raise ValueError(f"{where}: fids must be integers") from None
-    if any(i != v or isinstance(v, bool) for i, v in zip(as_ints, values)) or any(i < 0 for i in as_ints):
+    if any(i != v or isinstance(v, bool) for i, v in zip(as_ints, values, strict=True)) or any(i < 0 for i in as_ints):
         raise ValueError(f"{where}: fids must be non-negative integers")
     if len(set(as_ints)) != len(as_ints):
         raise ValueError(f"{where}: fids must be distinct")
@@ -214,7 +214,7 @@ def _fid_list(fids: Sequence[int] | np.ndarray, where: str) -> list[int]:
 def _encode_column(values: Sequence[Any] | np.ndarray, sql_type: str, where: str, fids: list[int]) -> list[Any]:
     items = values.tolist() if isinstance(values, np.ndarray) else list(values)
     out: list[Any] = []
-    for fid, value in zip(fids, items):
+    for fid, value in zip(fids, items, strict=True):
         if isinstance(value, np.generic):
             value = value.item()
         if value is None:
@@ -237,7 +237,7 @@ def _encode_geometries(
     expected = _SHAPELY_TYPES.get(spec.geometry_type_name or "")
     allowed = (expected,) if expected else tuple(_SHAPELY_TYPES.values())  # GEOMETRY: any supported type
     geometries = list(spec.geometries or [])
-    for fid, geometry in zip(fids, geometries):
+    for fid, geometry in zip(fids, geometries, strict=True):
         if geometry is None:
             continue
         if not isinstance(geometry, BaseGeometry):

@@ -135,7 +135,8 @@ def route_roadblock_ids(features: Sequence[MapFeature], x_world_m: np.ndarray, y
     route: list[str] = []
     last: tuple[str, int] | None = None
     candidates: list[tuple[str, int]] = []
-    for x, y in zip(np.asarray(x_world_m, np.float64).tolist(), np.asarray(y_world_m, np.float64).tolist()):
+    xs, ys = np.asarray(x_world_m, np.float64).tolist(), np.asarray(y_world_m, np.float64).tolist()
+    for x, y in zip(xs, ys, strict=True):
         if last is not None and contains(last, x, y):
             continue
         if last is not None and not candidates:

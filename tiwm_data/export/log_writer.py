@@ -108,7 +108,8 @@ def write_scenario_log(path: str | Path, scenario: Scenario, *, epsg: int = 3261
         connection.executemany(
             "INSERT INTO traffic_light_status VALUES (?, ?, ?, ?)",
             [(_token(meta.scenario_id, "traffic_light", i), lidar_pc[int(f)], int(c), str(s))
-             for i, (f, c, s) in enumerate(zip(lights.frame_index, lights.lane_connector_id, lights.status))])
+             for i, (f, c, s) in enumerate(zip(lights.frame_index, lights.lane_connector_id, lights.status,
+                                               strict=True))])
         connection.execute("COMMIT")
     return path
 
@@ -142,7 +143,7 @@ def _insert_log(connection: sqlite3.Connection, scenario: Scenario, log_token: b
     connection.executemany(
         "INSERT INTO scene VALUES (?, ?, ?, ?, ?)",
         [(token, log_token, f"scene-{k:04d}", ego_pose[b], route)
-         for k, (token, (_, b)) in enumerate(zip(scenes, scene_bounds))])
+         for k, (token, (_, b)) in enumerate(zip(scenes, scene_bounds, strict=True))])
     others = [t for t in meta.tags if t != meta.scenario_type]
     tags = [(anchor, meta.scenario_type)] + [(n - 1, t) for t in others]
     connection.executemany("INSERT INTO scenario_tag VALUES (?, ?, ?, NULL)",

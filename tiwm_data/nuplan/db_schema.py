@@ -135,7 +135,8 @@ def check_values(connection: sqlite3.Connection, where: str, tables: tuple[str, 
         allowed = [_STORAGE_CLASSES[_DECLARED[(table, c)]] + (("null",) if (table, c) in NULLABLE_COLUMNS else ())
                    for c in columns]
         infinite = [f'"{c}" IN (9e999, -9e999)' if _DECLARED[(table, c)] == "FLOAT" else "0" for c in columns]
-        wrong = [f'typeof("{c}") NOT IN ({", ".join(repr(k) for k in kinds)})' for c, kinds in zip(columns, allowed)]
+        wrong = [f'typeof("{c}") NOT IN ({", ".join(repr(k) for k in kinds)})'
+                 for c, kinds in zip(columns, allowed, strict=True)]
         has_token = any(info[1] == "token" for info in connection.execute(f'PRAGMA table_info("{table}")'))
         token = """CASE typeof("token") WHEN 'blob' THEN lower(hex("token")) END""" if has_token else "NULL"
         row = connection.execute(
@@ -145,7 +146,7 @@ def check_values(connection: sqlite3.Connection, where: str, tables: tuple[str, 
             continue
         at = f"in the row with token {row[1]}" if row[1] is not None else f"in rowid {row[0]}"
         kinds, infinities = row[2:2 + len(columns)], row[2 + len(columns):]
-        for column, kind, ok, is_infinite in zip(columns, kinds, allowed, infinities):
+        for column, kind, ok, is_infinite in zip(columns, kinds, allowed, infinities, strict=True):
             field = f"{where}: table {table!r} column {column!r}"
             if kind not in ok:
                 raise SourceError(f"{field} is NULL {at}" if kind == "null" else

@@ -206,7 +206,7 @@ class GeoPackage:
         """A key/value table (nuPlan's `meta`) as a dict; the first row of a repeated key wins, as in nuPlan."""
         table = self.read_layer(layer, columns=["key", "value"])
         meta: dict[str, str] = {}
-        for fid, key, value in zip(table.fids.tolist(), table.columns["key"], table.columns["value"]):
+        for fid, key, value in zip(table.fids.tolist(), table.columns["key"], table.columns["value"], strict=True):
             if key is None or value is None:
                 raise SourceError(f"{self.path}: layer {layer!r} fid {fid}: key and value must not be NULL")
             meta.setdefault(str(key), str(value))
@@ -245,7 +245,8 @@ class GeoPackage:
             if not isinstance(table_name, str):
                 raise SourceError(f"{where} column 'table_name': not a text")
             corners = [_typed(value, (int, float), f"{where} column {name!r}")
-                       for name, value in zip(("min_x", "min_y", "max_x", "max_y"), (min_x, min_y, max_x, max_y))]
+                       for name, value in zip(("min_x", "min_y", "max_x", "max_y"), (min_x, min_y, max_x, max_y),
+                                              strict=True)]
             bounds: tuple[float, float, float, float] | None = None
             if None not in corners:
                 left, bottom, right, top = (float(c) for c in corners)
@@ -334,13 +335,13 @@ def _parse_geometries(blobs: list[Any], fids: np.ndarray, where: str) -> list[Ba
     try:
         parsed = shapely.from_wkb(wkbs)  # one vectorised GEOS call for the whole layer
     except (shapely.errors.ShapelyError, ValueError):
-        for i, wkb in zip(indices, wkbs):  # find the culprit, to name its fid
+        for i, wkb in zip(indices, wkbs, strict=True):  # find the culprit, to name its fid
             try:
                 shapely.from_wkb(wkb)
             except (shapely.errors.ShapelyError, ValueError) as exc:
                 raise SourceError(f"{where} fid {fids[i]}: corrupt WKB geometry ({exc})") from None
         raise SourceError(f"{where}: corrupt WKB geometries") from None
-    for i, geometry in zip(indices, parsed):
+    for i, geometry in zip(indices, parsed, strict=True):
         geometries[i] = geometry
     return geometries
 

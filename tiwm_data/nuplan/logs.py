@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import sqlite3
 from dataclasses import dataclass
+from itertools import pairwise
 from pathlib import Path
 from typing import Final
 
@@ -160,7 +161,7 @@ def _merged_lidar_frames(connection: sqlite3.Connection, path: Path, columns: st
             ORDER BY lp.timestamp""", (LIDAR_CHANNEL,)).fetchall()
     if not frames:
         raise SourceError(f"{path}: no lidar_pc of the {LIDAR_CHANNEL} sensor")
-    for previous, frame in zip(frames, frames[1:]):
+    for previous, frame in pairwise(frames):
         if frame[1] <= previous[1]:  # frames are cut into windows by time
             raise SourceError(f"{path}: table 'lidar_pc' column 'timestamp': {frame[1]} is repeated in the row "
                               f"with token {bytes(frame[0]).hex()}")

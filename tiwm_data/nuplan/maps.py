@@ -205,7 +205,8 @@ class MapIndex:
         geometries = tuple(g for g, _ in built)
         tree = shapely.STRtree(np.array(geometries, dtype=object))
         return cls(path, epsg, tuple(f for _, f in built), geometries, tree,
-                   {str(int(fid)): geometry for fid, geometry in zip(roadblocks.fids, roadblocks.geometries)})
+                   {str(int(fid)): geometry
+                    for fid, geometry in zip(roadblocks.fids, roadblocks.geometries, strict=True)})
 
     @functools.cached_property
     def bounds_world_m(self) -> tuple[float, float, float, float]:
@@ -252,7 +253,7 @@ class _Builder:
         if name not in table.columns:
             return [None] * len(table)
         out = []
-        for fid, value in zip(table.fids.tolist(), list(table.columns[name])):
+        for fid, value in zip(table.fids.tolist(), list(table.columns[name]), strict=True):
             if isinstance(value, np.generic):
                 value = value.item()
             try:
@@ -291,13 +292,13 @@ class _Builder:
 
     def build(self) -> list[tuple[BaseGeometry, MapFeature]]:
         out: list[tuple[BaseGeometry, MapFeature]] = []
-        L = "lanes_polygons"
-        group, index, speed = (self.column(L, "lane_group_fid", _text_id), self.column(L, "lane_index", int),
-                               self.column(L, "speed_limit_mps", float))
-        for i, fid, geom in self.rows(L):
+        lanes = "lanes_polygons"
+        group, index, speed = (self.column(lanes, "lane_group_fid", _text_id), self.column(lanes, "lane_index", int),
+                               self.column(lanes, "speed_limit_mps", float))
+        for i, fid, geom in self.rows(lanes):
             out.append((geom, MapFeature(str(fid), "LANE", self.coords(geom), roadblock_id=group[i],
                                          lane_index=index[i], speed_limit_mps=speed[i])))
-        C = "lane_connectors"
+        connectors = "lane_connectors"
         polygons: dict[int, BaseGeometry] = {}
         gen_fids = self.column(GEN_CONNECTOR_POLYGONS, "lane_connector_fid", int)
         for i, fid, geom in self.rows(GEN_CONNECTOR_POLYGONS):
@@ -305,42 +306,45 @@ class _Builder:
                 raise SourceError(
                     f"{self.path}: layer {GEN_CONNECTOR_POLYGONS!r} fid {fid}: lane_connector_fid is NULL")
             polygons.setdefault(gen_fids[i], geom)
-        entry, exit_ = self.column(C, "entry_lane_fid", _text_id), self.column(C, "exit_lane_fid", _text_id)
-        cgroup = self.column(C, "lane_group_connector_fid", _text_id)
-        inter = self.column(C, "intersection_fid", _text_id)
-        cspeed = self.column(C, "speed_limit_mps", float)
-        tl_lines = self.column(C, "traffic_light_stop_line_fids", str)
-        turn = self.choice(C, "tiwm_turn_type", TURN_TYPES)
-        has_tl = (self.column(C, "tiwm_has_traffic_light", lambda v: bool(int(v)))
-                  if "tiwm_has_traffic_light" in self.layers[C].columns else [bool(t) for t in tl_lines])
-        for i, fid in enumerate(self.layers[C].fids.tolist()):
+        entry = self.column(connectors, "entry_lane_fid", _text_id)
+        exit_ = self.column(connectors, "exit_lane_fid", _text_id)
+        cgroup = self.column(connectors, "lane_group_connector_fid", _text_id)
+        inter = self.column(connectors, "intersection_fid", _text_id)
+        cspeed = self.column(connectors, "speed_limit_mps", float)
+        tl_lines = self.column(connectors, "traffic_light_stop_line_fids", str)
+        turn = self.choice(connectors, "tiwm_turn_type", TURN_TYPES)
+        has_tl = (self.column(connectors, "tiwm_has_traffic_light", lambda v: bool(int(v)))
+                  if "tiwm_has_traffic_light" in self.layers[connectors].columns else [bool(t) for t in tl_lines])
+        for i, fid in enumerate(self.layers[connectors].fids.tolist()):
             polygon = polygons.get(fid)
             if polygon is None:
-                raise SourceError(f"{self.path}: layer {C!r} fid {fid}: no {GEN_CONNECTOR_POLYGONS!r} row with "
-                                  f"lane_connector_fid {fid}")
+                raise SourceError(f"{self.path}: layer {connectors!r} fid {fid}: no {GEN_CONNECTOR_POLYGONS!r} "
+                                  f"row with lane_connector_fid {fid}")
             out.append((polygon, MapFeature(str(fid), "LANE_CONNECTOR", self.coords(polygon), roadblock_id=cgroup[i],
                                             entry_lane_id=entry[i], exit_lane_id=exit_[i], intersection_id=inter[i],
                                             turn_type=turn[i], speed_limit_mps=cspeed[i], has_traffic_light=has_tl[i])))
-        B = "baseline_paths"
-        on_lane, on_conn = self.column(B, "lane_fid", _text_id), self.column(B, "lane_connector_fid", _text_id)
-        for i, fid, geom in self.rows(B):
+        baselines = "baseline_paths"
+        on_lane = self.column(baselines, "lane_fid", _text_id)
+        on_conn = self.column(baselines, "lane_connector_fid", _text_id)
+        for i, fid, geom in self.rows(baselines):
             if on_lane[i] is not None and on_conn[i] is not None:
-                raise SourceError(f"{self.path}: layer {B!r} fid {fid}: both lane_fid and lane_connector_fid are set")
+                raise SourceError(f"{self.path}: layer {baselines!r} fid {fid}: both lane_fid and "
+                                  "lane_connector_fid are set")
             out.append((geom, MapFeature(str(fid), "BASELINE_PATH", self.coords(geom), lane_id=on_lane[i],
                                          lane_connector_id=on_conn[i])))
-        X = "intersections"
-        kind = self.choice(X, "tiwm_intersection_type", INTERSECTION_TYPES)
-        x_tl = self.column(X, "tiwm_has_traffic_light", lambda v: bool(int(v)))
-        for i, fid, geom in self.rows(X):
+        intersections = "intersections"
+        kind = self.choice(intersections, "tiwm_intersection_type", INTERSECTION_TYPES)
+        x_tl = self.column(intersections, "tiwm_has_traffic_light", lambda v: bool(int(v)))
+        for i, fid, geom in self.rows(intersections):
             out.append((geom, MapFeature(str(fid), "INTERSECTION", self.coords(geom), intersection_type=kind[i],
                                          has_traffic_light=x_tl[i])))
-        S = "stop_polygons"
-        stype = self.column(S, "stop_polygon_type_fid", lambda v: STOP_LINE_TYPES[_index(v, len(STOP_LINE_TYPES))])
-        slane = self.column(S, "tiwm_lane_fid", _text_id)
-        for i, fid, geom in self.rows(S):
+        stops = "stop_polygons"
+        stype = self.column(stops, "stop_polygon_type_fid", lambda v: STOP_LINE_TYPES[_index(v, len(STOP_LINE_TYPES))])
+        slane = self.column(stops, "tiwm_lane_fid", _text_id)
+        for i, fid, geom in self.rows(stops):
             out.append((geom, MapFeature(str(fid), "STOP_LINE", self.coords(geom), lane_id=slane[i],
                                          stop_line_type=stype[i])))
-        for i, fid, geom in self.rows("crosswalks"):
+        for _, fid, geom in self.rows("crosswalks"):
             out.append((geom, MapFeature(str(fid), "CROSSWALK", self.coords(geom))))
         for _, feature in out:
             try:

@@ -87,7 +87,7 @@ def cache_part(dataset_root: str, config: RasterConfig, part_index: int, spec: S
         wanted = cached_frames(scenario.meta.num_frames, spec)
         rasters = ScenarioRasterizer(scenario, config).frames(wanted)
         frame_shape, frame_dtype = tuple(rasters.shape[1:]), str(rasters.dtype)
-        for frame, raster in zip(wanted, rasters):
+        for frame, raster in zip(wanted, rasters, strict=True):
             ids.append(scenario.meta.scenario_id)
             frames.append(int(frame))
             blobs.append(encode_frame(raster, encoding))

@@ -196,7 +196,7 @@ class RasterCache:
 
     def size_problem(self) -> str | None:
         """The first part that is missing or of another size than recorded (None: all are there)."""
-        for record, file in zip(self.part_records(), self.part_files()):
+        for record, file in zip(self.part_records(), self.part_files(), strict=True):
             problem = size_problem(file, record, CACHE_MANIFEST)  # no hash: validate and loading do that
             if problem is not None:
                 return problem
@@ -213,7 +213,7 @@ class RasterCache:
 
     def verify(self) -> None:
         """Check the sha256 of every part not yet checked by this process (DatasetError naming the file)."""
-        for record, file in zip(self.part_records(), self.part_files()):
+        for record, file in zip(self.part_records(), self.part_files(), strict=True):
             verify_file(file, record, CACHE_MANIFEST, repair=REPAIR)
 
     def load(self) -> tuple[dict[tuple[str, int], int], list[bytes]]:
@@ -223,14 +223,14 @@ class RasterCache:
         for part_index in range(len(self.manifest["parts"])):
             table = self.read_part(part_index)
             for sid, frame, blob in zip(table["scenario_id"].to_pylist(), table["frame_index"].to_pylist(),
-                                        table["raster_zstd"].to_pylist()):
+                                        table["raster_zstd"].to_pylist(), strict=True):
                 index[(sid, frame)] = len(blobs)
                 blobs.append(blob)
         return index, blobs
 
     def part_of_blob(self, position: int) -> Path:
         """The part file that holds blob `position` of `load()` (for error messages)."""
-        for record, file in zip(self.part_records(), self.part_files()):
+        for record, file in zip(self.part_records(), self.part_files(), strict=True):
             if position < record.num_rows:
                 return file
             position -= record.num_rows

@@ -108,7 +108,7 @@ class RasterSampleDataset(TorchDataset):
         x, y, h = (ego[c].to_numpy() for c in ("x_world_m", "y_world_m", "heading_world_rad"))
         starts = np.concatenate([[0], np.cumsum(scen["num_frames"])])
         ids, parts, anchors, history, targets = [], [], [], [], []
-        for i, (sid, n, s) in enumerate(zip(scen["scenario_id"], scen["num_frames"], scen["split"])):
+        for i, (sid, n, s) in enumerate(zip(scen["scenario_id"], scen["num_frames"], scen["split"], strict=True)):
             if split != "all" and s != split:
                 continue
             a = sample_anchor_frames(int(n), self.spec)

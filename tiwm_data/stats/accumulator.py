@@ -178,7 +178,7 @@ class StatisticsAccumulator:
         self.off_drivable.update(off)
         self.scenarios_with_off_drivable += int(off["ego_off"] + off["agents_off"] > 0)
 
-    def merge(self, other: "StatisticsAccumulator") -> None:
+    def merge(self, other: StatisticsAccumulator) -> None:
         """Add another accumulator's scenarios (e.g. from a worker process) into this one."""
         if (other.spec, other.vehicle, other.bounds, other.filters) != (
             self.spec, self.vehicle, self.bounds, self.filters

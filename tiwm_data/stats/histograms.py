@@ -65,7 +65,7 @@ class StreamingHistogram:
         self.minimum = min(self.minimum, float(values[0]))
         self.maximum = max(self.maximum, float(values[-1]))
 
-    def merge(self, other: "StreamingHistogram") -> None:
+    def merge(self, other: StreamingHistogram) -> None:
         if (other.low, other.high, other.bin_width) != (self.low, self.high, self.bin_width):
             raise ValueError("StreamingHistogram.merge: histograms have different bins")
         self.counts += other.counts
@@ -107,7 +107,7 @@ class StreamingHistogram:
     def coarse_counts(self, edges: Sequence[float]) -> list[int]:
         """Counts in [edges[k], edges[k+1]) and a last open bin [edges[-1], inf); edges on bin edges."""
         positions = [int(round((e - self.low) / self.bin_width)) for e in edges]
-        out = [int(self.counts[a:b].sum()) for a, b in zip(positions[:-1], positions[1:])]
+        out = [int(self.counts[a:b].sum()) for a, b in zip(positions[:-1], positions[1:], strict=True)]
         out.append(int(self.counts[positions[-1]:].sum()) + self.overflow)
         return out
 
@@ -127,7 +127,7 @@ class IntegerCounter:
             self.counts = np.concatenate([self.counts, np.zeros(new.size - self.counts.size, np.int64)])
         self.counts[: new.size] += new
 
-    def merge(self, other: "IntegerCounter") -> None:
+    def merge(self, other: IntegerCounter) -> None:
         self.add(np.repeat(np.arange(other.counts.size), other.counts))
 
     @property

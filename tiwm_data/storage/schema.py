@@ -209,7 +209,7 @@ def validate_arrow_schema(table: str, schema: pa.Schema, where: str) -> None:
         if not detail:
             detail.append(f"columns out of order: {list(names)}")
         raise SchemaError(f"{where}: table {table}: {'; '.join(detail)}")
-    for spec, field in zip(expected.columns, schema):
+    for spec, field in zip(expected.columns, schema, strict=True):
         if not field.type.equals(spec.arrow_type):
             raise SchemaError(
                 f"{where}: table {table}: column {spec.name} has type {field.type}, expected {spec.type}"

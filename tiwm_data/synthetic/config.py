@@ -141,7 +141,7 @@ class SyntheticConfig:
         return {"source": "synthetic", **asdict(self)}
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "SyntheticConfig":
+    def from_dict(cls, data: dict[str, Any]) -> SyntheticConfig:
         data = dict(data)
         if data.pop("source", "synthetic") != "synthetic":
             raise ConfigError("source: not a synthetic config")

@@ -73,7 +73,7 @@ class JunctionControl:
     def signal_states(self, times_s: np.ndarray) -> dict[int, np.ndarray]:
         """Status of every signalised connector at each of `times_s`, connector -> (T,)."""
         out: dict[int, np.ndarray] = {}
-        for j, prog in self.programs.items():
+        for _j, prog in self.programs.items():
             tau = (times_s + prog.offset_s) % prog.cycle_s
             rows = np.searchsorted(prog.starts_s, tau, side="right") - 1
             for col, c in enumerate(prog.connectors):
@@ -99,12 +99,13 @@ class JunctionControl:
         is close and may enter. Where it may not: the gap IDM should stop in and the obstacle kind."""
         veh = vehicles
         commit = v * v / (2 * 2.0) + 6.0
-        if lane.control in ("all_way_stop", "stop") and not veh.stopped_ok[k]:
-            if dist_to_stop < 3.0 and v < 0.2:
-                veh.stop_time[k] += DT_S * DECISION_EVERY
-                if veh.stop_time[k] >= 1.0 + (veh.vid[k] % 7) * 0.25:
-                    veh.stopped_ok[k] = True
-                    self.stop_arrival[k] = time_s
+        stopped_at_sign = lane.control in ("all_way_stop", "stop") and not veh.stopped_ok[k] \
+            and dist_to_stop < 3.0 and v < 0.2
+        if stopped_at_sign:
+            veh.stop_time[k] += DT_S * DECISION_EVERY
+            if veh.stop_time[k] >= 1.0 + (veh.vid[k] % 7) * 0.25:
+                veh.stopped_ok[k] = True
+                self.stop_arrival[k] = time_s
         if conn >= 0 and dist_to_stop < commit:
             ok, kind = self._may_enter(veh, k, lane, conn, dist_to_stop, time_s)
             if ok:
@@ -121,11 +122,10 @@ class JunctionControl:
                 return False
         # do not enter unless the exit lane has room for the whole vehicle
         rear_most = self._rear_min.get(seg.to_lane)
-        if rear_most is not None:
-            if rear_most < vehicles.L[k] + 2.0:
-                queued = sum(1 for j in self.claims.get(conn, ()) if j != k)
-                if queued or rear_most < vehicles.L[k] + 1.0:
-                    return False
+        if rear_most is not None and rear_most < vehicles.L[k] + 2.0:
+            queued = sum(1 for j in self.claims.get(conn, ()) if j != k)
+            if queued or rear_most < vehicles.L[k] + 1.0:
+                return False
         return True
 
     def _may_enter(self, vehicles: Vehicles, k: int, lane: Segment, conn: int, dist_to_stop: float,

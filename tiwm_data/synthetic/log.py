@@ -140,7 +140,7 @@ class _Table:
     is_ego: np.ndarray
 
     @classmethod
-    def from_recording(cls, rec: Recording, network: Network) -> "_Table":
+    def from_recording(cls, rec: Recording, network: Network) -> _Table:
         frames = rec.frames
         step = np.concatenate([np.full(len(f.vid), i, np.int64) for i, f in enumerate(frames)])
         cols = {f.name: np.concatenate([getattr(frame, f.name) for frame in frames])
@@ -346,7 +346,7 @@ def _agents(table: _Table, rec: Recording, network: Network, ego_vid: int, f0: i
         arr = np.array([[p.x_m, p.y_m, p.heading_rad, p.length_m, p.width_m] for p in cars])
         parts.append((frames, idx + (1 << 29), np.zeros(len(idx), int), arr[idx, 0], arr[idx, 1], arr[idx, 2],
                       arr[idx, 3], arr[idx, 4], np.zeros(len(idx))))
-    frame, oid, cat, x, y, h, length, width, speed = (np.concatenate(col) for col in zip(*parts))
+    frame, oid, cat, x, y, h, length, width, speed = (np.concatenate(col) for col in zip(*parts, strict=True))
     near = np.hypot(x - ex[frame], y - ey[frame]) <= AGENT_RADIUS_M
     frame, oid, cat, x, y, h, length, width, speed = (
         col[near] for col in (frame, oid, cat, x, y, h, length, width, speed))

@@ -15,6 +15,7 @@ Right-hand traffic; lane index 0 is the leftmost lane of a roadblock.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import pairwise
 
 import numpy as np
 import shapely
@@ -43,7 +44,7 @@ MIN_CONNECTOR_RADIUS_M = 4.0
 CONFLICT_HALF_WIDTH_M = 1.5
 
 
-class NetworkRejected(Exception):
+class NetworkRejectedError(Exception):
     """A random draw produced invalid geometry; the generator draws again."""
 
 
@@ -79,7 +80,7 @@ def build_network(rng: np.random.Generator, max_attempts: int = 50) -> Network:
     for _ in range(max_attempts):
         try:
             return _build_once(rng)
-        except NetworkRejected:
+        except NetworkRejectedError:
             continue
     raise RuntimeError("synthetic network: no valid city in 50 draws; the generator parameters are inconsistent")
 
@@ -133,7 +134,7 @@ def _grid(rng: np.random.Generator) -> tuple[np.ndarray, list[tuple[int, int]], 
                     arms.append((n, h))
                     degree[n] += 1
             if degree[n] < 3:
-                raise NetworkRejected("node with fewer than 3 arms")
+                raise NetworkRejectedError("node with fewer than 3 arms")
     return nodes, edges, arms
 
 
@@ -167,10 +168,7 @@ def _roads(rng: np.random.Generator, nodes: np.ndarray, edges: list[tuple[int, i
 
 def _arm_heading(road: _Road, node: int) -> float:
     """Outward heading of a road at one of its end nodes."""
-    if road.a == node:
-        d = road.ref[3] - road.ref[0]
-    else:
-        d = road.ref[-4] - road.ref[-1]
+    d = road.ref[3] - road.ref[0] if road.a == node else road.ref[-4] - road.ref[-1]
     return float(np.arctan2(d[1], d[0]))
 
 
@@ -187,7 +185,7 @@ def _setbacks(rng: np.random.Generator, roads: list[_Road], num_nodes: int) -> d
             for nb in (order[idx - 1], order[(idx + 1) % len(order)]):
                 alpha = abs(float(wrap_angle_rad(heads[nb] - heads[k])))
                 if alpha < np.deg2rad(50):
-                    raise NetworkRejected("arms too close together")
+                    raise NetworkRejectedError("arms too close together")
                 if alpha > np.deg2rad(140):
                     continue
                 wk, wn = roads[k].half_width_m, roads[nb].half_width_m
@@ -213,10 +211,10 @@ def _build_once(rng: np.random.Generator) -> Network:
         start = setback[(road.a, k)]
         end = total - (setback[(road.b, k)] if road.b >= 0 else 0.0)
         if end - start < 30.0:
-            raise NetworkRejected("road too short between junctions")
+            raise NetworkRejectedError("road too short between junctions")
         ref = resample(slice_by_arc(road.ref, start, end), LANE_SPACING_M)
         trimmed_refs.append(ref)
-        for direction, (src, dst, line) in enumerate(((road.a, road.b, ref), (road.b, road.a, ref[::-1]))):
+        for _direction, (src, dst, line) in enumerate(((road.a, road.b, ref), (road.b, road.a, ref[::-1]))):
             rb = Roadblock(len(roadblocks), ids("ROADBLOCK"), [], from_junction=src, to_junction=dst)
             roadblocks.append(rb)
             for lane_index in range(road.lanes_per_direction):
@@ -226,13 +224,13 @@ def _build_once(rng: np.random.Generator) -> Network:
                 centre = offset(line, -(lane_index + 0.5) * w)
                 poly = Polygon(np.vstack([left_b, right_b[::-1]]))
                 if not poly.is_valid:
-                    raise NetworkRejected("self-intersecting lane")
+                    raise NetworkRejectedError("self-intersecting lane")
                 seg = Segment(len(segments), ids("LANE"), "lane", centre, w, road.speed_limit_mps, poly,
                               roadblock=rb.index, lane_index=lane_index, junction=dst,
                               is_entry=src < 0, left_boundary=left_b, right_boundary=right_b)
                 segments.append(seg)
                 rb.lanes.append(seg.index)
-            for left, right in zip(rb.lanes, rb.lanes[1:]):
+            for left, right in pairwise(rb.lanes):
                 segments[left].right, segments[right].left = right, left
             if dst >= 0:
                 arriving[dst].append((rb.index, k))
@@ -268,7 +266,7 @@ def _classify_turns(in_heading: float, exits: list[tuple[int, float]]) -> dict[i
         d = deltas[rb]
         turns[rb] = "STRAIGHT" if abs(d) < np.deg2rad(35) else ("LEFT" if d > 0 else "RIGHT")
     if len(ordered) == 3:  # four-way: right, straight, left by order, whatever the jitter
-        turns = dict(zip(ordered, ("RIGHT", "STRAIGHT", "LEFT")))
+        turns = dict(zip(ordered, ("RIGHT", "STRAIGHT", "LEFT"), strict=True))
     return turns
 
 
@@ -366,7 +364,7 @@ def _connector(ids: _Ids, index: int, a: Segment, b: Segment, turn: str) -> Segm
                   LineString(xy).buffer(width / 2.0, cap_style="flat"), turn_type=turn,
                   from_lane=a.index, to_lane=b.index, successors=[b.index])
     if np.max(np.abs(seg.curvature_1pm)) > 1.0 / MIN_CONNECTOR_RADIUS_M or not seg.polygon.is_valid:
-        raise NetworkRejected("connector too tight")
+        raise NetworkRejectedError("connector too tight")
     return seg
 
 
@@ -422,7 +420,7 @@ def _crosswalks_and_stop_lines(rng: np.random.Generator, ids: _Ids, junction: Ju
 def _midblock_crosswalks(rng: np.random.Generator, ids: _Ids, roads: list[_Road], refs: list[np.ndarray],
                          roadblocks: list[Roadblock], segments: list[Segment], crosswalks: list[Crosswalk],
                          stop_lines: list[StopLine]) -> None:
-    for k, (road, ref) in enumerate(zip(roads, refs)):
+    for _k, (road, ref) in enumerate(zip(roads, refs, strict=True)):
         total = arc_lengths(ref)[-1]
         if road.b < 0 or total < 80.0 or rng.random() > 0.3:
             continue
@@ -457,17 +455,17 @@ def _check_lanes_disjoint(network: Network) -> None:
     lanes = network.lanes
     polys = [lane.polygon.buffer(-0.05) for lane in lanes]
     tree = shapely.STRtree(polys)
-    for i, j in zip(*tree.query(polys, predicate="intersects")):
+    for i, j in zip(*tree.query(polys, predicate="intersects"), strict=True):
         if i < j:
             a, b = lanes[i], lanes[j]
             if network.roadblocks[a.roadblock].index != network.roadblocks[b.roadblock].index:
-                raise NetworkRejected("lanes of different roadblocks overlap")
+                raise NetworkRejectedError("lanes of different roadblocks overlap")
     junction_polys = [j.polygon for j in network.junctions]
     for i, p in enumerate(junction_polys):
         assert p is not None  # set by _junction
         for q in junction_polys[i + 1:]:
             if p.intersects(q):
-                raise NetworkRejected("junction boxes overlap")
+                raise NetworkRejectedError("junction boxes overlap")
 
 
 def _parked_cars(rng: np.random.Generator, roads: list[_Road], refs: list[np.ndarray],
@@ -476,7 +474,7 @@ def _parked_cars(rng: np.random.Generator, roads: list[_Road], refs: list[np.nda
     drivable = shapely.union_all([s.polygon for s in network.segments] + [j.polygon for j in network.junctions])
     walkways = shapely.union_all([c.polygon.buffer(4.0) for c in network.crosswalks]) if network.crosswalks else None
     cars: list[ParkedCar] = []
-    for road, ref in zip(roads, refs):
+    for road, ref in zip(roads, refs, strict=True):
         if road.b < 0:
             continue
         total = arc_lengths(ref)[-1]

@@ -25,7 +25,7 @@ class RoadTables:
         self._seg_offset = np.concatenate([[0.0], np.cumsum(self.seg_len + 10.0)])[:-1]
         self._pts_start = np.concatenate([[0], np.cumsum([len(s.xy) for s in segs])])[:-1]
         self._pts_count = np.array([len(s.xy) for s in segs])
-        self._gs = np.concatenate([s.s_m + off for s, off in zip(segs, self._seg_offset)])
+        self._gs = np.concatenate([s.s_m + off for s, off in zip(segs, self._seg_offset, strict=True)])
         self._px = np.concatenate([s.xy[:, 0] for s in segs])
         self._py = np.concatenate([s.xy[:, 1] for s in segs])
         self._ph = np.concatenate([s.heading_rad for s in segs])

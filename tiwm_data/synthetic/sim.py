@@ -169,10 +169,11 @@ class Simulation:
             veh.lead[k], veh.gap[k], veh.obstacle[k] = lead, gap, obstacle
             veh.a_cap[k] = curve_limit(veh, roads, k, path, v)
             # brake events: sudden hesitation of background vehicles on lanes
-            if not veh.ego[k] and seg.kind == "lane" and v > 3.0 and veh.brake_until[k] < time_s:
-                if self.rng.random() < self.behaviour.brake_event_rate_per_s * DT_S * DECISION_EVERY:
-                    veh.brake_until[k] = time_s + float(self.rng.uniform(2.0, 5.0))
-                    veh.brake_target[k] = float(self.rng.uniform(0.0, 0.4)) * v
+            may_brake = not veh.ego[k] and seg.kind == "lane" and v > 3.0 and veh.brake_until[k] < time_s
+            # the draw happens only for a vehicle that may brake: the generator's order depends on it
+            if may_brake and self.rng.random() < self.behaviour.brake_event_rate_per_s * DT_S * DECISION_EVERY:
+                veh.brake_until[k] = time_s + float(self.rng.uniform(2.0, 5.0))
+                veh.brake_target[k] = float(self.rng.uniform(0.0, 0.4)) * v
             if veh.brake_until[k] >= time_s:
                 veh.a_cap[k] = min(veh.a_cap[k], -2.5 if v > veh.brake_target[k] else 0.0)
             started = (k + tick) % 10 == 0 and consider_lane_change(

@@ -20,7 +20,7 @@ class SyntheticSource:
         self.config = config
 
     @classmethod
-    def from_config_dict(cls, data: dict[str, Any]) -> "SyntheticSource":
+    def from_config_dict(cls, data: dict[str, Any]) -> SyntheticSource:
         return cls(SyntheticConfig.from_dict(data))
 
     def config_dict(self) -> dict[str, Any]:
