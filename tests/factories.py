@@ -1,27 +1,42 @@
-"""Tiny hand-made scenarios and a picklable fake source for the dataset tests.
+"""The helpers the tests share: hand-made scenarios and ego tracks, a picklable fake source, nuPlan trees,
+file-tree snapshots, command-line runners and the fuzz tests' settings.
 
 `make_scenario` builds a scenario that passes `Scenario.validate()`: the ego drives straight east at
 a constant 10 m/s, a lead vehicle follows the same lane, a pedestrian appears half-way through
-(absent = no row before), and the map has one feature of every layer.
+(absent = no row before), and the map has one feature of every layer. `ego_track`, `straight_ego` and
+`circle_ego` build ego tracks in closed form.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import shutil
 import sqlite3
+import subprocess
+import sys
+import textwrap
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from tiwm_data.core.constants import FRAME_INTERVAL_US, MAP_LAYERS
+from tiwm_data.core.geometry import wrap_angle_rad
 from tiwm_data.dataset.scenario import AgentTracks, EgoTrack, MapFeature, Scenario, ScenarioMeta, TrafficLights
+from tiwm_data.storage.locking import LOCK_FILE
 from tiwm_data.synthetic.config import SyntheticConfig
 from tiwm_data.synthetic.log import city_frame_rotation_rad
+
+if TYPE_CHECKING:
+    from hypothesis import settings
+
+#: Seconds between two frames (20 Hz).
+DT_S = FRAME_INTERVAL_US / 1e6
 
 
 def make_scenario(
@@ -289,10 +304,24 @@ def write_nuplan_root(root: Path, scenario: Scenario, split_dir: str = "mini") -
     return db, gpkg
 
 
-def tree_snapshot(root: Path) -> dict[str, bytes | None]:
-    """Every path under `root` (relative, sorted) with a file's bytes (None for a directory): to assert that
-    a command changed nothing, or wrote nothing outside its output."""
-    return {str(p.relative_to(root)): (None if p.is_dir() else p.read_bytes()) for p in sorted(root.rglob("*"))}
+def tree_snapshot(root: Path, *, files_only: bool = False, lock_file: bool = True) -> dict[str, Any]:
+    """Every path under `root` (relative, sorted; links not followed): a file's bytes, ("link", target) for a
+    symbolic link, None for a directory. To assert that a command changed nothing, wrote nothing outside its
+    output, or wrote the same files as another run. `files_only`: without the directories; `lock_file=False`:
+    without the lock files (`LOCK_FILE`: they record who ran last)."""
+    def content(p: Path) -> Any:
+        if p.is_symlink():
+            return ("link", os.readlink(p))
+        return None if p.is_dir() else p.read_bytes()
+
+    return {str(p.relative_to(root)): content(p) for p in sorted(root.rglob("*"))
+            if (lock_file or p.name != LOCK_FILE) and not (files_only and p.is_dir() and not p.is_symlink())}
+
+
+def written_files(root: Path) -> dict[str, Any]:
+    """The files under `root` and their bytes, the lock files aside: what a command wrote, to compare with what
+    another run wrote or with what was there before (`tree_snapshot` with files_only and without lock files)."""
+    return tree_snapshot(root, files_only=True, lock_file=False)
 
 
 def crash_in_epoch_2(monkeypatch: Any) -> None:
@@ -308,3 +337,115 @@ def crash_in_epoch_2(monkeypatch: Any) -> None:
         return real_epoch(epoch, *args, **kwargs)
 
     monkeypatch.setattr(train, "run_epoch", crash)
+
+
+class StopAfterFirst:
+    """An executor that runs the first task, then is interrupted as by Ctrl-C."""
+
+    name, workers = "sequential", 1
+
+    def map_unordered(self, fn, tasks, *, label=None):
+        yield fn(*next(iter(tasks)))
+        raise KeyboardInterrupt
+
+
+def fuzz_settings(default_examples: int) -> settings:
+    """The fuzz tests' hypothesis settings: `default_examples` examples drawn the same way on every run, or as
+    many as TIWM_FUZZ_EXAMPLES says, drawn at random; no deadline, no example database."""
+    from hypothesis import HealthCheck, settings
+
+    return settings(max_examples=int(os.environ.get("TIWM_FUZZ_EXAMPLES", str(default_examples))), deadline=None,
+                    database=None, derandomize="TIWM_FUZZ_EXAMPLES" not in os.environ,
+                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+
+
+def ego_track(x_m: np.ndarray, y_m: np.ndarray, heading_rad: np.ndarray | float, vx_mps: np.ndarray | float = 0.0,
+              vy_mps: np.ndarray | float = 0.0, ax_mps2: np.ndarray | float = 0.0, ay_mps2: np.ndarray | float = 0.0,
+              yaw_rate_radps: np.ndarray | float = 0.0) -> EgoTrack:
+    """An ego track at 20 Hz from t = 0 through the world poses (x_m, y_m, heading_rad), the heading wrapped;
+    every other field an array of one value per frame or one value for all frames (body frame)."""
+    n = len(x_m)
+
+    def column(values: np.ndarray | float) -> np.ndarray:
+        return np.broadcast_to(np.asarray(values, dtype=np.float64), (n,)).copy()
+
+    return EgoTrack(
+        timestamp_us=np.arange(n, dtype=np.int64) * FRAME_INTERVAL_US,
+        x_world_m=column(x_m),
+        y_world_m=column(y_m),
+        heading_world_rad=wrap_angle_rad(column(heading_rad)),
+        vx_body_mps=column(vx_mps),
+        vy_body_mps=column(vy_mps),
+        ax_body_mps2=column(ax_mps2),
+        ay_body_mps2=column(ay_mps2),
+        yaw_rate_radps=column(yaw_rate_radps),
+    )
+
+
+def straight_ego(num_frames: int = 241, speed_mps: float = 10.0, heading_rad: float = 0.0, *, x0_m: float = 0.0,
+                 y0_m: float = 0.0, course_rad: float | None = None, vx_mps: float | None = None,
+                 vy_mps: float = 0.0) -> EgoTrack:
+    """Uniform straight motion from (x0_m, y0_m) at `speed_mps` along `course_rad` (default: the heading);
+    body velocity (`vx_mps`, `vy_mps`), by default (speed, 0)."""
+    course = heading_rad if course_rad is None else course_rad
+    s = speed_mps * DT_S * np.arange(num_frames)
+    return ego_track(x0_m + s * np.cos(course), y0_m + s * np.sin(course), heading_rad,
+                     vx_mps=speed_mps if vx_mps is None else vx_mps, vy_mps=vy_mps)
+
+
+def circle_ego(num_frames: int, radius_m: float, yaw_rate_radps: float, heading0_rad: float = 0.0) -> EgoTrack:
+    """Forward on a circle at constant speed from the origin, heading `heading0_rad` at t = 0; counter-clockwise
+    when yaw_rate > 0. The dynamics are exact: speed radius · |yaw rate|, lateral acceleration speed · yaw rate."""
+    t = DT_S * np.arange(num_frames)
+    speed = radius_m * abs(yaw_rate_radps)
+    heading = heading0_rad + yaw_rate_radps * t
+    sign = math.copysign(1.0, yaw_rate_radps)
+    # Centre of the circle is to the left (right) of the start pose for a left (right) circle.
+    cx, cy = -sign * radius_m * math.sin(heading0_rad), sign * radius_m * math.cos(heading0_rad)
+    x = cx + sign * radius_m * np.sin(heading)
+    y = cy - sign * radius_m * np.cos(heading)
+    return ego_track(x, y, heading, vx_mps=speed, ay_mps2=speed * yaw_rate_radps, yaw_rate_radps=yaw_rate_radps)
+
+
+def assert_same_tracks_and_map(got: Scenario, want: Scenario, heading_atol_rad: float, map_atol_m: float,
+                               where: str = "") -> None:
+    """`got`'s ego, agents and traffic lights are `want`'s (headings within `heading_atol_rad`, every other
+    column exactly), and its map features are `want`'s in order, coordinates within `map_atol_m`."""
+    for table in ("ego", "agents", "traffic_lights"):
+        for name in type(getattr(want, table)).__dataclass_fields__:
+            a, b = getattr(getattr(got, table), name), getattr(getattr(want, table), name)
+            if name == "heading_world_rad":
+                np.testing.assert_allclose(a, b, rtol=0, atol=heading_atol_rad, err_msg=f"{where} {table}.{name}")
+            else:
+                np.testing.assert_array_equal(a, b, err_msg=f"{where} {table}.{name}")
+    assert [(f.layer, f.feature_id) for f in got.map_features] == [(f.layer, f.feature_id) for f in want.map_features]
+    for a, b in zip(got.map_features, want.map_features, strict=True):
+        np.testing.assert_allclose(a.coords_world_m, b.coords_world_m, rtol=0, atol=map_atol_m,
+                                   err_msg=f"{where} {a.layer}/{a.feature_id}")
+
+
+_HOLD_LOCK = textwrap.dedent("""
+    import sys
+    from tiwm_data.storage.locking import exclusive_lock
+    with exclusive_lock(sys.argv[1]):
+        print("held", flush=True)
+        sys.stdin.readline()
+""")
+
+
+def start_lock_holder(directory: Path) -> subprocess.Popen[str]:
+    """Another process, holding `directory`'s lock (`exclusive_lock`) once this returns, until it reads a line."""
+    holder = subprocess.Popen([sys.executable, "-c", _HOLD_LOCK, str(directory)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True)
+    assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
+    return holder
+
+
+@contextmanager
+def lock_held(directory: Path) -> Iterator[int]:
+    """Another process holds `directory`'s lock for the block; yields its pid."""
+    holder = start_lock_holder(directory)
+    try:
+        yield holder.pid
+    finally:
+        holder.communicate("\n", timeout=60)

@@ -12,10 +12,10 @@ import pytest
 from factories import assert_one_line_error
 
 from tiwm_bench import cli
-from tiwm_bench.evaluation.run import evaluate_run
-from tiwm_bench.experiments.ablations import run_all_ablations
+from tiwm_bench.evaluation.run import EvalOptions, evaluate_run
+from tiwm_bench.experiments.ablations import AblationOptions, run_all_ablations
 from tiwm_bench.model.variants import VARIANT_NAMES
-from tiwm_bench.training.train import train_variant
+from tiwm_bench.training.train import TrainOptions, train_variant
 
 BASELINE_DIRS = ("mean-trajectory", "stationary", "constant-velocity", "constant-acceleration", "linear-fit",
                  "mlp-ego-history")
@@ -89,7 +89,7 @@ def test_eval_without_raster_cache_rasterizes_on_the_fly(ablation: tuple[Path, s
     out, _ = ablation
     bare = tmp_path / "bare"
     shutil.copytree(small_synth, bare, ignore=shutil.ignore_patterns("rasters"))
-    document = evaluate_run(out / "current-intent", bare, write=False)
+    document = evaluate_run(out / "current-intent", bare, EvalOptions(write=False))
     cached = json.loads((out / "current-intent" / "eval.json").read_text())
     assert document["raster_source"] == "onthefly" and cached["raster_source"] == "cache"
     assert document["metrics"] == cached["metrics"]
@@ -110,18 +110,18 @@ def test_report_cli(ablation: tuple[Path, str], tmp_path: Path) -> None:
 
 def test_seeds_layout_and_aggregation(small_synth: Path, tmp_path: Path) -> None:
     out = tmp_path / "seeds"
-    result = run_all_ablations(small_synth, "smoke", out, seeds=2, epochs=1, variants=("future-intent",),
-                               progress=False, log=lambda message: None)
+    result = run_all_ablations(small_synth, "smoke", out, AblationOptions(
+        seeds=2, epochs=1, variants=("future-intent",), progress=False, log=lambda message: None))
     assert (out / "future-intent" / "seed-0" / "eval.json").is_file()
     assert (out / "future-intent" / "seed-1" / "eval.json").is_file()
     assert (out / "baselines" / "mlp-ego-history" / "seed-1" / "eval.json").is_file()
-    rows = {row["planner"]: row for row in json.loads((result["report_dir"] / "table1.json").read_text())["rows"]}
+    rows = {row["planner"]: row for row in json.loads((result.report_dir / "table1.json").read_text())["rows"]}
     assert rows["future-intent"]["seeds"] == [0, 1] and rows["constant-velocity"]["seeds"] == []
 
 
 def test_refusals(small_synth: Path, tmp_path: Path) -> None:
     run_dir = tmp_path / "r"
-    train_variant(small_synth, "current-intent", "smoke", run_dir, epochs=1, progress=False)
+    train_variant(small_synth, "current-intent", "smoke", run_dir, TrainOptions(epochs=1, progress=False))
     # Another config in the same directory: refused, nothing changed.
     code, _, err = _run_main("run", "current-intent", "--data", str(small_synth), "--profile", "smoke",
                              "--out", str(run_dir), "--epochs", "2", "--no-progress")

@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from factories import ego_track, straight_ego
 
 from tiwm_bench.planners.baselines import (
     BASELINE_NAMES,
@@ -20,7 +21,6 @@ from tiwm_bench.planners.baselines import (
     stationary,
 )
 from tiwm_data.core.errors import ConfigError, ScenarioError
-from tiwm_data.core.geometry import wrap_angle_rad
 from tiwm_data.dataset.samples import SampleSpec, future_poses_in_ego_frame_batch, sample_anchor_frames
 from tiwm_data.dataset.scenario import EgoTrack
 
@@ -31,34 +31,17 @@ MEAN_XY_M = np.array([[2.0, 0.1], [4.1, 0.3], [6.0, 0.6], [7.8, 1.0], [9.5, 1.5]
 ALL_BASELINES = {**BASELINES, "mean-trajectory": mean_trajectory(MEAN_XY_M)}
 
 
-def ego_from_poses(x_m: np.ndarray, y_m: np.ndarray, heading_rad: np.ndarray) -> EgoTrack:
-    """An ego track with the given world poses; the dynamics fields are deliberately wrong (unused)."""
-    n = len(x_m)
-    return EgoTrack(
-        timestamp_us=np.arange(n, dtype=np.int64) * 50_000,
-        x_world_m=np.asarray(x_m, dtype=np.float64).copy(),
-        y_world_m=np.asarray(y_m, dtype=np.float64).copy(),
-        heading_world_rad=wrap_angle_rad(np.broadcast_to(heading_rad, (n,))).copy(),
-        vx_body_mps=np.full(n, -99.0),
-        vy_body_mps=np.full(n, 42.0),
-        ax_body_mps2=np.zeros(n),
-        ay_body_mps2=np.zeros(n),
-        yaw_rate_radps=np.zeros(n),
-    )
-
-
-def straight_ego(num_frames: int, speed_mps: float, heading_rad: float, course_rad: float | None = None) -> EgoTrack:
-    """Uniform straight motion along `course_rad` (default: the heading) from (1000, -500)."""
-    course = heading_rad if course_rad is None else course_rad
-    s = speed_mps * DT_S * np.arange(num_frames)
-    return ego_from_poses(1000.0 + s * np.cos(course), -500.0 + s * np.sin(course), np.full(num_frames, heading_rad))
+#: Body velocities no planner may read (the planners plan from poses only): deliberately wrong.
+WRONG_VELOCITY = {"vx_mps": -99.0, "vy_mps": 42.0}
+#: These tests' straight tracks start at (1000, -500), far from the origin, with WRONG_VELOCITY.
+AWAY = {"x0_m": 1000.0, "y0_m": -500.0, **WRONG_VELOCITY}
 
 
 @pytest.mark.parametrize(
     "heading_rad", [0.0, np.pi / 2, 3 * np.pi / 4, -2.0, np.pi], ids=["east", "north", "nw", "ssw", "west"]
 )
 def test_constant_velocity_is_exact_on_uniform_straight_motion(heading_rad: float) -> None:
-    ego = straight_ego(121, 8.0, heading_rad)
+    ego = straight_ego(121, 8.0, heading_rad, **AWAY)
     anchors = sample_anchor_frames(len(ego))
     plan = constant_velocity(ego, anchors, SPEC)
     assert plan.shape == (anchors.size, 6, 2) and plan.dtype == np.float64
@@ -71,7 +54,7 @@ def test_constant_velocity_is_exact_on_uniform_straight_motion(heading_rad: floa
 
 def test_constant_velocity_in_the_ego_frame_keeps_sideways_motion() -> None:
     # Heading east but moving north-east (crabbing): 1 m/s forward and 1 m/s left in the ego frame.
-    ego = straight_ego(61, np.sqrt(2.0), 0.0, course_rad=np.pi / 4)
+    ego = straight_ego(61, np.sqrt(2.0), 0.0, course_rad=np.pi / 4, **AWAY)
     plan = constant_velocity(ego, np.array([10, 40]), SPEC)
     np.testing.assert_allclose(plan[0], np.outer(0.5 * np.arange(1, 7), [1.0, 1.0]), atol=1e-12)
     np.testing.assert_allclose(plan[1], plan[0], atol=1e-12)
@@ -80,7 +63,8 @@ def test_constant_velocity_in_the_ego_frame_keeps_sideways_motion() -> None:
 def _random_ego(seed: int, n: int = 120) -> EgoTrack:
     """A random walk with random headings: no baseline is exact on it."""
     rng = np.random.default_rng(seed)
-    return ego_from_poses(np.cumsum(rng.uniform(0, 1, n)), np.cumsum(rng.normal(0, 0.2, n)), rng.uniform(-3, 3, n))
+    return ego_track(np.cumsum(rng.uniform(0, 1, n)), np.cumsum(rng.normal(0, 0.2, n)), rng.uniform(-3, 3, n),
+                     **WRONG_VELOCITY)
 
 
 def test_constant_velocity_uses_only_frames_t_and_t_minus_half_a_second() -> None:
@@ -110,7 +94,7 @@ def test_constant_velocity_uses_only_frames_t_and_t_minus_half_a_second() -> Non
 
 
 def test_constant_velocity_needs_no_future() -> None:
-    ego = straight_ego(11, 10.0, 0.0)  # frames 0..10: an anchor at the very last frame
+    ego = straight_ego(11, 10.0, 0.0, **AWAY)  # frames 0..10: an anchor at the very last frame
     np.testing.assert_allclose(constant_velocity(ego, np.array([10]), SPEC)[0, -1], [30.0, 0.0], atol=1e-9)
 
 
@@ -119,7 +103,8 @@ def test_vectorised_equals_one_anchor_at_a_time(name: str) -> None:
     baseline = ALL_BASELINES[name]
     rng = np.random.default_rng(7)
     n = 200
-    ego = ego_from_poses(np.cumsum(rng.uniform(0, 1, n)), np.cumsum(rng.normal(0, 0.3, n)), rng.uniform(-3, 3, n))
+    ego = ego_track(np.cumsum(rng.uniform(0, 1, n)), np.cumsum(rng.normal(0, 0.3, n)), rng.uniform(-3, 3, n),
+                    **WRONG_VELOCITY)
     anchors = np.array([30, 31, 57, 199, 30])
     batch = baseline(ego, anchors, SPEC)
     assert batch.shape == (5, 6, 2) and batch.dtype == np.float64
@@ -129,7 +114,7 @@ def test_vectorised_equals_one_anchor_at_a_time(name: str) -> None:
 
 
 def test_spec_sets_step_and_number_of_points() -> None:
-    ego = straight_ego(100, 10.0, 0.0)
+    ego = straight_ego(100, 10.0, 0.0, **AWAY)
     spec = SampleSpec(history_frames=3, future_steps=8, step_s=0.25)
     plan = constant_velocity(ego, np.array([20]), spec)
     np.testing.assert_allclose(plan[0, :, 0], 2.5 * np.arange(1, 9), atol=1e-9)
@@ -139,7 +124,7 @@ def test_spec_sets_step_and_number_of_points() -> None:
 @pytest.mark.parametrize("name", sorted(ALL_BASELINES))
 def test_anchor_off_the_track(name: str) -> None:
     baseline = ALL_BASELINES[name]
-    ego = straight_ego(50, 10.0, 0.0)
+    ego = straight_ego(50, 10.0, 0.0, **AWAY)
     with pytest.raises(ScenarioError, match=r"anchors: frame 50 is outside \[\d+, 50\)"):
         baseline(ego, np.array([30, 50]), SPEC)
     with pytest.raises(ScenarioError, match="anchors: frame -1 is outside"):
@@ -147,13 +132,13 @@ def test_anchor_off_the_track(name: str) -> None:
 
 
 def test_constant_velocity_needs_half_a_second_of_history() -> None:
-    ego = straight_ego(50, 10.0, 0.0)
+    ego = straight_ego(50, 10.0, 0.0, **AWAY)
     with pytest.raises(ScenarioError, match=r"anchors: frame 9 is outside \[10, 50\)"):
         constant_velocity(ego, np.array([9]), SPEC)
 
 
 def test_stationary_is_zeros() -> None:
-    ego = straight_ego(50, 10.0, 1.0)
+    ego = straight_ego(50, 10.0, 1.0, **AWAY)
     plan = stationary(ego, np.array([0, 10, 49]), SPEC)
     assert plan.shape == (3, 6, 2) and not plan.any()
 
@@ -180,8 +165,8 @@ def test_registry() -> None:
 def along_track_ego(s_m: np.ndarray, heading_rad: float) -> EgoTrack:
     """Motion along a straight line at `heading_rad` from (1000, -500); s_m (num_frames,) is the distance."""
     s = np.asarray(s_m, dtype=np.float64)
-    return ego_from_poses(1000.0 + s * np.cos(heading_rad), -500.0 + s * np.sin(heading_rad),
-                          np.full(s.size, heading_rad))
+    return ego_track(1000.0 + s * np.cos(heading_rad), -500.0 + s * np.sin(heading_rad),
+                     np.full(s.size, heading_rad), **WRONG_VELOCITY)
 
 
 @pytest.mark.parametrize(
@@ -266,7 +251,7 @@ def test_constant_acceleration_uses_only_frames_t_t_minus_half_and_one_second() 
 
 
 def test_constant_acceleration_needs_one_second_of_history() -> None:
-    ego = straight_ego(50, 10.0, 0.0)
+    ego = straight_ego(50, 10.0, 0.0, **AWAY)
     with pytest.raises(ScenarioError, match=r"anchors: frame 19 is outside \[20, 50\)"):
         constant_acceleration(ego, np.array([19]), SPEC)
 
@@ -275,7 +260,7 @@ def test_constant_acceleration_needs_one_second_of_history() -> None:
 
 @pytest.mark.parametrize("course_rad", [0.0, np.pi / 4, -2.0], ids=["ahead", "crabbing-left", "crabbing-back"])
 def test_linear_fit_equals_constant_velocity_on_uniform_motion(course_rad: float) -> None:
-    ego = straight_ego(121, 8.0, 0.4, course_rad=0.4 + course_rad)
+    ego = straight_ego(121, 8.0, 0.4, course_rad=0.4 + course_rad, **AWAY)
     anchors = sample_anchor_frames(len(ego))
     np.testing.assert_allclose(linear_fit(ego, anchors, SPEC), constant_velocity(ego, anchors, SPEC), atol=1e-9)
     np.testing.assert_allclose(linear_fit(ego, anchors, SPEC), future_poses_in_ego_frame_batch(ego, anchors)[..., :2],
@@ -294,7 +279,7 @@ def test_linear_fit_by_hand_on_a_noisy_history() -> None:
     world_xy = origin + history_xy @ rotation.T
     x[[0, 10, 20, 30]], y[[0, 10, 20, 30]] = world_xy[:, 0], world_xy[:, 1]
     heading[30] = heading_t
-    ego = ego_from_poses(x, y, heading)
+    ego = ego_track(x, y, heading, **WRONG_VELOCITY)
     expected = np.arange(1, 7)[:, None] * 0.5 * np.array([4.0, -0.1])  # (2, -0.05) ... (12, -0.3)
     np.testing.assert_allclose(linear_fit(ego, np.array([30]), SPEC)[0], expected, atol=1e-9)
     # Not the constant-velocity plan (last step 1.7 m in 0.5 s), nor a fit with an intercept.
@@ -305,7 +290,7 @@ def test_linear_fit_by_hand_on_a_noisy_history() -> None:
 
 
 def test_linear_fit_spec_and_history() -> None:
-    ego = straight_ego(100, 10.0, 0.0)
+    ego = straight_ego(100, 10.0, 0.0, **AWAY)
     spec = SampleSpec(history_frames=3, future_steps=8, step_s=0.25)
     np.testing.assert_allclose(linear_fit(ego, np.array([10]), spec)[0, :, 0], 2.5 * np.arange(1, 9), atol=1e-9)
     np.testing.assert_allclose(constant_acceleration(ego, np.array([10]), spec)[0, :, 0], 2.5 * np.arange(1, 9),
@@ -334,7 +319,7 @@ def test_mean_trajectory_plans_the_mean_for_every_anchor() -> None:
     mean = MEAN_XY_M.copy()
     baseline = mean_trajectory(mean)
     mean[:] = 0.0  # the baseline keeps its own copy
-    for ego in (straight_ego(50, 10.0, 1.0), straight_ego(80, 0.0, -2.0)):
+    for ego in (straight_ego(50, 10.0, 1.0, **AWAY), straight_ego(80, 0.0, -2.0, **AWAY)):
         plan = baseline(ego, np.array([0, 12, 49]), SPEC)
         assert plan.shape == (3, 6, 2) and plan.dtype == np.float64
         np.testing.assert_array_equal(plan, np.broadcast_to(MEAN_XY_M, (3, 6, 2)))
@@ -358,11 +343,11 @@ def test_plans_do_not_depend_on_the_world_frame(name: str, angle_rad: float) -> 
     heading = np.cumsum(rng.normal(0, 0.02, n)) + 0.5
     speed = np.clip(8.0 + np.cumsum(rng.normal(0, 0.2, n)), 0, None)  # accelerating and braking
     x, y = np.cumsum(speed * DT_S * np.cos(heading)), np.cumsum(speed * DT_S * np.sin(heading))
-    ego = ego_from_poses(x, y, heading)
+    ego = ego_track(x, y, heading, **WRONG_VELOCITY)
     # The same drive with the world rotated by angle_rad about (-300, 700) and shifted by (40, -25).
     c, s = np.cos(angle_rad), np.sin(angle_rad)
-    moved = ego_from_poses(-300.0 + c * (x + 300.0) - s * (y - 700.0) + 40.0,
-                           700.0 + s * (x + 300.0) + c * (y - 700.0) - 25.0, heading + angle_rad)
+    moved = ego_track(-300.0 + c * (x + 300.0) - s * (y - 700.0) + 40.0,
+                      700.0 + s * (x + 300.0) + c * (y - 700.0) - 25.0, heading + angle_rad, **WRONG_VELOCITY)
     anchors = np.arange(30, n, 7)
     plan = baseline(ego, anchors, SPEC)
     if name != "stationary":

@@ -16,17 +16,15 @@ import random
 import shutil
 import subprocess
 import sys
-import textwrap
 import zipfile
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 import torch
-from factories import assert_one_line_error, run_cli
+from factories import assert_one_line_error, lock_held, run_cli, written_files
 
 from tiwm_bench import cli
 from tiwm_bench.core.checkpoint import (
@@ -44,9 +42,9 @@ from tiwm_bench.training import mlp_baseline, train
 from tiwm_bench.training.epoch import TrainingError
 from tiwm_bench.training.mlp_baseline import MLPBaselineConfig, train_mlp_baseline
 from tiwm_bench.training.resume import clear_run
-from tiwm_bench.training.train import train_variant
+from tiwm_bench.training.train import TrainOptions, train_variant
 from tiwm_data.core.errors import ConfigError, DatasetError, OutputDirError
-from tiwm_data.storage.locking import LOCK_FILE, directory_entries
+from tiwm_data.storage.locking import directory_entries
 
 VARIANT = "current-no-intent"  # the cheapest variant
 #: The CLI arguments that reproduce `trained_run` (same identity, so --resume applies).
@@ -68,7 +66,7 @@ class _WritesMarker:
 def trained_run(small_synth: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """One smoke epoch of `VARIANT`, seed 0 (read only: tests copy it)."""
     out = tmp_path_factory.mktemp("safety") / "run"
-    train_variant(small_synth, VARIANT, "smoke", out, epochs=1, seed=0, progress=False)
+    train_variant(small_synth, VARIANT, "smoke", out, TrainOptions(epochs=1, seed=0, progress=False))
     return out
 
 
@@ -83,12 +81,6 @@ def _copy(run: Path, tmp_path: Path) -> Path:
     copy = tmp_path / run.name
     shutil.copytree(run, copy)
     return copy
-
-
-def _snapshot(directory: Path) -> dict[str, bytes]:
-    """Every file below `directory` (the lock file aside) by relative path, with its bytes."""
-    return {str(p.relative_to(directory)): p.read_bytes() for p in sorted(directory.rglob("*"))
-            if p.is_file() and p.name != LOCK_FILE}
 
 
 # --- checkpoints: tensors and plain data only ------------------------------------------------
@@ -167,8 +159,8 @@ def test_checkpoint_holds_only_tensors_and_plain_data(trained_run: Path) -> None
 def test_online_intent_target_checkpoints_no_ema(small_synth: Path, tmp_path: Path) -> None:
     smoke = get_profile("smoke")
     online = dataclasses.replace(smoke, train=dataclasses.replace(smoke.train, intent_target="online"))
-    train_variant(small_synth, "future-intent", online, tmp_path / "run", epochs=1, max_train_samples=32,
-                  max_val_samples=8, progress=False)
+    train_variant(small_synth, "future-intent", online, tmp_path / "run", TrainOptions(epochs=1, max_train_samples=32,
+                  max_val_samples=8, progress=False))
     checkpoint = load_checkpoint(tmp_path / "run" / "last.pt")
     assert checkpoint["intent_target"] is None and checkpoint["epoch"] == 1
 
@@ -243,12 +235,12 @@ def test_run_resume_refuses_a_foreign_checkpoint(case: str, trained_run: Path, s
     run = _copy(trained_run, tmp_path)
     marker = tmp_path / "marker"
     (run / "last.pt").write_bytes(_bad_files(trained_run, marker)[case])
-    before = _snapshot(run)
+    before = written_files(run)
     code, _, err = run_cli(cli.main, capsys, "run", VARIANT, "--data", str(small_synth), "--out", str(run),
                            *RUN_ARGS, "--resume")
     assert_one_line_error(code, err, "tiwm-bench", f"{run / 'last.pt'}: ")
     assert EXPECTED[case] in err
-    assert not marker.exists() and _snapshot(run) == before  # refused before anything was written
+    assert not marker.exists() and written_files(run) == before  # refused before anything was written
 
 
 def test_resume_refuses_a_checkpoint_of_another_model(trained_run: Path, small_synth: Path, tmp_path: Path) -> None:
@@ -256,10 +248,10 @@ def test_resume_refuses_a_checkpoint_of_another_model(trained_run: Path, small_s
     checkpoint = load_checkpoint(run / "last.pt")
     checkpoint["model"] = {"bogus.weight": torch.zeros(2)}
     (run / "last.pt").write_bytes(checkpoint_bytes(checkpoint))
-    before = _snapshot(run)
+    before = written_files(run)
     with pytest.raises(OutputDirError, match=r"last.pt: does not fit this run \(Error\(s\) in loading state_dict"):
-        train_variant(small_synth, VARIANT, "smoke", run, epochs=1, seed=0, resume=True, progress=False)
-    assert _snapshot(run) == before
+        train_variant(small_synth, VARIANT, "smoke", run, TrainOptions(epochs=1, seed=0, resume=True, progress=False))
+    assert written_files(run) == before
 
 
 def test_mlp_model_refusals(mlp_run: Path, small_synth: Path, tmp_path: Path,
@@ -293,27 +285,6 @@ def test_eval_refuses_an_unusable_run_json(trained_run: Path, small_synth: Path,
 
 # --- one writer per directory ----------------------------------------------------------------
 
-_HOLD = textwrap.dedent("""
-    import sys
-    from tiwm_data.storage.locking import exclusive_lock
-    with exclusive_lock(sys.argv[1]):
-        print("held", flush=True)
-        sys.stdin.readline()
-""")
-
-
-@contextmanager
-def _held(directory: Path) -> Iterator[int]:
-    """A subprocess holds `directory`'s lock for the block; yields its pid."""
-    holder = subprocess.Popen([sys.executable, "-c", _HOLD, str(directory)], stdin=subprocess.PIPE,
-                              stdout=subprocess.PIPE, text=True)
-    try:
-        assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
-        yield holder.pid
-    finally:
-        holder.communicate("\n", timeout=60)
-
-
 def _assert_refused_by_holder(code: int, err: str, directory: Path, pid: int) -> None:
     assert_one_line_error(code, err, "tiwm-bench", f"{directory}: in use by pid {pid}")
 
@@ -321,7 +292,7 @@ def _assert_refused_by_holder(code: int, err: str, directory: Path, pid: int) ->
 def test_run_is_refused_while_another_process_holds_the_directory(small_synth: Path, tmp_path: Path,
                                                                   capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "run"
-    with _held(out) as pid:
+    with lock_held(out) as pid:
         code, _, err = run_cli(cli.main, capsys, "run", VARIANT, "--data", str(small_synth), "--out", str(out),
                                *RUN_ARGS)
         _assert_refused_by_holder(code, err, out, pid)
@@ -331,14 +302,14 @@ def test_run_is_refused_while_another_process_holds_the_directory(small_synth: P
 def test_resume_and_eval_are_refused_while_the_run_is_held(trained_run: Path, small_synth: Path, tmp_path: Path,
                                                           capsys: pytest.CaptureFixture[str]) -> None:
     run = _copy(trained_run, tmp_path)
-    before = _snapshot(run)
-    with _held(run) as pid:
+    before = written_files(run)
+    with lock_held(run) as pid:
         code, _, err = run_cli(cli.main, capsys, "run", VARIANT, "--data", str(small_synth), "--out", str(run),
                                *RUN_ARGS, "--resume")
         _assert_refused_by_holder(code, err, run, pid)
         code, _, err = run_cli(cli.main, capsys, "eval", str(run), "--data", str(small_synth))
         _assert_refused_by_holder(code, err, run, pid)
-    assert _snapshot(run) == before and not (run / "eval.json").exists()
+    assert written_files(run) == before and not (run / "eval.json").exists()
     code, _, err = run_cli(cli.main, capsys, "eval", str(run), "--data", str(small_synth))  # released
     assert code == 0, err
     assert (run / "eval.json").is_file()
@@ -347,20 +318,20 @@ def test_resume_and_eval_are_refused_while_the_run_is_held(trained_run: Path, sm
 def test_mlp_and_all_ablations_are_refused_while_held(small_synth: Path, tmp_path: Path,
                                                       capsys: pytest.CaptureFixture[str]) -> None:
     mlp = tmp_path / "mlp"
-    with _held(mlp) as pid:
+    with lock_held(mlp) as pid:
         code, _, err = run_cli(cli.main, capsys, "run", "mlp-ego-history", "--data", str(small_synth),
                                "--out", str(mlp), "--epochs", "1")
         _assert_refused_by_holder(code, err, mlp, pid)
     assert directory_entries(mlp) == []
     ablation = tmp_path / "abl"
-    with _held(ablation) as pid:
+    with lock_held(ablation) as pid:
         code, _, err = run_cli(cli.main, capsys, "run", "all-ablations", "--data", str(small_synth),
                                "--out", str(ablation), *RUN_ARGS)
         _assert_refused_by_holder(code, err, ablation, pid)
     assert directory_entries(ablation) == []
     # a run directory inside the ablation that another process writes: refused when the ablation gets there
     inner = tmp_path / "abl2" / "current-no-intent"
-    with _held(inner) as pid:
+    with lock_held(inner) as pid:
         code, _, err = run_cli(cli.main, capsys, "run", "all-ablations", "--data", str(small_synth),
                                "--out", str(tmp_path / "abl2"), *RUN_ARGS)
         progress, error = err.strip().splitlines()  # all-ablations says which run it starts
@@ -373,7 +344,7 @@ def test_eval_reference_into_a_held_directory_is_refused(small_synth: Path, tmp_
     from tiwm_bench.evaluation.run import evaluate_reference
 
     out = tmp_path / "cv"
-    with _held(out) as pid, pytest.raises(OutputDirError, match=f"in use by pid {pid}"):
+    with lock_held(out) as pid, pytest.raises(OutputDirError, match=f"in use by pid {pid}"):
         evaluate_reference("constant-velocity", small_synth, out_dir=out)
     assert directory_entries(out) == []
 
@@ -402,12 +373,13 @@ def test_refused_before_training_leaves_nothing(small_synth: Path, tmp_path: Pat
     # refused after the lock was taken (here: the model): the directories this call created are gone
     _fail_building_the_model(monkeypatch)
     with pytest.raises(ConfigError, match="simulated"):
-        train_variant(small_synth, VARIANT, "smoke", tmp_path / "a" / "b" / "run", epochs=1, progress=False)
+        train_variant(small_synth, VARIANT, "smoke", tmp_path / "a" / "b" / "run",
+                      TrainOptions(epochs=1, progress=False))
     assert not (tmp_path / "a").exists()
     existing = tmp_path / "existing"
     existing.mkdir()
     with pytest.raises(ConfigError, match="simulated"):
-        train_variant(small_synth, VARIANT, "smoke", existing, epochs=1, progress=False)
+        train_variant(small_synth, VARIANT, "smoke", existing, TrainOptions(epochs=1, progress=False))
     assert existing.is_dir() and directory_entries(existing) == []  # it stays, empty (but for the lock file)
     code, _, err = run_cli(cli.main, capsys, "run", "all-ablations", "--data", str(small_synth),
                            "--out", str(tmp_path / "abl"), *RUN_ARGS)
@@ -422,23 +394,24 @@ def test_failure_in_the_first_epoch_leaves_nothing(small_synth: Path, tmp_path: 
 
     monkeypatch.setattr(train, "run_epoch", fail)
     with pytest.raises(TrainingError, match="simulated"):
-        train_variant(small_synth, VARIANT, "smoke", tmp_path / "run", epochs=1, progress=False)
+        train_variant(small_synth, VARIANT, "smoke", tmp_path / "run", TrainOptions(epochs=1, progress=False))
     assert not (tmp_path / "run").exists()
 
 
 def test_refused_overwrite_keeps_the_old_run(trained_run: Path, small_synth: Path, tmp_path: Path,
                                              monkeypatch: pytest.MonkeyPatch) -> None:
     run = _copy(trained_run, tmp_path)
-    before = _snapshot(run)
+    before = written_files(run)
     _fail_building_the_model(monkeypatch)
     with pytest.raises(ConfigError, match="simulated"):
-        train_variant(small_synth, "future-intent", "smoke", run, epochs=1, overwrite=True, progress=False)
-    assert _snapshot(run) == before  # the old run is replaced only once the new one can start
+        train_variant(small_synth, "future-intent", "smoke", run,
+                      TrainOptions(epochs=1, overwrite=True, progress=False))
+    assert written_files(run) == before  # the old run is replaced only once the new one can start
     # a directory of another config is still refused, and left as it was
     monkeypatch.undo()
     with pytest.raises(OutputDirError, match="another config or dataset .differs in epochs"):
-        train_variant(small_synth, VARIANT, "smoke", run, epochs=3, seed=0, resume=True, progress=False)
-    assert _snapshot(run) == before
+        train_variant(small_synth, VARIANT, "smoke", run, TrainOptions(epochs=3, seed=0, resume=True, progress=False))
+    assert written_files(run) == before
 
 
 def test_overwrite_removes_only_run_files(tmp_path: Path) -> None:
@@ -502,8 +475,9 @@ def test_resume_still_matches_after_a_refused_attempt(trained_run: Path, small_s
     """A refused resume changes nothing: the run then resumes to the same result as a straight one."""
     run = _copy(trained_run, tmp_path)
     with pytest.raises(OutputDirError, match="another config"):
-        train_variant(small_synth, VARIANT, "smoke", run, epochs=1, seed=5, resume=True, progress=False)
-    result = train_variant(small_synth, VARIANT, "smoke", run, epochs=1, seed=0, resume=True, progress=False)
+        train_variant(small_synth, VARIANT, "smoke", run, TrainOptions(epochs=1, seed=5, resume=True, progress=False))
+    result = train_variant(small_synth, VARIANT, "smoke", run,
+                           TrainOptions(epochs=1, seed=0, resume=True, progress=False))
     assert result.start_epoch == 1 and read_metrics(run) == read_metrics(trained_run)
     assert os.listdir(run / "checkpoints") == ["epoch-001.pt"]
 
@@ -512,7 +486,7 @@ def test_resume_still_matches_after_a_refused_attempt(trained_run: Path, small_s
 def test_torchrun_with_a_held_directory_stops_every_rank(small_synth: Path, tmp_path: Path) -> None:
     """Rank 0 is refused the lock; rank 1 must stop too (one line each) instead of waiting at a collective."""
     out = tmp_path / "ddp"
-    with _held(out) as pid:
+    with lock_held(out) as pid:
         done = subprocess.run(
             [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m",
              "tiwm_bench.cli", "run", VARIANT, "--data", str(small_synth), "--out", str(out), *RUN_ARGS],

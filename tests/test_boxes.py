@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 import shapely
 
-from tiwm_data.core.boxes import box_circumradius_m, box_corners, boxes_overlap
+from tiwm_data.core.boxes import Boxes, box_circumradius_m, box_corners, boxes_overlap
 
 
 def overlap(a: tuple[float, ...], b: tuple[float, ...], **kwargs: float) -> bool:
     """Boxes as (x, y, heading, length, width) tuples."""
-    return bool(boxes_overlap(*a, *b, **kwargs))
+    return bool(boxes_overlap(Boxes(*a), Boxes(*b), **kwargs))
 
 
 def test_corners_of_axis_aligned_box_are_counter_clockwise_from_front_left() -> None:
@@ -84,7 +84,7 @@ def test_min_penetration_sets_how_deep_a_contact_must_be() -> None:
 
 def test_overlap_broadcasts_one_box_against_many() -> None:
     x_b = np.array([0.0, 3.0, 5.0, 10.0])
-    result = boxes_overlap(0.0, 0.0, 0.0, 4.0, 2.0, x_b, 0.0, 0.0, 4.0, 2.0)
+    result = boxes_overlap(Boxes(0.0, 0.0, 0.0, 4.0, 2.0), Boxes(x_b, 0.0, 0.0, 4.0, 2.0))
     assert result.shape == (4,)
     np.testing.assert_array_equal(result, [True, True, False, False])
 
@@ -96,11 +96,11 @@ def test_overlap_agrees_with_shapely_on_random_pairs() -> None:
          rng.uniform(0.5, 6, n), rng.uniform(0.5, 3, n)]
     b = [rng.uniform(-3, 3, n), rng.uniform(-3, 3, n), rng.uniform(-np.pi, np.pi, n),
          rng.uniform(0.5, 6, n), rng.uniform(0.5, 3, n)]
-    ours = boxes_overlap(*a, *b, min_penetration_m=0.0)
+    ours = boxes_overlap(Boxes(*a), Boxes(*b), min_penetration_m=0.0)
     poly_a = shapely.polygons(box_corners(*a))
     poly_b = shapely.polygons(box_corners(*b))
     area = shapely.area(shapely.intersection(poly_a, poly_b))
     decided = (area > 1e-9) | ~shapely.intersects(poly_a, poly_b)
     np.testing.assert_array_equal(ours[decided], area[decided] > 1e-9)
     assert 0 < ours.sum() < n  # both outcomes are exercised
-    np.testing.assert_array_equal(ours, boxes_overlap(*b, *a, min_penetration_m=0.0))
+    np.testing.assert_array_equal(ours, boxes_overlap(Boxes(*b), Boxes(*a), min_penetration_m=0.0))

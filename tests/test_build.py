@@ -13,7 +13,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from factories import FakeSource, values_equal
+from factories import FakeSource, values_equal, written_files
 
 from tiwm_data.build.builder import build_dataset
 from tiwm_data.core.errors import ConfigError, DatasetError, OutputDirError, SchemaError
@@ -21,19 +21,13 @@ from tiwm_data.dataset.reader import open_dataset
 from tiwm_data.executors.factory import get_executor
 from tiwm_data.executors.local import LocalProcessExecutor
 from tiwm_data.executors.sequential import SequentialExecutor
-from tiwm_data.storage.locking import LOCK_FILE, directory_entries
+from tiwm_data.storage.locking import directory_entries
 from tiwm_data.storage.schema import TABLE_NAMES
 
 
 def _build(source: FakeSource, out: Path, **kwargs):
     kwargs.setdefault("executor", "sequential")
     return build_dataset(source, out, progress=False, **kwargs)
-
-
-def _tree(root: Path) -> dict[str, bytes]:
-    """Every file under root but the lock file (it records who ran last), relative path -> bytes."""
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
-            if p.is_file() and p.name != LOCK_FILE}
 
 
 @pytest.fixture(scope="module")
@@ -71,19 +65,19 @@ def test_layout_and_manifest(reference: Path) -> None:
 def test_builds_are_byte_identical_across_executors(reference: Path, tmp_path: Path) -> None:
     result = _build(FakeSource(), tmp_path / "pool", executor="local", workers=2)
     assert result.parts_built == 3
-    assert _tree(tmp_path / "pool") == _tree(reference)
+    assert written_files(tmp_path / "pool") == written_files(reference)
 
 
 def test_seed_changes_content_hash(reference: Path, tmp_path: Path) -> None:
     other = _build(FakeSource(seed=1), tmp_path / "other").manifest
-    assert other["content_hash"] != open_dataset(reference).content_hash
+    assert other.content_hash != open_dataset(reference).content_hash
 
 
 def test_rerun_of_complete_build_is_a_no_op(reference: Path) -> None:
-    before = _tree(reference)
+    before = written_files(reference)
     result = _build(FakeSource(), reference)
     assert result.already_complete and result.parts_built == 0
-    assert _tree(reference) == before
+    assert written_files(reference) == before
 
 
 @pytest.mark.parametrize("executor", ["sequential", "local"])
@@ -105,7 +99,7 @@ def test_crash_then_resume_is_byte_identical(reference: Path, tmp_path: Path, ex
     flag.unlink()
     result = _build(crashing, out, executor=executor, workers=2)
     assert result.parts_reused >= 1 and result.parts_built + result.parts_reused == 3
-    assert _tree(out) == _tree(reference)
+    assert written_files(out) == written_files(reference)
 
 
 def test_kill_9_then_resume_is_byte_identical(tmp_path: Path) -> None:
@@ -130,7 +124,7 @@ def test_kill_9_then_resume_is_byte_identical(tmp_path: Path) -> None:
     assert not (out / "manifest.json").exists()
     result = _build(FakeSource(num_parts=8), out, executor="local", workers=2)
     assert result.parts_reused >= 2
-    assert _tree(out) == _tree(reference)
+    assert written_files(out) == written_files(reference)
 
 
 def test_resume_discards_damaged_and_leftover_files(reference: Path, tmp_path: Path) -> None:
@@ -148,7 +142,7 @@ def test_resume_discards_damaged_and_leftover_files(reference: Path, tmp_path: P
     flag.unlink()
     result = _build(FakeSource(), out)
     assert result.parts_reused == 0 and result.parts_built == 3
-    assert _tree(out) == _tree(reference)
+    assert written_files(out) == written_files(reference)
 
 
 def test_refuses_foreign_non_empty_dir_even_with_overwrite(tmp_path: Path) -> None:
@@ -167,7 +161,7 @@ def test_different_config_is_refused_then_overwritten(reference: Path, tmp_path:
     with pytest.raises(OutputDirError, match=r"different config \(build_config fields \['seed'\]"):
         _build(FakeSource(), out)
     _build(FakeSource(), out, overwrite=True)
-    assert _tree(out) == _tree(reference)
+    assert written_files(out) == written_files(reference)
 
 
 def test_interrupted_build_of_other_config_is_refused(tmp_path: Path) -> None:
@@ -200,7 +194,7 @@ def test_corrupted_manifest_of_our_dataset_can_be_overwritten(reference: Path, t
     with pytest.raises(OutputDirError, match="corrupted"):
         _build(FakeSource(), out)
     _build(FakeSource(), out, overwrite=True)
-    assert _tree(out) == _tree(reference)
+    assert written_files(out) == written_files(reference)
 
 
 def test_unwritable_output(tmp_path: Path) -> None:

@@ -138,15 +138,13 @@ def test_validate_failure_exit_code(built: Path, capsys: pytest.CaptureFixture[s
 
 
 def test_info(built: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    pytest.importorskip("tiwm_data.stats")
-    pytest.importorskip("tiwm_data.dataset.samples")
     code, out, _ = _run(capsys, "info", str(built), "--json")
     assert code == 0
     info = json.loads(out)
     assert info["counts"]["scenarios"] == 6 and info["counts"]["logs"] == 3
     assert info["counts"]["frames"] == 48 and info["splits"] == {"train": 6}
     assert info["schema_version"] == "2.0.0" and len(info["content_hash"]) == 64
-    assert isinstance(info["statistics"], dict)
+    assert (info["statistics"]["num_scenarios"], info["statistics"]["num_frames"]) == (6, 48)
     code, out, _ = _run(capsys, "info", str(built))
     assert code == 0 and "content hash" in out and "samples" in out
 

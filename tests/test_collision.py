@@ -7,7 +7,13 @@ import math
 import numpy as np
 import pytest
 
-from tiwm_bench.metrics.collision import CollisionRates, collision_rates, ego_box_collisions, planned_headings_rad
+from tiwm_bench.metrics.collision import (
+    AgentBoxes,
+    CollisionRates,
+    collision_rates,
+    ego_box_collisions,
+    planned_headings_rad,
+)
 from tiwm_bench.metrics.open_loop import MetricInputError
 from tiwm_data.core.constants import PACIFICA
 
@@ -31,7 +37,7 @@ def one_agent(x_m: float, y_m: float, heading_rad: float = 0.0, length_m: float 
 
 
 def collisions(plan: np.ndarray, agent: tuple[np.ndarray, ...], heading: np.ndarray | None = None) -> np.ndarray:
-    return ego_box_collisions(plan, np.zeros(plan.shape[:2]) if heading is None else heading, *agent)
+    return ego_box_collisions(plan, np.zeros(plan.shape[:2]) if heading is None else heading, AgentBoxes(*agent))
 
 
 def single_pose(x_m: float = 0.0, y_m: float = 0.0) -> np.ndarray:
@@ -89,7 +95,7 @@ def test_padding_never_collides_and_may_hold_nan() -> None:
     x[1] = np.nan  # Padding rows hold garbage.
     valid = np.zeros((2, T, 1))  # 0/1 numbers are accepted as a mask.
     valid[0, 0] = 1
-    out = ego_box_collisions(plan, np.zeros((2, T)), x, y, h, length, width, valid)
+    out = ego_box_collisions(plan, np.zeros((2, T)), AgentBoxes(x, y, h, length, width, valid))
     expected = np.zeros((2, T), dtype=bool)
     expected[0, 0] = True
     np.testing.assert_array_equal(out, expected)
@@ -97,7 +103,8 @@ def test_padding_never_collides_and_may_hold_nan() -> None:
 
 def test_no_agents_gives_all_false() -> None:
     empty = np.zeros((3, T, 0))
-    out = ego_box_collisions(straight_plan(3), np.zeros((3, T)), empty, empty, empty, empty, empty, empty.astype(bool))
+    out = ego_box_collisions(straight_plan(3), np.zeros((3, T)),
+                             AgentBoxes(empty, empty, empty, empty, empty, empty.astype(bool)))
     assert out.shape == (3, T) and out.dtype == bool and not out.any()
 
 
@@ -148,12 +155,14 @@ def test_a_step_with_nothing_counted_has_rate_zero() -> None:
     [
         (lambda: planned_headings_rad(np.zeros((2, T))), "plan_xy_m"),
         (lambda: planned_headings_rad(np.full((1, T, 2), np.nan)), "plan_xy_m"),
-        (lambda: ego_box_collisions(straight_plan(), np.zeros((1, T - 1)), *one_agent(0.0, 0.0)), "plan_heading_rad"),
-        (lambda: ego_box_collisions(straight_plan(), np.zeros((1, T)), *one_agent(0.0, 0.0)[:5],
-                                    np.ones((1, T, 2), dtype=bool)), "agent_x_m"),
-        (lambda: ego_box_collisions(straight_plan(), np.zeros((1, T)), *one_agent(np.nan, 0.0)), "agent_x_m"),
-        (lambda: ego_box_collisions(straight_plan(), np.zeros((1, T)), *one_agent(0.0, 0.0)[:5],
-                                    np.full((1, T, 1), 2)), "agent_valid"),
+        (lambda: ego_box_collisions(straight_plan(), np.zeros((1, T - 1)), AgentBoxes(*one_agent(0.0, 0.0))),
+         "plan_heading_rad"),
+        (lambda: ego_box_collisions(straight_plan(), np.zeros((1, T)), AgentBoxes(*one_agent(0.0, 0.0)[:5],
+                                    np.ones((1, T, 2), dtype=bool))), "agent_x_m"),
+        (lambda: ego_box_collisions(straight_plan(), np.zeros((1, T)), AgentBoxes(*one_agent(np.nan, 0.0))),
+         "agent_x_m"),
+        (lambda: ego_box_collisions(straight_plan(), np.zeros((1, T)), AgentBoxes(*one_agent(0.0, 0.0)[:5],
+                                    np.full((1, T, 1), 2))), "agent_valid"),
         (lambda: collision_rates(np.zeros((0, T), dtype=bool)), "collides"),
         (lambda: collision_rates(np.zeros((2, T), dtype=bool), np.zeros((2, T - 1), dtype=bool)), "excluded"),
         (lambda: collision_rates(np.zeros((2, 4), dtype=bool)), "horizons_s"),

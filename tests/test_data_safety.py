@@ -10,7 +10,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import textwrap
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -18,8 +17,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from factories import FakeSource, assert_one_line_error, run_cli
-from test_raster_cache_and_loaders import StopAfterFirst
+from factories import FakeSource, StopAfterFirst, assert_one_line_error, lock_held, run_cli, written_files
 
 from tiwm_data import cli
 from tiwm_data.build.builder import build_dataset
@@ -36,21 +34,6 @@ from tiwm_data.storage.locking import LOCK_FILE
 from tiwm_data.storage.writer import discard_unfinished, sha256_file
 
 TESTS_DIR = Path(__file__).parent
-
-_HOLD_LOCK = textwrap.dedent("""
-    import sys
-    from tiwm_data.storage.locking import exclusive_lock
-    with exclusive_lock(sys.argv[1]):
-        print("held", flush=True)
-        sys.stdin.readline()
-""")
-
-
-def _tree(root: Path) -> dict[str, bytes]:
-    """Every file under root but the lock file, relative path -> bytes."""
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
-            if p.is_file() and p.name != LOCK_FILE}
-
 
 def _run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
     return run_cli(cli.main, capsys, *argv)
@@ -88,13 +71,8 @@ def synth(small_synth: Path, tmp_path: Path) -> Path:
 def lock_holder(request: pytest.FixtureRequest) -> Iterator[tuple[Path, int]]:
     """Another process holding the lock of the directory given as the test's `locked_dir` fixture value."""
     directory = request.getfixturevalue(request.param)
-    holder = subprocess.Popen([sys.executable, "-c", _HOLD_LOCK, str(directory)], stdin=subprocess.PIPE,
-                              stdout=subprocess.PIPE, text=True)
-    try:
-        assert holder.stdout.readline().strip() == "held"
-        yield directory, holder.pid
-    finally:
-        holder.communicate("\n", timeout=30)
+    with lock_held(directory) as pid:
+        yield directory, pid
 
 
 # -- 1. one writer per directory ------------------------------------------------------------------
@@ -123,14 +101,14 @@ def test_second_build_is_refused_while_one_runs_and_the_first_completes(
     finally:
         assert first.wait(timeout=120) == 0
     assert validate_dataset(out).ok
-    assert _tree(out) == _tree(reference)
+    assert written_files(out) == written_files(reference)
 
 
 @pytest.mark.parametrize("lock_holder", ["synth"], indirect=True)
 def test_build_and_raster_are_refused_while_another_process_holds_the_lock(
         lock_holder: tuple[Path, int], fake_source: None, capsys: pytest.CaptureFixture[str]) -> None:
     directory, pid = lock_holder
-    before = _tree(directory)
+    before = written_files(directory)
     for argv in (("build", "--source", "synthetic", "--out", str(directory), "--seed", "4", "--overwrite",
                   "--no-progress", "--executor", "sequential"),
                  ("raster", str(directory), "--layout", "nuplan4", "--size", "64", "--no-progress",
@@ -138,7 +116,7 @@ def test_build_and_raster_are_refused_while_another_process_holds_the_lock(
                  ("raster", str(directory), "--overwrite", "--no-progress", "--executor", "sequential")):
         code, _, err = _run(capsys, *argv)
         assert_one_line_error(code, err, "tiwm-data", f"{directory}: in use by pid {pid}")
-    assert _tree(directory) == before
+    assert written_files(directory) == before
     assert validate_dataset(directory).ok
 
 

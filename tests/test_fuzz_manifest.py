@@ -23,8 +23,8 @@ from typing import Any
 
 import pyarrow as pa
 import pytest
-from factories import FakeSource
-from hypothesis import HealthCheck, given, settings
+from factories import FakeSource, fuzz_settings, tree_snapshot
+from hypothesis import given
 from hypothesis import strategies as st
 
 from tiwm_data.build.builder import build_dataset
@@ -34,10 +34,7 @@ from tiwm_data.dataset.reader import open_dataset
 from tiwm_data.storage.integrity import forget_verified
 from tiwm_data.storage.schema import TABLE_NAMES
 
-_EXAMPLES = int(os.environ.get("TIWM_FUZZ_EXAMPLES", "40"))
-_FUZZ = settings(max_examples=_EXAMPLES, deadline=None, database=None,
-                 derandomize="TIWM_FUZZ_EXAMPLES" not in os.environ,
-                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+_FUZZ = fuzz_settings(40)
 
 _JSON = st.recursive(
     st.one_of(st.none(), st.booleans(), st.integers(min_value=-(2**70), max_value=2**70),
@@ -138,25 +135,15 @@ def _outcome(root: Path, expected: dict[str, pa.Table]) -> None:
             assert all(dataset.read_table(name).equals(expected[name]) for name in TABLE_NAMES)
 
 
-def _snapshot(base: Path) -> dict[str, Any]:
-    """Every path under `base`: a file's bytes, a link's target, None for a directory (links not followed)."""
-    def content(p: Path) -> Any:
-        if p.is_symlink():
-            return ("link", os.readlink(p))
-        return None if p.is_dir() else p.read_bytes()
-
-    return {str(p.relative_to(base)): content(p) for p in sorted(base.rglob("*"))}
-
-
 def _check(root: Path, base: Path, expected: dict[str, pa.Table]) -> None:
     """`_outcome`, opening nothing outside the dataset and writing nothing anywhere."""
-    before = _snapshot(base)
+    before = tree_snapshot(base)
     with _recording_opens() as opened:
         _outcome(root, expected)
     outside = [p for p in opened if Path(p).is_absolute() and Path(p).resolve().is_relative_to(base.resolve())
                and not Path(p).resolve().is_relative_to(root.resolve())]
     assert not outside, f"opened outside the dataset: {outside}"
-    assert _snapshot(base) == before
+    assert tree_snapshot(base) == before
 
 
 _MANIFEST_EDITS = st.lists(

@@ -11,7 +11,6 @@ reproducible; raise TIWM_FUZZ_EXAMPLES locally to search longer.
 
 from __future__ import annotations
 
-import os
 import shutil
 import sqlite3
 import tempfile
@@ -21,8 +20,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from factories import tree_snapshot
-from hypothesis import HealthCheck, event, given, settings
+from factories import fuzz_settings, tree_snapshot
+from hypothesis import event, given
 from hypothesis import strategies as st
 
 from tiwm_data.core.errors import TiwmError
@@ -34,10 +33,7 @@ from tiwm_data.nuplan.map_layers import GEN_CONNECTOR_POLYGONS, GPKG_LAYERS, LAN
 from tiwm_data.nuplan.maps import MapIndex
 from tiwm_data.nuplan.source import NuPlanConfig, NuPlanSource
 
-_EXAMPLES = int(os.environ.get("TIWM_FUZZ_EXAMPLES", "30"))
-_FUZZ = settings(max_examples=_EXAMPLES, deadline=None, database=None,
-                 derandomize="TIWM_FUZZ_EXAMPLES" not in os.environ,
-                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+_FUZZ = fuzz_settings(30)
 
 _INT64 = st.integers(min_value=-(2**63), max_value=2**63 - 1)
 _VALUES = st.one_of(st.none(), _INT64, st.floats(allow_nan=True, allow_infinity=True),

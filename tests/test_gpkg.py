@@ -16,6 +16,7 @@ import struct
 from pathlib import Path
 
 import numpy as np
+import pyproj
 import pytest
 import shapely
 from shapely.geometry import LineString, MultiPolygon, Point, Polygon
@@ -221,7 +222,6 @@ def test_writer_rejects_bad_specs(tmp_path: Path, kwargs: dict, message: str) ->
 
 
 def test_utm_srs_definitions() -> None:
-    pyproj = pytest.importorskip("pyproj")
     assert pyproj.CRS.from_wkt(SrsSpec.utm_wgs84(11).definition).to_epsg() == 32611
     south = SrsSpec.utm_wgs84(48, north=False)
     assert (south.srs_id, pyproj.CRS.from_wkt(south.definition).to_epsg()) == (32748, 32748)

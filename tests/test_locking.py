@@ -3,45 +3,27 @@ holder's file does not block."""
 
 from __future__ import annotations
 
-import subprocess
-import sys
-import textwrap
-
 import pytest
+from factories import lock_held, start_lock_holder
 
 from tiwm_data.core.errors import OutputDirError
 from tiwm_data.storage.locking import LOCK_FILE, directory_entries, exclusive_lock
 
-_HOLD = textwrap.dedent("""
-    import sys, time
-    from tiwm_data.storage.locking import exclusive_lock
-    with exclusive_lock(sys.argv[1]):
-        print("held", flush=True)
-        sys.stdin.readline()
-""")
-
 
 def test_second_process_is_refused_and_names_the_holder(tmp_path):
     out = tmp_path / "out"
-    holder = subprocess.Popen([sys.executable, "-c", _HOLD, str(out)], stdin=subprocess.PIPE,
-                              stdout=subprocess.PIPE, text=True)
-    try:
-        assert holder.stdout.readline().strip() == "held"
+    with lock_held(out) as pid:
         with pytest.raises(OutputDirError) as info, exclusive_lock(out):
             pass
         message = str(info.value)
-        assert str(out) in message and f"pid {holder.pid}" in message and "\n" not in message
-    finally:
-        holder.communicate("\n", timeout=30)
+        assert str(out) in message and f"pid {pid}" in message and "\n" not in message
     with exclusive_lock(out):  # released when the holder exited
         pass
 
 
 def test_a_killed_holder_does_not_block(tmp_path):
     out = tmp_path / "out"
-    holder = subprocess.Popen([sys.executable, "-c", _HOLD, str(out)], stdin=subprocess.PIPE,
-                              stdout=subprocess.PIPE, text=True)
-    assert holder.stdout.readline().strip() == "held"
+    holder = start_lock_holder(out)
     holder.kill()
     holder.wait(timeout=30)
     assert (out / LOCK_FILE).is_file()

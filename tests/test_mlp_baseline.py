@@ -18,6 +18,7 @@ from tiwm_bench.training.mlp_baseline import (
     RUN_FORMAT,
     EgoHistoryMLP,
     MLPBaselineConfig,
+    MLPRunResult,
     load_sample_poses,
     num_parameters,
     predict_mlp,
@@ -38,7 +39,7 @@ SMALL = MLPBaselineConfig(hidden_widths=(32, 32), epochs=20, learning_rate=3e-3)
 
 
 @pytest.fixture(scope="module")
-def trained(small_synth: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+def trained(small_synth: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, MLPRunResult]:
     run_dir = tmp_path_factory.mktemp("mlp-runs") / "a"
     return run_dir, train_mlp_baseline(small_synth, run_dir, SMALL)
 
@@ -91,7 +92,7 @@ def test_config_is_validated(field: str, value: object) -> None:
         MLPBaselineConfig(**{field: value})
 
 
-def test_run_files_and_the_loss_drops(trained: tuple[Path, dict], small_synth: Path) -> None:
+def test_run_files_and_the_loss_drops(trained: tuple[Path, MLPRunResult], small_synth: Path) -> None:
     run_dir, result = trained
     assert [p.name for p in directory_entries(run_dir)] == ["metrics.jsonl", "model.pt", "run.json"]
     run = json.loads((run_dir / "run.json").read_text())
@@ -103,17 +104,17 @@ def test_run_files_and_the_loss_drops(trained: tuple[Path, dict], small_synth: P
     assert all(tuple(line) == tuple(sorted(EPOCH_FIELDS)) for line in lines)
     assert lines[-1]["val"]["num_samples"] == 32 and lines[-1]["val_fde_m"] == lines[-1]["val"]["fde_m"]["mean"]
     assert lines[-1]["train_loss"] < 0.5 * lines[0]["train_loss"]
-    assert result["trained"] and result["final"] == lines[-1]
-    assert result["num_parameters"] == num_parameters(4, 6, (32, 32))
+    assert result.trained and result.final.to_dict() == lines[-1]
+    assert result.num_parameters == num_parameters(4, 6, (32, 32))
 
 
-def test_same_seed_same_metrics(trained: tuple[Path, dict], small_synth: Path, tmp_path: Path) -> None:
+def test_same_seed_same_metrics(trained: tuple[Path, MLPRunResult], small_synth: Path, tmp_path: Path) -> None:
     run_dir, _ = trained
     train_mlp_baseline(small_synth, tmp_path / "b", SMALL)
     assert _without_wall_clock(read_metrics(tmp_path / "b")) == _without_wall_clock(read_metrics(run_dir))
 
 
-def test_refusals_resume_and_overwrite(trained: tuple[Path, dict], small_synth: Path, tmp_path: Path) -> None:
+def test_refusals_resume_and_overwrite(trained: tuple[Path, MLPRunResult], small_synth: Path, tmp_path: Path) -> None:
     run_dir = tmp_path / "c"
     first = train_mlp_baseline(small_synth, run_dir, SMALL)
     other = MLPBaselineConfig(hidden_widths=(32, 32), epochs=2, learning_rate=3e-3)
@@ -125,28 +126,28 @@ def test_refusals_resume_and_overwrite(trained: tuple[Path, dict], small_synth: 
         train_mlp_baseline(small_synth, run_dir, SMALL, overwrite=True, resume=True)
     model_bytes = (run_dir / "model.pt").read_bytes()
     again = train_mlp_baseline(small_synth, run_dir, SMALL, resume=True)
-    assert not again["trained"] and again["final"] == first["final"]
+    assert not again.trained and again.final == first.final
     assert (run_dir / "model.pt").read_bytes() == model_bytes  # not retrained
     # a run interrupted before model.pt is a partial run, retrained from scratch on resume
     (run_dir / "model.pt").unlink()
     with pytest.raises(OutputDirError, match=r"a partial run \(19 of 20 epochs\)"):
         train_mlp_baseline(small_synth, run_dir, SMALL)
-    assert train_mlp_baseline(small_synth, run_dir, SMALL, resume=True)["trained"]
+    assert train_mlp_baseline(small_synth, run_dir, SMALL, resume=True).trained
     assert _without_wall_clock(read_metrics(run_dir)) == _without_wall_clock([*read_metrics(trained[0])])
     replaced = train_mlp_baseline(small_synth, run_dir, other, overwrite=True)
-    assert replaced["trained"] and len(read_metrics(run_dir)) == 2
+    assert replaced.trained and len(read_metrics(run_dir)) == 2
     (tmp_path / "foreign").mkdir()
     (tmp_path / "foreign" / "notes.txt").write_text("mine")
     with pytest.raises(OutputDirError, match="not a tiwm run directory"):
         train_mlp_baseline(small_synth, tmp_path / "foreign", SMALL)
 
 
-def test_predict_reproduces_the_logged_val_metrics(trained: tuple[Path, dict], small_synth: Path) -> None:
+def test_predict_reproduces_the_logged_val_metrics(trained: tuple[Path, MLPRunResult], small_synth: Path) -> None:
     run_dir, result = trained
     val = load_sample_poses(small_synth, "val")
     pred = predict_mlp(run_dir, val.history_poses)
     assert pred.dtype == np.float64 and pred.shape == (32, 6, 2)
     metrics = evaluate_planning(pred, val.target_poses[..., :2].astype(np.float64)).to_dict()
-    assert metrics == result["final"]["val"]
+    assert metrics == result.final.val
     with pytest.raises(ConfigError, match="history_poses"):
         predict_mlp(run_dir, val.history_poses[:, :3])

@@ -15,6 +15,7 @@ from tiwm_bench.model.inputs import history_features, position_encoding_2d, prep
 from tiwm_bench.model.losses import (
     INTENT_REDUCTIONS,
     PAPER_INTENT_LOSS_WEIGHT,
+    TrajectoryLossConfig,
     best_mode_by_ade,
     ego_motion_loss,
     intent_loss,
@@ -287,7 +288,7 @@ def _modes_around(target: torch.Tensor, offsets_m: list[float], best: int) -> to
 def test_trajectory_loss_perfect_best_mode_leaves_only_cross_entropy() -> None:
     target = torch.randn(3, 6, 2)
     modes = _modes_around(target, [5.0, -2.0, 0.0, 1.0, 3.0, 4.0], best=2)
-    loss = trajectory_loss(modes, torch.zeros(3, 6), target, weight=2.0)
+    loss = trajectory_loss(modes, torch.zeros(3, 6), target, TrajectoryLossConfig(weight=2.0))
     assert torch.equal(loss.best_mode, torch.full((3,), 2))
     assert loss.regression.item() == 0.0
     assert loss.classification.item() == pytest.approx(math.log(6))  # uniform logits

@@ -3,16 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import pickle
 import shutil
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
-from factories import assert_one_line_error, copy_with_sql, run_cli
+from factories import assert_one_line_error, assert_same_tracks_and_map, copy_with_sql, run_cli, written_files
 
 from tiwm_data import cli
 from tiwm_data.build.builder import build_dataset
@@ -92,17 +90,8 @@ def test_round_trip_build_gives_the_same_scenarios(export_dir: Path, small_synth
             want = direct[sid]
             assert got.meta == dataclasses.replace(want.meta, source="nuplan", log_name=log_file_name(want),
                                                    seed=None, preset=None)
-            for table in ("ego", "agents", "traffic_lights"):
-                for name in type(getattr(want, table)).__dataclass_fields__:
-                    a, b = getattr(getattr(got, table), name), getattr(getattr(want, table), name)
-                    if name == "heading_world_rad":
-                        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)  # the tolerance
-                    else:
-                        np.testing.assert_array_equal(a, b, err_msg=f"{sid} {table}.{name}")
-            assert [(f.layer, f.feature_id) for f in got.map_features] == \
-                [(f.layer, f.feature_id) for f in want.map_features]
-            for a, b in zip(got.map_features, want.map_features, strict=True):
-                np.testing.assert_allclose(a.coords_world_m, b.coords_world_m, rtol=0, atol=map_tolerance_m)
+            # 1e-9 rad: the heading tolerance
+            assert_same_tracks_and_map(got, want, heading_atol_rad=1e-9, map_atol_m=map_tolerance_m, where=sid)
 
     code, _, err = run_cli(cli.main, capsys, "build", "--source", "nuplan", "--db-root", str(export_dir / "splits"
                                                                                             / "mini"),
@@ -160,9 +149,9 @@ def test_on_error_skip_converts_the_other_logs(export_dir: Path, tmp_path: Path,
     assert "skipped part 0" in err and "0000-broken.db: not an SQLite database" in err
     dataset = open_dataset(tmp_path / "skip")
     assert dataset.num_scenarios == 3 and dataset.num_parts == 5
-    skipped = dataset.manifest["skipped_parts"]
-    assert [entry["part"] for entry in skipped] == [0, 1]
-    assert "0000-broken.db" in skipped[0]["error"] and "-truncated.db" in skipped[1]["error"]
+    skipped = dataset.manifest.skipped_parts
+    assert [entry.part for entry in skipped] == [0, 1]
+    assert "0000-broken.db" in skipped[0].error and "-truncated.db" in skipped[1].error
     code, _, err = run_cli(cli.main, capsys, "validate", str(tmp_path / "skip"))
     assert code == 0, err  # the empty parts of skipped logs are whole, valid parts
 
@@ -246,8 +235,8 @@ def test_limit_takes_the_first_windows_in_file_order_and_reads_each_log_once(
     broken.write_text("not sqlite")
     build(sum(counts), "skip", on_error="skip")
     dataset = open_dataset(tmp_path / "skip")  # the logs after an unreadable one cannot know their share
-    assert [entry["part"] for entry in dataset.manifest["skipped_parts"]] == list(range(4, len(logs) + 1))
-    assert all("-broken.db: not an SQLite database" in entry["error"] for entry in dataset.manifest["skipped_parts"])
+    assert [entry.part for entry in dataset.manifest.skipped_parts] == list(range(4, len(logs) + 1))
+    assert all("-broken.db: not an SQLite database" in entry.error for entry in dataset.manifest.skipped_parts)
     assert dataset.num_scenarios == sum(counts[:4])
 
 
@@ -270,11 +259,7 @@ def test_each_map_is_written_once_its_last_part_is_merged(small_synth: Path, exp
         assert last == dataset.num_parts - 1 or at < events.index(("part", last + 1))  # ... and before the next one
     assert len(events) == dataset.num_parts + len(last_part) + len(NUPLAN_LOCATIONS)
 
-    def digests(root: Path) -> dict[str, str]:
-        return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-                for p in sorted(root.rglob("*")) if p.is_file() and p.name != ".tiwm-lock"}  # the lock: who held it
-
-    assert digests(out) == digests(export_dir)  # the same files as the default (local pool) export
+    assert written_files(out) == written_files(export_dir)  # the same files as the default (local pool) export
     merged: dict[str, dict[tuple[str, str], Any]] = {}  # every map's features in dataset order, first copy wins
     for scenario in dataset.iter_scenarios():
         for feature in scenario.map_features:
@@ -283,4 +268,4 @@ def test_each_map_is_written_once_its_last_part_is_merged(small_synth: Path, exp
         alone = tmp_path / name / "map.gpkg"
         alone.parent.mkdir()
         write_map_gpkg(alone, list(features.values()), utm_epsg=32611)
-        assert digests(alone.parent) == digests(out / "maps" / name / "1.0"), name
+        assert written_files(alone.parent) == written_files(out / "maps" / name / "1.0"), name

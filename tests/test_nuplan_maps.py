@@ -115,7 +115,6 @@ def test_maps_without_tiwm_columns_read_as_nuplan(exported, tmp_path: Path) -> N
 def test_gdal_reads_the_map_as_nuplan_does(exported) -> None:
     pyogrio = pytest.importorskip("pyogrio")
     geopandas = pytest.importorskip("geopandas")
-    pytest.importorskip("pyproj")
     scenarios, paths = exported
     path = paths[scenarios[0].meta.map_name]
     meta = geopandas.read_file(path, layer="meta", engine="pyogrio")
@@ -178,7 +177,9 @@ def test_gdal_reads_the_map_as_nuplan_does(exported) -> None:
     groups = frames["lane_groups_polygons"]
     assert set(groups.index) == {int(lane.roadblock_id) for key, lane in by_key.items() if key[0] == "LANE"}
     assert set(groups.geometry.geom_type) == {"Polygon"}
-    assert len(frames["intersections"]) and len(frames["crosswalks"]) >= 0
+    counts = {layer: sum(f.layer == layer for f in index.features) for layer in ("INTERSECTION", "CROSSWALK")}
+    assert (len(frames["intersections"]), len(frames["crosswalks"])) == (counts["INTERSECTION"], counts["CROSSWALK"])
+    assert min(counts.values()) > 0, counts  # the synthetic city has both
     # What the devkit's lane graph needs: every layer it opens, and id columns GDAL reads as integers (one NULL
     # would make a column float, and str(12.0) misses the fid index).
     for layer in ("boundaries", "lane_group_connectors", "road_segments", "walkways", "carpark_areas",

@@ -26,7 +26,7 @@ from tiwm_data import cli
 from tiwm_data.build.builder import build_dataset
 from tiwm_data.core.errors import ConfigError, DatasetError, SourceError
 from tiwm_data.dataset.scenario import MapFeature, Scenario
-from tiwm_data.export.exporter import EXPORT_MARKER, export_nuplan
+from tiwm_data.export.exporter import EXPORT_MARKER, ExportOptions, export_nuplan
 from tiwm_data.export.map_writer import write_map_gpkg
 from tiwm_data.nuplan.db_schema import NULLABLE_COLUMNS, READ_COLUMNS
 from tiwm_data.nuplan.files import EXPORT_FILE
@@ -69,10 +69,6 @@ def _crafted_dataset(out: Path, scenario: Scenario, **meta: str) -> Path:
 
     build_dataset(Crafted(), out, executor="sequential", progress=False)
     return out
-
-
-def _without_lock_files(snapshot: dict[str, bytes | None]) -> dict[str, bytes | None]:
-    return {path: data for path, data in snapshot.items() if Path(path).name != LOCK_FILE}
 
 
 def _row_name(db: Path, table: str, rowid: int) -> str:
@@ -138,7 +134,7 @@ def test_export_refuses_dataset_names_that_leave_out(scenario: Scenario, tmp_pat
 
 def test_split_dir_must_be_a_name(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"--split-dir: '\.\./z' is not a safe name"):
-        export_nuplan(tmp_path / "no-dataset-needed", tmp_path / "out", split_dir="../z")
+        export_nuplan(tmp_path / "no-dataset-needed", tmp_path / "out", ExportOptions(split_dir="../z"))
     assert not (tmp_path / "out").exists() and not (tmp_path / "z").exists()
 
 
@@ -167,11 +163,11 @@ def test_overwrite_refuses_what_an_export_did_not_write(dataset: Path, nuplan_ro
         else:
             shutil.move(out / "maps", tmp_path / "users-maps")
             (out / "maps").symlink_to(tmp_path / "users-maps")
-    before = _without_lock_files(tree_snapshot(tmp_path))
+    before = tree_snapshot(tmp_path, lock_file=False)
     code, _, err = run_cli(cli.main, capsys, "export-nuplan", str(dataset), "--out", str(out), "--overwrite")
     expected = "outside" if foreign == "symlinked-maps" else "not written by export-nuplan"
     assert_one_line_error(code, err, "tiwm-data", expected)
-    assert _without_lock_files(tree_snapshot(tmp_path)) == before  # nothing deleted, nothing written
+    assert tree_snapshot(tmp_path, lock_file=False) == before  # nothing deleted, nothing written
 
 
 def test_overwrite_replaces_an_earlier_or_interrupted_export(dataset: Path, tmp_path: Path) -> None:

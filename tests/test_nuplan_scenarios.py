@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from factories import placement_rotation_rad
+from factories import assert_same_tracks_and_map, placement_rotation_rad
 
 from tiwm_data.core.errors import ConfigError
 from tiwm_data.dataset.reader import open_dataset
@@ -42,18 +42,8 @@ def test_round_trip_gives_the_same_scenarios(small_synth: Path, tmp_path: Path, 
                                    frame_rotation_rad=placement_rotation_rad(original))
         same_meta = dataclasses.replace(original.meta, source="nuplan", log_name=log.logfile, seed=None, preset=None)
         assert got.meta == same_meta
-        for table in ("ego", "agents", "traffic_lights"):
-            for name in type(getattr(original, table)).__dataclass_fields__:
-                a, b = getattr(getattr(got, table), name), getattr(getattr(original, table), name)
-                if name == "heading_world_rad":
-                    np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
-                else:
-                    np.testing.assert_array_equal(a, b, err_msg=f"{table}.{name}")
-        assert [(f.layer, f.feature_id) for f in got.map_features] == \
-            [(f.layer, f.feature_id) for f in original.map_features]
+        assert_same_tracks_and_map(got, original, heading_atol_rad=1e-12, map_atol_m=1e-9 if storage == "utm" else 1e-6)
         for a, b in zip(got.map_features, original.map_features, strict=True):
-            np.testing.assert_allclose(a.coords_world_m, b.coords_world_m, rtol=0,
-                                       atol=1e-9 if storage == "utm" else 1e-6)
             assert dataclasses.replace(a, coords_world_m=None) == dataclasses.replace(b, coords_world_m=None)
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from factories import StopAfterFirst
 from torch.utils.data import DataLoader, DistributedSampler
 
 from tiwm_data.build.builder import build_dataset
@@ -23,16 +24,6 @@ from tiwm_data.synthetic.source import SyntheticSource
 
 TIWM6 = RasterConfig()
 SMALL4 = RasterConfig(layout="nuplan4", size_px=64)
-
-
-class StopAfterFirst:
-    """An executor that runs the first task, then is interrupted as by Ctrl-C."""
-
-    name, workers = "sequential", 1
-
-    def map_unordered(self, fn, tasks, *, label=None):
-        yield fn(*next(iter(tasks)))
-        raise KeyboardInterrupt
 
 
 @pytest.fixture(scope="module")

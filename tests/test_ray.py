@@ -22,14 +22,13 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from factories import FakeSource
+from factories import FakeSource, written_files
 
 from tiwm_data.build.builder import build_dataset
 from tiwm_data.core.errors import ConfigError, WorkerDiedError
 from tiwm_data.core.version import package_code_sha256
 from tiwm_data.dataset.scenario import Scenario
 from tiwm_data.executors.factory import get_executor
-from tiwm_data.storage.locking import LOCK_FILE
 
 ray = pytest.importorskip("ray")
 from ray.cluster_utils import Cluster  # noqa: E402
@@ -38,11 +37,6 @@ from tiwm_data.executors.ray import RayExecutor, run_checked  # noqa: E402  (nee
 
 TESTS = Path(__file__).resolve().parent
 pytestmark = pytest.mark.slow  # each instance takes seconds to start
-
-
-def _tree(root: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
-            if p.is_file() and p.name != LOCK_FILE}
 
 
 def _env() -> dict[str, str]:
@@ -121,7 +115,7 @@ def test_cli_build_and_raster_through_ray_equal_the_local_pool(synthetic_local: 
         raster = _run_cli("raster", str(out), "--size", "64", "--executor", executor, "--workers", "2",
                           "--no-progress")
         assert raster.returncode == 0, raster.stderr
-        outputs[executor] = _tree(out)
+        outputs[executor] = written_files(out)
     assert len(outputs["ray"]) > 10 and outputs["ray"] == outputs["local"]
 
 
@@ -134,7 +128,7 @@ def test_cli_joins_a_running_cluster(ray_instance: None, tmp_path: Path) -> None
         build = _run_cli("build", "--source", "synthetic", "--scenarios", "20", "--out", str(tmp_path / executor),
                          "--executor", executor, "--workers", "2", "--no-progress", *extra)
         assert build.returncode == 0, build.stderr
-    assert _tree(tmp_path / "ray") == _tree(tmp_path / "local")
+    assert written_files(tmp_path / "ray") == written_files(tmp_path / "local")
     assert ray.is_initialized() and ray.cluster_resources().get("CPU") == 2  # still up
 
 
@@ -182,7 +176,7 @@ def test_a_failing_part_is_named_and_the_build_resumes(ray_instance: None, refer
     flag.unlink()
     result = build_dataset(FakeSource(num_parts=6), out, executor=RayExecutor(2), progress=False)
     assert result.parts_reused >= 1 and result.parts_built + result.parts_reused == 6
-    assert _tree(out) == _tree(reference)
+    assert written_files(out) == written_files(reference)
     assert ray.is_initialized()  # joined, not owned: the executor left the instance running
 
 
@@ -193,7 +187,7 @@ def test_a_killed_worker_is_retried_or_reported_naming_its_part(ray_instance: No
     retried = tmp_path / "retried"
     build_dataset(KillOnceSource(2, str(flag), once=True, num_parts=6), retried, executor=RayExecutor(2),
                   progress=False)
-    assert not flag.exists() and _tree(retried) == _tree(reference)
+    assert not flag.exists() and written_files(retried) == written_files(reference)
 
     flag.touch()
     with pytest.raises(WorkerDiedError, match=r"a Ray worker died while running part 2 .*0 retries spent"):
@@ -228,7 +222,7 @@ def test_ctrl_c_stops_the_tasks_and_the_build_resumes(reference: Path, tmp_path:
 
     result = build_dataset(FakeSource(num_parts=6), out, executor="local", workers=2, progress=False)
     assert result.parts_reused == len(done)
-    assert _tree(out) == _tree(reference)
+    assert written_files(out) == written_files(reference)
 
 
 # --- Two nodes: Ray's test cluster, a head and a second raylet on this machine ------------------------
@@ -324,7 +318,7 @@ def test_cli_build_on_a_two_node_cluster_equals_the_local_pool(two_nodes: Cluste
     build = _run_cli("build", "--source", "synthetic", "--scenarios", "40", "--out", str(out), "--executor", "ray",
                      "--ray-address", two_nodes.address, "--no-progress")
     assert build.returncode == 0, build.stderr
-    assert len(_tree(out)) > 3 and _tree(out) == _tree(synthetic_local)
+    assert len(written_files(out)) > 3 and written_files(out) == written_files(synthetic_local)
 
 
 def test_a_build_on_two_nodes_runs_parts_on_both_and_writes_the_reference_bytes(
@@ -337,7 +331,7 @@ def test_a_build_on_two_nodes_runs_parts_on_both_and_writes_the_reference_bytes(
     runs = _nodes_by_part(tmp_path / "marks")
     assert sorted(runs) == list(range(6)) and all(len(nodes) == 1 for nodes in runs.values())  # each ran once
     assert {nodes[0] for nodes in runs.values()} == {two_nodes.head_node.node_id, worker_node.node_id}
-    assert _tree(tmp_path / "ds") == _tree(reference)
+    assert written_files(tmp_path / "ds") == written_files(reference)
 
 
 def _lose_the_worker_mid_part(cluster: Cluster, worker: Any, out: Path, marks: Path,
@@ -369,7 +363,7 @@ def test_a_lost_nodes_part_is_retried_on_the_other_node(two_nodes: Cluster, work
     runs = _nodes_by_part(tmp_path / "marks")
     assert runs[lost] == sorted([worker_node.node_id, two_nodes.head_node.node_id])  # on the worker, then the head
     assert sorted(runs) == list(range(6))
-    assert _tree(tmp_path / "ds") == _tree(reference)
+    assert written_files(tmp_path / "ds") == written_files(reference)
 
 
 def test_a_lost_node_without_retries_is_reported_naming_its_part(two_nodes: Cluster, worker_node: Any,

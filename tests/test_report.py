@@ -20,7 +20,7 @@ from tiwm_bench.report.claims import significance_tables
 from tiwm_bench.report.figures import figure3, select_long_run
 from tiwm_bench.report.records import collect, collect_run
 from tiwm_bench.report.render import summary_lines
-from tiwm_bench.report.tables import default_table2_epochs, table1, table2
+from tiwm_bench.report.tables import Table1Row, default_table2_epochs, table1, table2
 from tiwm_bench.report.write import REPORT_FILES, write_report
 from tiwm_data.core.errors import ConfigError, OutputDirError
 
@@ -123,14 +123,14 @@ def test_table1_rows_follow_baselines_then_variant_order(tree: Path) -> None:
     write_run(extra / "aaa-baseline", eval_doc("aaa-baseline", "baseline", None, 2.0, 0.0))
     write_run(extra / "current-no-intent", eval_doc("current-no-intent", "tiwm", 0, 0.9, 0.0))
     write_run(extra / "zz-variant", eval_doc("aaa-variant", "tiwm", 0, 0.9, 0.0))
-    rows = table1(collect(extra))["rows"]
+    rows = table1(collect(extra)).to_dict()["rows"]
     assert [row["planner"] for row in rows] == [
         "constant-velocity", "stationary", "mlp-ego-history", "aaa-baseline",
         "current-no-intent", "future-no-intent", "future-intent", "aaa-variant"]
 
 
 def test_table1_aggregates_seeds_by_hand(tree: Path) -> None:
-    rows = {row["planner"]: row for row in table1(collect(tree))["rows"]}
+    rows = {row["planner"]: row for row in table1(collect(tree)).to_dict()["rows"]}
     fi = rows["future-intent"]
     mean = sum(FI_ADE_M) / 3
     sample_std = math.sqrt(sum((a - mean) ** 2 for a in FI_ADE_M) / (3 - 1))  # ddof = 1 across seeds
@@ -148,7 +148,7 @@ def test_table1_aggregates_seeds_by_hand(tree: Path) -> None:
 
 
 def test_summary_lines_give_ade_fde_and_the_ratio_to_constant_velocity(tree: Path) -> None:
-    lines = summary_lines(table1(collect(tree)))
+    lines = summary_lines(table1(collect(tree)).rows)
     assert lines[0].split()[:3] == ["planner", "seeds", "ADE"]
     rows = {line.split()[0]: line for line in lines[1:]}
     assert list(rows) == ["constant-velocity", "mlp-ego-history", "future-no-intent", "future-intent"]
@@ -178,7 +178,7 @@ def test_default_table2_epochs_beyond_ten_has_at_most_8_increasing_columns(last_
 
 
 def test_table2_default_epochs_and_unreached(tree: Path) -> None:
-    doc = table2(collect(tree))
+    doc = table2(collect(tree)).to_dict()
     assert doc["epochs"] == [1, 2, 3, 5, 10, 12]  # longest history: 12 epochs
     rows = {row["planner"]: row for row in doc["rows"]}
     assert list(rows) == ["mlp-ego-history", "future-no-intent", "future-intent"]  # no history, no row
@@ -191,7 +191,7 @@ def test_table2_default_epochs_and_unreached(tree: Path) -> None:
     assert fi[10]["val_ade_m"]["std"] == pytest.approx(float(np.std(per_seed, ddof=1)))
     assert fi[12]["val_ade_m"] is None  # seed 2 stopped at 10
     assert rows["future-intent"]["best_val_ade_m"]["epoch"] == 10
-    chosen = table2(collect(tree), epochs=[3, 1, 500])
+    chosen = table2(collect(tree), epochs=[3, 1, 500]).to_dict()
     assert chosen["epochs"] == [1, 3, 500]
     assert [c["val_ade_m"] is None for c in chosen["rows"][0]["cells"]] == [False, False, True]
 
@@ -200,7 +200,7 @@ def test_table2_columns_follow_the_tiwm_runs_not_the_longer_mlp(tmp_path: Path) 
     write_run(tmp_path / "baselines" / "mlp-ego-history", eval_doc("mlp-ego-history", "mlp-baseline", 0, 1.1, 0.0),
               history(30, 2.0))
     write_run(tmp_path / "future-no-intent", eval_doc("future-no-intent", "tiwm", 0, 0.7, 0.0), history(5, 1.6))
-    assert table2(collect(tmp_path))["epochs"] == [1, 2, 3, 4, 5]
+    assert table2(collect(tmp_path)).to_dict()["epochs"] == [1, 2, 3, 4, 5]
 
 
 @pytest.mark.parametrize("bad", [0, -3, 2.5, True], ids=["zero", "negative", "float", "bool"])
@@ -349,7 +349,7 @@ def test_a_seed_without_history_is_shown_not_dropped(tmp_path: Path) -> None:
     root = build_tree(tmp_path / "abl")
     (root / "future-no-intent" / "metrics.jsonl").unlink()
     write_run(root / "fni-seed-1", eval_doc("future-no-intent", "tiwm", 1, 0.8, 0.0), history(6, 1.0))
-    rows = {row["planner"]: row for row in table2(collect(root))["rows"]}
+    rows = {row["planner"]: row for row in table2(collect(root)).to_dict()["rows"]}
     assert rows["future-no-intent"]["seeds"] == [0, 1]
     assert all(cell["val_ade_m"] is None for cell in rows["future-no-intent"]["cells"])
     with pytest.raises(OutputDirError, match="no metrics.jsonl; Fig. 3"):
@@ -424,7 +424,7 @@ def _pairs(doc: dict[str, Any]) -> dict[tuple[str, str], dict[str, Any]]:
 
 def test_mode_and_speed_tables(scored: Path) -> None:
     records = collect(scored)
-    modes = {row["planner"]: row for row in mode_table(records)["rows"]}
+    modes = {row["planner"]: row for row in mode_table(records).to_dict()["rows"]}
     fi = modes["future-intent"]
     mean_ade = float(np.mean(DIFFICULTY_M)) + 0.4  # seeds +0.3 and +0.5
     assert fi["seeds"] == [0, 1] and fi["num_modes"] == 6
@@ -435,9 +435,10 @@ def test_mode_and_speed_tables(scored: Path) -> None:
     assert modes["future-no-intent"]["mode_accuracy"] == {"mean": 0.5, "std": None}
     assert modes["constant-velocity"]["mode_accuracy"] is None and modes["constant-velocity"]["num_modes"] == 1
     # The old fixtures' eval.json has no mode_accuracy: shown as missing, not as 0.
-    assert all(row["mode_accuracy"] is None for row in mode_table(collect(build_tree(scored.parent / "old")))["rows"])
+    old = mode_table(collect(build_tree(scored.parent / "old"))).to_dict()
+    assert all(row["mode_accuracy"] is None for row in old["rows"])
 
-    doc = speed_table(records)
+    doc = speed_table(records).to_dict()
     assert doc["stopped_below_mps"] == 0.5
     for row in doc["rows"]:
         assert row["stopped"]["num_samples"] == 24 and row["moving"]["num_samples"] == 72
@@ -448,7 +449,7 @@ def test_mode_and_speed_tables(scored: Path) -> None:
 
 
 def test_speed_band_table(scored: Path, tmp_path: Path) -> None:
-    doc = speed_band_table(collect(scored))
+    doc = speed_band_table(collect(scored)).to_dict()
     assert doc["edges_mps"] == [0.5, 6.0, 12.0]
     rows = {row["planner"]: row for row in doc["rows"]}
     stopped = np.arange(NUM) % 4 == 0  # speed 0; the others 8 m/s
@@ -458,12 +459,12 @@ def test_speed_band_table(scored: Path, tmp_path: Path) -> None:
     assert fi[0]["ade_m"] == pytest.approx(float(np.mean(DIFFICULTY_M[stopped])) + 0.4)
     assert fi[2]["ade_m"] == pytest.approx(float(np.mean(DIFFICULTY_M[~stopped])) + 0.4)
     assert fi[1]["ade_m"] is None and fi[3]["ade_m"] is None
-    old = speed_band_table(collect(build_tree(tmp_path / "old")))  # eval.json without per-sample files
+    old = speed_band_table(collect(build_tree(tmp_path / "old"))).to_dict()  # eval.json without per-sample files
     assert all(row["bands"] is None and "per-sample file" in row["reason"] for row in old["rows"])
 
 
 def test_significance_rows_and_claims(scored: Path) -> None:
-    doc = significance_tables(collect(scored))
+    doc = significance_tables(collect(scored)).to_dict()
     pairs = _pairs(doc)
     variants = ["current-no-intent", "current-intent", "future-no-intent", "future-intent",
                 "future-no-intent-ego-status"]
@@ -502,7 +503,7 @@ def test_significance_rows_and_claims(scored: Path) -> None:
 def test_claim_3_needs_both_pairs(tmp_path: Path, future_intent: float, current_intent: float, answer: str) -> None:
     design = (("current-no-intent", "tiwm", 0, 0.5), ("current-intent", "tiwm", 0, 0.5 + current_intent),
               ("future-no-intent", "tiwm", 0, 0.2), ("future-intent", "tiwm", 0, 0.2 + future_intent))
-    claims = significance_tables(collect(build_scored_tree(tmp_path, design)))["claims"]["rows"]
+    claims = significance_tables(collect(build_scored_tree(tmp_path, design))).to_dict()["claims"]["rows"]
     assert claims[2]["answer"] == answer
     assert claims[0]["answer"] == "not run"  # no constant velocity here
     assert claims[0]["parts"][0]["reason"] == "constant-velocity not run"
@@ -512,7 +513,7 @@ def test_claim_3_needs_both_pairs(tmp_path: Path, future_intent: float, current_
 def test_claims_no_when_the_opposite_is_significant(tmp_path: Path) -> None:
     design = (("constant-velocity", "baseline", None, 0.0), ("current-no-intent", "tiwm", 0, 0.3),
               ("future-no-intent", "tiwm", 0, 0.3 + ALTERNATING_M))
-    claims = significance_tables(collect(build_scored_tree(tmp_path, design)))["claims"]["rows"]
+    claims = significance_tables(collect(build_scored_tree(tmp_path, design))).to_dict()["claims"]["rows"]
     assert [c["answer"] for c in claims] == ["no", "not significant", "not run"]
     assert claims[2]["parts"][0]["reason"] == "future-intent not run"
     assert claims[2]["parts"][1]["reason"] == "current-intent not run"
@@ -525,7 +526,7 @@ def test_missing_stale_and_mismatched_samples_are_skipped_and_said(tmp_path: Pat
     stale.write_bytes(samples_parquet_bytes(synthetic_scores(DIFFICULTY_M)))  # other bytes than eval.json names
     write_scored_run(root / "current-intent" / "seed-0", "current-intent", "tiwm", 0,
                      synthetic_scores(DIFFICULTY_M, num_samples=NUM - 8))  # one scenario fewer
-    doc = significance_tables(collect(root), root=root)
+    doc = significance_tables(collect(root), root=root).to_dict()
     pairs = _pairs(doc)
     missing = pairs[("future-intent", "future-no-intent")]
     assert missing["status"] == "not tested" and missing["verdict"] is None and missing["mean_difference_m"] is None
@@ -548,7 +549,7 @@ def test_seeds_scored_on_different_samples_are_not_averaged(tmp_path: Path) -> N
     root = build_scored_tree(tmp_path)
     write_scored_run(root / "future-intent" / "seed-1", "future-intent", "tiwm", 1,
                      synthetic_scores(DIFFICULTY_M, num_samples=NUM - 8))
-    row = _pairs(significance_tables(collect(root)))[("future-intent", "constant-velocity")]
+    row = _pairs(significance_tables(collect(root)).to_dict())[("future-intent", "constant-velocity")]
     assert row["reason"] == "the seeds of future-intent were scored on different samples"
 
 
@@ -557,7 +558,7 @@ def test_a_different_dataset_is_not_compared(tmp_path: Path) -> None:
     document = json.loads((root / "constant-velocity" / "eval.json").read_text())
     document["dataset"]["content_hash"] = OTHER_HASH
     (root / "constant-velocity" / "eval.json").write_text(json.dumps(document))
-    row = _pairs(significance_tables(collect(root)))[("current-no-intent", "constant-velocity")]
+    row = _pairs(significance_tables(collect(root)).to_dict())[("current-no-intent", "constant-velocity")]
     assert row["reason"] == "current-no-intent and constant-velocity were scored on different datasets"
 
 
@@ -589,15 +590,17 @@ def test_report_holds_the_checks_and_is_deterministic(scored: Path, tmp_path: Pa
 
 
 def test_summary_ends_with_the_tiwm_variants_below_the_no_information_floor() -> None:
-    def row(planner: str, kind: str, ade: float) -> dict:
-        return {"planner": planner, "kind": kind, "seeds": [0], "std_over": "samples",
-                "metrics": {"ade_m": {"mean": ade, "std": 0.0}, "fde_m": {"mean": ade, "std": 0.0}}}
+    def row(planner: str, kind: str, ade: float) -> Table1Row:
+        return Table1Row(planner=planner, label=planner, kind=kind, seeds=(0,), num_runs=1, std_over="samples",
+                         dataset_hashes=(), num_parameters=None, num_samples=None, num_modes=None, sources=(),
+                         metrics={"ade_m": {"mean": ade, "std": 0.0}, "fde_m": {"mean": ade, "std": 0.0}},
+                         collision={})
 
-    doc = {"rows": [row("constant-velocity", "baseline", 2.0), row("mean-trajectory", "baseline", 6.5),
-                    row("future-intent", "tiwm", 2.5), row("current-intent", "tiwm", 7.0)]}
-    assert summary_lines(doc)[-1] == ("TIWM variants below the no-information floor (mean-trajectory, ADE 6.500 m): "
-                                      "1 of 2 (future-intent)")
-    doc["rows"][3]["metrics"]["ade_m"]["mean"] = 3.0
-    assert summary_lines(doc)[-1].endswith(": 2 of 2")
-    doc["rows"].pop(1)  # no floor scored: no line
-    assert summary_lines(doc)[-1].startswith("current-intent")
+    rows = [row("constant-velocity", "baseline", 2.0), row("mean-trajectory", "baseline", 6.5),
+            row("future-intent", "tiwm", 2.5), row("current-intent", "tiwm", 7.0)]
+    assert summary_lines(rows)[-1] == ("TIWM variants below the no-information floor (mean-trajectory, ADE 6.500 m): "
+                                       "1 of 2 (future-intent)")
+    rows[3] = row("current-intent", "tiwm", 3.0)
+    assert summary_lines(rows)[-1].endswith(": 2 of 2")
+    rows.pop(1)  # no floor scored: no line
+    assert summary_lines(rows)[-1].startswith("current-intent")

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from factories import circle_ego, ego_track, straight_ego
 
 from tiwm_data.core.errors import ConfigError, ScenarioError
 from tiwm_data.core.geometry import wrap_angle_rad
@@ -17,43 +18,6 @@ from tiwm_data.dataset.samples import (
     history_frame_indices,
     sample_anchor_frames,
 )
-from tiwm_data.dataset.scenario import EgoTrack
-
-DT_S = 0.05
-
-
-def make_ego(x_m: np.ndarray, y_m: np.ndarray, heading_rad: np.ndarray, speed_mps: float = 0.0) -> EgoTrack:
-    """An ego track from world poses; dynamics fields are constant (unused by these tests)."""
-    n = len(x_m)
-    return EgoTrack(
-        timestamp_us=np.arange(n, dtype=np.int64) * 50_000,
-        x_world_m=np.asarray(x_m, dtype=np.float64),
-        y_world_m=np.asarray(y_m, dtype=np.float64),
-        heading_world_rad=wrap_angle_rad(heading_rad),
-        vx_body_mps=np.full(n, speed_mps),
-        vy_body_mps=np.zeros(n),
-        ax_body_mps2=np.zeros(n),
-        ay_body_mps2=np.zeros(n),
-        yaw_rate_radps=np.zeros(n),
-    )
-
-
-def straight_ego(
-    num_frames: int, speed_mps: float, heading_rad: float, x0_m: float = 0.0, y0_m: float = 0.0
-) -> EgoTrack:
-    s = speed_mps * DT_S * np.arange(num_frames)
-    return make_ego(x0_m + s * math.cos(heading_rad), y0_m + s * math.sin(heading_rad),
-                    np.full(num_frames, heading_rad), speed_mps)
-
-
-def circle_ego(num_frames: int, radius_m: float, yaw_rate_radps: float) -> EgoTrack:
-    """Circle driven forward from the origin heading +x; counter-clockwise when yaw_rate > 0."""
-    t = DT_S * np.arange(num_frames)
-    angle = yaw_rate_radps * t
-    x = radius_m * np.sin(np.abs(angle))
-    y = np.sign(yaw_rate_radps) * radius_m * (1 - np.cos(angle))
-    return make_ego(x, y, angle, radius_m * abs(yaw_rate_radps))
-
 
 # ---------------------------------------------------------------------------------------------
 # SampleSpec
@@ -158,7 +122,7 @@ def test_straight_line_is_straight_ahead_in_every_world_heading(heading_rad: flo
 def test_motion_along_world_x_while_facing_north_is_to_the_right() -> None:
     n = 241
     x = 0.5 * np.arange(n)  # 10 m/s along world +x
-    ego = make_ego(x, np.zeros(n), np.full(n, math.pi / 2))
+    ego = ego_track(x, np.zeros(n), math.pi / 2)
     poses = future_poses_in_ego_frame(ego, 30)
     np.testing.assert_allclose(poses[:, 0], 0.0, atol=1e-9)
     np.testing.assert_allclose(poses[:, 1], [-5, -10, -15, -20, -25, -30], atol=1e-9)
@@ -168,7 +132,7 @@ def test_motion_along_world_x_while_facing_north_is_to_the_right() -> None:
 def test_rotation_by_90_degrees_of_the_world_changes_nothing() -> None:
     n = 241
     ego = circle_ego(n, 20.0, 0.4)
-    rotated = make_ego(-ego.y_world_m, ego.x_world_m, ego.heading_world_rad + math.pi / 2)
+    rotated = ego_track(-ego.y_world_m, ego.x_world_m, ego.heading_world_rad + math.pi / 2)
     np.testing.assert_allclose(future_poses_in_ego_frame(ego, 50), future_poses_in_ego_frame(rotated, 50), atol=1e-9)
 
 

@@ -7,11 +7,11 @@ import math
 
 import numpy as np
 import pytest
+from factories import circle_ego, ego_track, straight_ego
 from scipy.signal import savgol_filter
 
 from tiwm_data.core.constants import PACIFICA
 from tiwm_data.core.errors import ConfigError, ScenarioError
-from tiwm_data.core.geometry import wrap_angle_rad
 from tiwm_data.dataset.samples import SampleSpec, sample_anchor_frames
 from tiwm_data.dataset.scenario import AgentTracks, EgoTrack, MapFeature, Scenario, ScenarioMeta
 from tiwm_data.stats.accumulator import StatisticsAccumulator, compute_statistics
@@ -44,54 +44,11 @@ D_M = PACIFICA.rear_axle_to_center_m
 # Hand-made scenarios
 
 
-def make_ego(
-    x_m: np.ndarray,
-    y_m: np.ndarray,
-    heading_rad: np.ndarray,
-    vx_mps: np.ndarray,
-    ax_mps2: np.ndarray | None = None,
-    ay_mps2: np.ndarray | None = None,
-    yaw_rate_radps: np.ndarray | None = None,
-) -> EgoTrack:
-    n = len(x_m)
-    zeros = np.zeros(n)
-    return EgoTrack(
-        timestamp_us=np.arange(n, dtype=np.int64) * FRAME_US,
-        x_world_m=np.asarray(x_m, dtype=np.float64),
-        y_world_m=np.asarray(y_m, dtype=np.float64),
-        heading_world_rad=wrap_angle_rad(heading_rad),
-        vx_body_mps=np.broadcast_to(np.asarray(vx_mps, dtype=np.float64), (n,)).copy(),
-        vy_body_mps=zeros.copy(),
-        ax_body_mps2=zeros.copy() if ax_mps2 is None else np.asarray(ax_mps2, dtype=np.float64),
-        ay_body_mps2=zeros.copy() if ay_mps2 is None else np.asarray(ay_mps2, dtype=np.float64),
-        yaw_rate_radps=zeros.copy() if yaw_rate_radps is None else np.asarray(yaw_rate_radps, dtype=np.float64),
-    )
-
-
-def straight_ego(n: int = 241, speed_mps: float = 10.0, y_m: float = 0.0, x0_m: float = 0.0) -> EgoTrack:
-    """Constant speed along world +x."""
-    return make_ego(x0_m + speed_mps * DT_S * np.arange(n), np.full(n, y_m), np.zeros(n), np.full(n, speed_mps))
-
-
 def profile_ego(speed_mps: np.ndarray, y_m: float = 0.0) -> EgoTrack:
     """Along world +x with a given speed profile; acceleration is its exact derivative."""
     speed = np.asarray(speed_mps, dtype=np.float64)
     x = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * DT_S)])
-    return make_ego(x, np.full(len(speed), y_m), np.zeros(len(speed)), speed, np.gradient(speed, DT_S))
-
-
-def circle_ego(n: int, radius_m: float, yaw_rate_radps: float, heading0_rad: float = 0.0) -> EgoTrack:
-    """Forward on a circle at constant speed; counter-clockwise when yaw_rate > 0."""
-    t = DT_S * np.arange(n)
-    speed = radius_m * abs(yaw_rate_radps)
-    heading = heading0_rad + yaw_rate_radps * t
-    sign = math.copysign(1.0, yaw_rate_radps)
-    # Centre of the circle is to the left (right) of the start pose for a left (right) circle.
-    cx, cy = -sign * radius_m * math.sin(heading0_rad), sign * radius_m * math.cos(heading0_rad)
-    x = cx + sign * radius_m * np.sin(heading)
-    y = cy - sign * radius_m * np.cos(heading)
-    return make_ego(x, y, heading, np.full(n, speed), np.zeros(n), np.full(n, speed * yaw_rate_radps),
-                    np.full(n, yaw_rate_radps))
+    return ego_track(x, np.full(len(speed), y_m), 0.0, speed, ax_mps2=np.gradient(speed, DT_S))
 
 
 def make_agents(rows: list[tuple]) -> AgentTracks:
@@ -224,8 +181,8 @@ def test_comfort_at_nuplans_10_hz_uses_every_other_frame() -> None:
 
 def test_comfort_needs_a_few_frames() -> None:
     with pytest.raises(ScenarioError, match="comfort filters"):
-        nuplan_comfort_quantities(straight_ego(n=3))
-    short = nuplan_comfort_quantities(straight_ego(n=4))  # windows are cut to the track length
+        nuplan_comfort_quantities(straight_ego(num_frames=3))
+    short = nuplan_comfort_quantities(straight_ego(num_frames=4))  # windows are cut to the track length
     assert all(len(v) == 4 for v in short.values())
 
 
@@ -241,7 +198,7 @@ def test_comfort_filter_spec_rejects_window_not_above_polyorder() -> None:
 
 
 def test_agents_within_radius_counts_inclusive_distance_and_categories() -> None:
-    ego = straight_ego(n=3, speed_mps=0.0)
+    ego = straight_ego(num_frames=3, speed_mps=0.0)
     rows = [
         (1, "a", "vehicle", 10.0, 0.0, 0.0, 4.0, 2.0, 0.0, 0.0),
         (1, "b", "vehicle", 0.0, 49.9, 0.0, 4.0, 2.0, 0.0, 0.0),
@@ -307,7 +264,7 @@ def lane_change_ego(n: int = 241, change_start_frame: int = 100, change_frames: 
     y = 1.75 + 3.5 * (3 * t**2 - 2 * t**3)
     x = 10.0 * DT_S * np.arange(n)
     heading = np.arctan2(np.gradient(y), np.gradient(x))
-    return make_ego(x, y, heading, np.full(n, 10.0))
+    return ego_track(x, y, heading, 10.0)
 
 
 def test_lane_change_within_one_roadblock_is_detected() -> None:
@@ -321,7 +278,7 @@ def test_lane_change_within_one_roadblock_is_detected() -> None:
 
 
 def test_staying_in_lane_across_roadblocks_and_leaving_the_lanes_are_not_lane_changes() -> None:
-    ego = straight_ego(y_m=1.75)  # x from 0 to 120 m
+    ego = straight_ego(y0_m=1.75)  # x from 0 to 120 m
     anchors = sample_anchor_frames(241)
     # Roadblock rb1 ends at x = 60, rb2 starts there; lane index 1 -> 0 but the roadblock changes.
     features = (
@@ -345,12 +302,12 @@ def test_lane_lookup_ignores_lanes_without_links() -> None:
 
 
 def test_ego_box_centre_is_ahead_of_the_rear_axle() -> None:
-    ego = make_ego(np.array([0.0, 10.0]), np.array([0.0, 5.0]), np.array([0.0, math.pi / 2]), np.zeros(2))
+    ego = ego_track(np.array([0.0, 10.0]), np.array([0.0, 5.0]), np.array([0.0, math.pi / 2]))
     np.testing.assert_allclose(ego_box_centre_world_m(ego), [[D_M, 0.0], [10.0, 5.0 + D_M]], atol=1e-12)
 
 
 def test_two_boxes_placed_to_overlap_give_one_overlap_frame() -> None:
-    ego = straight_ego(n=10, speed_mps=0.0)  # box centre at (D_M, 0), heading 0
+    ego = straight_ego(num_frames=10, speed_mps=0.0)  # box centre at (D_M, 0), heading 0
     rows = [
         # Frame 5: a car 3 m ahead of the ego's centre overlaps it (the ego is 5.176 m long).
         (5, "car", "vehicle", D_M + 3.0, 0.0, 0.0, 4.5, 2.0, 0.0, 0.0),
@@ -365,7 +322,7 @@ def test_two_boxes_placed_to_overlap_give_one_overlap_frame() -> None:
 
 
 def test_overlap_between_two_agents_does_not_involve_the_ego() -> None:
-    ego = straight_ego(n=4, speed_mps=0.0)
+    ego = straight_ego(num_frames=4, speed_mps=0.0)
     rows = [
         (2, "a", "vehicle", 100.0, 0.0, 0.0, 4.0, 2.0, 0.0, 0.0),
         (2, "b", "vehicle", 103.0, 0.5, 0.3, 4.0, 2.0, 0.0, 0.0),
@@ -392,7 +349,7 @@ def test_outside_drivable_area_uses_the_0_3_m_tolerance() -> None:
 
 def test_moving_vehicles_off_drivable_counts_ego_and_moving_vehicle_agents_only() -> None:
     features = two_lane_road()
-    ego = straight_ego(n=5, speed_mps=2.0, y_m=1.75)
+    ego = straight_ego(num_frames=5, speed_mps=2.0, y0_m=1.75)
     rows = [
         (0, "in", "vehicle", 20.0, 1.75, 0.0, 4.0, 2.0, 5.0, 0.0),
         (0, "off", "vehicle", 20.0, -2.0, 0.0, 4.0, 2.0, 0.0, 5.0),
@@ -462,13 +419,13 @@ def test_integer_counter_matches_numpy_inverted_cdf() -> None:
 def three_scenarios() -> list[Scenario]:
     """(a) cruising at 10 m/s behind a car, (b) stopped among pedestrians, (c) a left turn circle."""
     road = two_lane_road()
-    cruise = straight_ego(y_m=1.75)
+    cruise = straight_ego(y0_m=1.75)
     lead = [(f, "lead", "vehicle", 25.0 + 0.5 * f, 1.75, 0.0, 4.5, 2.0, 10.0, 0.0) for f in range(241)]
     far = [(f, "far", "vehicle", 500.0, 1.75, 0.0, 4.5, 2.0, 0.0, 0.0) for f in range(0, 241, 2)]
     a = make_scenario(cruise, make_agents(lead + far), road, "following_lane_with_lead",
                       ("following_lane_with_lead", "high_magnitude_speed"), "a")
 
-    stopped = straight_ego(speed_mps=0.0, y_m=1.75)
+    stopped = straight_ego(speed_mps=0.0, y0_m=1.75)
     walkers = [(f, f"p{k}", "pedestrian", 5.0 + k, 10.0, 0.0, 0.6, 0.6, 0.0, 1.0) for f in range(241) for k in range(3)]
     b = make_scenario(stopped, make_agents(walkers), road, "stationary_in_traffic", ("stationary_in_traffic",), "b")
 
@@ -574,7 +531,7 @@ def test_empty_input_gives_json_with_no_numbers_invented() -> None:
 
 
 def test_short_scenario_is_counted_but_not_sampled_or_filtered() -> None:
-    stats = compute_statistics([make_scenario(straight_ego(n=3))])
+    stats = compute_statistics([make_scenario(straight_ego(num_frames=3))])
     assert stats["num_frames"] == 3 and stats["num_samples"] == 0
     assert stats["comfort"]["scenarios_too_short"] == 1
 
@@ -586,6 +543,6 @@ def test_frame_rate_mismatch_is_rejected() -> None:
 
 
 def test_ego_speed_is_the_norm_of_the_body_velocity() -> None:
-    ego = make_ego(np.zeros(2), np.zeros(2), np.zeros(2), np.array([3.0, 0.0]))
+    ego = ego_track(np.zeros(2), np.zeros(2), 0.0, np.array([3.0, 0.0]))
     ego.vy_body_mps[:] = [4.0, 1.0]
     np.testing.assert_allclose(ego_speed_mps(ego), [5.0, 1.0])

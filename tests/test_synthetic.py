@@ -101,6 +101,13 @@ def test_network_invariants() -> None:
         assert network.segments[stop.lane].polygon.buffer(0.1).contains(stop.polygon)
 
 
+def test_network_error_names_the_number_of_draws() -> None:
+    # seed 0's first city fails the geometry checks (most first draws do); its next draws pass
+    with pytest.raises(RuntimeError, match=r"no valid city in 1 draw;"):
+        build_network(np.random.default_rng(0), max_attempts=1)
+    assert build_network(np.random.default_rng(0)).junctions
+
+
 @pytest.mark.parametrize(
     "field, value",
     [("num_scenarios", 0), ("num_scenarios", 10**12), ("seed", -1), ("preset", "rainy"),

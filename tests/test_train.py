@@ -19,7 +19,7 @@ from factories import assert_one_line_error, crash_in_epoch_2, run_cli
 from tiwm_bench import cli
 from tiwm_bench.core.checkpoint import checkpoint_name, load_checkpoint
 from tiwm_bench.core.run_dir import read_metrics
-from tiwm_bench.evaluation.run import evaluate_run
+from tiwm_bench.evaluation.run import EvalOptions, evaluate_run
 from tiwm_bench.metrics.open_loop import MetricInputError
 from tiwm_bench.model.inference import DeviceSettings
 from tiwm_bench.model.losses import TrajectoryLoss
@@ -28,7 +28,7 @@ from tiwm_bench.model.variants import build_model
 from tiwm_bench.training import epoch as train_epoch
 from tiwm_bench.training import train
 from tiwm_bench.training.epoch import EPOCH_FIELDS, TrainingError
-from tiwm_bench.training.train import WALL_CLOCK_FIELDS, train_variant
+from tiwm_bench.training.train import WALL_CLOCK_FIELDS, TrainOptions, train_variant
 from tiwm_data.core.errors import ConfigError, OutputDirError
 from tiwm_data.storage.locking import LOCK_FILE
 
@@ -41,8 +41,8 @@ VARIANT = "future-intent"  # both loss terms
 def straight_run(small_synth: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """2 uninterrupted epochs of the smoke profile, seed 0."""
     out = tmp_path_factory.mktemp("runs") / "straight"
-    result = train_variant(small_synth, VARIANT, "smoke", out, epochs=2, seed=0, **LIMITS)
-    assert result.start_epoch == 0 and result.epochs == 2 and result.final["epoch"] == 2
+    result = train_variant(small_synth, VARIANT, "smoke", out, TrainOptions(epochs=2, seed=0, **LIMITS))
+    assert result.start_epoch == 0 and result.epochs == 2 and result.final.epoch == 2
     return out
 
 
@@ -98,11 +98,11 @@ def test_run_directory_layout(straight_run: Path, small_synth: Path) -> None:
 
 
 def test_same_seed_same_curve_other_seed_other_curve(straight_run: Path, small_synth: Path, tmp_path: Path) -> None:
-    train_variant(small_synth, VARIANT, "smoke", tmp_path / "again", epochs=2, seed=0, **LIMITS)
+    train_variant(small_synth, VARIANT, "smoke", tmp_path / "again", TrainOptions(epochs=2, seed=0, **LIMITS))
     assert _without_wall_clock(read_metrics(tmp_path / "again")) == _without_wall_clock(read_metrics(straight_run))
     _assert_same_weights(straight_run, tmp_path / "again")
 
-    train_variant(small_synth, VARIANT, "smoke", tmp_path / "seed1", epochs=2, seed=1, **LIMITS)
+    train_variant(small_synth, VARIANT, "smoke", tmp_path / "seed1", TrainOptions(epochs=2, seed=1, **LIMITS))
     assert read_metrics(tmp_path / "seed1")[0]["train_loss"] != read_metrics(straight_run)[0]["train_loss"]
 
 
@@ -110,7 +110,7 @@ def test_ego_motion_term_is_trained_and_logged(small_synth: Path, tmp_path: Path
     smoke = get_profile("smoke")
     prof = dataclasses.replace(smoke, model=dataclasses.replace(smoke.model, ego_motion_head=True),
                                train=dataclasses.replace(smoke.train, ego_motion_loss_weight=0.5))
-    train_variant(small_synth, VARIANT, prof, tmp_path / "motion", epochs=2, seed=0, **LIMITS)
+    train_variant(small_synth, VARIANT, prof, tmp_path / "motion", TrainOptions(epochs=2, seed=0, **LIMITS))
     lines = read_metrics(tmp_path / "motion")
     for line in lines:
         assert line["train_ego_motion_loss"] > 0
@@ -127,16 +127,16 @@ def test_resume_after_a_crash_matches_the_uninterrupted_run(straight_run: Path, 
     out = tmp_path / "crashed"
     crash_in_epoch_2(monkeypatch)
     with pytest.raises(RuntimeError, match="simulated crash"):
-        train_variant(small_synth, VARIANT, "smoke", out, epochs=2, seed=0, **LIMITS)
+        train_variant(small_synth, VARIANT, "smoke", out, TrainOptions(epochs=2, seed=0, **LIMITS))
     monkeypatch.undo()
     assert [line["epoch"] for line in read_metrics(out)] == [1]
     assert load_checkpoint(out / "last.pt")["epoch"] == 1
 
     with pytest.raises(OutputDirError, match=r"partial run \(1 of 2 epochs\).*--resume.*--overwrite"):
-        train_variant(small_synth, VARIANT, "smoke", out, epochs=2, seed=0, **LIMITS)
+        train_variant(small_synth, VARIANT, "smoke", out, TrainOptions(epochs=2, seed=0, **LIMITS))
 
-    result = train_variant(small_synth, VARIANT, "smoke", out, epochs=2, seed=0, resume=True, **LIMITS)
-    assert result.start_epoch == 1 and result.final["epoch"] == 2
+    result = train_variant(small_synth, VARIANT, "smoke", out, TrainOptions(epochs=2, seed=0, resume=True, **LIMITS))
+    assert result.start_epoch == 1 and result.final.epoch == 2
     assert _without_wall_clock(read_metrics(out)) == _without_wall_clock(read_metrics(straight_run))
     _assert_same_weights(straight_run, out)
 
@@ -145,7 +145,7 @@ def test_grouped_batches_are_deterministic_resumable_and_share_frames(small_synt
                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
     smoke = get_profile("smoke")
     grouped = dataclasses.replace(smoke, train=dataclasses.replace(smoke.train, anchors_per_group=4))
-    train_variant(small_synth, VARIANT, grouped, tmp_path / "a", epochs=2, seed=0, **LIMITS)
+    train_variant(small_synth, VARIANT, grouped, tmp_path / "a", TrainOptions(epochs=2, seed=0, **LIMITS))
     encoded: list[int] = []
     real_batch_frames = train_epoch.batch_frames
 
@@ -156,10 +156,10 @@ def test_grouped_batches_are_deterministic_resumable_and_share_frames(small_synt
 
     crash_in_epoch_2(monkeypatch)
     with pytest.raises(RuntimeError, match="simulated crash"):
-        train_variant(small_synth, VARIANT, grouped, tmp_path / "b", epochs=2, seed=0, **LIMITS)
+        train_variant(small_synth, VARIANT, grouped, tmp_path / "b", TrainOptions(epochs=2, seed=0, **LIMITS))
     monkeypatch.undo()
     monkeypatch.setattr(train_epoch, "batch_frames", counting)
-    train_variant(small_synth, VARIANT, grouped, tmp_path / "b", epochs=2, seed=0, resume=True, **LIMITS)
+    train_variant(small_synth, VARIANT, grouped, tmp_path / "b", TrainOptions(epochs=2, seed=0, resume=True, **LIMITS))
     assert _without_wall_clock(read_metrics(tmp_path / "b")) == _without_wall_clock(read_metrics(tmp_path / "a"))
     _assert_same_weights(tmp_path / "a", tmp_path / "b")
     # 8 groups of 4 consecutive anchors per batch: at most 8 * (4 + 3 + 1) = 64 distinct frames, not 32 * 5
@@ -188,7 +188,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(small_synth: P
 
     monkeypatch.setattr(train_epoch, "trajectory_loss", poisoned)
     with pytest.raises(TrainingError, match=r"non-finite loss at epoch 2, step 2/2.*last good checkpoint is epoch 1"):
-        train_variant(small_synth, VARIANT, "smoke", out, epochs=2, seed=0, **LIMITS)
+        train_variant(small_synth, VARIANT, "smoke", out, TrainOptions(epochs=2, seed=0, **LIMITS))
     assert load_checkpoint(out / "last.pt")["epoch"] == 1
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["epoch-001.pt"]
     assert [line["epoch"] for line in read_metrics(out)] == [1]
@@ -197,10 +197,11 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(small_synth: P
 def test_refusals_and_overwrite(straight_run: Path, small_synth: Path, tmp_path: Path) -> None:
     # A complete run of this config: refused without --resume; with it, nothing is retrained.
     with pytest.raises(OutputDirError, match=r"complete run of this config.*--resume.*--overwrite"):
-        train_variant(small_synth, VARIANT, "smoke", straight_run, epochs=2, seed=0, **LIMITS)
+        train_variant(small_synth, VARIANT, "smoke", straight_run, TrainOptions(epochs=2, seed=0, **LIMITS))
     before = (straight_run / "last.pt").read_bytes()
-    result = train_variant(small_synth, VARIANT, "smoke", straight_run, epochs=2, seed=0, resume=True, **LIMITS)
-    assert result.start_epoch == 2 and result.final == read_metrics(straight_run)[-1]
+    result = train_variant(small_synth, VARIANT, "smoke", straight_run,
+                           TrainOptions(epochs=2, seed=0, resume=True, **LIMITS))
+    assert result.start_epoch == 2 and result.final.to_dict() == read_metrics(straight_run)[-1]
     assert (straight_run / "last.pt").read_bytes() == before
 
     # Another config (seed, epochs, variant) in the same directory: refused, even with --resume.
@@ -208,14 +209,15 @@ def test_refusals_and_overwrite(straight_run: Path, small_synth: Path, tmp_path:
     shutil.copytree(straight_run, copy)
     for kwargs, field in (({"seed": 3}, "seed"), ({"epochs": 3}, "epochs")):
         with pytest.raises(OutputDirError, match=f"another config or dataset.*{field}.*--overwrite"):
-            train_variant(small_synth, VARIANT, "smoke", copy, **{"epochs": 2, "seed": 0, **kwargs},
-                          resume=True, **LIMITS)
+            train_variant(small_synth, VARIANT, "smoke", copy, TrainOptions(**{"epochs": 2, "seed": 0, **kwargs},
+                          resume=True, **LIMITS))
     with pytest.raises(OutputDirError, match="variant"):
-        train_variant(small_synth, "current-no-intent", "smoke", copy, epochs=2, seed=0, **LIMITS)
+        train_variant(small_synth, "current-no-intent", "smoke", copy, TrainOptions(epochs=2, seed=0, **LIMITS))
 
     # --overwrite replaces it.
-    result = train_variant(small_synth, "current-no-intent", "smoke", copy, epochs=1, seed=0, overwrite=True, **LIMITS)
-    assert result.final["epoch"] == 1 and result.final["train_intent_loss"] is None
+    result = train_variant(small_synth, "current-no-intent", "smoke", copy,
+                           TrainOptions(epochs=1, seed=0, overwrite=True, **LIMITS))
+    assert result.final.epoch == 1 and result.final.train_intent_loss is None
     assert [line["epoch"] for line in read_metrics(copy)] == [1]
     assert sorted(p.name for p in (copy / "checkpoints").iterdir()) == ["epoch-001.pt"]
     assert json.loads((copy / "run.json").read_text())["variant"]["name"] == "current-no-intent"
@@ -225,7 +227,7 @@ def test_refusals_and_overwrite(straight_run: Path, small_synth: Path, tmp_path:
     other.mkdir()
     (other / "notes.txt").write_text("mine")
     with pytest.raises(OutputDirError, match="not a tiwm run directory"):
-        train_variant(small_synth, VARIANT, "smoke", other, epochs=1, **LIMITS)
+        train_variant(small_synth, VARIANT, "smoke", other, TrainOptions(epochs=1, **LIMITS))
 
 
 def test_bad_options(small_synth: Path, tmp_path: Path) -> None:
@@ -234,15 +236,15 @@ def test_bad_options(small_synth: Path, tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="known profiles are paper, cpu, smoke"):
         train_variant(small_synth, VARIANT, "laptop", tmp_path / "a")
     with pytest.raises(ConfigError, match="epochs"):
-        train_variant(small_synth, VARIANT, "smoke", tmp_path / "a", epochs=0)
+        train_variant(small_synth, VARIANT, "smoke", tmp_path / "a", TrainOptions(epochs=0))
     with pytest.raises(ConfigError, match="not both"):
-        train_variant(small_synth, VARIANT, "smoke", tmp_path / "a", resume=True, overwrite=True)
+        train_variant(small_synth, VARIANT, "smoke", tmp_path / "a", TrainOptions(resume=True, overwrite=True))
     with pytest.raises(ConfigError, match="max_train_samples"):
-        train_variant(small_synth, VARIANT, "smoke", tmp_path / "a", max_train_samples=0)
+        train_variant(small_synth, VARIANT, "smoke", tmp_path / "a", TrainOptions(max_train_samples=0))
     with pytest.raises(ConfigError, match=r"performance: .*'fp16'; known: precision, channels_last"):
-        train_variant(small_synth, VARIANT, "smoke", tmp_path / "a", performance={"fp16": True})
+        train_variant(small_synth, VARIANT, "smoke", tmp_path / "a", TrainOptions(performance={"fp16": True}))
     with pytest.raises(ConfigError, match="PerformanceConfig.precision: unknown precision 'fp16'"):
-        train_variant(small_synth, VARIANT, "smoke", tmp_path / "a", performance={"precision": "fp16"})
+        train_variant(small_synth, VARIANT, "smoke", tmp_path / "a", TrainOptions(performance={"precision": "fp16"}))
     assert not (tmp_path / "a").exists()
 
 
@@ -333,7 +335,7 @@ def test_non_finite_predictions_in_validation_stop_the_run(small_synth: Path, tm
 
     monkeypatch.setattr(train_epoch, "evaluate_planning", diverged)
     with pytest.raises(TrainingError, match=r"validation after epoch 1: pred_xy_m: not finite"):
-        train_variant(small_synth, VARIANT, "smoke", tmp_path / "diverged", epochs=1, **LIMITS)
+        train_variant(small_synth, VARIANT, "smoke", tmp_path / "diverged", TrainOptions(epochs=1, **LIMITS))
     assert not (tmp_path / "diverged").exists()  # failed before its first checkpoint: nothing left behind
 
 
@@ -362,8 +364,8 @@ def test_packed_transfer_gives_the_same_run_bit_for_bit(straight_run: Path, smal
         return real_batch_frames(batch, *args, **kwargs)
 
     monkeypatch.setattr(train_epoch, "batch_frames", spying)
-    train_variant(small_synth, VARIANT, "smoke", tmp_path / "packed", epochs=2, seed=0,
-                  performance={"packed_transfer": True}, **LIMITS)
+    train_variant(small_synth, VARIANT, "smoke", tmp_path / "packed", TrainOptions(epochs=2, seed=0,
+                  performance={"packed_transfer": True}, **LIMITS))
     assert widths == {256 // 8}  # the batches did arrive packed
     assert _without_wall_clock(read_metrics(tmp_path / "packed")) == _without_wall_clock(read_metrics(straight_run))
     _assert_same_weights(straight_run, tmp_path / "packed")
@@ -379,7 +381,7 @@ def test_bf16_run_records_its_precision_and_resumes_only_in_bf16(
     out = tmp_path / "bf16"
     crash_in_epoch_2(monkeypatch)
     with pytest.raises(RuntimeError, match="simulated crash"):
-        train_variant(small_synth, VARIANT, "smoke", out, epochs=2, seed=0, performance=bf16, **LIMITS)
+        train_variant(small_synth, VARIANT, "smoke", out, TrainOptions(epochs=2, seed=0, performance=bf16, **LIMITS))
     monkeypatch.undo()
     assert json.loads((out / "run.json").read_text())["precision"] == "bf16"
     first, reference = read_metrics(out)[0], read_metrics(straight_run)[0]
@@ -388,14 +390,14 @@ def test_bf16_run_records_its_precision_and_resumes_only_in_bf16(
     assert all(p.dtype == torch.float32 for p in load_checkpoint(out / "last.pt")["model"].values()
                if p.is_floating_point())  # float32 master weights
     with pytest.raises(OutputDirError, match="differs in precision"):
-        train_variant(small_synth, VARIANT, "smoke", out, epochs=2, seed=0, resume=True, **LIMITS)
-    result = train_variant(small_synth, VARIANT, "smoke", out, epochs=2, seed=0, resume=True, performance=bf16,
-                           **LIMITS)
-    assert result.start_epoch == 1 and math.isfinite(result.final["val_ade_m"])
+        train_variant(small_synth, VARIANT, "smoke", out, TrainOptions(epochs=2, seed=0, resume=True, **LIMITS))
+    result = train_variant(small_synth, VARIANT, "smoke", out,
+                           TrainOptions(epochs=2, seed=0, resume=True, performance=bf16, **LIMITS))
+    assert result.start_epoch == 1 and math.isfinite(result.final.val_ade_m)
     # scoring uses the run's precision (eval.json says so), whatever the device
-    document = evaluate_run(out, small_synth, device="cpu", write=False)
+    document = evaluate_run(out, small_synth, EvalOptions(device="cpu", write=False))
     assert document["precision"] == "bf16" and math.isfinite(document["metrics"]["ade_m"]["mean"])
-    assert "precision" not in evaluate_run(straight_run, small_synth, device="cpu", write=False)
+    assert "precision" not in evaluate_run(straight_run, small_synth, EvalOptions(device="cpu", write=False))
 
 
 @pytest.mark.slow
@@ -446,5 +448,5 @@ def test_eval_refuses_a_run_json_with_an_unknown_precision(straight_run: Path, s
     (run / "run.json").write_text(json.dumps({**identity, "precision": "fp16"}))
     with pytest.raises(OutputDirError, match=r"run.json: not a usable tiwm run file \(precision 'fp16'; known: "
                                              r"fp32, bf16\)"):
-        evaluate_run(run, small_synth, device="cpu")
+        evaluate_run(run, small_synth, EvalOptions(device="cpu"))
     assert not (run / "eval.json").exists()

@@ -1,9 +1,6 @@
-"""`tiwm-bench`: score planners on a dataset and train TIWM variants. A thin layer over
-`tiwm_bench.planners.baselines`, `.metrics` and `.train`.
-
-Exit codes: 0 success; 2 bad input (any TiwmError or bad option), printed as one line
-`tiwm-bench: error: <message>` on stderr.
-"""
+"""`tiwm-bench`: score planners on a dataset, train TIWM variants and write reports; it parses arguments
+and calls the layers below. Exit codes: 0 success; 2 bad input (any TiwmError or bad option), printed as
+one line `tiwm-bench: error: <message>` on stderr."""
 
 from __future__ import annotations
 
@@ -11,6 +8,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any, Final
 
 from tiwm_bench.core.labels import TOP1_MAX_PROTOCOL
 from tiwm_bench.core.run_dir import RUN_FILE
@@ -20,12 +18,14 @@ from tiwm_bench.planners.baselines import BASELINE_NAMES
 from tiwm_bench.training.mlp_baseline import PLANNER as MLP_BASELINE
 from tiwm_data.commands.console import OneLineParser, report_error
 from tiwm_data.core.errors import OutputDirError, TiwmError
+from tiwm_data.raster.loader import SPLITS
 from tiwm_data.storage.writer import atomic_write_json
 
-PROG = "tiwm-bench"
-SPLIT_CHOICES = ("val", "train", "all")
-ALL_ABLATIONS = "all-ablations"
-RUN_CHOICES = (*VARIANT_NAMES, ALL_ABLATIONS, MLP_BASELINE)
+PROG: Final[str] = "tiwm-bench"
+#: The splits a planner may be scored on, the default (val) first.
+SPLIT_CHOICES: Final[tuple[str, ...]] = ("val", *(split for split in SPLITS if split != "val"))
+ALL_ABLATIONS: Final[str] = "all-ablations"
+RUN_CHOICES: Final[tuple[str, ...]] = (*VARIANT_NAMES, ALL_ABLATIONS, MLP_BASELINE)
 
 def _cmd_baseline(args: argparse.Namespace) -> int:
     from tiwm_bench.evaluation.run import evaluate_reference, format_eval
@@ -70,36 +70,37 @@ def _cmd_run(args: argparse.Namespace) -> int:
         return _run_mlp(args)
     _note_raster_source(args.data)
     if args.variant == ALL_ABLATIONS:
-        from tiwm_bench.experiments.ablations import run_all_ablations
+        from tiwm_bench.experiments.ablations import AblationOptions, run_all_ablations
 
-        result = run_all_ablations(args.data, args.profile, args.out, seeds=args.seeds, seed=args.seed,
-                                   epochs=args.epochs, resume=args.resume, overwrite=args.overwrite,
-                                   progress=not args.no_progress, num_workers=args.workers, device=args.device,
-                                   performance=_performance(args))
-        print((Path(result["report_dir"]) / "summary.txt").read_text(encoding="utf-8"), end="")
+        result = run_all_ablations(args.data, args.profile, args.out, AblationOptions(
+            seeds=args.seeds, seed=args.seed, epochs=args.epochs, resume=args.resume, overwrite=args.overwrite,
+            progress=not args.no_progress, num_workers=args.workers, device=args.device,
+            performance=_performance(args)))
+        print((result.report_dir / "summary.txt").read_text(encoding="utf-8"), end="")
         print("MAX protocol on the validation split, highest-weight mode; ± over seeds where there are several.")
-        print(f"report    {Path(result['report_dir']) / 'report.md'}  ({result['wall_s']:.0f} s)")
+        print(f"report    {result.report_dir / 'report.md'}  ({result.wall_s:.0f} s)")
         return 0
     from tiwm_bench.core.run_dir import seed_run_dir
     from tiwm_bench.model.profiles import get_profile
-    from tiwm_bench.training.train import train_variant
+    from tiwm_bench.training.train import TrainOptions, train_variant
 
     first = args.seed if args.seed is not None else get_profile(args.profile).train.seed
     seeds = [args.seed] if args.seeds == 1 else [first + i for i in range(args.seeds)]
     for seed in seeds:
         run_dir = seed_run_dir(args.out, seed, args.seeds)
-        trained = train_variant(args.data, args.variant, args.profile, run_dir, epochs=args.epochs, seed=seed,
-                                resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress,
-                                num_workers=args.workers, device=args.device, performance=_performance(args))
+        options = TrainOptions(epochs=args.epochs, seed=seed, resume=args.resume, overwrite=args.overwrite,
+                               progress=not args.no_progress, num_workers=args.workers, device=args.device,
+                               performance=_performance(args))
+        trained = train_variant(args.data, args.variant, args.profile, run_dir, options)
         final = trained.final
-        if "val_ade_m" not in final:  # a non-zero rank under torchrun: rank 0 reports
+        if final.val_ade_m is None:  # a non-zero rank under torchrun: rank 0 reports
             continue
         done = "already complete" if trained.start_epoch >= trained.epochs else (
             f"resumed, epochs {trained.start_epoch + 1}-{trained.epochs}" if trained.start_epoch
             else f"{trained.epochs} epoch{'s' if trained.epochs != 1 else ''}")
         print(f"run       {trained.run_dir} ({trained.variant}, profile {trained.profile}, {done})")
-        print(f"val ADE   {final['val_ade_m']:.3f} m  ({TOP1_MAX_PROTOCOL})")
-        print(f"val FDE   {final['val_fde_m']:.3f} m")
+        print(f"val ADE   {final.val_ade_m:.3f} m  ({TOP1_MAX_PROTOCOL})")
+        print(f"val FDE   {final.val_fde_m:.3f} m")
     return 0
 
 
@@ -113,7 +114,7 @@ def _run_mlp(args: argparse.Namespace) -> int:
     result = train_mlp_baseline(args.data, args.out, replace(config, **overrides), resume=args.resume,
                                 overwrite=args.overwrite)
     print(f"run       {args.out} ({MLP_BASELINE})")
-    print(f"val ADE   {result['final']['val_ade_m']:.3f} m  (MAX protocol)")
+    print(f"val ADE   {result.final.val_ade_m:.3f} m  (MAX protocol)")
     return 0
 
 
@@ -129,12 +130,12 @@ def _run_dirs(root: Path) -> list[Path]:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from tiwm_bench.evaluation.run import evaluate_run, format_eval
+    from tiwm_bench.evaluation.run import EvalOptions, evaluate_run, format_eval
 
     _note_raster_source(args.data)
+    options = EvalOptions(split=args.split, checkpoint=args.checkpoint, num_workers=args.workers, device=args.device)
     for index, run_dir in enumerate(_run_dirs(args.run_path)):
-        document = evaluate_run(run_dir, args.data, split=args.split, checkpoint=args.checkpoint,
-                                num_workers=args.workers, device=args.device)
+        document = evaluate_run(run_dir, args.data, options)
         if index:
             print()
         print(f"run       {run_dir}")
@@ -163,7 +164,7 @@ def _add_device_argument(parser: argparse.ArgumentParser) -> None:
                         help="torch device: cpu, cuda, cuda:N (default: cuda when available, else cpu)")
 
 
-def _performance(args: argparse.Namespace) -> dict[str, str | bool]:
+def _performance(args: argparse.Namespace) -> dict[str, Any]:
     """The performance settings given on the command line (`train_variant(performance=...)`)."""
     given = {"precision": args.precision, "channels_last": args.channels_last,
              "packed_transfer": args.packed_transfer, "compile": args.compile}

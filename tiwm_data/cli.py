@@ -1,9 +1,7 @@
-"""`tiwm-data`: build, describe, validate, rasterize and draw datasets. A thin layer over library functions.
+"""`tiwm-data`: build, describe, validate, rasterize and draw datasets; it parses arguments and calls the layers.
 
-Exit codes: 0 success; 1 `validate` ran and found problems in the dataset (missing, truncated or
-modified parts, unsafe paths, stray files, broken invariants), one line each; 2 bad input or a
-command that cannot run (any TiwmError or bad option: no dataset or manifest to check, a directory
-in use by another command, a dead worker), printed as one line `tiwm-data: error: <message>` on stderr.
+Exit codes: 0 success; 1 `validate` found problems in the dataset, one line each; 2 bad input or a command
+that cannot run (any TiwmError or bad option), one line `tiwm-data: error: <message>` on stderr.
 """
 
 from __future__ import annotations
@@ -17,13 +15,16 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from tiwm_data.build.builder import build_dataset
+from tiwm_data.build.builder import ON_ERROR_CHOICES, build_dataset
 from tiwm_data.build.sources import ScenarioSource
 from tiwm_data.commands.console import OneLineParser, report_error
+from tiwm_data.core.constants import LAYOUTS, SOURCES
 from tiwm_data.core.errors import ConfigError, TiwmError
 from tiwm_data.dataset.reader import open_dataset
 from tiwm_data.executors.base import Executor
 from tiwm_data.executors.factory import EXECUTOR_NAMES, get_executor
+from tiwm_data.nuplan.map_layers import MAP_STORAGE_CRS
+from tiwm_data.nuplan.scenarios import SELECTIONS
 from tiwm_data.raster.cache import build_raster_cache
 from tiwm_data.raster.config import RasterConfig
 from tiwm_data.synthetic.config import PRESETS, SyntheticConfig
@@ -77,15 +78,15 @@ def _cmd_build(args: argparse.Namespace) -> int:
     )
     manifest = result.manifest
     if result.already_complete:
-        print(f"{result.path}: already complete, nothing to do (content hash {manifest['content_hash']})")
+        print(f"{result.path}: already complete, nothing to do (content hash {manifest.content_hash})")
     else:
         resumed = f", {result.parts_reused} reused from an interrupted build" if result.parts_reused else ""
         print(
-            f"{result.path}: built {manifest['num_scenarios']} scenarios in {manifest['num_parts']} parts"
-            f"{resumed}; content hash {manifest['content_hash']}"
+            f"{result.path}: built {manifest.num_scenarios} scenarios in {manifest.num_parts} parts"
+            f"{resumed}; content hash {manifest.content_hash}"
         )
-    for entry in manifest.get("skipped_parts", []):
-        print(f"{PROG}: skipped part {entry['part']}: {entry['error']}", file=sys.stderr)
+    for entry in manifest.skipped_parts:
+        print(f"{PROG}: skipped part {entry.part}: {entry.error}", file=sys.stderr)
     return 0
 
 
@@ -94,7 +95,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
     from tiwm_data.commands.info import collect_info, format_info
 
     info = collect_info(open_dataset(args.dir))
-    print(json.dumps(info, indent=2, sort_keys=True) if args.json else "\n".join(format_info(info)))
+    print(json.dumps(info.to_dict(), indent=2, sort_keys=True) if args.json else "\n".join(format_info(info)))
     return 0
 
 
@@ -106,8 +107,8 @@ def _cmd_raster(args: argparse.Namespace) -> int:
     config = _raster_config(args)
     result = build_raster_cache(args.dir, config, executor=_executor(args), overwrite=args.overwrite,
                                 progress=not args.no_progress)
-    frames = sum(p["num_rows"] for p in result.manifest["parts"])
-    size_mb = sum(p["num_bytes"] for p in result.manifest["parts"]) / 1e6
+    frames = sum(record.num_rows for record in result.manifest.parts)
+    size_mb = sum(record.num_bytes for record in result.manifest.parts) / 1e6
     done = "already complete" if result.parts_built == 0 else f"cached {frames} frames"
     resumed = f" ({result.parts_reused} parts reused)" if result.parts_built and result.parts_reused else ""
     print(f"{result.path}: {done}{resumed}; {config.layout} {config.size_px}px @ "
@@ -159,20 +160,20 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     build = commands.add_parser("build", help="build a dataset (resumes an interrupted build)")
-    build.add_argument("--source", choices=["synthetic", "nuplan"], required=True, help="scenario source")
+    build.add_argument("--source", choices=SOURCES, required=True, help="scenario source")
     build.add_argument("--db-root", type=Path, default=None, help="nuplan: directory of log .db files")
     build.add_argument("--map-root", type=Path, default=None, help="nuplan: maps root (nuplan-maps-v1.0.json)")
     build.add_argument("--scenario-types", nargs="+", default=None, metavar="TYPE",
                        help="nuplan: keep only windows of these scenario types")
     build.add_argument("--logs", nargs="+", default=None, metavar="LOG", help="nuplan: read only these logs")
-    build.add_argument("--selection", choices=["nuplan", "tiwm"], default="nuplan",
+    build.add_argument("--selection", choices=tuple(SELECTIONS), default="nuplan",
                        help="nuplan: windows as nuPlan's scenario builder chooses them (default: 3 s before each "
                             "tag, 15 s long, may overlap) or tiwm's (1.5 s + 10.5 s, never overlapping)")
     build.add_argument("--min-interval-s", type=float, default=None, metavar="S",
                        help="nuplan selection: keep a tag only S seconds after the last kept one of its type "
                             "(nuPlan's timestamp_threshold_s)")
     build.add_argument("--limit", type=int, default=None, help="nuplan: at most this many scenarios")
-    build.add_argument("--on-error", choices=["raise", "skip"], default="raise",
+    build.add_argument("--on-error", choices=ON_ERROR_CHOICES, default="raise",
                        help="a bad input (e.g. a broken log): stop (default) or skip it, listed in the manifest")
     build.add_argument("--out", required=True, type=Path, help="output dataset directory")
     build.add_argument("--scenarios", type=int, default=720, help="number of scenarios (default 720)")
@@ -185,7 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
     build.set_defaults(run=_cmd_build)
 
     def raster_options(sub: argparse.ArgumentParser) -> None:
-        sub.add_argument("--layout", choices=["tiwm6", "nuplan4"], default="tiwm6",
+        sub.add_argument("--layout", choices=LAYOUTS, default="tiwm6",
                          help="tiwm6 (paper input, 6 channels) or nuplan4 (nuPlan's RasterFeatureBuilder)")
         sub.add_argument("--size", type=int, default=None, help="pixels per side (default 256 tiwm6, 224 nuplan4)")
         sub.add_argument("--resolution", type=float, default=0.5, help="metres per pixel (default 0.5)")
@@ -220,7 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("dir", type=Path, help="dataset directory")
     export.add_argument("--out", required=True, type=Path, help="export root (splits/<split-dir>/*.db, maps/)")
     export.add_argument("--split-dir", default="mini", help="directory under OUT/splits for the logs (default mini)")
-    export.add_argument("--map-storage", choices=["utm", "lonlat"], default="utm",
+    export.add_argument("--map-storage", choices=MAP_STORAGE_CRS, default="utm",
                         help="CRS of the map layers: the map's UTM zone (default) or longitude/latitude, as the "
                              "released nuPlan maps (readers reproject them to meta's UTM zone)")
     export.add_argument("--overwrite", action="store_true", help="replace an earlier export in --out")
@@ -230,10 +231,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_export_nuplan(args: argparse.Namespace) -> int:
-    from tiwm_data.export.exporter import export_nuplan
+    from tiwm_data.export.exporter import ExportOptions, export_nuplan
 
-    document = export_nuplan(args.dir, args.out, split_dir=args.split_dir, overwrite=args.overwrite,
-                             map_storage=args.map_storage, executor=_executor(args))
+    options = ExportOptions(split_dir=args.split_dir, map_storage=args.map_storage)
+    document = export_nuplan(args.dir, args.out, options, overwrite=args.overwrite, executor=_executor(args))
     print(f"{args.out}: {len(document['logs'])} logs in splits/{args.split_dir}, {len(document['maps'])} maps in "
           f"maps/ (from {args.dir}, content hash {document['source_dataset']['content_hash'][:12]})")
     return 0

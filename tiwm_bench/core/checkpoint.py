@@ -1,23 +1,5 @@
-"""Checkpoint files that hold tensors and plain data only, and the one safe way to read them.
-
-    data = checkpoint_bytes({"format": ..., "model": plain_state(model.state_dict()), ...})
-    document = load_plain_file(path, "training checkpoint", map_location="cpu")
-
-A file is read with `torch.load(weights_only=True)`: the restricted unpickler builds tensors, dicts,
-lists, tuples, strings, numbers, booleans and None, and refuses every other global, so a crafted
-file cannot construct objects or call functions (an `__reduce__` that runs `os.system` is refused
-before anything runs). After loading, `check_plain` walks the document once more and refuses
-anything else (e.g. a dtype or a `torch.Size` that the unpickler would also allow). Before that,
-every member of the zip archive is checked against its CRC-32 (torch.load does not), so flipped
-bytes are an error, not other weights. Whatever is wrong with a file (random bytes, truncated,
-corrupt, a foreign pickle, a checkpoint of an older tiwm format) is an `OutputDirError` of one
-line naming the file.
-
-The RNG states (`rng_states`, `restore_rng_states`) are stored as plain data too: Python's
-Mersenne Twister as its 625 integers, numpy's legacy generator as its 624 keys in an int64 tensor
-plus position and Gaussian cache, torch's (and each CUDA device's) as the ByteTensor it already
-is. The round trip is exact, so a resumed run draws the same numbers as an uninterrupted one.
-"""
+"""Checkpoint files that hold tensors and plain data only (`checkpoint_bytes`), the one safe way to read
+them (`load_plain_file`, `load_checkpoint`), and the generators' states as plain data (`rng_states`)."""
 
 from __future__ import annotations
 
@@ -85,6 +67,18 @@ def _refusal(path: Path, what: str, exc: BaseException) -> str:
 def load_plain_file(path: str | Path, what: str, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """Read a `checkpoint_bytes` file with the weights-only unpickler and check it (`check_plain`).
 
+        data = checkpoint_bytes({"format": ..., "model": plain_state(model.state_dict()), ...})
+        document = load_plain_file(path, "training checkpoint", map_location="cpu")
+
+    Every member of the zip archive is first checked against its CRC-32 (torch.load does not), so
+    flipped bytes are an error, not other weights. `torch.load(weights_only=True)`'s restricted
+    unpickler builds tensors, dicts, lists, tuples, strings, numbers, booleans and None, and refuses
+    every other global, so a crafted file cannot construct objects or call functions (an
+    `__reduce__` that runs `os.system` is refused before anything runs). Then `check_plain` walks
+    the document once more and refuses anything else (e.g. a dtype or a `torch.Size` that the
+    unpickler would also allow). Whatever is wrong with a file is an `OutputDirError` of one line
+    naming the file.
+
     Args:
         path: the file.
         what: what the file should be, for the messages ("training checkpoint", ...).
@@ -133,7 +127,13 @@ def load_plain_file(path: str | Path, what: str, map_location: str | torch.devic
 # --- RNG states as plain data ----------------------------------------------------------------
 
 def rng_states() -> dict[str, Any]:
-    """The Python, numpy (legacy global) and torch generators' states as plain data (CUDA's too when present)."""
+    """The Python, numpy (legacy global) and torch generators' states as plain data (CUDA's too when present).
+
+    Python's Mersenne Twister as its 625 integers, numpy's legacy generator as its 624 keys in an
+    int64 tensor plus position and Gaussian cache, torch's (and each CUDA device's) as the
+    ByteTensor it already is. The round trip through `restore_rng_states` is exact, so a resumed run
+    draws the same numbers as an uninterrupted one.
+    """
     version, internal, gauss_next = random.getstate()
     algorithm, keys, pos, has_gauss, cached_gaussian = np.random.get_state(legacy=True)
     states: dict[str, Any] = {
@@ -198,7 +198,7 @@ def checkpoint_name(epoch: int) -> str:
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Read a checkpoint written by `tiwm_bench.training.train.train_variant`, safely (weights-only; see above).
+    """Read a checkpoint written by `tiwm_bench.training.train.train_variant`, safely (`load_plain_file`).
 
     Returns:
         The checkpoint: every field of `_CHECKPOINT_FIELDS`, of its type; "model" maps names to

@@ -1,11 +1,6 @@
 """The names under which planners and metrics are shown: one home for the labels that the terminal
 (`tiwm_bench.evaluation.run.format_eval`, `tiwm-bench`) and the report (`tiwm_bench.report`) both print.
-
-    BASELINE_LABELS["constant-velocity"]        # "Constant velocity (last 0.5 s)", its Table I row
-    METRIC_KEYS_M                               # eval.json's per-sample metrics, in Table I order
-
-TIWM variants carry their Table I label in their spec (`tiwm_bench.model.variants.VariantSpec.table_label`).
-"""
+TIWM variants carry their Table I label in their spec (`tiwm_bench.model.variants.VariantSpec.table_label`)."""
 
 from __future__ import annotations
 

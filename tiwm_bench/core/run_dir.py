@@ -1,14 +1,7 @@
 """Run directories shared by every trainer (TIWM variants, the MLP baseline) and by `eval`: run.json
-decides whether a directory may be reused, metrics.jsonl holds one JSON line per finished epoch.
-
-Every command that writes a directory holds its lock (`owned_output_dir`, on
-`tiwm_data.storage.locking.exclusive_lock`) from before its first write to its end, so a second process
-is refused with one line naming the directory and the holder. Until the writer calls
-`OwnedWrites.keep()` (a TIWM run after its first checkpoint, an MLP run after its first epoch), a
-failure removes exactly what it registered as written by this process, then the directories it
-created if they are empty: a run refused or failed before it has anything to resume leaves
-nothing behind, and nothing that this process did not write is ever removed.
-"""
+decides whether a directory may be reused (`plan_run_dir`), metrics.jsonl holds one JSON line per
+finished epoch, and a writer holds the directory's lock and undoes its writes on failure
+(`owned_output_dir`)."""
 
 from __future__ import annotations
 
@@ -16,7 +9,7 @@ import json
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, Literal, TypeAlias
 
 from tiwm_data.core.errors import OutputDirError
 from tiwm_data.storage.locking import LOCK_FILE, directory_entries, exclusive_lock
@@ -24,6 +17,9 @@ from tiwm_data.storage.writer import atomic_write_bytes
 
 RUN_FILE: Final[str] = "run.json"
 METRICS_FILE: Final[str] = "metrics.jsonl"
+
+#: What `plan_run_dir` decides: start in an empty directory, continue the run there, or clear it first.
+RunPlan: TypeAlias = Literal["fresh", "resume", "clear"]
 
 #: run.json keys that may change without changing the result (the dataset is compared by hash).
 _NOT_COMPARED: Final[frozenset[str]] = frozenset({"dataset", "profile_description"})
@@ -38,7 +34,8 @@ def comparable(identity: dict[str, Any]) -> dict[str, Any]:
     """`identity` as it reads back from JSON, minus what may change without changing the result."""
     out = {k: v for k, v in identity.items() if k not in _NOT_COMPARED}
     out["content_hash"] = (identity.get("dataset") or {}).get("content_hash")
-    return json.loads(json.dumps(out))  # tuples become lists, as in the file
+    as_read: dict[str, Any] = json.loads(json.dumps(out))  # tuples become lists, as in the file
+    return as_read
 
 
 def read_metrics(run_dir: str | Path) -> list[dict[str, Any]]:
@@ -56,7 +53,7 @@ def write_metrics(run_dir: Path, history: list[dict[str, Any]]) -> None:
 
 
 def plan_run_dir(run_dir: Path, identity: dict[str, Any], resume: bool, overwrite: bool,
-                 epochs_done: Callable[[Path], int]) -> str:
+                 epochs_done: Callable[[Path], int]) -> RunPlan:
     """Decide what to do with `run_dir` without touching it: "fresh", "resume" or "clear".
 
     Args:
@@ -170,6 +167,14 @@ def _remove_empty(directories: list[Path]) -> None:
 def owned_output_dir(directory: str | Path) -> Iterator[OwnedWrites]:
     """Hold `directory`'s lock (creating it) for the block; on an error before `keep()`, undo this
     process's writes (`OwnedWrites.undo`) while still holding the lock, then re-raise.
+
+    Every command that writes a directory holds its lock (on
+    `tiwm_data.storage.locking.exclusive_lock`) from before its first write to its end, so a second
+    process is refused with one line naming the directory and the holder. Until the writer calls
+    `OwnedWrites.keep()` (a TIWM run after its first checkpoint, an MLP run after its first epoch),
+    a failure removes exactly what it registered as written by this process, then the directories
+    it created if they are empty: a run refused or failed before it has anything to resume leaves
+    nothing behind, and nothing that this process did not write is ever removed.
 
     Raises:
         OutputDirError: `directory` is a file, cannot be created, or another process holds its lock

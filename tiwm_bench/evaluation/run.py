@@ -1,46 +1,24 @@
-"""`tiwm-bench eval`: score a finished run (or a reference planner) with every metric of
-`tiwm_bench.metrics.open_loop` and write the result, stamped with what produced it, as `eval.json`.
-
-    from tiwm_bench.evaluation.run import evaluate_run
-    document = evaluate_run("runs/abl/future-no-intent", "data/synth")
-    document["metrics"]["ade_m"]["mean"]
-
-eval.json (format `EVAL_FORMAT`):
-
-    planner, kind           variant or baseline name; "tiwm", "mlp-baseline" or "baseline"
-    table_label             the row label for Table I
-    run_dir, checkpoint_epoch, seed, profile, num_parameters
-    dataset                 {path, content_hash} of the data it was scored on; split
-    trained_on              content hash of the training dataset (runs and fitted baselines)
-    config                  the run's model and train configs (runs), or the baseline's parameters
-                            (a fitted baseline's under its `parameters_name`, e.g. mean_xy_m)
-    protocol                {step_s, future_steps, horizons_s}
-    metrics                 `SampleScores.summary()`: MAX/AVG L2, ADE/FDE, minADE_K/minFDE_K, mode_accuracy,
-                            speed_split (stopped / moving ADE, FDE and counts), collision
-    samples                 {file, format, num_rows, num_bytes, sha256} of the per-sample scores written
-                            beside it (`tiwm_bench.evaluation.scoring.samples_path`: eval-samples.parquet); only
-                            in a written eval.json
-
-A scoring that writes holds the directory's lock (`tiwm_bench.core.run_dir.owned_output_dir`) from
-before it reads the checkpoint, so it never runs beside a training run or another eval of the
-same directory. Checkpoints are read safely (`tiwm_bench.core.checkpoint.load_checkpoint`): a file that is
-not a tiwm checkpoint is refused with one line, and nothing in it runs.
-"""
+"""`tiwm-bench eval`: score a finished run (`evaluate_run`) or a reference planner (`evaluate_reference`)
+with every metric of `tiwm_bench.metrics` and write the result, stamped with what produced it, as
+eval.json (`EVAL_FORMAT`) beside its per-sample file."""
 
 from __future__ import annotations
 
 import json
 from contextlib import nullcontext
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, Literal, TypeAlias, get_args
 
 import numpy as np
 import torch
+from torch.utils.data import DataLoader
 
 from tiwm_bench.core.checkpoint import CHECKPOINT_DIR, LAST_CHECKPOINT, checkpoint_name, load_checkpoint
 from tiwm_bench.core.labels import BASELINE_LABELS, COLLISION_LABELS, METRIC_LABELS
 from tiwm_bench.core.run_dir import RUN_FILE, OwnedWrites, owned_output_dir
 from tiwm_bench.evaluation.scoring import (
+    Planner,
     SampleScores,
     baseline_planner,
     evaluate_planner,
@@ -52,16 +30,105 @@ from tiwm_bench.evaluation.scoring import (
 )
 from tiwm_bench.metrics.open_loop import PROTOCOL_HORIZONS_S, MetricInputError
 from tiwm_bench.model.config import ModelConfig
-from tiwm_bench.model.inference import torch_device
-from tiwm_bench.model.profiles import PRECISIONS
+from tiwm_bench.model.inference import DeviceSettings, predict_loader, torch_device
+from tiwm_bench.model.profiles import PRECISIONS, Precision
+from tiwm_bench.model.tiwm import TIWM
+from tiwm_bench.model.variants import VariantSpec, build_model
 from tiwm_bench.planners.baselines import FITTED_BASELINES, Baseline, FittedBaseline, get_baseline
+from tiwm_bench.training.mlp_baseline import RUN_FORMAT as MLP_RUN_FORMAT
+from tiwm_bench.training.mlp_baseline import load_mlp, load_sample_poses, plan_mlp
+from tiwm_bench.training.train import RUN_FORMAT as TIWM_RUN_FORMAT
+from tiwm_data.core.checks import require_int
 from tiwm_data.core.errors import OutputDirError, one_line
-from tiwm_data.dataset.reader import open_dataset
+from tiwm_data.dataset.reader import Dataset, open_dataset
 from tiwm_data.dataset.samples import SampleSpec, history_poses_in_ego_frame_batch
+from tiwm_data.dataset.scenario import Scenario
+from tiwm_data.raster.loader import RasterSampleDataset, RasterSource, SampleSplit
 from tiwm_data.storage.writer import atomic_write_json
 
+#: eval.json, one JSON object:
+#:
+#:     format                  EVAL_FORMAT
+#:     kind, planner           `PlannerKind`; the variant or baseline name
+#:     table_label             the row label for Table I
+#:     checkpoint_epoch, profile, num_parameters; raster_source and precision (TIWM runs; precision
+#:                             only when not fp32)
+#:     dataset                 {path, content_hash} of the data it was scored on; split, num_samples
+#:     protocol                {step_s, future_steps, horizons_s}
+#:     metrics                 `SampleScores.summary()`: MAX/AVG L2, ADE/FDE, minADE_K/minFDE_K,
+#:                             mode_accuracy, speed_split (stopped / moving ADE, FDE and counts), collision
+#:     run_dir, seed
+#:     trained_on              content hash of the training dataset (runs and fitted baselines)
+#:     config                  the run's model and train configs (runs), or the baseline's parameters
+#:                             (a fitted baseline's under its `parameters_name`, e.g. mean_xy_m)
+#:     samples                 {file, format, num_rows, num_bytes, sha256} of the per-sample scores written
+#:                             beside it (`samples_path`: eval-samples.parquet); only in a written eval.json
 EVAL_FORMAT: Final[str] = "tiwm-eval-1"
 EVAL_FILE: Final[str] = "eval.json"
+
+#: What produced a scored planner (eval.json "kind"): a TIWM run, an MLP-baseline run or a reference planner.
+PlannerKind: TypeAlias = Literal["tiwm", "mlp-baseline", "baseline"]
+PLANNER_KINDS: Final[tuple[PlannerKind, ...]] = get_args(PlannerKind)
+
+
+@dataclass(frozen=True)
+class EvalOptions:
+    """How `evaluate_run` scores a run. Frozen; validated on construction.
+
+    Attributes:
+        split: the samples to score.
+        checkpoint: epoch whose checkpoint to score (None: the last one).
+        device: torch device (None: cuda when available).
+        batch_size, num_workers: the raster loader's batch size and worker processes (TIWM runs).
+        write: write eval.json into the run directory (checkpoint None only: an older epoch's
+            score goes to eval-epoch-NNN.json).
+        spec: the sampling of the scored samples.
+    """
+
+    split: SampleSplit = "val"
+    checkpoint: int | None = None
+    device: str | torch.device | None = None
+    batch_size: int = 64
+    num_workers: int = 0
+    write: bool = True
+    spec: SampleSpec = SampleSpec()
+
+    def __post_init__(self) -> None:
+        require_int("EvalOptions.checkpoint", self.checkpoint, 1, none_ok=True)
+        require_int("EvalOptions.batch_size", self.batch_size, 1)
+        require_int("EvalOptions.num_workers", self.num_workers, 0)
+
+
+@dataclass(frozen=True)
+class PlannerStamp:
+    """The part of eval.json that says what was scored (`to_dict`; the optional fields only when set).
+
+    Attributes:
+        kind: what produced the planner.
+        planner: variant or baseline name.
+        table_label: its Table I row label.
+        checkpoint_epoch: the scored checkpoint's epoch (MLP runs: their epochs; None for reference planners).
+        profile: the training profile (None but for TIWM runs).
+        num_parameters: trainable (or fitted) parameters.
+        raster_source: where the rasters came from ("cache" or "onthefly"; TIWM runs only).
+        precision: the run's precision when it is not fp32 (TIWM runs only).
+    """
+
+    kind: PlannerKind
+    planner: str
+    table_label: str
+    checkpoint_epoch: int | None
+    profile: str | None
+    num_parameters: int
+    raster_source: RasterSource | None = None
+    precision: Precision | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        stamp = asdict(self)
+        for optional in ("raster_source", "precision"):
+            if stamp[optional] is None:
+                del stamp[optional]
+        return stamp
 
 
 def read_run_json(run_dir: str | Path) -> dict[str, Any]:
@@ -87,7 +154,7 @@ def _protocol(spec: SampleSpec) -> dict[str, Any]:
 
 
 def load_tiwm_model(run_dir: str | Path, checkpoint: int | None = None, device: torch.device | str = "cpu",
-                    identity: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+                    identity: dict[str, Any] | None = None) -> tuple[TIWM, dict[str, Any]]:
     """The TIWM model of a training run with the weights of `checkpoint` (None: last.pt), on `device`,
     and the checkpoint it was loaded from. `identity`: the run's run.json when the caller has read (and
     checked) it already; None reads it.
@@ -95,8 +162,6 @@ def load_tiwm_model(run_dir: str | Path, checkpoint: int | None = None, device: 
     Raises:
         OutputDirError: run.json is not a tiwm training run, or the checkpoint does not fit its model.
     """
-    from tiwm_bench.model.variants import VariantSpec, build_model
-
     run_dir = Path(run_dir)
     identity = read_run_json(run_dir) if identity is None else identity
     path = run_dir / (LAST_CHECKPOINT if checkpoint is None else f"{CHECKPOINT_DIR}/{checkpoint_name(checkpoint)}")
@@ -117,61 +182,59 @@ def load_tiwm_model(run_dir: str | Path, checkpoint: int | None = None, device: 
     return model.to(device), state
 
 
-def _tiwm_planner(run_dir: Path, identity: dict[str, Any], data: Path, split: str, checkpoint: int | None,
-                  device: torch.device, batch_size: int, num_workers: int) -> tuple[Any, dict[str, Any]]:
-    from torch.utils.data import DataLoader
-
-    from tiwm_bench.model.inference import DeviceSettings, predict_loader
-    from tiwm_data.raster.loader import RasterSampleDataset
-
-    model, state = load_tiwm_model(run_dir, checkpoint, device, identity)
+def _tiwm_planner(run_dir: Path, identity: dict[str, Any], data: Path, options: EvalOptions,
+                  device: torch.device) -> tuple[Planner, PlannerStamp]:
+    model, state = load_tiwm_model(run_dir, options.checkpoint, device, identity)
     config = model.config
-    dataset = RasterSampleDataset(data, split=split)
-    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers)
+    dataset = RasterSampleDataset(data, split=options.split)
+    loader = DataLoader(dataset, batch_size=options.batch_size, shuffle=False, num_workers=options.num_workers)
     # The run's own precision (bf16 runs validated under autocast while training), on any device.
     settings = DeviceSettings(device, precision=identity.get("precision", "fp32"))
     predictions = predict_loader(model, loader, config.input_size_px, device, settings=settings)
     planner = lookup_planner([dataset.scenario_ids[i] for i in predictions.index],
                              dataset.anchor_frames[predictions.index], predictions.modes_xy_m,
                              predictions.mode_weights)
-    stamp = {
-        "kind": "tiwm", "planner": identity["variant"]["name"], "table_label": identity["variant"]["table_label"],
-        "checkpoint_epoch": int(state["epoch"]), "profile": identity["profile"],
-        "num_parameters": sum(p.numel() for p in model.parameters() if p.requires_grad),
-        "raster_source": dataset.source,
-    }
-    if settings.precision != "fp32":  # as run.json: fp32 eval files stay as they were
-        stamp["precision"] = settings.precision
+    stamp = PlannerStamp(
+        kind="tiwm", planner=identity["variant"]["name"], table_label=identity["variant"]["table_label"],
+        checkpoint_epoch=int(state["epoch"]), profile=identity["profile"],
+        num_parameters=sum(p.numel() for p in model.parameters() if p.requires_grad),
+        raster_source=dataset.source,
+        precision=None if settings.precision == "fp32" else settings.precision,  # as in run.json: fp32 by absence
+    )
     return planner, stamp
 
 
-def _mlp_planner(run_dir: Path, identity: dict[str, Any]) -> tuple[Any, dict[str, Any]]:
-    from tiwm_bench.training.mlp_baseline import load_mlp, plan_mlp
-
+def _mlp_planner(run_dir: Path, identity: dict[str, Any]) -> tuple[Planner, PlannerStamp]:
     model = load_mlp(run_dir)
 
-    def planner(scenario, anchors, spec):
+    def planner(scenario: Scenario, anchors: np.ndarray, spec: SampleSpec) -> tuple[np.ndarray, np.ndarray]:
         return single_plan(plan_mlp(model, history_poses_in_ego_frame_batch(scenario.ego, anchors, spec)))
 
-    stamp = {"kind": "mlp-baseline", "planner": identity["planner"],
-             "table_label": BASELINE_LABELS[identity["planner"]], "checkpoint_epoch": identity["config"]["epochs"],
-             "profile": None, "num_parameters": sum(p.numel() for p in model.parameters())}
+    stamp = PlannerStamp(kind="mlp-baseline", planner=identity["planner"],
+                         table_label=BASELINE_LABELS[identity["planner"]],
+                         checkpoint_epoch=identity["config"]["epochs"], profile=None,
+                         num_parameters=sum(p.numel() for p in model.parameters()))
     return planner, stamp
 
 
-def evaluate_run(run_dir: str | Path, data: str | Path, *, split: str = "val", checkpoint: int | None = None,
-                 device: str | torch.device | None = None, batch_size: int = 64, num_workers: int = 0,
-                 write: bool = True, spec: SampleSpec = SampleSpec()) -> dict[str, Any]:
-    """Score the run in `run_dir` on `split` of the dataset at `data`; write `run_dir/eval.json`.
+def evaluate_run(run_dir: str | Path, data: str | Path, options: EvalOptions = EvalOptions()) -> dict[str, Any]:
+    """Score the run in `run_dir` on a split of the dataset at `data`; write `run_dir/eval.json`.
+
+        document = evaluate_run("runs/abl/future-no-intent", "data/synth")
+        document["metrics"]["ade_m"]["mean"]
+
+    A scoring that writes holds the directory's lock (`tiwm_bench.core.run_dir.owned_output_dir`)
+    from before it reads the checkpoint, so it never runs beside a training run or another eval of
+    the same directory. Checkpoints are read safely (`tiwm_bench.core.checkpoint.load_checkpoint`):
+    a file that is not a tiwm checkpoint is refused with one line, and nothing in it runs.
 
     Args:
         run_dir: a TIWM run (`tiwm-bench run`) or an MLP-baseline run directory.
         data: dataset directory (raster cache used when built, else rasterized on the fly).
-        split: "val", "train" or "all".
-        checkpoint: epoch whose checkpoint to score (None: the last one).
-        device: torch device (None: cuda when available).
-        write: write eval.json into the run directory (checkpoint None only: an older epoch's score
-            goes to eval-epoch-NNN.json).
+        options: split, checkpoint, device, loader settings, whether to write (`EvalOptions`).
+
+    Returns:
+        the eval.json document (see `EVAL_FORMAT`).
 
     Raises:
         OutputDirError: not a run directory, an unusable run.json, a missing checkpoint or a file
@@ -181,20 +244,20 @@ def evaluate_run(run_dir: str | Path, data: str | Path, *, split: str = "val", c
     run_dir = Path(run_dir)
     read_run_json(run_dir)  # before the lock: a directory that is not a run gets no lock file
     dataset = open_dataset(data)
-    dev = torch_device(device) or torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    with owned_output_dir(run_dir) if write else nullcontext() as owned:
+    dev = torch_device(options.device) or torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    with owned_output_dir(run_dir) if options.write else nullcontext() as owned:
         identity = _checked_identity(run_dir, read_run_json(run_dir))  # again, under the lock
-        if identity["format"] == "tiwm-run-1":
-            planner, stamp = _tiwm_planner(run_dir, identity, dataset.path, split, checkpoint, dev, batch_size,
-                                           num_workers)
+        if identity["format"] == TIWM_RUN_FORMAT:
+            planner, stamp = _tiwm_planner(run_dir, identity, dataset.path, options, dev)
             config = {"model_config": identity["model_config"], "train_config": identity["train_config"]}
         else:
             planner, stamp = _mlp_planner(run_dir, identity)
             config = identity["config"]
-        document, scores = _score(planner, dataset, split, spec, stamp)
+        document, scores = _score(planner, dataset, options.split, options.spec, stamp)
         document.update({"run_dir": str(run_dir), "seed": identity["seed"],
                          "trained_on": identity["dataset"]["content_hash"], "config": config})
         if owned is not None:
+            checkpoint = options.checkpoint
             name = EVAL_FILE if checkpoint is None else f"eval-epoch-{checkpoint:03d}.json"
             _write_eval(run_dir / name, document, scores, owned)
     return document
@@ -202,8 +265,8 @@ def evaluate_run(run_dir: str | Path, data: str | Path, *, split: str = "val", c
 
 #: The run.json fields that scoring reads, by run format, and their types.
 _RUN_FIELDS: Final[dict[str, dict[str, type]]] = {
-    "tiwm-run-1": {"variant": dict, "profile": str, "model_config": dict, "train_config": dict, "dataset": dict},
-    "tiwm-mlp-run-1": {"planner": str, "config": dict, "dataset": dict},
+    TIWM_RUN_FORMAT: {"variant": dict, "profile": str, "model_config": dict, "train_config": dict, "dataset": dict},
+    MLP_RUN_FORMAT: {"planner": str, "config": dict, "dataset": dict},
 }
 
 
@@ -221,10 +284,10 @@ def _checked_identity(run_dir: Path, identity: dict[str, Any]) -> dict[str, Any]
     if not isinstance(identity["dataset"].get("content_hash"), str) or not (
             seed is None or isinstance(seed, int) and not isinstance(seed, bool)):
         raise OutputDirError(f"{path}: not a usable tiwm run file (dataset.content_hash or seed)")
-    if identity["format"] == "tiwm-mlp-run-1" and (identity["planner"] not in BASELINE_LABELS
+    if identity["format"] == MLP_RUN_FORMAT and (identity["planner"] not in BASELINE_LABELS
                                                    or not isinstance(identity["config"].get("epochs"), int)):
         raise OutputDirError(f"{path}: not a usable tiwm run file (planner or config.epochs)")
-    if identity["format"] == "tiwm-run-1" and not all(
+    if identity["format"] == TIWM_RUN_FORMAT and not all(
             isinstance(identity["variant"].get(key), str) for key in ("name", "table_label")):
         raise OutputDirError(f"{path}: not a usable tiwm run file (variant.name or variant.table_label)")
     if identity.get("precision", "fp32") not in PRECISIONS:
@@ -235,14 +298,12 @@ def _checked_identity(run_dir: Path, identity: dict[str, Any]) -> dict[str, Any]
 
 def _fit_on_train(fitted: FittedBaseline, data: Path, spec: SampleSpec) -> tuple[Baseline, np.ndarray]:
     """`fitted`'s baseline and parameters, fitted on the target x_m, y_m of the training split at `data`."""
-    from tiwm_bench.training.mlp_baseline import load_sample_poses
-
     targets_xy_m = np.asarray(load_sample_poses(data, "train", spec).target_poses[..., :2], dtype=np.float64)
     parameters = fitted.fit(targets_xy_m)
     return fitted.build(parameters), parameters
 
 
-def evaluate_reference(name: str, data: str | Path, *, split: str = "val", out_dir: str | Path | None = None,
+def evaluate_reference(name: str, data: str | Path, *, split: SampleSplit = "val", out_dir: str | Path | None = None,
                        spec: SampleSpec = SampleSpec()) -> dict[str, Any]:
     """Score the reference planner `name` (`tiwm_bench.planners.baselines`); write `out_dir/eval.json` if given.
 
@@ -262,8 +323,8 @@ def evaluate_reference(name: str, data: str | Path, *, split: str = "val", out_d
         baseline, parameters = _fit_on_train(fitted, dataset.path, spec)
         config.update({"fitted_on_split": "train", fitted.parameters_name: parameters.tolist()})
         num_parameters, trained_on = int(parameters.size), dataset.content_hash
-    stamp = {"kind": "baseline", "planner": name, "table_label": BASELINE_LABELS[name], "checkpoint_epoch": None,
-             "profile": None, "num_parameters": num_parameters}
+    stamp = PlannerStamp(kind="baseline", planner=name, table_label=BASELINE_LABELS[name], checkpoint_epoch=None,
+                         profile=None, num_parameters=num_parameters)
     document, scores = _score(baseline_planner(baseline), dataset, split, spec, stamp)
     document.update({"run_dir": None if out_dir is None else str(out_dir), "seed": None, "trained_on": trained_on,
                      "config": config})
@@ -283,14 +344,14 @@ def _write_eval(path: Path, document: dict[str, Any], scores: SampleScores, owne
     atomic_write_json(path, document)
 
 
-def _score(planner: Any, dataset: Any, split: str, spec: SampleSpec,
-           stamp: dict[str, Any]) -> tuple[dict[str, Any], SampleScores]:
+def _score(planner: Planner, dataset: Dataset, split: SampleSplit, spec: SampleSpec,
+           stamp: PlannerStamp) -> tuple[dict[str, Any], SampleScores]:
     try:
         scores = evaluate_planner(split_scenarios(dataset, split), planner, spec)
     except MetricInputError as exc:
         raise MetricInputError(f"{dataset.path} split {split!r}: {exc}") from None
     return {
-        "format": EVAL_FORMAT, **stamp,
+        "format": EVAL_FORMAT, **stamp.to_dict(),
         "dataset": {"path": str(dataset.path), "content_hash": dataset.content_hash},
         "split": split, "num_samples": len(scores.scenario_ids), "protocol": _protocol(spec),
         "metrics": scores.summary(),

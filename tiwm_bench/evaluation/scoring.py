@@ -1,22 +1,6 @@
-"""Score any planner on a dataset split: every metric of the report from one pass over the scenarios.
-
-A planner is a function `(scenario, anchors, spec) -> (modes_xy_m, mode_weights)`:
-
-    modes_xy_m    float64 (S, K, T, 2)  K candidate plans of rear-axle x_m, y_m at t+0.5 … t+3.0 s
-                                        in the ego frame at each anchor t (K = 1 for single plans)
-    mode_weights  float64 (S, K)        the planner's confidence; the MAX/AVG tables score the
-                                        highest-weight mode, minADE_K / minFDE_K all K
-
-`evaluate_planner` walks the split scenario by scenario (one scenario's agents in memory at a
-time), computes the logged future poses and the logged agent boxes at the same instants, and
-keeps only per-sample errors, mode choices, the ego speed and collision flags. TIWM runs are scored
-by `predict_run` (batched inference over the raster loader) followed by a planner that looks its
-predictions up.
-
-`write_samples` stores the per-sample scores as a Parquet file beside eval.json
-(`samples_path`: eval.json -> eval-samples.parquet), so that a report can test differences between
-planners sample by sample (`tiwm_bench.report.significance`); `read_samples` reads it back as SampleScores.
-"""
+"""Score any planner on a dataset split: every metric of the report from one pass over the scenarios
+(`evaluate_planner` -> `SampleScores`), and the per-sample file beside eval.json that the report's
+paired tests read back (`write_samples`, `read_samples`)."""
 
 from __future__ import annotations
 
@@ -24,13 +8,13 @@ import hashlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Final
+from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from tiwm_bench.metrics.collision import collision_rates, ego_box_collisions, planned_headings_rad
+from tiwm_bench.metrics.collision import AgentBoxes, collision_rates, ego_box_collisions, planned_headings_rad
 from tiwm_bench.metrics.open_loop import (
     PROTOCOL_HORIZONS_S,
     MetricInputError,
@@ -53,40 +37,33 @@ from tiwm_data.dataset.samples import (
 from tiwm_data.dataset.scenario import EgoTrack, Scenario
 from tiwm_data.storage.writer import PARQUET_COMPRESSION, atomic_write_bytes
 
+if TYPE_CHECKING:
+    from tiwm_data.raster.loader import SampleSplit
+
 #: A sample whose ego speed at the anchor is below this (m/s) counts as stopped, at or above as moving.
 #: 0.5 m/s is 0.25 m of rear-axle travel in the last 0.5 s: standing, creeping off or sensor jitter,
 #: where constant velocity is trivially right and a planner mainly has to guess when the ego starts.
 STOPPED_SPEED_MPS: Final[float] = 0.5
 SAMPLES_FORMAT: Final[str] = "tiwm-eval-samples-1"
 
+#: A planner: (scenario, anchors (S,), spec) -> (modes_xy_m, mode_weights), where modes_xy_m is float64
+#: (S, K, T, 2), K candidate plans of rear-axle x_m, y_m at t+0.5 … t+3.0 s in the ego frame at each
+#: anchor t (K = 1 for single plans), and mode_weights float64 (S, K) the planner's confidence: the
+#: MAX/AVG tables score the highest-weight mode, minADE_K / minFDE_K all K.
 Planner = Callable[[Scenario, np.ndarray, SampleSpec], tuple[np.ndarray, np.ndarray]]
 
 
-def split_scenarios(dataset: Dataset, split: str) -> Iterator[Scenario]:
+def split_scenarios(dataset: Dataset, split: SampleSplit) -> Iterator[Scenario]:
     """The dataset's scenarios of `split` ("train", "val" or "all"), part by part, in table order."""
     for scenario in dataset.iter_scenarios():
         if split == "all" or scenario.meta.split == split:
             yield scenario
 
 
-@dataclass(frozen=True)
-class AgentBoxes:
-    """Logged agent boxes at each sample's future waypoint instants, padded to A per step.
-
-    Every array has shape (S, T, A), in the ego frame at each sample's anchor; `valid` is False on
-    padding. Agents of every category count (a plan through a parked car or a pedestrian collides).
-    """
-
-    x_m: np.ndarray
-    y_m: np.ndarray
-    heading_rad: np.ndarray
-    length_m: np.ndarray
-    width_m: np.ndarray
-    valid: np.ndarray
-
-
 def future_agent_boxes(scenario: Scenario, anchors: np.ndarray, spec: SampleSpec = SampleSpec()) -> AgentBoxes:
-    """The agent boxes logged at t+step_s … t+T·step_s for each anchor t, in the ego frame at t."""
+    """The agent boxes logged at t+step_s … t+T·step_s for each anchor t, in the ego frame at t:
+    float64 (S, T, A) arrays, A the most agents of one step. Agents of every category count (a plan
+    through a parked car or a pedestrian collides)."""
     agents, ego = scenario.agents, scenario.ego
     frames = future_frame_indices(anchors, spec)  # (S, T)
     # Agent rows are sorted by frame: rows of frame f are [first[f], first[f + 1]).
@@ -146,7 +123,8 @@ class SampleScores:
     @property
     def ade_m(self) -> np.ndarray:
         """float64 (S,) MAX-protocol ADE of the top-1 mode: the mean of its errors at 1, 2 and 3 s."""
-        return l2_at_horizons_m(self.top1_l2_m, PROTOCOL_HORIZONS_S, self.step_s).mean(axis=1)
+        ade_m: np.ndarray = l2_at_horizons_m(self.top1_l2_m, PROTOCOL_HORIZONS_S, self.step_s).mean(axis=1)
+        return ade_m
 
     @property
     def fde_m(self) -> np.ndarray:
@@ -209,7 +187,8 @@ def anchor_speed_mps(ego: EgoTrack, anchors: np.ndarray, spec: SampleSpec = Samp
     travelled_m = np.hypot(ego.x_world_m[anchors] - ego.x_world_m[previous],
                            ego.y_world_m[anchors] - ego.y_world_m[previous])
     logged_mps = np.hypot(ego.vx_body_mps[anchors], ego.vy_body_mps[anchors])
-    return np.where(elapsed_s > 0, travelled_m / np.where(elapsed_s > 0, elapsed_s, 1.0), logged_mps)
+    speed_mps: np.ndarray = np.where(elapsed_s > 0, travelled_m / np.where(elapsed_s > 0, elapsed_s, 1.0), logged_mps)
+    return speed_mps
 
 
 def _checked_plans(modes_xy_m: np.ndarray, weights: np.ndarray, num_samples: int, spec: SampleSpec,
@@ -228,6 +207,10 @@ def _checked_plans(modes_xy_m: np.ndarray, weights: np.ndarray, num_samples: int
 def evaluate_planner(scenarios: Iterator[Scenario] | list[Scenario], planner: Planner,
                      spec: SampleSpec = SampleSpec()) -> SampleScores:
     """Plan every sample of `scenarios` and score it against the logged future.
+
+    The split is walked scenario by scenario (one scenario's agents in memory at a time): the
+    logged future poses and agent boxes at the same instants are computed, and only per-sample
+    errors, mode choices, the ego speed and collision flags are kept.
 
     Raises:
         MetricInputError: no sample at all, a planner output of the wrong shape, or non-finite plans.
@@ -254,7 +237,6 @@ def evaluate_planner(scenarios: Iterator[Scenario] | list[Scenario], planner: Pl
         per_mode = per_mode_l2_m(modes, gt[..., :2])  # (S, K, T)
         per_mode_ade = per_mode.mean(axis=2)  # (S, K)
         boxes = future_agent_boxes(scenario, anchors, own)
-        box_args = (boxes.x_m, boxes.y_m, boxes.heading_rad, boxes.length_m, boxes.width_m, boxes.valid)
         ids.extend([sid] * anchors.size)
         anchors_all.append(anchors)
         l2_all.append(per_step_l2_m(top1, gt[..., :2]))
@@ -263,8 +245,8 @@ def evaluate_planner(scenarios: Iterator[Scenario] | list[Scenario], planner: Pl
         top1_modes.append(top1_mode.astype(np.int64))
         best_modes.append(per_mode_ade.argmin(axis=1).astype(np.int64))
         speeds.append(anchor_speed_mps(scenario.ego, anchors, own))
-        collides.append(ego_box_collisions(top1, planned_headings_rad(top1), *box_args))
-        gt_collides.append(ego_box_collisions(gt[..., :2], gt[..., 2], *box_args))
+        collides.append(ego_box_collisions(top1, planned_headings_rad(top1), boxes))
+        gt_collides.append(ego_box_collisions(gt[..., :2], gt[..., 2], boxes))
     if not ids or num_modes is None:
         needed = spec.history_span_frames + spec.future_span_frames + 1
         raise MetricInputError(f"scenarios: no samples to score in {num_scenarios} scenarios "
@@ -337,7 +319,8 @@ def samples_parquet_bytes(scores: SampleScores) -> bytes:
     """`samples_table` as zstd Parquet; equal scores give equal bytes (no timestamps in the file)."""
     sink = pa.BufferOutputStream()
     pq.write_table(samples_table(scores), sink, compression=PARQUET_COMPRESSION, row_group_size=1 << 20)
-    return sink.getvalue().to_pybytes()
+    data: bytes = sink.getvalue().to_pybytes()
+    return data
 
 
 def write_samples(path: str | Path, scores: SampleScores) -> dict[str, Any]:
@@ -389,7 +372,8 @@ def read_samples(path: str | Path, expected_sha256: str | None = None) -> Sample
                              for k in range(steps)], axis=1)
 
         def column(name: str) -> np.ndarray:
-            return table.column(name).to_numpy(zero_copy_only=False)
+            values: np.ndarray = table.column(name).to_numpy(zero_copy_only=False)
+            return values
 
         return SampleScores(
             scenario_ids=table.column("scenario_id").to_pylist(), anchor_frames=column("anchor_frame"),

@@ -1,16 +1,5 @@
-"""Collision rate of a planned ego trajectory against logged agent boxes: pure numpy functions.
-
-Conventions:
-    Everything is in the ego frame at the anchor time (x forward, y left, metres). Waypoint k = 1 ... T
-    is the ego REAR-AXLE position k * step_s after the anchor (T = 6, step_s = 0.5 s). The ego box is
-    the vehicle's box (`PACIFICA` by default) whose centre lies `rear_axle_to_center_m` ahead of the
-    rear axle along the waypoint heading. c_k is a sample's collision flag at waypoint k: its ego box
-    overlaps some valid agent box of the same step.
-
-    MAX protocol (UniAD / SSR): CR@h = the rate of c at the waypoint of h, over the samples whose
-        logged (ground-truth) ego box does not collide at that step. Nothing is maximised.
-    AVG protocol (ST-P3 / VAD): CR@h = the mean of those per-step rates over waypoints 1 ... k(h).
-"""
+"""Collision rates of planned ego trajectories against logged agent boxes, under the MAX and AVG
+protocols: pure numpy functions (`ego_box_collisions` per step, `collision_rates` over samples)."""
 
 from __future__ import annotations
 
@@ -27,7 +16,7 @@ from tiwm_bench.metrics.open_loop import (
     check_finite,
     horizon_step_indices,
 )
-from tiwm_data.core.boxes import boxes_overlap
+from tiwm_data.core.boxes import Boxes, boxes_overlap
 from tiwm_data.core.checks import is_number
 from tiwm_data.core.constants import PACIFICA, VehicleParameters
 
@@ -91,27 +80,42 @@ def planned_headings_rad(plan_xy_m: Any, min_step_m: float = 0.1) -> np.ndarray:
     return np.where(last_trusted >= 0, filled, 0.0)
 
 
-def ego_box_collisions(
-    plan_xy_m: Any,
-    plan_heading_rad: Any,
-    agent_x_m: Any,
-    agent_y_m: Any,
-    agent_heading_rad: Any,
-    agent_length_m: Any,
-    agent_width_m: Any,
-    agent_valid: Any,
-    ego: VehicleParameters = PACIFICA,
-) -> np.ndarray:
+@dataclass(frozen=True)
+class AgentBoxes:
+    """Agent boxes at each sample's waypoint instants, padded to A per step: struct-of-arrays.
+
+    Every field has shape (N, T, A) (A may be 0), in the ego frame at each sample's anchor; the
+    arrays are validated by `ego_box_collisions`, which names them agent_x_m, agent_valid, …
+
+    Attributes:
+        x_m, y_m: box centres.
+        heading_rad: direction of each box's length axis.
+        length_m, width_m: full box size, >= 0.
+        valid: bool (or 0/1); False marks padding, which never collides and may hold any value,
+            NaN included.
+    """
+
+    x_m: Any
+    y_m: Any
+    heading_rad: Any
+    length_m: Any
+    width_m: Any
+    valid: Any
+
+
+def ego_box_collisions(plan_xy_m: Any, plan_heading_rad: Any, agents: AgentBoxes,
+                       ego: VehicleParameters = PACIFICA) -> np.ndarray:
     """Whether the ego box at each waypoint overlaps any valid agent box of the same step.
+
+    Everything is in the ego frame at the anchor time (x forward, y left, metres). Waypoint
+    k = 1 ... T is the ego REAR-AXLE position k * step_s after the anchor (T = 6, step_s = 0.5 s).
+    The ego box is the vehicle's box whose centre lies `rear_axle_to_center_m` ahead of the rear
+    axle along the waypoint heading.
 
     Args:
         plan_xy_m: (N, T, 2) ego rear-axle x, y in metres, ego frame at the anchor.
         plan_heading_rad: (N, T) ego heading at each waypoint (e.g. from `planned_headings_rad`).
-        agent_x_m, agent_y_m: (N, T, A) agent box centres at each step, same frame; A may be 0.
-        agent_heading_rad: (N, T, A) direction of each agent box's length axis.
-        agent_length_m, agent_width_m: (N, T, A) full agent box size, >= 0.
-        agent_valid: (N, T, A) bool (or 0/1); False marks padding, which never collides and may hold
-            any value, NaN included.
+        agents: (N, T, A) agent boxes of the same steps, same frame.
         ego: the ego vehicle's geometry.
 
     Returns:
@@ -128,19 +132,19 @@ def ego_box_collisions(
     _check_shape(heading, (n, t), "plan_heading_rad", "(N, T)")
     check_finite(heading, "plan_heading_rad")
 
-    valid = _as_mask(agent_valid, "agent_valid")
+    valid = _as_mask(agents.valid, "agent_valid")
     if valid.ndim != 3 or valid.shape[:2] != (n, t):
         raise MetricInputError(f"agent_valid: expected shape (N, T, A) with (N, T) = {(n, t)}, got {valid.shape}")
-    agent_names = ("agent_x_m", "agent_y_m", "agent_heading_rad", "agent_length_m", "agent_width_m")
-    agents = []
-    agent_values = (agent_x_m, agent_y_m, agent_heading_rad, agent_length_m, agent_width_m)
-    for name, values in zip(agent_names, agent_values, strict=True):
+    named = (("agent_x_m", agents.x_m), ("agent_y_m", agents.y_m), ("agent_heading_rad", agents.heading_rad),
+             ("agent_length_m", agents.length_m), ("agent_width_m", agents.width_m))
+    boxes = []
+    for name, values in named:
         array = as_float_array(values, name)
         _check_shape(array, valid.shape, name, "(N, T, A) of agent_valid")
         check_finite(array, name, where=valid)
         # Padding may hold NaN; zero it so the overlap test stays quiet (the mask drops it anyway).
-        agents.append(np.where(valid, array, 0.0))
-    ax, ay, ah, al, aw = agents
+        boxes.append(np.where(valid, array, 0.0))
+    ax, ay, ah, al, aw = boxes
     for name, size in (("agent_length_m", al), ("agent_width_m", aw)):
         if np.any(size < 0):
             bad = np.argwhere(size < 0)[0]
@@ -151,15 +155,21 @@ def ego_box_collisions(
     ego_x = (plan[..., 0] + offset_m * np.cos(heading))[..., None]
     ego_y = (plan[..., 1] + offset_m * np.sin(heading))[..., None]
     overlap = boxes_overlap(
-        ego_x, ego_y, heading[..., None], ego.length_m, ego.width_m,
-        ax, ay, ah, al, aw,
+        Boxes(ego_x, ego_y, heading[..., None], ego.length_m, ego.width_m),
+        Boxes(ax, ay, ah, al, aw),
     )
-    return np.any(overlap & valid, axis=-1)
+    collides: np.ndarray = np.any(overlap & valid, axis=-1)
+    return collides
 
 
 @dataclass(frozen=True)
 class CollisionRates:
     """Collision rates over N samples, as fractions in [0, 1] (not percent).
+
+    c_k is a sample's collision flag at waypoint k (`ego_box_collisions`). MAX protocol (UniAD /
+    SSR): CR@h = the rate of c at the waypoint of h, over the samples whose logged (ground-truth)
+    ego box does not collide at that step; nothing is maximised. AVG protocol (ST-P3 / VAD): CR@h =
+    the mean of those per-step rates over waypoints 1 ... k(h).
 
     Attributes:
         num_samples: N.

@@ -1,19 +1,6 @@
-"""Open-loop planning metrics: pure numpy functions over (x, y) waypoints in metres.
-
-Conventions:
-    Waypoint k = 1 ... T lies k * step_s after the anchor (T = 6, step_s = 0.5 s: 0.5 ... 3.0 s).
-    e_k is a sample's Euclidean (L2) error at waypoint k.
-
-    MAX protocol (UniAD / SSR): L2@h = e at the waypoint at h (1 s, 2 s, 3 s); ADE = the mean of
-        those three; FDE = L2@3 s. Despite the name nothing is maximised: it is the value *at* h.
-    AVG protocol (ST-P3 / VAD): L2@h = the mean of e_1 ... e_k(h).
-    ADE over all steps: the mean of e_1 ... e_T (for the paper's 6 x 0.5 s equal to AVG L2@3 s).
-    minADE_K / minFDE_K (best-of-K, an oracle): per sample, the smallest ADE (FDE at the last
-        waypoint) among the K modes, each minimum taken on its own.
-
-Every aggregate is reported as mean and standard deviation over samples (population std, ddof=0,
-so one sample has std 0). Horizon indices are derived from `step_s`, never hard-coded.
-"""
+"""Open-loop planning metrics as pure numpy functions over (x, y) waypoints in metres: displacement
+errors under the MAX and AVG protocols (defined at `PlanningMetrics`) and best-of-K. Horizon indices
+are derived from `step_s`, never hard-coded."""
 
 from __future__ import annotations
 
@@ -95,7 +82,8 @@ def per_step_l2_m(pred_xy_m: Any, gt_xy_m: Any) -> np.ndarray:
     """
     pred, gt = _check_pair(pred_xy_m, gt_xy_m, "pred_xy_m", 3)
     diff = pred - gt
-    return np.hypot(diff[..., 0], diff[..., 1])
+    l2_m: np.ndarray = np.hypot(diff[..., 0], diff[..., 1])
+    return l2_m
 
 
 def horizon_step_indices(horizons_s: tuple[float, ...], step_s: float, num_steps: int) -> np.ndarray:
@@ -137,29 +125,35 @@ def l2_avg_to_horizons_m(
     """AVG protocol: the mean error over every waypoint up to each horizon. (N, T) -> float64 (N, H)."""
     errors = _check_l2(per_step_l2_m)
     index = horizon_step_indices(horizons_s, step_s, errors.shape[1])
-    return np.cumsum(errors, axis=1)[:, index] / (index + 1)
+    avg_m: np.ndarray = np.cumsum(errors, axis=1)[:, index] / (index + 1)
+    return avg_m
 
 
 def ade_all_steps_m(per_step_l2_m: Any) -> np.ndarray:
     """Mean error over all T waypoints. (N, T) -> float64 (N,)."""
-    return _check_l2(per_step_l2_m).mean(axis=1)
+    ade_m: np.ndarray = _check_l2(per_step_l2_m).mean(axis=1)
+    return ade_m
 
 
 def per_mode_l2_m(pred_modes_xy_m: Any, gt_xy_m: Any) -> np.ndarray:
     """Euclidean error of every waypoint of every mode. (N, K, T, 2) and (N, T, 2) -> float64 (N, K, T)."""
     pred, gt = _check_pair(pred_modes_xy_m, gt_xy_m, "pred_modes_xy_m", 4)
     diff = pred - gt[:, None]
-    return np.hypot(diff[..., 0], diff[..., 1])
+    l2_m: np.ndarray = np.hypot(diff[..., 0], diff[..., 1])
+    return l2_m
 
 
 def min_ade_m(pred_modes_xy_m: Any, gt_xy_m: Any) -> np.ndarray:
-    """minADE_K (best-of-K oracle): the smallest all-step ADE among the K modes. -> float64 (N,)."""
-    return per_mode_l2_m(pred_modes_xy_m, gt_xy_m).mean(axis=2).min(axis=1)
+    """minADE_K (best-of-K oracle): the smallest all-step ADE among the K modes, per sample. -> float64 (N,)."""
+    best_m: np.ndarray = per_mode_l2_m(pred_modes_xy_m, gt_xy_m).mean(axis=2).min(axis=1)
+    return best_m
 
 
 def min_fde_m(pred_modes_xy_m: Any, gt_xy_m: Any) -> np.ndarray:
-    """minFDE_K (best-of-K oracle): the smallest last-waypoint error among the K modes. -> float64 (N,)."""
-    return per_mode_l2_m(pred_modes_xy_m, gt_xy_m)[:, :, -1].min(axis=1)
+    """minFDE_K (best-of-K oracle): the smallest last-waypoint error among the K modes, per sample (taken on
+    its own, not at the minADE_K mode). -> float64 (N,)."""
+    best_m: np.ndarray = per_mode_l2_m(pred_modes_xy_m, gt_xy_m)[:, :, -1].min(axis=1)
+    return best_m
 
 
 @dataclass(frozen=True)
@@ -185,6 +179,13 @@ def mean_std(values: Any, name: str = "values") -> MeanStd:
 @dataclass(frozen=True)
 class PlanningMetrics:
     """Single-trajectory metrics over N samples, each as mean ± std over samples (metres).
+
+    Waypoint k = 1 ... T lies k * step_s after the anchor (T = 6, step_s = 0.5 s: 0.5 ... 3.0 s);
+    e_k is a sample's Euclidean (L2) error at waypoint k. MAX protocol (UniAD / SSR): L2@h = e at
+    the waypoint at h (1 s, 2 s, 3 s); ADE = the mean of those three; FDE = L2@3 s. Despite the name
+    nothing is maximised: it is the value *at* h. AVG protocol (ST-P3 / VAD): L2@h = the mean of
+    e_1 ... e_k(h). ADE over all steps: the mean of e_1 ... e_T (for the paper's 6 x 0.5 s equal to
+    AVG L2@3 s). Every aggregate is a mean and a population std (ddof=0, so one sample has std 0).
 
     Attributes:
         num_samples: N.

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from typing import Final, Literal, TypeAlias, get_args
 
 from tiwm_data.core.checks import (
     is_int,
@@ -16,7 +17,8 @@ from tiwm_data.core.checks import (
 from tiwm_data.core.errors import ConfigError
 
 #: Mode-weight heads (see `ModelConfig.mode_head`).
-MODE_HEADS: tuple[str, ...] = ("pooled", "query")
+ModeHead: TypeAlias = Literal["pooled", "query"]
+MODE_HEADS: Final[tuple[ModeHead, ...]] = get_args(ModeHead)
 
 
 @dataclass(frozen=True)
@@ -43,7 +45,7 @@ class ModelConfig:
         feedforward_dim: hidden width of each transformer layer's feed-forward block.
         dropout: dropout in the transformer layers and the predictor's cross attention.
         norm_first: pre-norm transformer layers (False: PyTorch's default post-norm).
-        token_index_embedding: add a learned embedding per token index (see module docstring).
+        token_index_embedding: add a learned embedding per token index (why: docs/model.md).
         history_frames: history frames F (t-1.5, t-1.0, t-0.5, t).
         num_modes: trajectory modes K.
         future_steps: trajectory points per mode (t+0.5 … t+3.0 s).
@@ -91,7 +93,7 @@ class ModelConfig:
     output_scale_m: float = 5.0
     target_normalization: bool = False
     feature_position_encoding: bool = False
-    mode_head: str = "pooled"
+    mode_head: ModeHead = "pooled"
     ego_status: bool = False
     ego_motion_head: bool = False
     motion_token: bool = False
@@ -141,7 +143,7 @@ class ModelConfig:
     @property
     def encoder_stride(self) -> int:
         """Input pixels per feature-map cell: 4 (stem conv + max-pool) · 2 per later stage."""
-        return 4 * 2 ** (len(self.encoder_widths) - 1)
+        return int(4 * 2 ** (len(self.encoder_widths) - 1))
 
     @property
     def feature_map_px(self) -> int:

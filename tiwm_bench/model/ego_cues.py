@@ -38,7 +38,7 @@ class EgoMotionHead(_EgoFeatureStatistics):
     mode and the mode weights: with K modes spread over speeds, some mode is close whatever the
     speed, and the encoder is never made to read it precisely (measured: a ridge probe of T_t
     under-reads speeds above 12 m/s by 3 m/s). This head asks T_t for the past poses directly.
-    Measured on the cpu profile it did not help (docs/results.md, scripts/ablate_speed_cues.py).
+    Measured on the cpu profile it did not help (docs/results.md, scripts/investigations/ablate_speed_cues.py).
 
     Shapes: belief (B, N, D) -> (B, (F-1)·4) predicted z-scored `history_features`.
     """
@@ -49,7 +49,8 @@ class EgoMotionHead(_EgoFeatureStatistics):
                                  nn.Linear(config.d_model, self.num_features))
 
     def forward(self, belief: torch.Tensor) -> torch.Tensor:
-        return self.mlp(belief.flatten(1))
+        predicted: torch.Tensor = self.mlp(belief.flatten(1))
+        return predicted
 
 
 #: tiwm6 channels of the static map (LANE, INTERSECTION, STOP_LINE, CROSSWALK): in ego-centred
@@ -63,10 +64,10 @@ class RasterMotionEncoder(nn.Module):
     Why: frames are ego-centred, so the ego's speed is in the rasters only as the shift of the map
     between frames; the paper's per-frame encoder must find it by comparing token positions across
     frames, and measured, it does not (its speed probe errs 1.1-1.5 m/s near junctions, where a
-    registration of the two frames reads the speed to 0.2 m/s: scripts/speed_readout.py,
-    scripts/raster_odometry.py). Here a CNN sees both frames' map channels and their difference at
+    registration of the two frames reads the speed to 0.2 m/s: scripts/investigations/speed_readout.py,
+    scripts/investigations/raster_odometry.py). Here a CNN sees both frames' map channels and their difference at
     pixel level, where a shifted stop line is a band as wide as the ego's travel. Measured on the
-    cpu profile it did not help either (docs/results.md, scripts/ablate_speed_cues.py).
+    cpu profile it did not help either (docs/results.md, scripts/investigations/ablate_speed_cues.py).
 
     Shapes: previous, current (B, C, S, S) float frames t - 0.5 s and t -> (B, D).
     """
@@ -87,7 +88,8 @@ class RasterMotionEncoder(nn.Module):
     def forward(self, previous: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
         a, b = previous[:, MAP_CHANNELS], current[:, MAP_CHANNELS]
         features = self.convs(torch.cat([a, b, b - a], dim=1))
-        return self.out(torch.cat([features.mean(dim=(2, 3)), features.amax(dim=(2, 3))], dim=1))
+        token: torch.Tensor = self.out(torch.cat([features.mean(dim=(2, 3)), features.amax(dim=(2, 3))], dim=1))
+        return token
 
 
 class EgoStatusEncoder(_EgoFeatureStatistics):
@@ -104,4 +106,5 @@ class EgoStatusEncoder(_EgoFeatureStatistics):
                                  nn.Linear(config.d_model, config.d_model))
 
     def forward(self, history_poses: torch.Tensor) -> torch.Tensor:
-        return self.mlp(self.z_scored(history_poses))
+        token: torch.Tensor = self.mlp(self.z_scored(history_poses))
+        return token

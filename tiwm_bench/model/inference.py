@@ -13,7 +13,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from tiwm_bench.model.inputs import prepare_rasters
-from tiwm_bench.model.profiles import PERFORMANCE_FIELDS, PerformanceConfig
+from tiwm_bench.model.profiles import PERFORMANCE_FIELDS, PerformanceConfig, Precision
 from tiwm_bench.model.tiwm import TIWM
 from tiwm_data.core.errors import ConfigError
 from tiwm_data.raster.loader import unpack_rasters
@@ -66,7 +66,7 @@ class DeviceSettings:
     """
 
     device: torch.device
-    precision: str = "fp32"
+    precision: Precision = "fp32"
     channels_last: bool = False
     packed: bool = False
     compile: bool = False
@@ -78,10 +78,10 @@ class DeviceSettings:
 
         On CUDA every setting is as `config` says (bf16 only on GPUs that compute it natively,
         compute capability 8.0 and up, not emulated, unless "precision" is `explicit`). On any
-        other device every setting is off (fp32, contiguous, unpacked, eager: CPU results stay
-        as they were) except the `PerformanceConfig` fields named in `explicit`, the ones a user
-        set on purpose (`tiwm-bench run --channels-last`): those apply as given everywhere, bf16
-        on CPU as CPU autocast.
+        other device every setting is off (fp32, contiguous, unpacked, eager: CPU results do not
+        depend on the profile's settings) except the `PerformanceConfig` fields named in
+        `explicit`, the ones a user set on purpose (`tiwm-bench run --channels-last`): those apply
+        as given everywhere, bf16 on CPU as CPU autocast.
         """
         unknown = sorted(set(explicit) - set(PERFORMANCE_FIELDS))
         if unknown:
@@ -97,7 +97,7 @@ class DeviceSettings:
         return cls(device, "bf16" if bf16 else "fp32", on["channels_last"] and config.channels_last,
                    on["packed_transfer"] and config.packed_transfer, on["compile"] and config.compile)
 
-    def autocast(self) -> AbstractContextManager:
+    def autocast(self) -> AbstractContextManager[None]:
         """The context the forward passes run in: bf16 autocast, or nothing for fp32."""
         if self.precision == "bf16":
             return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
@@ -124,9 +124,9 @@ class DeviceSettings:
         frames on the device (`prepare_rasters`) of `rasters[pick]` (positions along dim 0, or
         slices; None: all).
 
-        On CPU `pick` is applied before the (no-op) copy, as before these settings; on a GPU the
+        On CPU `pick` indexes the host tensor (the copy to the device is a no-op); on a GPU the
         whole pinned batch is copied non-blocking (one contiguous transfer) and picked on the
-        device, then unpacked (`packed`) and laid out channels-last (`channels_last`).
+        device. Then the frames are unpacked (`packed`) and laid out channels-last (`channels_last`).
         """
         if self.device.type == "cpu":
             raw = (rasters if pick is None else rasters[pick]).to(self.device, non_blocking=True)
@@ -164,11 +164,12 @@ class LoaderPredictions:
 
     def best_mode_xy_m(self) -> np.ndarray:
         """(S, T, 2): the highest-weight mode of each sample (the MAX protocol's plan)."""
-        return self.modes_xy_m[np.arange(len(self.index)), self.mode_weights.argmax(axis=1)]
+        best: np.ndarray = self.modes_xy_m[np.arange(len(self.index)), self.mode_weights.argmax(axis=1)]
+        return best
 
 
 @torch.no_grad()
-def predict_loader(model: TIWM, loader: DataLoader, input_size_px: int, device: torch.device,
+def predict_loader(model: TIWM, loader: DataLoader[dict[str, torch.Tensor]], input_size_px: int, device: torch.device,
                    with_tokens: bool = False, settings: DeviceSettings | None = None) -> LoaderPredictions:
     """Run `model` in eval mode over `loader` (frames t-1.5 … t only; t+0.5 s is not read).
 

@@ -1,24 +1,18 @@
-"""TIWM training losses (paper eq. (4)-(6)) as pure functions of tensors.
-
-- Trajectory loss: λ_traj · (SmoothL1 of the winner-take-all mode against the target + cross
-  entropy of the mode logits towards that mode). The winner is the mode with the smallest ADE
-  (mean L2 over the future steps); regressing only the winner lets the K modes specialise instead
-  of all collapsing onto the mean future.
-- Intent loss: λ_intent · reduce(normalize(I_{t+1}) − normalize(T^gt_{t+1})), normalized along D.
-  The paper's λ_intent is 100; its variants switch the term on or off. Eq. (6) writes a plain
-  ‖·‖₂ and does not say how it is reduced over batch, tokens and D; `INTENT_REDUCTIONS` names the
-  two readings (see `intent_loss`).
-"""
+"""TIWM training losses (paper eq. (4)-(6)) as pure functions of tensors: the winner-take-all trajectory
+loss, the intent loss and the auxiliary ego-motion term."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Final, Literal, TypeAlias, get_args
 
 import torch
 import torch.nn.functional as F
 
+from tiwm_data.core.checks import require_number
+
 #: Paper §IV-C: "L_intent = 100" for the two with-intent-loss variants.
-PAPER_INTENT_LOSS_WEIGHT = 100.0
+PAPER_INTENT_LOSS_WEIGHT: Final[float] = 100.0
 
 #: How eq. (6) is reduced to a scalar, for unit vectors u = normalize(I), v = normalize(T^gt)
 #: with cosine c = u·v per token:
@@ -30,7 +24,8 @@ PAPER_INTENT_LOSS_WEIGHT = 100.0
 #: reconstruction loss" reads. "token_l2_mean" is √2 · 100 ≈ 141 for orthogonal tokens and
 #: dominates the trajectory loss by ~50× (measured: its gradient on the encoder is 38–88× the
 #: trajectory's), so λ = 100 can only have meant a per-element reduction; it stays selectable.
-INTENT_REDUCTIONS: tuple[str, ...] = ("element_mse", "token_l2_mean")
+IntentReduction: TypeAlias = Literal["element_mse", "token_l2_mean"]
+INTENT_REDUCTIONS: Final[tuple[IntentReduction, ...]] = get_args(IntentReduction)
 
 
 def _check_trajectories(trajectories: torch.Tensor, mode_logits: torch.Tensor, target_xy_m: torch.Tensor) -> None:
@@ -56,8 +51,35 @@ def best_mode_by_ade(trajectories: torch.Tensor, target_xy_m: torch.Tensor) -> t
     Returns:
         int64 (B,); ties go to the lowest index.
     """
-    ade_m = torch.linalg.vector_norm(trajectories - target_xy_m[:, None], dim=-1).mean(dim=-1)  # (B, K)
+    ade_m: torch.Tensor = torch.linalg.vector_norm(trajectories - target_xy_m[:, None], dim=-1).mean(dim=-1)  # (B, K)
     return ade_m.argmin(dim=1)
+
+
+@dataclass(frozen=True)
+class TrajectoryLossConfig:
+    """The trajectory loss's settings (paper eq. (4) and the choices beyond it). Frozen; validated on construction.
+
+    Attributes:
+        weight: λ_traj.
+        smooth_l1_beta_m: SmoothL1's switch from quadratic to linear, in metres (in units of the
+            targets' spread when `trajectory_loss` is given `target_std_xy_m`).
+        mode_label_temperature_m: None trains the mode logits towards the winner-take-all mode (a
+            hard label); τ > 0 towards softmax(−ADE_k / τ) instead.
+        top1_weight: weight of an extra SmoothL1 on the highest-weight mode (0: none).
+    """
+
+    weight: float = 1.0
+    smooth_l1_beta_m: float = 1.0
+    mode_label_temperature_m: float | None = None
+    top1_weight: float = 0.0
+
+    def __post_init__(self) -> None:
+        require_number("TrajectoryLossConfig.weight", self.weight, inclusive=False)
+        require_number("TrajectoryLossConfig.smooth_l1_beta_m", self.smooth_l1_beta_m, inclusive=False)
+        if self.mode_label_temperature_m is not None:
+            require_number("TrajectoryLossConfig.mode_label_temperature_m", self.mode_label_temperature_m,
+                           inclusive=False)
+        require_number("TrajectoryLossConfig.top1_weight", self.top1_weight)
 
 
 @dataclass(frozen=True)
@@ -78,18 +100,18 @@ class TrajectoryLoss:
 
 
 def trajectory_loss(trajectories: torch.Tensor, mode_logits: torch.Tensor, target_xy_m: torch.Tensor,
-                    weight: float = 1.0, smooth_l1_beta_m: float = 1.0,
-                    target_std_xy_m: torch.Tensor | None = None, mode_label_temperature_m: float | None = None,
-                    top1_weight: float = 0.0) -> TrajectoryLoss:
+                    config: TrajectoryLossConfig = TrajectoryLossConfig(),
+                    target_std_xy_m: torch.Tensor | None = None) -> TrajectoryLoss:
     """Winner-take-all SmoothL1 + mode cross entropy, scaled by λ_traj (paper eq. (4)).
+
+    The winner is the mode with the smallest ADE (mean L2 over the future steps); regressing only
+    the winner lets the K modes specialise instead of all collapsing onto the mean future.
 
     Args:
         trajectories: (B, K, T, 2) predicted x_m, y_m.
         mode_logits: (B, K).
         target_xy_m: (B, T, 2) ground truth x_m, y_m (the loader's `target_poses[..., :2]`).
-        weight: λ_traj.
-        smooth_l1_beta_m: SmoothL1's switch from quadratic to linear, in metres (in units of
-            `target_std_xy_m` when that is given).
+        config: λ_traj, SmoothL1's β, the mode labels and the top-1 term.
         target_std_xy_m: (T, 2) per-step, per-axis spread of the training targets. When given,
             the SmoothL1 compares (prediction − μ)/σ with (target − μ)/σ, i.e. the error divided
             by σ (μ cancels), so the 0.5 s and the 3 s waypoints weigh alike. The winner is
@@ -103,28 +125,35 @@ def trajectory_loss(trajectories: torch.Tensor, mode_logits: torch.Tensor, targe
         raise ValueError(f"target_std_xy_m: expected {tuple(target_xy_m.shape[1:])}, "
                          f"got {tuple(target_std_xy_m.shape)}")
 
+    beta = config.smooth_l1_beta_m
+
     def smooth_l1(plan_xy_m: torch.Tensor) -> torch.Tensor:
         if target_std_xy_m is None:
-            return F.smooth_l1_loss(plan_xy_m, target_xy_m, beta=smooth_l1_beta_m)
-        return F.smooth_l1_loss(plan_xy_m / target_std_xy_m, target_xy_m / target_std_xy_m, beta=smooth_l1_beta_m)
+            return F.smooth_l1_loss(plan_xy_m, target_xy_m, beta=beta)
+        return F.smooth_l1_loss(plan_xy_m / target_std_xy_m, target_xy_m / target_std_xy_m, beta=beta)
 
     rows = torch.arange(len(trajectories), device=trajectories.device)
     # The winner is a discrete choice: no gradient flows through the selection itself.
     best = best_mode_by_ade(trajectories.detach(), target_xy_m)
     regression = smooth_l1(trajectories[rows, best])
-    if mode_label_temperature_m is None:
+    temperature_m = config.mode_label_temperature_m
+    if temperature_m is None:
         classification = F.cross_entropy(mode_logits, best)
     else:
         ade_m = torch.linalg.vector_norm(trajectories.detach() - target_xy_m[:, None], dim=-1).mean(dim=-1)
-        classification = F.cross_entropy(mode_logits, torch.softmax(-ade_m / mode_label_temperature_m, dim=1))
-    if top1_weight > 0:
-        regression = regression + top1_weight * smooth_l1(trajectories[rows, mode_logits.detach().argmax(dim=1)])
-    return TrajectoryLoss(weight * (regression + classification), regression, classification, best)
+        classification = F.cross_entropy(mode_logits, torch.softmax(-ade_m / temperature_m, dim=1))
+    if config.top1_weight > 0:
+        regression = regression + config.top1_weight * smooth_l1(trajectories[rows, mode_logits.detach().argmax(dim=1)])
+    return TrajectoryLoss(config.weight * (regression + classification), regression, classification, best)
 
 
 def intent_loss(intent: torch.Tensor, target_tokens: torch.Tensor, weight: float = PAPER_INTENT_LOSS_WEIGHT,
-                reduction: str = "element_mse") -> torch.Tensor:
-    """λ_intent · reduce(normalize(I_{t+1}) − normalize(T^gt_{t+1})) (paper eq. (6)).
+                reduction: IntentReduction = "element_mse") -> torch.Tensor:
+    """λ_intent · reduce(normalize(I_{t+1}) − normalize(T^gt_{t+1})) (paper eq. (6)), normalized along D.
+
+    The paper's λ_intent is 100; its variants switch the term on or off. Eq. (6) writes a plain
+    ‖·‖₂ and does not say how it is reduced over batch, tokens and D; `INTENT_REDUCTIONS` names the
+    two readings.
 
     Args:
         intent: (B, N, D) I_{t+1}.
@@ -160,7 +189,7 @@ def intent_loss(intent: torch.Tensor, target_tokens: torch.Tensor, weight: float
 
 def ego_motion_loss(predicted: torch.Tensor, target: torch.Tensor, weight: float = 1.0) -> torch.Tensor:
     """weight · mean over (B, features) of (predicted − target)², the auxiliary ego-motion term
-    (not in the paper; `tiwm_bench.model.EgoMotionHead`).
+    (not in the paper; `tiwm_bench.model.ego_cues.EgoMotionHead`).
 
     Args:
         predicted: (B, E) the head's z-scored `history_features`.

@@ -1,58 +1,32 @@
-"""Named model + training profiles: `paper`, `cpu` and `smoke`.
-
-    profile  input      encoder widths        D    N   FFN   params    use
-    paper    256² px    64, 128, 256, 512     256  16  2048  14.28 M   the paper's model; a GPU job
-    cpu      128² px*   16, 32, 64, 128       128  16  512   1.20 M    four variants in ~1 h, 2 CPU cores
-    smoke    64² px     8, 16, 32 (3 stages)  32   8   64    0.05 M    tests; seconds (1,536 train samples)
-
-Every profile reads the loader's 256² tiwm6 rasters (the default raster cache) and max-pools them
-to its `input_size_px` with `prepare_rasters`, so one cache serves all profiles. (*) `cpu` crops
-the central 128² px instead (0.5 m per pixel, ±32 m; why: `ModelConfig.input_crop_px`).
-
-How `paper` lands on the paper's 14.2 M (Table I): the parts the paper fixes — ResNet-18 with a
-6-channel stem (11.19 M), the 1×1 projection to D = 256 (0.13 M), the 2-layer 8-head
-TransformerEncoder at PyTorch's default feed-forward width 2048 (2.63 M) and one D-wide cross
-attention (0.26 M) — already sum to 14.21 M. The open choices are kept small: token-learner
-hidden width 64 with 1×1 convs (17 k), predictor MLP D → 128 → 12 (34 k), queries, embeddings,
-mode head and norms (14 k). Total 14,276,066 (+0.5 %). A smaller feed-forward width (1024) would
-drop 1.05 M and miss the paper's count, which is why the default 2048 is kept.
-
-The `cpu` sizes were chosen by measured speed: forward + backward + AdamW at batch 32 on the
-2-core development machine (torch 2.13 CPU, 2 threads) runs 57-64 samples/s depending on the
-variant, max-pooling from the 256² uint8 rasters included (the intent-loss variants also encode
-frame t+1). Grouped batches (`anchors_per_group` 8) and no dropout later raised that to about 100
-samples/s, so that 6 epochs of the default synthetic dataset's 10 368 training samples fit the
-hour for the four variants (docs/benchmarks.md). The same measurement gives 430-470 samples/s for
-`smoke`. A half-width ResNet-18 (32 … 256) at 128² ran only ~9 samples/s there, hence quarter widths.
-
-How a profile uses a GPU is its `PerformanceConfig`: `paper` trains in bf16 autocast with
-channels-last convolutions and bit-packed raster transfer; `cpu` and `smoke` leave everything off.
-Every one of these settings applies on CUDA only, so a run on CPU computes exactly what it did
-before they existed, whatever the profile says.
-"""
+"""Named model + training profiles (`paper`, `cpu`, `smoke`) and the frozen configs they are made of:
+optimisation (`TrainConfig`) and the use of a CUDA device (`PerformanceConfig`). What each profile is
+for and how its sizes were chosen: docs/model.md."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
-from typing import Any, Final
+from typing import Any, Final, Literal, TypeAlias, get_args
 
 from tiwm_bench.core.registry import lookup
 from tiwm_bench.model.config import ModelConfig
-from tiwm_bench.model.losses import INTENT_REDUCTIONS
+from tiwm_bench.model.losses import INTENT_REDUCTIONS, IntentReduction, TrajectoryLossConfig
 from tiwm_data.core.checks import require_bool, require_choice, require_fraction, require_int, require_number
 from tiwm_data.core.errors import ConfigError
 
 #: Learning-rate schedules a `TrainConfig` may name. "cosine" decays from `learning_rate` to
 #: `min_learning_rate` over the optimizer steps after the warmup (paper: "cosine decay").
-LR_SCHEDULES: Final[tuple[str, ...]] = ("cosine", "constant")
+LrSchedule: TypeAlias = Literal["cosine", "constant"]
+LR_SCHEDULES: Final[tuple[LrSchedule, ...]] = get_args(LrSchedule)
 
 #: Where the intent loss's target tokens T^gt_{t+1} come from: "ema", an exponential moving
 #: average of the online tokenizer (BYOL / JEPA style), or "online", the online tokenizer itself;
 #: both run in eval mode (BatchNorm running statistics, untouched) under no_grad.
-INTENT_TARGETS: Final[tuple[str, ...]] = ("ema", "online")
+IntentTargetKind: TypeAlias = Literal["ema", "online"]
+INTENT_TARGETS: Final[tuple[IntentTargetKind, ...]] = get_args(IntentTargetKind)
 
 #: Numerical precisions a `PerformanceConfig` may name: "fp32", or "bf16" autocast on CUDA.
-PRECISIONS: Final[tuple[str, ...]] = ("fp32", "bf16")
+Precision: TypeAlias = Literal["fp32", "bf16"]
+PRECISIONS: Final[tuple[Precision, ...]] = get_args(Precision)
 
 
 @dataclass(frozen=True)
@@ -95,7 +69,7 @@ class TrainConfig:
     batch_size: int = 32
     learning_rate: float = 1e-4
     min_learning_rate: float = 0.0
-    lr_schedule: str = "cosine"
+    lr_schedule: LrSchedule = "cosine"
     weight_decay: float = 1e-4
     adam_betas: tuple[float, float] = (0.9, 0.999)
     adam_eps: float = 1e-8
@@ -106,8 +80,8 @@ class TrainConfig:
     mode_label_temperature_m: float | None = None
     top1_loss_weight: float = 0.0
     ego_motion_loss_weight: float = 0.0
-    intent_loss_reduction: str = "element_mse"
-    intent_target: str = "ema"
+    intent_loss_reduction: IntentReduction = "element_mse"
+    intent_target: IntentTargetKind = "ema"
     intent_ema_decay: float = 0.99
     grad_clip_norm: float | None = None
     seed: int = 0
@@ -139,6 +113,13 @@ class TrainConfig:
         require_choice("TrainConfig.intent_target", self.intent_target, INTENT_TARGETS)
         require_int("TrainConfig.seed", self.seed, 0)
 
+    @property
+    def trajectory_loss(self) -> TrajectoryLossConfig:
+        """The trajectory loss's settings (λ_traj, SmoothL1's β, the mode labels, the top-1 term)."""
+        return TrajectoryLossConfig(weight=self.trajectory_loss_weight, smooth_l1_beta_m=self.smooth_l1_beta_m,
+                                    mode_label_temperature_m=self.mode_label_temperature_m,
+                                    top1_weight=self.top1_loss_weight)
+
 
 @dataclass(frozen=True)
 class PerformanceConfig:
@@ -147,7 +128,7 @@ class PerformanceConfig:
     A profile's settings apply on CUDA only: on any other device each one resolves to off (fp32,
     contiguous tensors, unpacked rasters, eager mode), so a CPU run gives the same metrics and
     weights bit for bit whatever these say (`tiwm_bench.model.inference.DeviceSettings.resolve`);
-    a setting the user gives explicitly (`train_variant(performance=...)`, `tiwm-bench run
+    a setting the user gives explicitly (`TrainOptions(performance=...)`, `tiwm-bench run
     --precision` etc.) applies on every device.
 
     Attributes:
@@ -173,7 +154,7 @@ class PerformanceConfig:
             changes, which recompiles once with dynamic shapes.
     """
 
-    precision: str = "fp32"
+    precision: Precision = "fp32"
     channels_last: bool = False
     packed_transfer: bool = False
     compile: bool = False

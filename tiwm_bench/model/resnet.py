@@ -1,14 +1,5 @@
-"""ResNet encoder for BEV rasters, written here (the project does not depend on torchvision).
-
-The paper's encoder is ResNet-18 (He et al., 2016) with 6 input channels: a 7×7 stride-2 stem
-convolution, a 3×3 stride-2 max-pool, then four stages of two BasicBlocks each with widths
-64, 128, 256, 512; every stage after the first halves the resolution in its first block. The
-classification head (global pool + fc) is dropped: the token learner needs the spatial map.
-
-A 256×256 raster therefore becomes a (512, 8, 8) map (total stride 32). `ResNetEncoder` takes the
-widths and block counts as arguments so the reduced profiles can shrink it without changing the
-topology.
-"""
+"""The ResNet encoder of the BEV rasters (paper: ResNet-18 with 6 input channels), written here so the
+project does not depend on torchvision."""
 
 from __future__ import annotations
 
@@ -42,11 +33,19 @@ class BasicBlock(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         out = self.relu(self.bn1(self.conv1(x)))
         out = self.bn2(self.conv2(out))
-        return self.relu(out + self.shortcut(x))
+        activated: torch.Tensor = self.relu(out + self.shortcut(x))
+        return activated
 
 
 class ResNetEncoder(nn.Module):
     """ResNet stem + BasicBlock stages, without the classification head.
+
+    ResNet-18 (He et al., 2016) is a 7×7 stride-2 stem convolution, a 3×3 stride-2 max-pool, then
+    four stages of two BasicBlocks each with widths 64, 128, 256, 512; every stage after the first
+    halves the resolution in its first block. The classification head (global pool + fc) is
+    dropped: the token learner needs the spatial map, so a 256×256 raster becomes a (512, 8, 8)
+    map (total stride 32). Widths and block counts are arguments so that the reduced profiles
+    shrink the network without changing its topology.
 
     Args:
         in_channels: raster channels (6 for tiwm6).
@@ -97,4 +96,5 @@ class ResNetEncoder(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, C, H, W) -> (B, widths[-1], H / stride, W / stride)."""
-        return self.stages(self.stem(x))
+        features: torch.Tensor = self.stages(self.stem(x))
+        return features

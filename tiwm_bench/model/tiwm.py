@@ -117,7 +117,8 @@ class TIWM(nn.Module):
         features = self.projection(self.encoder(frames))
         if self.feature_position is not None:
             features = features + self.feature_position
-        return self.token_learner(features)
+        tokens: torch.Tensor = self.token_learner(features)
+        return tokens
 
     def forward(self, history_frames: torch.Tensor, history_poses: torch.Tensor | None = None,
                 frame_index: torch.Tensor | None = None) -> TIWMOutput:

@@ -24,7 +24,7 @@ class SparseTokenLearner(nn.Module):
 
     def attention_maps(self, x: torch.Tensor) -> torch.Tensor:
         """(B, D, h, w) -> softmax weights (B, N, h·w)."""
-        logits = self.conv2(F.relu(self.conv1(x)))
+        logits: torch.Tensor = self.conv2(F.relu(self.conv1(x)))
         return logits.flatten(2).softmax(dim=-1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -77,5 +77,5 @@ class IntentChain(nn.Module):
             x = x + self.token_embedding[None, None]
         # is_causal=False says what PyTorch would otherwise find out by comparing the block mask with
         # a square causal one on every call (a host-device sync, and a torch.compile graph break)
-        out = self.encoder(x.reshape(b, (frames + 1) * n, d), mask=self.mask, is_causal=False)
+        out: torch.Tensor = self.encoder(x.reshape(b, (frames + 1) * n, d), mask=self.mask, is_causal=False)
         return out.reshape(b, frames + 1, n, d)

@@ -1,18 +1,5 @@
-"""The four TIWM ablation variants of the paper's Table I (§IV-C), as frozen specs.
-
-    name                 decoder context      intent loss    Table I row
-    current-no-intent    T_t                  off            Current token without intent loss
-    current-intent       T_t                  λ = 100        Current token with intent loss
-    future-no-intent     T_t and I_{t+1}      off            Future token without intent loss
-    future-intent        T_t and I_{t+1}      λ = 100        Future token with intent loss
-    future-no-intent-ego-status  T_t, I_{t+1} and the ego's past poses   off   (not in the paper)
-
-The paper's four build the same network (same parameter count, as in Table I); they differ only
-in what the trajectory predictor reads and in whether the intent loss is added. The fifth is the
-"ego status" shortcut known from open-loop planning (BEV-Planner, AD-MLP): the ego's past poses
-as one more context token. It is labelled as not from the paper and shows how much of the
-benchmark a planner can get without reading the raster for its own motion.
-"""
+"""The TIWM ablation variants as frozen specs: the paper's four of Table I (§IV-C) and the labelled
+ego-status shortcut row; docs/model.md says what each one reads and why the fifth is there."""
 
 from __future__ import annotations
 

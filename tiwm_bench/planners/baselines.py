@@ -1,14 +1,6 @@
-"""Reference planners that need no training, so every benchmark table has a floor.
-
-A baseline maps (ego track, anchor frames, sample spec) to float64 (num_anchors, future_steps, 2):
-the planned rear-axle x_m, y_m at t+step_s ... t+future_steps*step_s in the ego frame at each
-anchor t (x forward, y left), the same frame and instants as `future_poses_in_ego_frame_batch`.
-A baseline reads only frames <= t of the track.
-
-`BASELINES` holds the training-free ones (constant velocity, constant acceleration, linear fit,
-stationary); `FITTED_BASELINES` those whose parameters are fitted on the training split's target
-poses (the mean training trajectory), built with `FittedBaseline.fit` then `.build`.
-"""
+"""Reference planners that need no training, so every benchmark table has a floor: the training-free
+ones (`BASELINES`: constant velocity, constant acceleration, linear fit, stationary) and those fitted on
+the training split's target poses (`FITTED_BASELINES`: the mean training trajectory)."""
 
 from __future__ import annotations
 
@@ -22,6 +14,10 @@ from tiwm_data.core.errors import ConfigError, ScenarioError
 from tiwm_data.dataset.samples import SampleSpec, history_frame_indices, poses_in_anchor_frame
 from tiwm_data.dataset.scenario import EgoTrack
 
+#: A baseline: (ego track, anchor frames (num_anchors,), sample spec) -> float64 (num_anchors,
+#: future_steps, 2), the planned rear-axle x_m, y_m at t+step_s ... t+future_steps*step_s in the ego
+#: frame at each anchor t (x forward, y left), the same frame and instants as
+#: `future_poses_in_ego_frame_batch`. A baseline reads only frames <= t of the track.
 Baseline = Callable[[EgoTrack, np.ndarray, SampleSpec], np.ndarray]
 
 
@@ -71,7 +67,8 @@ def constant_velocity(ego: EgoTrack, anchors: np.ndarray, spec: SampleSpec = Sam
     # the pose 0.5 s ago in the ego frame at t is -d
     step_ego = -poses_in_anchor_frame(ego.x_world_m, ego.y_world_m, ego.heading_world_rad, anchors, previous)[:, 0, :2]
     k = np.arange(1, spec.future_steps + 1, dtype=np.float64)
-    return k[None, :, None] * step_ego[:, None, :]
+    plan_xy_m: np.ndarray = k[None, :, None] * step_ego[:, None, :]
+    return plan_xy_m
 
 
 def constant_acceleration(ego: EgoTrack, anchors: np.ndarray, spec: SampleSpec = SampleSpec()) -> np.ndarray:
@@ -113,7 +110,8 @@ def constant_acceleration(ego: EgoTrack, anchors: np.ndarray, spec: SampleSpec =
     np.divide(forward_mps, -forward_mps2, out=stop_s, where=forward_mps2 < 0.0)
     stop_s[forward_mps <= 0.0] = 0.0
     tau_s = np.minimum(_future_times_s(spec)[None, :], stop_s[:, None])[..., None]  # (num_anchors, T, 1)
-    return velocity_mps[:, None, :] * tau_s + 0.5 * acceleration_mps2[:, None, :] * tau_s**2
+    plan_xy_m: np.ndarray = velocity_mps[:, None, :] * tau_s + 0.5 * acceleration_mps2[:, None, :] * tau_s**2
+    return plan_xy_m
 
 
 def linear_fit(ego: EgoTrack, anchors: np.ndarray, spec: SampleSpec = SampleSpec()) -> np.ndarray:
@@ -146,7 +144,8 @@ def linear_fit(ego: EgoTrack, anchors: np.ndarray, spec: SampleSpec = SampleSpec
     xy = _past_xy_in_ego_frame(ego, anchors, history_frame_indices(anchors, spec))
     tau_s = np.arange(-(spec.history_frames - 1), 1, dtype=np.float64) * float(spec.step_s)
     velocity_mps = np.einsum("k,akc->ac", tau_s, xy) / np.sum(tau_s**2)
-    return _future_times_s(spec)[None, :, None] * velocity_mps[:, None, :]
+    plan_xy_m: np.ndarray = _future_times_s(spec)[None, :, None] * velocity_mps[:, None, :]
+    return plan_xy_m
 
 
 def stationary(ego: EgoTrack, anchors: np.ndarray, spec: SampleSpec = SampleSpec()) -> np.ndarray:
@@ -174,7 +173,8 @@ def fit_mean_trajectory(target_xy_m: np.ndarray) -> np.ndarray:
         raise ConfigError(f"mean trajectory: targets must be (num_samples >= 1, future_steps, 2), got {targets.shape}")
     if not np.isfinite(targets).all():
         raise ConfigError("mean trajectory: targets are not all finite")
-    return targets.mean(axis=0)
+    mean_xy_m: np.ndarray = targets.mean(axis=0)
+    return mean_xy_m
 
 
 def mean_trajectory(mean_xy_m: np.ndarray) -> Baseline:
@@ -209,7 +209,8 @@ def mean_trajectory(mean_xy_m: np.ndarray) -> Baseline:
 
 @dataclass(frozen=True)
 class FittedBaseline:
-    """A reference planner whose parameters are fitted on the training split's target poses.
+    """A reference planner whose parameters are fitted on the training split's target poses: `fit`
+    them, then `build` the baseline.
 
     Attributes:
         fit: training targets x_m, y_m float64 (num_samples, future_steps, 2) -> parameters (float64 array).

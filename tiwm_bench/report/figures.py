@@ -1,11 +1,7 @@
 """Fig. 2 (validation ADE and training loss vs epoch, every trained planner) and Fig. 3 (one planner's long
 run) as PNGs, from the records' metrics.jsonl histories. Matplotlib is imported only when a figure is drawn,
 without pyplot and under the default style; the PNGs carry no timestamp or software tag, so the same inputs
-give the same bytes.
-
-    figure2(records, "report/fig2.png")
-    figure3(select_long_run(records), "report/fig3.png")
-"""
+give the same bytes."""
 
 from __future__ import annotations
 

@@ -1,10 +1,6 @@
 """The report's input: one `PlannerRecord` per scored run (an eval.json and the metrics.jsonl beside
-it, or a run.json + metrics.jsonl not yet scored), and the records grouped by planner in Table I order.
-
-    records = collect("runs/abl")           # every eval.json at or below, Table I order, then by seed
-    for group in planner_groups(records):   # one list per planner, sorted by seed
-        ...
-"""
+it, or a run.json + metrics.jsonl not yet scored), and the records grouped by planner in Table I order
+(`collect`, `planner_groups`)."""
 
 from __future__ import annotations
 
@@ -16,7 +12,7 @@ from typing import Any, Final
 
 from tiwm_bench.core.labels import BASELINE_LABELS
 from tiwm_bench.core.run_dir import METRICS_FILE, RUN_FILE, read_metrics
-from tiwm_bench.evaluation.run import EVAL_FILE, EVAL_FORMAT, read_run_json
+from tiwm_bench.evaluation.run import EVAL_FILE, EVAL_FORMAT, PLANNER_KINDS, PlannerKind, read_run_json
 from tiwm_bench.model.variants import VARIANT_NAMES
 from tiwm_data.core.checks import is_int
 from tiwm_data.core.errors import OutputDirError
@@ -31,11 +27,13 @@ class PlannerRecord:
 
     Attributes:
         planner: variant or baseline name, e.g. "future-no-intent", "constant-velocity".
-        kind: "tiwm", "mlp-baseline" or "baseline".
+        kind: what produced the planner.
         table_label: the planner's Table I row label.
         seed: training seed (None for training-free baselines).
-        document: the eval.json document (None for a run read from run.json only, see `collect_run`).
-        history: the metrics.jsonl lines sorted by epoch (empty when there is none).
+        document: the eval.json document (None for a run read from run.json only, see `collect_run`), as
+            read: free-form JSON that an older or foreign file may lack blocks of.
+        history: the metrics.jsonl lines sorted by epoch (empty when there is none), as read: a TIWM
+            run's `EpochRecord` or an MLP run's `MLPEpochRecord` lines.
         path: the eval.json (or run.json) the record was read from.
         dataset_hash: content hash of the dataset it was scored on (trained on, for a run.json record).
         profile: training profile (None for baselines).
@@ -43,7 +41,7 @@ class PlannerRecord:
     """
 
     planner: str
-    kind: str
+    kind: PlannerKind
     table_label: str
     seed: int | None
     document: dict[str, Any] | None
@@ -96,6 +94,8 @@ def _record_from_eval(path: Path) -> PlannerRecord:
     for key, kind in (("planner", str), ("kind", str), ("metrics", dict)):
         if not isinstance(document.get(key), kind):
             raise OutputDirError(f"{path}: field {key!r} missing or not a {kind.__name__}")
+    if document["kind"] not in PLANNER_KINDS:
+        raise OutputDirError(f"{path}: field 'kind' is {document['kind']!r}, not one of {', '.join(PLANNER_KINDS)}")
     seed = document.get("seed")
     return PlannerRecord(
         planner=document["planner"], kind=document["kind"],
@@ -120,6 +120,7 @@ def collect_run(run_dir: str | Path) -> PlannerRecord:
     if not history:
         raise OutputDirError(f"{run_dir}: no {EVAL_FILE} and no {METRICS_FILE}; nothing to report")
     variant = identity.get("variant")
+    kind: PlannerKind
     if isinstance(variant, dict):
         planner, kind, label = str(variant.get("name")), "tiwm", str(variant.get("table_label") or variant.get("name"))
     else:
@@ -161,7 +162,7 @@ def collect(root: str | Path) -> list[PlannerRecord]:
     return sorted(records, key=lambda r: (_order_key(r.planner, r.kind), -1 if r.seed is None else r.seed))
 
 
-def _order_key(planner: str, kind: str) -> tuple[int, int, str]:
+def _order_key(planner: str, kind: PlannerKind) -> tuple[int, int, str]:
     if kind != "tiwm":
         known = BASELINE_ORDER.index(planner) if planner in BASELINE_ORDER else len(BASELINE_ORDER)
         return (0, known, planner)
@@ -183,6 +184,6 @@ def trained_groups(records: Sequence[PlannerRecord]) -> list[list[PlannerRecord]
     return [trained for g in planner_groups(records) if (trained := [r for r in g if r.history])]
 
 
-def seeds_of(group: Sequence[PlannerRecord]) -> list[int]:
+def seeds_of(group: Sequence[PlannerRecord]) -> tuple[int, ...]:
     """The group's training seeds in its order; training-free runs have none."""
-    return [r.seed for r in group if r.seed is not None]
+    return tuple(r.seed for r in group if r.seed is not None)

@@ -1,11 +1,6 @@
-"""The per-sample scores beside each eval.json (eval-samples.parquet), read for the report: checked against
-the digest their eval.json names, put in one (scenario, anchor frame) order and averaged over a planner's seeds.
-
-    samples = load_samples(records, root)   # {planner: PlannerSamples, or the reason there are none}
-
-The speed bands (`tiwm_bench.report.breakdowns`) and the paired tests (`tiwm_bench.report.claims`) both read
-them; `write_report` loads them once for both.
-"""
+"""The per-sample scores beside each eval.json (eval-samples.parquet), read once per report for the speed
+bands and the paired tests (`load_samples`): checked against the digest their eval.json names, put in one
+(scenario, anchor frame) order and averaged over a planner's seeds."""
 
 from __future__ import annotations
 
@@ -68,6 +63,9 @@ def load_group_samples(group: Sequence[PlannerRecord], root: Path | None) -> Pla
 
 
 def load_samples(records: Sequence[PlannerRecord], root: str | Path | None = None) -> dict[str, PlannerSamples | str]:
-    """`load_group_samples` of every planner of `records`, keyed by planner; `root` as there."""
+    """`load_group_samples` of every planner of `records`, keyed by planner; `root` as there.
+
+        samples = load_samples(records, root)   # {planner: PlannerSamples, or the reason there are none}
+    """
     root_path = None if root is None else Path(root)
     return {group[0].planner: load_group_samples(group, root_path) for group in planner_groups(records)}

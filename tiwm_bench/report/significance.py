@@ -1,41 +1,19 @@
-"""Is planner A's mean error really lower than planner B's? A scenario-level paired bootstrap.
-
-Pure numpy, no I/O. The two planners are scored on the same samples, so the per-sample difference
-d_i = a_i - b_i removes the difficulty every planner shares. Samples of one scenario (consecutive
-anchors 0.5 s apart of one log window) are strongly correlated, so resampling samples would
-pretend there is far more independent evidence than there is: `paired_bootstrap` resamples whole
-scenarios with replacement instead (a cluster bootstrap). The statistic is the mean over samples
-of the resampled scenarios, i.e. each scenario weighs as many samples as it has, exactly as the
-mean over samples of Table I does:
-
-    mean*_r = sum_{g in resample r} D_g / sum_{g in resample r} n_g,   D_g = sum of d_i in scenario g
-
-The interval is the percentile interval of mean*_r over `num_resamples` resamples (95 % by
-default). Everything is deterministic: a numpy Generator (PCG64) with a fixed default seed, the
-samples put into a canonical order first (so permuting the inputs changes nothing, to the bit), and
-the differences taken around their median (so a constant difference c gives exactly c and an
-interval of zero width).
-
-Several training seeds: call `mean_over_seeds` on each planner's per-sample values first (one row
-per seed, the same samples in the same order) and bootstrap the seed-averaged values. The interval
-then reflects the scenario-to-scenario variation of the seed-averaged model, not the spread between
-independently trained models (Table I's ± across seeds shows that one).
-
-    from tiwm_bench.report.significance import paired_bootstrap
-    result = paired_bootstrap(ade_a_m, ade_b_m, scenario_ids)
-    result.mean_difference, result.ci_low, result.ci_high, result.verdict()
-"""
+"""Is planner A's mean error really lower than planner B's? A scenario-level paired bootstrap
+(`paired_bootstrap`), pure numpy, no I/O, deterministic."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
-from typing import Any, Final
+from typing import Any, Final, Literal, TypeAlias
 
 import numpy as np
 
 from tiwm_bench.metrics.open_loop import MetricInputError
 from tiwm_data.core.checks import is_int
+
+#: Where an interval lies: below 0 ("lower": a below b), above 0 ("higher"), or touching or containing 0.
+Verdict: TypeAlias = Literal["lower", "higher", "not significant"]
 
 DEFAULT_NUM_RESAMPLES: Final[int] = 2000
 DEFAULT_CONFIDENCE: Final[float] = 0.95
@@ -66,7 +44,7 @@ class PairedDifference:
     num_samples: int
     num_scenarios: int
 
-    def verdict(self) -> str:
+    def verdict(self) -> Verdict:
         """"lower" (a below b: the interval lies below 0), "higher" (above 0), or "not significant"
         (the interval touches or contains 0)."""
         if self.ci_high < 0.0:
@@ -108,12 +86,36 @@ def mean_over_seeds(values_by_seed: Sequence[Any] | np.ndarray) -> np.ndarray:
         raise MetricInputError(f"values_by_seed: expected shape (num_seeds >= 1, S), got {stacked.shape}")
     if not np.all(np.isfinite(stacked)):
         raise MetricInputError("values_by_seed: not finite (NaN or inf)")
-    return stacked.mean(axis=0)
+    mean: np.ndarray = stacked.mean(axis=0)
+    return mean
 
 
 def paired_bootstrap(a: Any, b: Any, scenario_ids: Any, *, num_resamples: int = DEFAULT_NUM_RESAMPLES,
                      confidence: float = DEFAULT_CONFIDENCE, seed: int = DEFAULT_SEED) -> PairedDifference:
-    """Scenario-level paired bootstrap of mean(a) - mean(b) (see the module docstring).
+    """Scenario-level paired bootstrap of mean(a) - mean(b).
+
+        result = paired_bootstrap(ade_a_m, ade_b_m, scenario_ids)
+        result.mean_difference, result.ci_low, result.ci_high, result.verdict()
+
+    The two planners are scored on the same samples, so the per-sample difference d_i = a_i - b_i
+    removes the difficulty every planner shares. Samples of one scenario (consecutive anchors 0.5 s
+    apart of one log window) are strongly correlated, so resampling samples would pretend there is
+    far more independent evidence than there is: whole scenarios are resampled with replacement
+    instead (a cluster bootstrap). The statistic is the mean over samples of the resampled
+    scenarios, i.e. each scenario weighs as many samples as it has, exactly as the mean over
+    samples of Table I does:
+
+        mean*_r = sum_{g in resample r} D_g / sum_{g in resample r} n_g,   D_g = sum of d_i in scenario g
+
+    The interval is the percentile interval of mean*_r over `num_resamples` resamples. Everything is
+    deterministic: a numpy Generator (PCG64) seeded `seed`, the samples put into a canonical order
+    first (so permuting the inputs changes nothing, to the bit), and the differences taken around
+    their median (so a constant difference c gives exactly c and an interval of zero width).
+
+    Several training seeds: call `mean_over_seeds` on each planner's per-sample values first (one
+    row per seed, the same samples in the same order) and bootstrap the seed-averaged values. The
+    interval then reflects the scenario-to-scenario variation of the seed-averaged model, not the
+    spread between independently trained models (Table I's ± across seeds shows that one).
 
     Args:
         a, b: float (S,) per-sample values of the two planners on the same samples (e.g. ADE in m).

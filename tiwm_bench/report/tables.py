@@ -1,20 +1,25 @@
-"""Table I and Table II as data (JSON-ready dicts), each with the stamp of what it was computed from.
-
-    doc = table1(collect("runs/abl"))       # one row per planner, every metric of eval.json
-    doc["rows"][0]["metrics"]["ade_m"]      # {"mean", "std"} | None (metres)
-    table2(records, epochs=[1, 10, 100])    # val ADE / FDE from the metrics.jsonl histories
-
-The text forms (markdown, CSV) are `tiwm_bench.report.render`'s.
-"""
+"""Table I and Table II as data (`table1`, `table2`: frozen rows, JSON by `to_dict`), each with the stamp
+of what it was computed from; their text forms (markdown, CSV) are `tiwm_bench.report.render`'s."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any, Final
 
 from tiwm_bench.core.labels import COLLISION_KEYS, METRIC_KEYS_M, TOP1_MAX_PROTOCOL
-from tiwm_bench.report.aggregate import DASH, MeanStd, aggregate, mean_std, row_head, unique
+from tiwm_bench.report.aggregate import (
+    DASH,
+    MeanStd,
+    RowHead,
+    aggregate,
+    as_json,
+    head_fields,
+    mean_std,
+    row_head,
+    unique,
+)
 from tiwm_bench.report.records import PlannerRecord, as_object, planner_groups, seeds_of
 from tiwm_data.core.checks import is_int
 from tiwm_data.core.errors import ConfigError
@@ -34,59 +39,129 @@ STD_NOTE: Final[str] = (
 _COLLISION_STD_NOTE: Final[str] = "A collision rate of one run has no ± (eval.json keeps no per-sample spread)."
 
 
-def stamp(records: Sequence[PlannerRecord]) -> dict[str, Any]:
+@dataclass(frozen=True)
+class PlannerOrigin:
+    """What one planner's numbers were computed from (the stamp's "planners" entry).
+
+    Attributes:
+        seeds: its runs' training seeds.
+        dataset_hashes: the distinct content hashes of the data they were scored on, sorted.
+        profile: the training profile, or the sorted distinct profiles when the runs differ (None: none).
+        train_config: `TRAIN_CONFIG_KEYS` of the first run's training settings (None: training-free).
+    """
+
+    seeds: tuple[int, ...]
+    dataset_hashes: tuple[str, ...]
+    profile: Any
+    train_config: dict[str, Any] | None
+
+
+@dataclass(frozen=True)
+class Stamp:
+    """What a table's numbers were computed from.
+
+    Attributes:
+        dataset_hashes: the distinct dataset content hashes of all records, sorted.
+        mixed_datasets: more than one of them (rows on different data are not comparable).
+        splits: the scored splits; profiles: the training profiles (each sorted, distinct).
+        planners: per planner, in Table I order, its `PlannerOrigin`.
+    """
+
+    dataset_hashes: tuple[str, ...]
+    mixed_datasets: bool
+    splits: tuple[str, ...]
+    profiles: tuple[str, ...]
+    planners: dict[str, PlannerOrigin]
+
+
+def stamp(records: Sequence[PlannerRecord]) -> Stamp:
     """What the numbers were computed from: dataset hash(es), split(s), profile(s), train config, seeds."""
-    planners: dict[str, Any] = {}
+    planners: dict[str, PlannerOrigin] = {}
     for group in planner_groups(records):
         config = group[0].train_config
-        planners[group[0].planner] = {
-            "seeds": seeds_of(group),
-            "dataset_hashes": sorted({r.dataset_hash for r in group if r.dataset_hash}),
-            "profile": unique([r.profile for r in group]),
-            "train_config": None if config is None else {k: config.get(k) for k in TRAIN_CONFIG_KEYS},
-        }
-    hashes = sorted({r.dataset_hash for r in records if r.dataset_hash})
-    return {
-        "dataset_hashes": hashes,
-        "mixed_datasets": len(hashes) > 1,
-        "splits": sorted({str(r.document.get("split")) for r in records if r.document and r.document.get("split")}),
-        "profiles": sorted({r.profile for r in records if r.profile}),
-        "planners": planners,
-    }
+        planners[group[0].planner] = PlannerOrigin(
+            seeds=seeds_of(group),
+            dataset_hashes=tuple(sorted({r.dataset_hash for r in group if r.dataset_hash})),
+            profile=unique([r.profile for r in group]),
+            train_config=None if config is None else {k: config.get(k) for k in TRAIN_CONFIG_KEYS},
+        )
+    hashes = tuple(sorted({r.dataset_hash for r in records if r.dataset_hash}))
+    return Stamp(
+        dataset_hashes=hashes,
+        mixed_datasets=len(hashes) > 1,
+        splits=tuple(sorted({str(r.document.get("split")) for r in records
+                             if r.document and r.document.get("split")})),
+        profiles=tuple(sorted({r.profile for r in records if r.profile})),
+        planners=planners,
+    )
 
 
-def table1(records: Sequence[PlannerRecord]) -> dict[str, Any]:
-    """Table I: one row per planner, every metric of `tiwm_bench.metrics.open_loop` (± and seeds: docs/report.md).
+@dataclass(frozen=True)
+class Table1Row(RowHead):
+    """One planner's row of Table I: the `RowHead`, then
 
-    Returns:
-        {"caption", "units", "notes", "stamp", "metric_keys_m", "collision_keys", "rows"}; each row has planner,
-        label, kind, seeds, num_runs, std_over ("samples" or "seeds"), num_parameters, num_samples,
-        num_modes, dataset_hashes, sources, "metrics" {key: {mean, std} | None} (metres) and
-        "collision" {key: {mean, std} | None} (fractions).
+    Attributes:
+        num_parameters, num_samples, num_modes: the runs' value, or the sorted distinct values when they
+            differ (None: unknown).
+        sources: the eval.json files of the runs.
+        metrics: per `METRIC_KEYS_M` key, the cell (metres) or None.
+        collision: per `COLLISION_KEYS` key, the cell (fractions) or None.
+    """
+
+    num_parameters: Any
+    num_samples: Any
+    num_modes: Any
+    sources: tuple[str, ...]
+    metrics: dict[str, MeanStd | None]
+    collision: dict[str, MeanStd | None]
+
+
+@dataclass(frozen=True)
+class Table1:
+    """Table I: one row per planner, every metric of `tiwm_bench.metrics.open_loop` (± and seeds: docs/report.md)."""
+
+    caption: str
+    units: dict[str, str]
+    notes: tuple[str, ...]
+    stamp: Stamp
+    metric_keys_m: tuple[str, ...]
+    collision_keys: tuple[str, ...]
+    rows: tuple[Table1Row, ...]
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: one key per field, rows and stamp as objects."""
+        return as_json(self)
+
+
+def table1(records: Sequence[PlannerRecord]) -> Table1:
+    """Table I of `records` (from `collect`), rows in Table I order.
+
+        doc = table1(collect("runs/abl"))       # one row per planner, every metric of eval.json
+        doc.rows[0].metrics["ade_m"]            # {"mean", "std"} | None (metres)
     """
     rows = []
     for group in planner_groups(records):
         docs = [r.document or {} for r in group]
         metrics = [d.get("metrics") or {} for d in docs]
         collision = [as_object(m.get("collision")) for m in metrics]
-        rows.append({
-            **row_head(group),
-            "num_parameters": unique([d.get("num_parameters") for d in docs]),
-            "num_samples": unique([d.get("num_samples", m.get("num_samples"))
-                                   for d, m in zip(docs, metrics, strict=True)]),
-            "num_modes": unique([m.get("num_modes") for m in metrics]),
-            "sources": [str(r.path) for r in group],
-            "metrics": {key: aggregate([mean_std(m.get(key)) for m in metrics]) for key in METRIC_KEYS_M},
-            "collision": {key: aggregate([(c.get(key), None) for c in collision]) for key in COLLISION_KEYS},
-        })
-    return {
-        "caption": "Table I: open-loop planning metrics per planner.",
-        "units": {"metrics": "m", "collision": "fraction of samples (percent in the md and csv)"},
-        "notes": [_TOP1_NOTE, STD_NOTE, _COLLISION_STD_NOTE],
-        "stamp": stamp(records),
-        "metric_keys_m": list(METRIC_KEYS_M), "collision_keys": list(COLLISION_KEYS),
-        "rows": rows,
-    }
+        rows.append(Table1Row(
+            **head_fields(row_head(group)),
+            num_parameters=unique([d.get("num_parameters") for d in docs]),
+            num_samples=unique([d.get("num_samples", m.get("num_samples"))
+                                for d, m in zip(docs, metrics, strict=True)]),
+            num_modes=unique([m.get("num_modes") for m in metrics]),
+            sources=tuple(str(r.path) for r in group),
+            metrics={key: aggregate([mean_std(m.get(key)) for m in metrics]) for key in METRIC_KEYS_M},
+            collision={key: aggregate([(c.get(key), None) for c in collision]) for key in COLLISION_KEYS},
+        ))
+    return Table1(
+        caption="Table I: open-loop planning metrics per planner.",
+        units={"metrics": "m", "collision": "fraction of samples (percent in the md and csv)"},
+        notes=(_TOP1_NOTE, STD_NOTE, _COLLISION_STD_NOTE),
+        stamp=stamp(records),
+        metric_keys_m=METRIC_KEYS_M, collision_keys=COLLISION_KEYS,
+        rows=tuple(rows),
+    )
 
 
 def default_table2_epochs(last_epoch: int) -> list[int]:
@@ -115,18 +190,62 @@ def _history_cell(by_epoch: Sequence[dict[int, dict[str, Any]]], epoch: int, key
     return aggregate(values)
 
 
-def table2(records: Sequence[PlannerRecord], epochs: Sequence[int] | None = None) -> dict[str, Any]:
+@dataclass(frozen=True)
+class Table2Cell:
+    """One epoch of a Table II row: validation ADE and FDE, each None where not every seed reached it."""
+
+    epoch: int
+    val_ade_m: MeanStd | None
+    val_fde_m: MeanStd | None
+
+
+@dataclass(frozen=True)
+class BestEpoch:
+    """The epoch of the lowest mean validation ADE and that mean (metres)."""
+
+    epoch: int
+    mean: float
+
+
+@dataclass(frozen=True)
+class Table2Row(RowHead):
+    """One planner's row of Table II: the `RowHead`, then
+
+    Attributes:
+        last_epoch: the last epoch every seed reached.
+        best_val_ade_m: the epoch of the lowest val ADE over the epochs all seeds have (None: none).
+        cells: one per column of the table.
+    """
+
+    last_epoch: int
+    best_val_ade_m: BestEpoch | None
+    cells: tuple[Table2Cell, ...]
+
+
+@dataclass(frozen=True)
+class Table2:
+    """Table II: validation ADE / FDE at chosen epochs."""
+
+    caption: str
+    notes: tuple[str, ...]
+    stamp: Stamp
+    epochs: tuple[int, ...]
+    rows: tuple[Table2Row, ...]
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: one key per field, rows and stamp as objects."""
+        return as_json(self)
+
+
+def table2(records: Sequence[PlannerRecord], epochs: Sequence[int] | None = None) -> Table2:
     """Table II: validation ADE / FDE (MAX protocol, top-1 by weight) of every planner with a history at `epochs`.
+
+        table2(records, epochs=[1, 10, 100])    # val ADE / FDE from the metrics.jsonl histories
 
     Args:
         records: from `collect`.
         epochs: the epochs (columns) to show; None: `default_table2_epochs` of the longest TIWM
             history (of the longest history when there is no TIWM run).
-
-    Returns:
-        {"caption", "notes", "stamp", "epochs", "rows"}; each row has planner, label, kind, seeds,
-        num_runs, std_over, last_epoch, best_val_ade_m ({epoch, mean} | None) and "cells": one
-        {epoch, val_ade_m, val_fde_m} per epoch, each {mean, std} or None where not every seed reached it.
 
     Raises:
         ConfigError: an epoch is not an integer >= 1.
@@ -149,15 +268,15 @@ def table2(records: Sequence[PlannerRecord], epochs: Sequence[int] | None = None
         ade_cells = [(e, _history_cell(by_epoch, e, "val_ade_m")) for e in common]
         curve = [(e, cell["mean"]) for e, cell in ade_cells if cell is not None]
         best = min(curve, key=lambda item: (item[1], item[0]), default=None)
-        rows.append({
-            **row_head(group),
-            "last_epoch": min(r.last_epoch for r in group),
-            "best_val_ade_m": None if best is None else {"epoch": best[0], "mean": best[1]},
-            "cells": [{"epoch": e, "val_ade_m": _history_cell(by_epoch, e, "val_ade_m"),
-                       "val_fde_m": _history_cell(by_epoch, e, "val_fde_m")} for e in columns],
-        })
-    return {
-        "caption": f"Table II: validation ADE / FDE (m, {TOP1_MAX_PROTOCOL}) at chosen training epochs.",
-        "notes": [STD_NOTE, f"{DASH}: epoch not reached (by every seed of that planner)."],
-        "stamp": stamp(records), "epochs": columns, "rows": rows,
-    }
+        rows.append(Table2Row(
+            **head_fields(row_head(group)),
+            last_epoch=min(r.last_epoch for r in group),
+            best_val_ade_m=None if best is None else BestEpoch(epoch=best[0], mean=best[1]),
+            cells=tuple(Table2Cell(epoch=e, val_ade_m=_history_cell(by_epoch, e, "val_ade_m"),
+                                   val_fde_m=_history_cell(by_epoch, e, "val_fde_m")) for e in columns),
+        ))
+    return Table2(
+        caption=f"Table II: validation ADE / FDE (m, {TOP1_MAX_PROTOCOL}) at chosen training epochs.",
+        notes=(STD_NOTE, f"{DASH}: epoch not reached (by every seed of that planner)."),
+        stamp=stamp(records), epochs=tuple(columns), rows=tuple(rows),
+    )

@@ -74,14 +74,15 @@ def write_report(root: str | Path, out_dir: str | Path | None = None, long_run: 
     modes, speeds = mode_table(records), speed_table(records)
     tests = significance_tables(records, root=root, samples=samples)
     bands = speed_band_table(records, root, samples=samples)
-    stamp_lines = stamp_md(t1["stamp"])
+    stamp_lines = stamp_md(t1.stamp)
     atomic_write_bytes(out / "table1.md", md_bytes(["# Table I", "", *stamp_lines, *table1_md_body(t1)]))
     atomic_write_bytes(out / "table1.csv", table1_csv(t1).encode("utf-8"))
-    atomic_write_json(out / "table1.json", {**t1, "top1_vs_best_of_k": modes, "speed_split": speeds,
-                                             "speed_bands": bands, **tests})
+    atomic_write_json(out / "table1.json", {**t1.to_dict(), "top1_vs_best_of_k": modes.to_dict(),
+                                             "speed_split": speeds.to_dict(), "speed_bands": bands.to_dict(),
+                                             **tests.to_dict()})
     atomic_write_bytes(out / "table2.md", md_bytes(["# Table II", "", *stamp_lines, *table2_md_body(t2)]))
     atomic_write_bytes(out / "table2.csv", table2_csv(t2).encode("utf-8"))
-    atomic_write_json(out / "table2.json", t2)
+    atomic_write_json(out / "table2.json", t2.to_dict())
     figure2(records, out / "fig2.png")
     figure3(fig3_records, out / "fig3.png")
     fig3_what = (f"{fig3_records[0].table_label} (`{fig3_records[0].planner}`)"
@@ -90,13 +91,13 @@ def write_report(root: str | Path, out_dir: str | Path | None = None, long_run: 
               "## Top-1 vs best-of-K", "", *modes_md_body(modes),
               "## Stopped and moving samples", "", *speed_md_body(speeds),
               "## ADE by ego speed", "", *bands_md_body(bands),
-              "## Significance", "", *significance_md_body(tests["significance"]),
-              "## Claims of the paper", "", *claims_md_body(tests["claims"]),
+              "## Significance", "", *significance_md_body(tests.significance),
+              "## Claims of the paper", "", *claims_md_body(tests.claims),
               "## Table II", "", *table2_md_body(t2),
               "## Fig. 2", "", "Validation ADE (MAX, m) and training loss vs epoch, every trained planner.", "",
               "![Fig. 2: validation ADE and training loss vs epoch](fig2.png)", "",
               "## Fig. 3", "", f"Long run: {fig3_what}. Stamp: {figure_footer(fig3_records)}.", "",
               "![Fig. 3: training dynamics of the long run](fig3.png)"]
     atomic_write_bytes(out / "report.md", md_bytes(report))
-    atomic_write_bytes(out / "summary.txt", md_bytes(summary_lines(t1)))
+    atomic_write_bytes(out / "summary.txt", md_bytes(summary_lines(t1.rows)))
     return out

@@ -1,15 +1,6 @@
-"""Training batches that share frames: consecutive anchors of one scenario, each frame encoded once.
-
-Consecutive samples of a scenario (anchors 0.5 s apart) share 3 of their 4 history frames, and a
-sample's frame t+0.5 s is the next sample's frame t. A batch of 32 shuffled samples encodes 128
-history frames (160 with the intent target); a batch of 4 groups of 8 consecutive anchors
-encodes 44 distinct history frames (48 with the target). `GroupedBatchSampler` makes such
-batches; `dedupe_frames` finds each batch's distinct frames so the encoder runs once per frame.
-
-    sampler = GroupedBatchSampler(scenario_groups(dataset.scenario_ids, 8), batch_size=32, seed=0)
-    loader = DataLoader(dataset, batch_sampler=sampler)
-    positions, inverse = dedupe_frames(frame_keys[batch["index"]])   # (U,), (B, F + 1)
-"""
+"""Training batches that share frames: groups of consecutive anchors of one scenario
+(`GroupedBatchSampler`), and each batch's distinct frames (`dedupe_frames`), so that the encoder runs
+once per frame."""
 
 from __future__ import annotations
 
@@ -55,6 +46,15 @@ def dedupe_frames(batch_frame_keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 
 class GroupedBatchSampler(Sampler[list[int]]):
     """Batches of whole groups of consecutive anchors, the groups shuffled per epoch.
+
+        sampler = GroupedBatchSampler(scenario_groups(dataset.scenario_ids, 8), batch_size=32, seed=0)
+        loader = DataLoader(dataset, batch_sampler=sampler)
+        positions, inverse = dedupe_frames(frame_keys[batch["index"]])   # (U,), (B, F + 1)
+
+    Consecutive samples of a scenario (anchors 0.5 s apart) share 3 of their 4 history frames, and
+    a sample's frame t+0.5 s is the next sample's frame t. A batch of 32 shuffled samples encodes
+    128 history frames (160 with the intent target); a batch of 4 groups of 8 consecutive anchors
+    encodes 44 distinct history frames (48 with the target).
 
     Each batch holds batch_size / G groups (a scenario's last group may be shorter, so batches
     hold up to batch_size samples). Under DDP every rank takes every world_size-th group of the

@@ -3,7 +3,7 @@ with, and the per-epoch loaders (a DistributedSampler, or grouped batches that s
 
 from __future__ import annotations
 
-from typing import Any, Final
+from typing import Any, Final, TypeAlias
 
 import numpy as np
 import torch
@@ -15,12 +15,15 @@ from tiwm_bench.training.batching import GroupedBatchSampler, scenario_groups
 from tiwm_bench.training.distributed import DistContext
 from tiwm_data.raster.loader import RasterSampleDataset
 
+#: A `RasterSampleDataset` item, or a batch of them: rasters, history_poses, target_poses, index.
+Batch: TypeAlias = dict[str, torch.Tensor]
+
 #: Floor of the per-step target spread σ (metres): the lateral offset at 0.5 s spreads by a few
 #: centimetres on straight roads; dividing errors by that would make them dominate the loss.
 MIN_TARGET_STD_M: Final[float] = 0.1
 
 
-def base_and_indices(dataset: Dataset) -> tuple[RasterSampleDataset, np.ndarray]:
+def base_and_indices(dataset: Dataset[Batch]) -> tuple[RasterSampleDataset, np.ndarray]:
     """The `RasterSampleDataset` under `dataset` (itself or a `Subset` of it) and the indices into it."""
     base = dataset.dataset if isinstance(dataset, Subset) else dataset
     if not isinstance(base, RasterSampleDataset):
@@ -30,7 +33,7 @@ def base_and_indices(dataset: Dataset) -> tuple[RasterSampleDataset, np.ndarray]
     return base, np.arange(len(base))
 
 
-def training_statistics(dataset: Dataset) -> dict[str, list]:
+def training_statistics(dataset: Dataset[Batch]) -> dict[str, list[Any]]:
     """Per-step mean and spread of the training targets (x_m, y_m) and of the ego history
     features, over the samples of `dataset` (a `RasterSampleDataset` or a `Subset` of one).
 
@@ -65,7 +68,8 @@ def strided_indices(num_samples: int, max_samples: int) -> list[int]:
     return [i * num_samples // count for i in range(count)]
 
 
-def limit_samples(dataset: RasterSampleDataset, max_samples: int | None, anchors_per_group: int = 1) -> Dataset:
+def limit_samples(dataset: RasterSampleDataset, max_samples: int | None,
+                  anchors_per_group: int = 1) -> Dataset[Batch]:
     """`max_samples` samples drawn with an even stride (all if None); with anchors_per_group G > 1
     the stride runs over groups of G consecutive anchors, so the subset keeps frames to share."""
     if max_samples is None or max_samples >= len(dataset):
@@ -77,9 +81,12 @@ def limit_samples(dataset: RasterSampleDataset, max_samples: int | None, anchors
     return Subset(dataset, np.concatenate(picked)[:max_samples].tolist())
 
 
-def epoch_loader(dataset: Dataset, train: TrainConfig, ctx: DistContext, shuffle: bool, num_workers: int,
+def epoch_loader(dataset: Dataset[Batch], train: TrainConfig, ctx: DistContext, shuffle: bool, num_workers: int,
                  device: torch.device
-                  ) -> tuple[DataLoader, DistributedSampler | GroupedBatchSampler | None, torch.Generator]:
+                 ) -> tuple[DataLoader[Batch], DistributedSampler[Batch] | GroupedBatchSampler | None, torch.Generator]:
+    """The loader of one split for every epoch of a run, its sampler (`set_epoch` per epoch; None when
+    not shuffled) and the generator the run reseeds per epoch. Shuffled with `anchors_per_group` > 1:
+    grouped batches (`GroupedBatchSampler`); else a `DistributedSampler` (one shard per rank)."""
     generator = torch.Generator()
     generator.manual_seed(train.seed)
     common: dict[str, Any] = {"num_workers": num_workers, "pin_memory": device.type == "cuda",
@@ -89,7 +96,7 @@ def epoch_loader(dataset: Dataset, train: TrainConfig, ctx: DistContext, shuffle
         batches = GroupedBatchSampler(scenario_groups([base.scenario_ids[i] for i in indices], train.anchors_per_group),
                                       train.batch_size, train.seed, ctx.rank, ctx.world_size)
         return DataLoader(dataset, batch_sampler=batches, **common), batches, generator
-    sampler: DistributedSampler | None = DistributedSampler(
+    sampler: DistributedSampler[Batch] | None = DistributedSampler(
         dataset, num_replicas=ctx.world_size, rank=ctx.rank, shuffle=True, seed=train.seed, drop_last=False) \
         if shuffle else None
     loader = DataLoader(dataset, batch_size=train.batch_size, sampler=sampler, shuffle=False, generator=generator,

@@ -1,15 +1,7 @@
-"""What the tokens have learned, as pure functions of arrays: logged per epoch by the trainer.
-
-    effective_rank(features)             (S, D) -> exp(entropy of the normalized singular values)
-    mean_pairwise_cosine(features)       (S, D) -> mean cosine between different samples
-    ridge_fit(features, y, alpha)        a linear read-out of y from the features -> predict()
-    ridge_probe_r2(features, y, groups)  how much of y a linear read-out of the features explains
-    ego_speed_mps(history_poses, step_s) (S, H, 3) -> speed over the last history step
-    map_registration_costs(...)          how well two frames' map agrees for each travel distance
-
-A collapsed representation (every sample the same token) has effective rank 1 and mean cosine 1;
-a tokenizer that does not see the ego's speed has a speed-probe R² near 0.
-"""
+"""What the tokens have learned, as pure functions of arrays, logged per epoch by the trainer: a
+collapsed representation (every sample the same token) has effective rank 1 and mean cosine 1, a
+tokenizer that does not see the ego's speed a speed-probe R² near 0; and how well two frames' map
+agrees for each travel distance (`map_registration_costs`)."""
 
 from __future__ import annotations
 
@@ -108,7 +100,8 @@ def ego_speed_mps(history_poses: np.ndarray, step_s: float) -> np.ndarray:
     """(S, H, 3) rear-axle poses in the ego frame at t (the last row is the origin) -> (S,) the
     speed over the last history step, ‖p_{t−step}‖ / step_s."""
     poses = np.asarray(history_poses, dtype=np.float64)
-    return np.linalg.norm(poses[:, -2, :2], axis=1) / float(step_s)
+    speed_mps: np.ndarray = np.linalg.norm(poses[:, -2, :2], axis=1) / float(step_s)
+    return speed_mps
 
 
 def map_registration_costs(previous: np.ndarray, current: np.ndarray, pose_prev_in_cur: np.ndarray,

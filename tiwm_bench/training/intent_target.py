@@ -1,15 +1,5 @@
-"""Target tokens T^gt_{t+1} for the intent loss (paper eq. (6)): the tokenizer on the real frame t+1.
-
-    target = IntentTarget(model, "ema", decay=0.99)
-    tokens = target.tokens(next_frames)      # (B, N, D), no gradient
-    ...; optimizer.step(); target.update(model)
-
-"ema" keeps an exponential moving average of the online model (BYOL, I-JEPA): the target moves
-slowly, so the intent chases a stable representation instead of one that the same step reshapes.
-"online" uses the online model itself. Either way the target runs in eval mode under no_grad, so
-it neither receives gradient nor updates the online model's BatchNorm running statistics (the
-earlier target pass ran in train mode and did both to the statistics).
-"""
+"""Target tokens T^gt_{t+1} for the intent loss (paper eq. (6)): the tokenizer on the real frame t+1,
+an exponential moving average of the online model ("ema") or the online model itself ("online")."""
 
 from __future__ import annotations
 
@@ -18,20 +8,31 @@ from typing import Any
 
 import torch
 
+from tiwm_bench.model.profiles import INTENT_TARGETS, IntentTargetKind
 from tiwm_bench.model.tiwm import TIWM
 
 
 class IntentTarget:
     """Where the intent loss's targets come from.
 
+        target = IntentTarget(model, "ema", decay=0.99)
+        tokens = target.tokens(next_frames)      # (B, N, D), no gradient
+        ...; optimizer.step(); target.update(model)
+
+    "ema" keeps an exponential moving average of the online model (BYOL, I-JEPA): the target moves
+    slowly, so the intent chases a stable representation instead of one that the same step
+    reshapes. "online" uses the online model itself. Either way the target runs in eval mode under
+    no_grad, so it neither receives gradient nor updates the online model's BatchNorm running
+    statistics.
+
     Args:
         model: the online model (not wrapped in DDP).
-        kind: "ema" or "online" (`tiwm_bench.model.profiles.INTENT_TARGETS`).
+        kind: one of `INTENT_TARGETS`.
         decay: τ of the EMA, θ_target ← τ·θ_target + (1 − τ)·θ_online after each `update`.
     """
 
-    def __init__(self, model: TIWM, kind: str, decay: float) -> None:
-        if kind not in ("ema", "online"):
+    def __init__(self, model: TIWM, kind: IntentTargetKind, decay: float) -> None:
+        if kind not in INTENT_TARGETS:
             raise ValueError(f"kind: unknown intent target {kind!r}")
         self.kind = kind
         self.decay = float(decay)

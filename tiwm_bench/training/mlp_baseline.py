@@ -1,43 +1,14 @@
-"""A learned floor for the benchmark table: an MLP on the ego's past poses alone.
-
-    from tiwm_bench.training.mlp_baseline import MLPBaselineConfig, train_mlp_baseline, predict_mlp
-    result = train_mlp_baseline("data/synth", "runs/mlp")
-    result["final"]["val_ade_m"]
-    pred_xy_m = predict_mlp("runs/mlp", load_sample_poses("data/synth", "val").history_poses)
-
-The planner sees no raster, no agent and no map: only the rear-axle poses at t-1.5, t-1.0 and
-t-0.5 s in the ego frame at t (the pose at t is the origin, always zero, so it is dropped). Every
-TIWM variant sees those motions too (implicitly, in the ego channel of its rasters), so a variant
-that does not beat this baseline has learned nothing from the scene. The samples, their order and
-the frames are exactly those of `RasterSampleDataset(path, split)`; targets and plans are x_m, y_m
-at t+0.5 ... t+3.0 s in the ego frame at t (x forward, y left), as in `tiwm_bench.planners.baselines`.
-
-Run directory (every file written atomically):
-
-    OUT/run.json        what defines the run: format, planner, config, sample spec, dataset path +
-                        content hash, seed
-    OUT/metrics.jsonl   one JSON line per epoch (see `EPOCH_FIELDS`), rewritten after every epoch
-    OUT/model.pt        written last: state_dict (normalisation buffers included), config, shapes;
-                        tensors and plain data only, read with the weights-only unpickler
-                        (`tiwm_bench.core.checkpoint`), anything else refused with one line
-
-The run holds the directory's lock (`tiwm_bench.core.run_dir.owned_output_dir`) from before its first
-write; a run refused or failed before its first epoch is logged leaves nothing behind.
-
-The whole split lives in memory as tensors (10 k samples of 12 floats) and is batched by index,
-with no DataLoader: the default 30 epochs take seconds on a CPU. On CPU the run is deterministic
-(`torch.use_deterministic_algorithms`, weights seeded from `seed`, epoch e shuffled by a generator
-seeded from (seed, e)): the same seed gives the same metrics.jsonl except `wall_s`.
-"""
+"""A learned floor for the benchmark table: an MLP on the ego's past poses alone (`EgoHistoryMLP`), its
+trainer (`train_mlp_baseline`, whose run directory says what it writes) and its planner (`predict_mlp`)."""
 
 from __future__ import annotations
 
 import itertools
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, Literal
 
 import numpy as np
 import torch
@@ -62,7 +33,7 @@ from tiwm_data.core.checks import require_int_tuple, require_number
 from tiwm_data.core.errors import ConfigError, OutputDirError, one_line
 from tiwm_data.dataset.reader import open_dataset
 from tiwm_data.dataset.samples import SampleSpec
-from tiwm_data.raster.loader import RasterSampleDataset
+from tiwm_data.raster.loader import RasterSampleDataset, SampleSplit
 from tiwm_data.storage.writer import atomic_write_bytes, atomic_write_json
 
 RUN_FORMAT: Final[str] = "tiwm-mlp-run-1"
@@ -70,9 +41,45 @@ MODEL_FORMAT: Final[str] = "tiwm-mlp-model-1"
 PLANNER: Final[str] = "mlp-ego-history"
 MODEL_FILE: Final[str] = "model.pt"
 
-#: Keys of every metrics.jsonl line. val_ade_m / val_fde_m are the MAX protocol means over the
-#: validation samples (metres); "val" holds every protocol's mean and std.
-EPOCH_FIELDS: Final[tuple[str, ...]] = ("epoch", "train_loss", "val_ade_m", "val_fde_m", "val", "wall_s")
+
+@dataclass(frozen=True)
+class MLPEpochRecord:
+    """One finished epoch of the MLP: a metrics.jsonl line (`to_dict`).
+
+    Attributes:
+        epoch: 1-based.
+        train_loss: the epoch's mean SmoothL1 per sample.
+        val_ade_m, val_fde_m: the MAX protocol means over the validation samples (metres).
+        val: every protocol's mean and std (`PlanningMetrics.to_dict`).
+        wall_s: the epoch's seconds (a wall-clock field).
+    """
+
+    epoch: int
+    train_loss: float
+    val_ade_m: float
+    val_fde_m: float
+    val: dict[str, Any]
+    wall_s: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """The metrics.jsonl line, one key per field."""
+        return {name: getattr(self, name) for name in EPOCH_FIELDS}
+
+    @classmethod
+    def from_dict(cls, line: dict[str, Any]) -> MLPEpochRecord:
+        """The record of a metrics.jsonl line.
+
+        Raises:
+            ValueError: the line does not hold exactly the fields of a record.
+        """
+        if set(line) != set(EPOCH_FIELDS):
+            raise ValueError(f"metrics line of epoch {line.get('epoch')!r}: fields {sorted(line)}, expected "
+                             f"{sorted(EPOCH_FIELDS)}")
+        return cls(**line)
+
+
+#: Keys of every metrics.jsonl line.
+EPOCH_FIELDS: Final[tuple[str, ...]] = tuple(f.name for f in fields(MLPEpochRecord))
 
 # A feature or target whose spread over the training split is below this (y and heading on
 # straight-only data: ~1e-7) is noise; dividing by its std would blow it up on unseen samples.
@@ -102,7 +109,7 @@ class SamplePoses:
         return len(self.anchor_frames)
 
 
-def load_sample_poses(path: str | Path, split: str, spec: SampleSpec = SampleSpec()) -> SamplePoses:
+def load_sample_poses(path: str | Path, split: SampleSplit, spec: SampleSpec = SampleSpec()) -> SamplePoses:
     """The poses of every sample of `split` ("train", "val" or "all") of the dataset at `path`.
 
     Taken from `RasterSampleDataset`'s index (built from the ego and scenarios tables only, no
@@ -176,6 +183,14 @@ class MLPBaselineConfig:
 class EgoHistoryMLP(nn.Module):
     """MLP from the ego's past poses to T future x, y.
 
+    The planner sees no raster, no agent and no map: only the rear-axle poses at t-1.5, t-1.0 and
+    t-0.5 s in the ego frame at t (the pose at t is the origin, always zero, so it is dropped).
+    Every TIWM variant sees those motions too (implicitly, in the ego channel of its rasters), so a
+    variant that does not beat this baseline has learned nothing from the scene. Its samples, their
+    order and the frames are exactly those of `RasterSampleDataset(path, split)`; targets and plans
+    are x_m, y_m at t+0.5 ... t+3.0 s in the ego frame at t (x forward, y left), as in
+    `tiwm_bench.planners.baselines`.
+
     forward(history_poses float32 (B, H, 3)) -> float32 (B, T, 2): planned x_m, y_m at
     t+step ... t+T·step in the ego frame at t. Inputs and outputs are standardised by buffers that
     `fit_normalization` sets from the training split (so they travel in the state_dict); the
@@ -222,7 +237,7 @@ class EgoHistoryMLP(nn.Module):
 
     def forward(self, history_poses: torch.Tensor) -> torch.Tensor:
         x = (history_features(history_poses) - self.input_mean) / self.input_std
-        out = self.net(x) * self.output_std_m + self.output_mean_m
+        out: torch.Tensor = self.net(x) * self.output_std_m + self.output_mean_m
         return out.view(-1, self.future_steps, 2)
 
 
@@ -265,7 +280,7 @@ def _plan(model: EgoHistoryMLP, history_poses: torch.Tensor) -> np.ndarray:
     so a saved model reproduces the logged metrics exactly)."""
     was_training = model.training
     model.eval()
-    out = model(history_poses).double().numpy()
+    out: np.ndarray = model(history_poses).double().numpy()
     model.train(was_training)
     return out
 
@@ -278,9 +293,50 @@ def _validate(model: EgoHistoryMLP, history_poses: torch.Tensor, target_xy_m: np
         raise TrainingError(f"validation after epoch {epoch}: {exc}; stopped") from None
 
 
+@dataclass(frozen=True)
+class MLPRunResult:
+    """What `train_mlp_baseline` returns.
+
+    Attributes:
+        run_dir: the run directory.
+        planner: `PLANNER`.
+        epochs: epochs of the run.
+        num_parameters: trainable parameters of the model.
+        trained: False when a complete run of this config was returned as it was.
+        final: the last epoch's record.
+    """
+
+    run_dir: Path
+    planner: str
+    epochs: int
+    num_parameters: int
+    trained: bool
+    final: MLPEpochRecord
+
+
 def train_mlp_baseline(data: str | Path, out_dir: str | Path, config: MLPBaselineConfig = MLPBaselineConfig(),
-                       overwrite: bool = False, resume: bool = False) -> dict[str, Any]:
+                       overwrite: bool = False, resume: bool = False) -> MLPRunResult:
     """Train the ego-history MLP on the train split of `data`, validating on val every epoch.
+
+        result = train_mlp_baseline("data/synth", "runs/mlp")
+        result.final.val_ade_m
+        pred_xy_m = predict_mlp("runs/mlp", load_sample_poses("data/synth", "val").history_poses)
+
+    The run directory (every file written atomically):
+
+        OUT/run.json        what defines the run: format, planner, config, sample spec, dataset path +
+                            content hash, seed
+        OUT/metrics.jsonl   one JSON line per epoch (`MLPEpochRecord`), rewritten after every epoch
+        OUT/model.pt        written last: state_dict (normalisation buffers included), config, shapes;
+                            tensors and plain data only, read with the weights-only unpickler
+                            (`tiwm_bench.core.checkpoint`), anything else refused with one line
+
+    The run holds the directory's lock (`tiwm_bench.core.run_dir.owned_output_dir`) from before its
+    first write; a run refused or failed before its first epoch is logged leaves nothing behind. The
+    whole split lives in memory as tensors (10 k samples of 12 floats) and is batched by index, with
+    no DataLoader: the default 30 epochs take seconds on a CPU. The run is deterministic
+    (`torch.use_deterministic_algorithms`, weights seeded from `seed`, epoch e shuffled by a
+    generator seeded from (seed, e)): the same seed gives the same metrics.jsonl except `wall_s`.
 
     Args:
         data: dataset directory (only the ego and scenarios tables are read).
@@ -289,10 +345,6 @@ def train_mlp_baseline(data: str | Path, out_dir: str | Path, config: MLPBaselin
         overwrite: replace whatever run `out_dir` holds.
         resume: a complete run of this config in `out_dir` is returned as it is (no training); a
             partial one is retrained from scratch.
-
-    Returns:
-        {"run_dir": str, "planner": PLANNER, "epochs": int, "num_parameters": int, "trained": bool
-        (False when a complete run was returned), "final": the last metrics.jsonl line}.
 
     Raises:
         ConfigError: both `resume` and `overwrite`. OutputDirError: `out_dir` holds another run,
@@ -307,16 +359,23 @@ def train_mlp_baseline(data: str | Path, out_dir: str | Path, config: MLPBaselin
     run_dir = Path(out_dir)
     dataset = open_dataset(data)
     identity = _identity(config, spec, dataset.path, dataset.content_hash)
-    result = {"run_dir": str(run_dir), "planner": PLANNER, "epochs": config.epochs,
-              "num_parameters": num_parameters(spec.history_frames, spec.future_steps, config.hidden_widths)}
+    count = num_parameters(spec.history_frames, spec.future_steps, config.hidden_widths)
     with owned_output_dir(run_dir) as owned:
-        plan = plan_run_dir(run_dir, identity, resume, overwrite, lambda path: _epochs_done(path, config.epochs))
-        if plan == "resume":
+        found = plan_run_dir(run_dir, identity, resume, overwrite, lambda path: _epochs_done(path, config.epochs))
+        plan: Literal["fresh", "clear", "done"]
+        if found == "resume":
             # A partial run is retrained from epoch 1: it takes seconds and, being deterministic, ends
             # where the interrupted run would have.
             plan = "done" if _epochs_done(run_dir, config.epochs) >= config.epochs else "clear"
+        else:
+            plan = found
         if plan == "done":
-            return {**result, "trained": False, "final": read_metrics(run_dir)[config.epochs - 1]}
+            line = read_metrics(run_dir)[config.epochs - 1]
+            try:
+                final = MLPEpochRecord.from_dict(line)
+            except ValueError as exc:
+                raise OutputDirError(f"{run_dir / METRICS_FILE}: {exc}; pass --overwrite to start over") from None
+            return MLPRunResult(run_dir, PLANNER, config.epochs, count, trained=False, final=final)
         # every sample is read before anything is written: a dataset error leaves the directory as it was
         train_set, val_set = load_sample_poses(data, "train", spec), load_sample_poses(data, "val", spec)
         if plan == "clear":
@@ -326,11 +385,11 @@ def train_mlp_baseline(data: str | Path, out_dir: str | Path, config: MLPBaselin
         atomic_write_json(run_dir / RUN_FILE, identity)
         with deterministic(True):  # always on CPU: this run never leaves it
             history = _train(train_set, val_set, run_dir, config, spec, owned)
-    return {**result, "trained": True, "final": history[-1]}
+    return MLPRunResult(run_dir, PLANNER, config.epochs, count, trained=True, final=history[-1])
 
 
 def _train(train_set: SamplePoses, val_set: SamplePoses, run_dir: Path, config: MLPBaselineConfig,
-           spec: SampleSpec, owned: OwnedWrites) -> list[dict[str, Any]]:
+           spec: SampleSpec, owned: OwnedWrites) -> list[MLPEpochRecord]:
     train_history = torch.from_numpy(train_set.history_poses)
     train_target = torch.from_numpy(np.ascontiguousarray(train_set.target_poses[..., :2]))
     val_history = torch.from_numpy(val_set.history_poses)
@@ -346,31 +405,31 @@ def _train(train_set: SamplePoses, val_set: SamplePoses, run_dir: Path, config: 
         optimizer, T_max=steps_per_epoch * config.epochs, eta_min=config.min_learning_rate)
     generator = torch.Generator()
 
-    history: list[dict[str, Any]] = []
+    history: list[MLPEpochRecord] = []
     for epoch in range(1, config.epochs + 1):
         started = time.perf_counter()
         model.train()
         generator.manual_seed(epoch_seed(config.seed, epoch))
         order = torch.randperm(num_samples, generator=generator)
         loss_sum = 0.0  # Σ loss · batch size, float64, so the epoch mean weighs every sample once
-        for step, batch in enumerate(order.split(config.batch_size), start=1):
+        for step, batch in enumerate(torch.split(order, config.batch_size), start=1):
             pred = model(train_history[batch])
             loss = F.smooth_l1_loss(pred, train_target[batch], beta=config.smooth_l1_beta_m)
             if not torch.isfinite(loss):
                 raise TrainingError(f"non-finite loss at epoch {epoch}, step {step}/{steps_per_epoch} "
                                     f"(loss {loss.item()}); stopped")
             optimizer.zero_grad(set_to_none=True)
-            loss.backward()
+            torch.autograd.backward(loss)
             optimizer.step()
             scheduler.step()
             loss_sum += loss.item() * len(batch)
         val = _validate(model, val_history, val_target_xy_m, float(spec.step_s), epoch)
-        history.append({
-            "epoch": epoch, "train_loss": loss_sum / num_samples, "val_ade_m": val["ade_m"]["mean"],
-            "val_fde_m": val["fde_m"]["mean"], "val": val, "wall_s": time.perf_counter() - started,
-        })
+        history.append(MLPEpochRecord(
+            epoch=epoch, train_loss=loss_sum / num_samples, val_ade_m=val["ade_m"]["mean"],
+            val_fde_m=val["fde_m"]["mean"], val=val, wall_s=time.perf_counter() - started,
+        ))
         owned.creating(run_dir / METRICS_FILE)
-        write_metrics(run_dir, history)
+        write_metrics(run_dir, [record.to_dict() for record in history])
         owned.keep()  # a partial run on record (retrained from scratch on resume)
     document = {
         "format": MODEL_FORMAT, "planner": PLANNER, "state_dict": plain_state(model.state_dict()),

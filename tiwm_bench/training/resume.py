@@ -16,8 +16,9 @@ from tiwm_bench.core.checkpoint import (
     load_checkpoint,
     restore_rng_states,
 )
-from tiwm_bench.core.run_dir import METRICS_FILE, RUN_FILE, OwnedWrites, write_metrics
+from tiwm_bench.core.run_dir import METRICS_FILE, RUN_FILE, OwnedWrites, RunPlan, write_metrics
 from tiwm_bench.model.tiwm import TIWM
+from tiwm_bench.training.epoch import EpochRecord
 from tiwm_bench.training.intent_target import IntentTarget
 from tiwm_data.core.errors import OutputDirError, one_line
 from tiwm_data.storage.writer import atomic_write_json
@@ -45,7 +46,7 @@ def clear_run(run_dir: Path) -> None:
             checkpoints.rmdir()
 
 
-def start_run(run_dir: Path, identity: dict[str, Any], plan: str, owned: OwnedWrites,
+def start_run(run_dir: Path, identity: dict[str, Any], plan: RunPlan, owned: OwnedWrites,
               history: list[dict[str, Any]]) -> None:
     """Rank 0, once every check has passed: clear the old run (plan "clear"), write run.json, make
     checkpoints/ and, on resume, bring metrics.jsonl up to the checkpoint (it may lag if the last
@@ -71,8 +72,11 @@ def _check_state_keys(name: str, saved: dict[str, Any], current: dict[str, Any])
 
 
 def resume_from(path: Path, checkpoint: dict[str, Any], model: TIWM, optimizer: torch.optim.Optimizer,
-                scheduler: torch.optim.lr_scheduler.LRScheduler, target: IntentTarget | None) -> None:
+                scheduler: torch.optim.lr_scheduler.LRScheduler, target: IntentTarget | None) -> list[EpochRecord]:
     """Load a checkpoint (`load_checkpoint`) into the run's objects and restore the generators.
+
+    Returns:
+        the records of the checkpoint's epochs, oldest first.
 
     Raises:
         OutputDirError: the checkpoint does not fit this run's model, optimizer or scheduler.
@@ -100,7 +104,9 @@ def resume_from(path: Path, checkpoint: dict[str, Any], model: TIWM, optimizer: 
         scheduler.load_state_dict(saved_scheduler)
         if target is not None:
             target.load_state_dict(checkpoint["intent_target"])
+        history = [EpochRecord.from_dict(line) for line in checkpoint["metrics"]]
         restore_rng_states(checkpoint["rng"])
     except (RuntimeError, ValueError, KeyError, TypeError, IndexError) as exc:
         raise OutputDirError(f"{path}: does not fit this run ({one_line(exc)}); pass --overwrite to start over") \
             from None
+    return history

@@ -1,13 +1,5 @@
-"""Build a dataset from a source: parts in parallel, atomic files, resumable, byte-reproducible.
-
-While a build runs, it holds the lock of DIR (locking.py: a second build, raster or export into DIR
-is refused), `DIR/_build/` holds `config.json` (what is being built) and one `parts/part-NNNNN.json`
-per completed part, written by the worker after that part's five table files are in place. A re-run
-of the same build verifies those parts' checksums, keeps them, deletes any other part or temp file,
-and builds the rest; `manifest.json` is written last and `_build/` removed. A build that fails
-deletes only the unfinished files of the parts it was building. Every byte depends only on the
-config, so an interrupted-then-resumed build equals an uninterrupted one.
-"""
+"""Build a dataset from a source (`build_dataset`): parts in parallel, atomic files, resumable and
+byte-reproducible; how a build resumes and what it deletes is in `build_dataset`'s docstring."""
 
 from __future__ import annotations
 
@@ -17,7 +9,7 @@ import shutil
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, Literal, TypeAlias, get_args
 
 from tqdm import tqdm
 
@@ -31,14 +23,16 @@ from tiwm_data.dataset.manifest import (
     PART_FILE_PATTERN,
     RASTERS_DIR_NAME,
     RASTERS_TREE,
+    Manifest,
+    SkippedPart,
     make_manifest,
 )
 from tiwm_data.dataset.reader import open_dataset
 from tiwm_data.dataset.tables import scenarios_to_tables
 from tiwm_data.executors.base import Executor
-from tiwm_data.executors.factory import get_executor
+from tiwm_data.executors.factory import ExecutorName, get_executor
 from tiwm_data.storage.locking import directory_entries, exclusive_lock
-from tiwm_data.storage.schema import SCHEMA_VERSION, TABLE_NAMES
+from tiwm_data.storage.schema import SCHEMA_VERSION, TABLE_NAMES, TableName
 from tiwm_data.storage.writer import (
     FileRecord,
     OwnedTree,
@@ -65,7 +59,8 @@ _DATASET_TREE: Final[OwnedTree] = OwnedTree(re.compile(re.escape(MANIFEST_NAME))
 
 
 #: What a build does with a part whose input is bad: stop, or write it empty and list it.
-ON_ERROR_CHOICES: Final[tuple[str, ...]] = ("raise", "skip")
+OnError: TypeAlias = Literal["raise", "skip"]
+ON_ERROR_CHOICES: Final[tuple[OnError, ...]] = get_args(OnError)
 
 
 @dataclass(frozen=True)
@@ -81,7 +76,7 @@ class PartResult:
 
     part_index: int
     num_scenarios: int
-    files: dict[str, FileRecord]
+    files: dict[TableName, FileRecord]
     skipped: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
@@ -111,7 +106,7 @@ class BuildResult:
     """
 
     path: Path
-    manifest: dict[str, Any]
+    manifest: Manifest
     parts_built: int
     parts_reused: int
     already_complete: bool
@@ -121,7 +116,7 @@ def _marker_path(root: Path, part_index: int) -> Path:
     return root / BUILD_DIR_NAME / _PARTS_DIR / f"part-{part_index:05d}.json"
 
 
-def build_part(source: ScenarioSource, part_index: int, out_dir: str, on_error: str = "raise") -> PartResult:
+def build_part(source: ScenarioSource, part_index: int, out_dir: str, on_error: OnError = "raise") -> PartResult:
     """Generate part `part_index` of `source`, write its five table files and its completion marker.
 
     Runs in a worker process; memory holds one part. If it fails, the files it already put in
@@ -178,7 +173,12 @@ def _remove_build_dir(root: Path) -> None:
         shutil.rmtree(build_dir, ignore_errors=True)
 
 
-def _inspect_out_dir(root: Path, state: dict[str, Any]) -> tuple[str, str]:
+#: What an output directory holds (`_inspect_out_dir`); only the first three may be written into.
+_DirKind: TypeAlias = Literal["fresh", "complete", "resume", "damaged", "other-dataset", "other-build", "corrupted",
+                              "foreign"]
+
+
+def _inspect_out_dir(root: Path, state: dict[str, Any]) -> tuple[_DirKind, str]:
     """What a non-empty output directory holds: (kind, description).
 
     Kinds: "complete" (this dataset), "resume" (an interrupted build of this config), and the
@@ -218,7 +218,7 @@ def _inspect_out_dir(root: Path, state: dict[str, Any]) -> tuple[str, str]:
     return "foreign", "it is not a tiwm dataset or build"
 
 
-def _out_dir_kind(root: Path, state: dict[str, Any]) -> tuple[str, str]:
+def _out_dir_kind(root: Path, state: dict[str, Any]) -> tuple[_DirKind, str]:
     """`_inspect_out_dir`, plus "fresh" for a missing or empty directory; reads only."""
     if root.exists() and not root.is_dir():
         raise OutputDirError(f"{root}: exists and is not a directory")
@@ -229,7 +229,7 @@ def _out_dir_kind(root: Path, state: dict[str, Any]) -> tuple[str, str]:
     return ("fresh", "is empty") if empty else _inspect_out_dir(root, state)
 
 
-def _refuse(root: Path, kind: str, description: str, overwrite: bool) -> None:
+def _refuse(root: Path, kind: _DirKind, description: str, overwrite: bool) -> None:
     """Raise OutputDirError unless a directory of this kind may be replaced (with --overwrite, and
     only if it holds nothing but what tiwm writes: never a foreign manifest or files)."""
     if not overwrite:
@@ -248,7 +248,7 @@ def _refuse(root: Path, kind: str, description: str, overwrite: bool) -> None:
         )
 
 
-def _prepare_out_dir(root: Path, state: dict[str, Any], overwrite: bool) -> str:
+def _prepare_out_dir(root: Path, state: dict[str, Any], overwrite: bool) -> _DirKind:
     """Make the locked output directory ready: returns "fresh", "resume" or "complete"."""
     kind, description = _out_dir_kind(root, state)
     if kind in ("fresh", "complete", "resume"):
@@ -282,22 +282,7 @@ def _verified_marker(root: Path, path: Path, part_index: int) -> PartResult | No
 def _collect_completed(root: Path, num_parts: int) -> dict[int, PartResult]:
     """Verified completed parts of an interrupted build of this config (the directory is locked);
     deletes that build's other part files, markers and temp files."""
-    markers_dir = root / BUILD_DIR_NAME / _PARTS_DIR
-    done: dict[int, PartResult] = {}
-    if markers_dir.is_dir():
-        for marker in sorted(markers_dir.iterdir()):
-            if marker.is_symlink() or not marker.is_file():
-                continue
-            if not MARKER_FILE_PATTERN.fullmatch(marker.name):
-                if is_temp_name(marker.name):
-                    marker.unlink()
-                continue  # not ours: left alone (and then _build/ is left in place too)
-            part_index = int(marker.name[5:10])
-            result = _verified_marker(root, marker, part_index) if part_index < num_parts else None
-            if result is None:
-                marker.unlink()
-            else:
-                done[result.part_index] = result
+    done = _adopt_markers(root / BUILD_DIR_NAME / _PARTS_DIR, root, num_parts)
     keep = {record.path for result in done.values() for record in result.files.values()}
     for name in TABLE_NAMES:
         table_dir = root / name
@@ -315,17 +300,46 @@ def _collect_completed(root: Path, num_parts: int) -> dict[int, PartResult]:
     return done
 
 
+def _adopt_markers(markers_dir: Path, root: Path, num_parts: int) -> dict[int, PartResult]:
+    """The parts whose marker vouches for their files; deletes the other markers and marker temp files."""
+    done: dict[int, PartResult] = {}
+    if not markers_dir.is_dir():
+        return done
+    for marker in sorted(markers_dir.iterdir()):
+        if marker.is_symlink() or not marker.is_file():
+            continue
+        if not MARKER_FILE_PATTERN.fullmatch(marker.name):
+            if is_temp_name(marker.name):
+                marker.unlink()
+            continue  # not ours: left alone (and then _build/ is left in place too)
+        part_index = int(marker.name[5:10])
+        result = _verified_marker(root, marker, part_index) if part_index < num_parts else None
+        if result is None:
+            marker.unlink()
+        else:
+            done[result.part_index] = result
+    return done
+
+
 def build_dataset(
     source: ScenarioSource,
     out_dir: str | Path,
     *,
-    executor: str | Executor = "local",
+    executor: ExecutorName | Executor = "local",
     workers: int | None = None,
     overwrite: bool = False,
     progress: bool = True,
-    on_error: str = "raise",
+    on_error: OnError = "raise",
 ) -> BuildResult:
     """Build (or resume, or confirm) the dataset of `source` in `out_dir`.
+
+    While a build runs it holds the lock of `out_dir` (a second build, raster or export into it is
+    refused), and `_build/` holds `config.json` (what is being built) and one `parts/part-NNNNN.json`
+    per completed part, written by the worker once that part's five table files are in place. A re-run
+    of the same build verifies those parts' checksums, keeps them, deletes any other part or temp file
+    and builds the rest; `manifest.json` is written last and `_build/` removed. A build that fails
+    deletes only the unfinished files of the parts it was building. Every byte depends only on the
+    config, so an interrupted-then-resumed build equals an uninterrupted one.
 
     Args:
         source: a ScenarioSource; it is pickled to the workers, so keep it small.
@@ -365,7 +379,7 @@ def build_dataset(
 
 
 def _build_locked(source: ScenarioSource, root: Path, state: dict[str, Any], runner: Executor, overwrite: bool,
-                  progress: bool, on_error: str) -> BuildResult:
+                  progress: bool, on_error: OnError) -> BuildResult:
     """`build_dataset` once this process holds the lock of `root`."""
     num_parts = state["num_parts"]
     status = _prepare_out_dir(root, state, overwrite)
@@ -413,15 +427,14 @@ def _build_locked(source: ScenarioSource, root: Path, state: dict[str, Any], run
     finally:
         bar.close()
 
+    skipped = tuple(SkippedPart(k, error) for k in range(num_parts) if (error := done[k].skipped) is not None)
     manifest = make_manifest(
         state["build_config"],
         state["source_fingerprint"],
         [done[k].files for k in range(num_parts)],
         sum(r.num_scenarios for r in done.values()),
+        skipped,
     )
-    skipped = [{"part": k, "error": done[k].skipped} for k in range(num_parts) if done[k].skipped is not None]
-    if skipped:
-        manifest["skipped_parts"] = skipped
-    atomic_write_json(root / MANIFEST_NAME, manifest)
+    atomic_write_json(root / MANIFEST_NAME, manifest.to_dict())
     _remove_build_dir(root)
     return BuildResult(root, manifest, len(todo), reused, False)

@@ -11,6 +11,7 @@ matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.artist import Artist  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
@@ -24,8 +25,9 @@ from tiwm_data.raster.rasterize import ScenarioRasterizer, pixel_from_ego  # noq
 from tiwm_data.storage.writer import atomic_write_bytes  # noqa: E402
 
 # (label, RGB) per drawn layer, bottom to top
+_Style = dict[str, tuple[str, tuple[float, float, float]]]
 _AGENTS, _EGO = ("agents", (0.15, 0.35, 0.85)), ("ego", (0.10, 0.65, 0.20))
-_TIWM6_STYLE = {
+_TIWM6_STYLE: _Style = {
     "LANE": ("lane", (0.80, 0.80, 0.80)),
     "INTERSECTION": ("intersection", (0.68, 0.80, 0.95)),
     "CROSSWALK": ("crosswalk", (1.00, 0.76, 0.25)),
@@ -33,7 +35,7 @@ _TIWM6_STYLE = {
     "agents": _AGENTS,
     "ego": _EGO,
 }
-_NUPLAN4_STYLE = {
+_NUPLAN4_STYLE: _Style = {
     "roadmap_1": ("roadmap 1.0 (lane, intersection)", (0.80, 0.80, 0.80)),
     "roadmap_05": ("roadmap 0.5 (stop line, crosswalk)", (0.90, 0.25, 0.25)),
     "baseline_paths": ("baseline paths", (0.55, 0.70, 0.95)),
@@ -55,7 +57,7 @@ def find_scenario(dataset: Dataset, scenario_id: str) -> Scenario:
     return next(s for s in scenarios_from_tables(dataset.read_part(part)) if s.meta.scenario_id == scenario_id)
 
 
-def _layers(raster: np.ndarray, config: RasterConfig) -> tuple[dict[str, np.ndarray], dict]:
+def _layers(raster: np.ndarray, config: RasterConfig) -> tuple[dict[str, np.ndarray], _Style]:
     """Boolean (H, W) mask per drawn layer, and the style table they use."""
     if config.layout == "nuplan4":  # HWC: ego, agents, roadmap {0.5, 1.0}, baseline paths
         masks = {"roadmap_1": raster[..., 2] >= 1.0, "roadmap_05": raster[..., 2] == 0.5,
@@ -86,7 +88,8 @@ def _trajectory_px(scenario: Scenario, frame: int, frames: np.ndarray, config: R
     poses = poses_in_anchor_frame(ego.x_world_m, ego.y_world_m, ego.heading_world_rad,
                                   np.array([frame]), frames[None, :])[0]
     m = pixel_from_ego(config)
-    return poses[:, :2] @ m[:2, :2].T + m[:2, 2]
+    points_px: np.ndarray = poses[:, :2] @ m[:2, :2].T + m[:2, 2]
+    return points_px
 
 
 def _check_frames(scenario: Scenario, frames: np.ndarray) -> None:
@@ -96,7 +99,7 @@ def _check_frames(scenario: Scenario, frames: np.ndarray) -> None:
                           f"{scenario.meta.scenario_id} has frames 0..{n - 1}")
 
 
-def render_frame(scenario: Scenario, frame: int, config: RasterConfig, spec: SampleSpec = SampleSpec()) -> plt.Figure:
+def render_frame(scenario: Scenario, frame: int, config: RasterConfig, spec: SampleSpec = SampleSpec()) -> Figure:
     """One frame with the ego's past 1.5 s and next 3 s (20 Hz line, dots every 0.5 s)."""
     _check_frames(scenario, np.array([frame]))
     n = scenario.meta.num_frames
@@ -123,7 +126,7 @@ def render_frame(scenario: Scenario, frame: int, config: RasterConfig, spec: Sam
 
 
 def render_sample_strip(scenario: Scenario, anchor: int, config: RasterConfig,
-                        spec: SampleSpec = SampleSpec()) -> plt.Figure:
+                        spec: SampleSpec = SampleSpec()) -> Figure:
     """The five frames of the sample at `anchor`: t-1.5, t-1.0, t-0.5, t (inputs) and t+0.5 s (intent target)."""
     step = spec.step_frames
     frames = input_frame_indices(anchor, spec)
@@ -145,7 +148,7 @@ def render_sample_strip(scenario: Scenario, anchor: int, config: RasterConfig,
     return fig
 
 
-def save_png(fig: plt.Figure, path: Path) -> None:
+def save_png(fig: Figure, path: Path) -> None:
     """Write a figure as PNG atomically (no half-written picture on failure)."""
     import io
 

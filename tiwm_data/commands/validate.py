@@ -29,7 +29,7 @@ from tiwm_data.core.errors import DatasetError, SchemaError
 from tiwm_data.dataset.manifest import MANIFEST_NAME
 from tiwm_data.dataset.reader import Dataset, load_dataset
 from tiwm_data.storage.locking import directory_entries
-from tiwm_data.storage.schema import SCHEMA_VERSION, TABLE_NAMES, load_schema, validate_table
+from tiwm_data.storage.schema import SCHEMA_VERSION, TABLE_NAMES, TableName, load_schema, validate_table
 from tiwm_data.storage.writer import META_TABLE_KEY, META_VERSION_KEY
 
 #: Stop listing problems after this many; the count of the rest is still reported.
@@ -115,7 +115,7 @@ class _PartChecker:
                 where += f", scenario_id {first['scenario_id']!r}"
             self.report.add(f"{file}: field {column}: {what} ({bad.height} rows; first at {where})")
 
-    def order(self, table: str, frame: pl.DataFrame, file: str) -> None:
+    def order(self, table: TableName, frame: pl.DataFrame, file: str) -> None:
         keys = load_schema(table).sort_by
         greater, equal = _strictly_increasing(keys)
         key_text = ", ".join(keys)
@@ -143,7 +143,7 @@ class _PartChecker:
         self.flag(frame, (pl.col("heading_world_rad") > -math.pi) & (pl.col("heading_world_rad") <= math.pi),
                   file, "heading_world_rad", "outside (-pi, pi]")
 
-    def timed(self, table: str, frame: pl.DataFrame, scenarios: pl.DataFrame, file: str) -> pl.DataFrame:
+    def timed(self, table: TableName, frame: pl.DataFrame, scenarios: pl.DataFrame, file: str) -> pl.DataFrame:
         """Join per-frame rows to their scenario; checks membership, frame range and timestamps."""
         joined = frame.join(
             scenarios.select("scenario_id", "num_frames", "start_timestamp_us", "frame_interval_us",
@@ -230,7 +230,7 @@ class _PartChecker:
                       file, column, "not finite")
 
 
-def _read_part_file(report: ValidationReport, dataset: Dataset, table: str, part_index: int) -> pa.Table | None:
+def _read_part_file(report: ValidationReport, dataset: Dataset, table: TableName, part_index: int) -> pa.Table | None:
     """Read and check one part file (checksum, footer, rows, schema); None if it cannot be trusted."""
     file = dataset.path / dataset.part_records(table)[part_index].path
     report.num_files += 1

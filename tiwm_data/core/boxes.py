@@ -1,12 +1,8 @@
-"""Oriented 2-D boxes: corners and pairwise overlap, vectorised over any leading shape.
-
-A box is given by its centre `(x_m, y_m)` in some frame, its heading (radians, counter-clockwise
-from +x, the direction of its length axis), and its full `length_m` and `width_m`. Every function
-broadcasts its arguments with numpy rules, so one call handles a single box, a frame of boxes or a
-whole scenario of candidate pairs.
-"""
+"""Oriented 2-D boxes: corners and pairwise overlap, vectorised over any leading shape."""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
@@ -19,6 +15,24 @@ CORNER_SIGNS: np.ndarray = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0
 
 #: Boxes that merely touch (up to float rounding) are not an overlap; see `boxes_overlap`.
 DEFAULT_MIN_PENETRATION_M: float = 1e-6
+
+
+@dataclass(frozen=True)
+class Boxes:
+    """Oriented boxes as struct-of-arrays; the fields broadcast together with numpy rules, so one
+    `Boxes` holds a single box, a frame of boxes or a whole scenario of candidate pairs.
+
+    Attributes:
+        x_m, y_m: box centre in some frame, shape (...).
+        heading_rad: direction of the length axis, counter-clockwise from +x, shape (...).
+        length_m, width_m: full box size, shape (...).
+    """
+
+    x_m: ArrayLike
+    y_m: ArrayLike
+    heading_rad: ArrayLike
+    length_m: ArrayLike
+    width_m: ArrayLike
 
 
 def box_corners(
@@ -45,7 +59,8 @@ def box_corners(
     across = CORNER_SIGNS[:, 1] * (width[..., None] / 2.0)
     corners_x = x[..., None] + cos_h * along - sin_h * across
     corners_y = y[..., None] + sin_h * along + cos_h * across
-    return np.stack([corners_x, corners_y], axis=-1)
+    corners: np.ndarray = np.stack([corners_x, corners_y], axis=-1)
+    return corners
 
 
 def box_circumradius_m(length_m: ArrayLike, width_m: ArrayLike) -> np.ndarray:
@@ -53,19 +68,7 @@ def box_circumradius_m(length_m: ArrayLike, width_m: ArrayLike) -> np.ndarray:
     return 0.5 * np.hypot(np.asarray(length_m, dtype=np.float64), np.asarray(width_m, dtype=np.float64))
 
 
-def boxes_overlap(
-    x_a_m: ArrayLike,
-    y_a_m: ArrayLike,
-    heading_a_rad: ArrayLike,
-    length_a_m: ArrayLike,
-    width_a_m: ArrayLike,
-    x_b_m: ArrayLike,
-    y_b_m: ArrayLike,
-    heading_b_rad: ArrayLike,
-    length_b_m: ArrayLike,
-    width_b_m: ArrayLike,
-    min_penetration_m: float = DEFAULT_MIN_PENETRATION_M,
-) -> np.ndarray:
+def boxes_overlap(a: Boxes, b: Boxes, min_penetration_m: float = DEFAULT_MIN_PENETRATION_M) -> np.ndarray:
     """Whether box A and box B overlap, pair by pair (separating-axis test).
 
     Two convex polygons are disjoint exactly when some edge normal of one of them separates their
@@ -74,8 +77,7 @@ def boxes_overlap(
     axis)|` around its projected centre.
 
     Args:
-        x_a_m ... width_a_m: box A (centre, heading, full size), each shape (...).
-        x_b_m ... width_b_m: box B, each shape (...); all ten arguments broadcast together.
+        a, b: the boxes, fields of shape (...); the fields of both broadcast together.
         min_penetration_m: the boxes must interpenetrate by more than this on every axis. The
             default (1 µm) makes boxes that only touch, up to float rounding, not overlap; 0 makes
             any positive-depth contact count.
@@ -87,8 +89,8 @@ def boxes_overlap(
         *(
             np.asarray(v, dtype=np.float64)
             for v in (
-                x_a_m, y_a_m, heading_a_rad, length_a_m, width_a_m,
-                x_b_m, y_b_m, heading_b_rad, length_b_m, width_b_m,
+                a.x_m, a.y_m, a.heading_rad, a.length_m, a.width_m,
+                b.x_m, b.y_m, b.heading_rad, b.length_m, b.width_m,
             )
         )
     )
@@ -111,8 +113,10 @@ def boxes_overlap(
     def half_extent(cos_h: np.ndarray, sin_h: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
         along = np.abs(ax_x * cos_h[..., None] + ax_y * sin_h[..., None])
         across = np.abs(-ax_x * sin_h[..., None] + ax_y * cos_h[..., None])
-        return 0.5 * length[..., None] * along + 0.5 * width[..., None] * across
+        extent: np.ndarray = 0.5 * length[..., None] * along + 0.5 * width[..., None] * across
+        return extent
 
     centre_gap = np.abs(ax_x * dx[..., None] + ax_y * dy[..., None])
     depth = half_extent(cos_a, sin_a, la, wa) + half_extent(cos_b, sin_b, lb, wb) - centre_gap
-    return np.all(depth > min_penetration_m, axis=-1)
+    overlap: np.ndarray = np.all(depth > min_penetration_m, axis=-1)
+    return overlap

@@ -6,7 +6,7 @@ Values that come from nuPlan are nuPlan's (docs/nuplan.md says what is read as t
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Final
+from typing import Final, Literal, TypeAlias, get_args
 
 #: Microseconds per second: timestamps are integer microseconds (nuPlan's).
 US_PER_S: Final[int] = 1_000_000
@@ -89,8 +89,13 @@ INTERSECTION_TYPES: Final[tuple[str, ...]] = ("DEFAULT", "TRAFFIC_LIGHT", "STOP_
 #: nuPlan `traffic_light_status.status` text values.
 TRAFFIC_LIGHT_STATUSES: Final[tuple[str, ...]] = ("green", "yellow", "red", "unknown")
 
-SPLITS: Final[tuple[str, ...]] = ("train", "val")
-SOURCES: Final[tuple[str, ...]] = ("synthetic", "nuplan")
+#: The split a scenario belongs to (`scenarios.split`).
+Split: TypeAlias = Literal["train", "val"]
+SPLITS: Final[tuple[Split, ...]] = get_args(Split)
+#: The source that made a scenario (`scenarios.source`) and the `--source` of a build.
+SourceName: TypeAlias = Literal["synthetic", "nuplan"]
+SOURCES: Final[tuple[SourceName, ...]] = get_args(SourceName)
 
 #: Raster layouts: the paper's 6 channels and nuPlan's 4 (the dataset names its raster-cache folders by them).
-LAYOUTS: Final[tuple[str, ...]] = ("tiwm6", "nuplan4")
+Layout: TypeAlias = Literal["tiwm6", "nuplan4"]
+LAYOUTS: Final[tuple[Layout, ...]] = get_args(Layout)

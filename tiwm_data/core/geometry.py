@@ -2,11 +2,6 @@
 
 Frames (all metric, right-handed): `world`, a scenario's map frame; `ego`, origin at the rear axle of a
 pose (a frame being drawn, or a sample's anchor t), x forward, y left. Headings are wrapped to (-pi, pi].
-
-The world → ego transform exists in two forms that round differently and are kept apart on purpose:
-`ego_from_world` is a matrix, for chaining with the raster's pixel transform; `to_ego_frame`
-translates then rotates, elementwise for many poses at once (the sample targets). Switching either
-to the other would change stored bytes (raster cache, sample targets) in the last bit.
 """
 
 from __future__ import annotations
@@ -32,7 +27,12 @@ def world_from_body(x_m: float, y_m: float, heading_rad: float) -> np.ndarray:
 def ego_from_world(x_world_m: float, y_world_m: float, heading_world_rad: float) -> np.ndarray:
     """SE(2) matrix (3, 3) float64 mapping world points to the ego frame whose origin is the rear
     axle at (x_world_m, y_world_m) with heading heading_world_rad (the closed-form inverse of
-    `world_from_body`)."""
+    `world_from_body`).
+
+    A matrix, for chaining with the raster's pixel transform. `to_ego_frame` is the same transform
+    for many poses at once and rounds differently; the two are kept apart on purpose, since either
+    in place of the other changes stored bytes (raster cache, sample targets) in the last bit.
+    """
     cos_h, sin_h = np.cos(heading_world_rad), np.sin(heading_world_rad)
     return np.array(
         [
@@ -47,6 +47,9 @@ def to_ego_frame(x_world_m: np.ndarray, y_world_m: np.ndarray, heading_world_rad
                  ego_x_world_m: np.ndarray, ego_y_world_m: np.ndarray,
                  ego_heading_world_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """World poses expressed in the ego frame of other poses (x forward, y left); all arguments broadcast.
+
+    Translates, then rotates, elementwise (the sample targets); see `ego_from_world` for why the
+    matrix form is a separate function.
 
     Returns:
         (x_m, y_m, heading_rad) in the ego frame, heading wrapped to (-pi, pi].

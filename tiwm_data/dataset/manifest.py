@@ -1,20 +1,5 @@
-"""The dataset directory's layout and manifest: what a build writes last and every reader checks first.
-
-Layout:
-    DIR/manifest.json                      written last; its presence means "complete"
-    DIR/<table>/part-NNNNN.parquet         one file per table and source part
-    DIR/_build/                            only while a build is in progress (see build.py)
-    DIR/rasters/<layout>-<config hash>/    raster caches (see raster/cache.py)
-    DIR/.tiwm-lock                         the lock of the command writing into DIR (see locking.py)
-
-Part k of every table holds the rows of the same scenarios (those of source part k). The manifest
-records, per table and part, rows, bytes and sha256; the content hash is the sha256 of the lines
-"<path> <sha256>\\n" over all parts in table order, then part order.
-
-Opening checks the manifest against the directory (paths of our layout that stay inside it, every
-part present with its recorded size, totals and content hash); every read then checks the part's
-sha256 the first time this process reads it (integrity.py). Nothing is ever read from outside DIR.
-"""
+"""The dataset directory's layout and its manifest (`Manifest`): what a build writes last and every
+reader checks first (docs/data-safety.md, "The dataset directory")."""
 
 from __future__ import annotations
 
@@ -23,18 +8,16 @@ import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Final
+from typing import Any, Final
 
+from tiwm_data.core.checks import is_int
 from tiwm_data.core.constants import LAYOUTS
 from tiwm_data.core.errors import DatasetError
 from tiwm_data.core.version import written_by
 from tiwm_data.storage.integrity import size_problem
 from tiwm_data.storage.safe_paths import inside
-from tiwm_data.storage.schema import SCHEMA_VERSION, TABLE_NAMES, check_version_compatible
+from tiwm_data.storage.schema import SCHEMA_VERSION, TABLE_NAMES, TableName, check_version_compatible
 from tiwm_data.storage.writer import FileRecord, OwnedTree, part_file_name
-
-if TYPE_CHECKING:
-    pass
 
 MANIFEST_NAME: Final[str] = "manifest.json"
 BUILD_DIR_NAME: Final[str] = "_build"
@@ -64,36 +47,102 @@ def content_hash(files: list[FileRecord]) -> str:
     return digest.hexdigest()
 
 
+@dataclass(frozen=True)
+class TableRecord:
+    """What the manifest records about one table.
+
+    Attributes:
+        schema_version: the schema version the table's parts were written with.
+        num_rows: rows over all parts as recorded; None when the file holds no integer there
+            (`manifest_problems` reports it).
+        num_bytes: bytes over all parts as recorded; None likewise.
+        parts: the record of each part file, in part order.
+    """
+
+    schema_version: str
+    num_rows: int | None
+    num_bytes: int | None
+    parts: tuple[FileRecord, ...]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"schema_version": self.schema_version, "num_rows": self.num_rows, "num_bytes": self.num_bytes,
+                "parts": [record.to_dict() for record in self.parts]}
+
+
+@dataclass(frozen=True)
+class SkippedPart:
+    """A part that `on_error="skip"` wrote empty: its index and the error of its input."""
+
+    part: int
+    error: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"part": self.part, "error": self.error}
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """manifest.json, parsed and checked (`read_manifest_file`) or made by a build (`make_manifest`).
+
+    The directory layout, the content hash and what opening checks are described in docs/data-safety.md.
+
+    Attributes:
+        schema_version: the shard schema version of the dataset.
+        content_hash: sha256 over "<path> <sha256>\\n" of every part, tables in TABLE_NAMES order.
+        num_parts: parts per table.
+        num_scenarios: rows of the scenarios table.
+        build_config: the source's config (`ScenarioSource.config_dict`), as JSON.
+        source_fingerprint: what identifies the source's inputs beyond the config, as JSON.
+        written_by: tiwm's and the writing libraries' versions ({} when the file has none).
+        tables: name -> record, for every name of TABLE_NAMES, in that order.
+        skipped_parts: the parts `on_error="skip"` wrote empty, in part order.
+    """
+
+    schema_version: str
+    content_hash: str
+    num_parts: int
+    num_scenarios: int
+    build_config: dict[str, Any]
+    source_fingerprint: dict[str, Any]
+    written_by: dict[str, Any]
+    tables: dict[TableName, TableRecord]
+    skipped_parts: tuple[SkippedPart, ...] = ()
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON document of manifest.json (a build writes it with `storage.writer.json_bytes`)."""
+        document: dict[str, Any] = {
+            "format": DATASET_FORMAT,
+            "format_version": DATASET_FORMAT_VERSION,
+            "schema_version": self.schema_version,
+            "content_hash": self.content_hash,
+            "num_parts": self.num_parts,
+            "num_scenarios": self.num_scenarios,
+            "build_config": self.build_config,
+            "source_fingerprint": self.source_fingerprint,
+            "written_by": self.written_by,
+            "tables": {name: table.to_dict() for name, table in self.tables.items()},
+        }
+        if self.skipped_parts:
+            document["skipped_parts"] = [skipped.to_dict() for skipped in self.skipped_parts]
+        return document
+
+
 def make_manifest(
     build_config: dict[str, Any],
     source_fingerprint: dict[str, Any],
-    parts: list[dict[str, FileRecord]],
+    parts: list[dict[TableName, FileRecord]],
     num_scenarios: int,
-) -> dict[str, Any]:
-    """The manifest document; `parts[k]` maps table name -> record of part k. No wall-clock times."""
-    tables: dict[str, Any] = {}
-    ordered: list[FileRecord] = []
+    skipped_parts: tuple[SkippedPart, ...] = (),
+) -> Manifest:
+    """The manifest of a build; `parts[k]` maps table name -> record of part k. No wall-clock times."""
+    tables: dict[TableName, TableRecord] = {}
     for name in TABLE_NAMES:
-        records = [part[name] for part in parts]
-        ordered.extend(records)
-        tables[name] = {
-            "schema_version": SCHEMA_VERSION,
-            "num_rows": sum(r.num_rows for r in records),
-            "num_bytes": sum(r.num_bytes for r in records),
-            "parts": [r.to_dict() for r in records],
-        }
-    return {
-        "format": DATASET_FORMAT,
-        "format_version": DATASET_FORMAT_VERSION,
-        "schema_version": SCHEMA_VERSION,
-        "content_hash": content_hash(ordered),
-        "num_parts": len(parts),
-        "num_scenarios": num_scenarios,
-        "build_config": build_config,
-        "source_fingerprint": source_fingerprint,
-        "written_by": written_by(),
-        "tables": tables,
-    }
+        records = tuple(part[name] for part in parts)
+        tables[name] = TableRecord(SCHEMA_VERSION, sum(r.num_rows for r in records),
+                                   sum(r.num_bytes for r in records), records)
+    ordered = [record for table in tables.values() for record in table.parts]
+    return Manifest(SCHEMA_VERSION, content_hash(ordered), len(parts), num_scenarios, build_config,
+                    source_fingerprint, written_by(), tables, skipped_parts)
 
 
 def require_field(document: dict[str, Any], key: str, kind: type | tuple[type, ...], where: str) -> Any:
@@ -108,8 +157,8 @@ def require_field(document: dict[str, Any], key: str, kind: type | tuple[type, .
     return value
 
 
-def read_manifest_file(path: Path) -> dict[str, Any]:
-    """Parse and structurally check a manifest; DatasetError / SchemaError naming the file and field."""
+def _read_document(path: Path) -> dict[str, Any]:
+    """The JSON object of a manifest file whose format is ours; DatasetError naming the file otherwise."""
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -126,6 +175,51 @@ def read_manifest_file(path: Path) -> dict[str, Any]:
         raise DatasetError(
             f"{path}: not a tiwm dataset manifest (expected \"format\": \"{DATASET_FORMAT}\")"
         )
+    return document
+
+
+def _recorded_count(entry: dict[str, Any], key: str) -> int | None:
+    value = entry.get(key)
+    return value if is_int(value) else None
+
+
+def _read_table(tables: dict[str, Any], name: TableName, num_parts: int, where: str) -> TableRecord:
+    """One entry of the manifest's "tables", checked: its schema version and every part's fields."""
+    entry = require_field(tables, name, dict, f"{where}: tables")
+    schema_version = require_field(entry, "schema_version", str, f"{where}: tables.{name}")
+    check_version_compatible(schema_version, f"{where}: tables.{name}")
+    parts = require_field(entry, "parts", list, f"{where}: tables.{name}")
+    if len(parts) != num_parts:
+        raise DatasetError(f"{where}: tables.{name}.parts has {len(parts)} entries, num_parts is {num_parts}")
+    records = []
+    for i, part in enumerate(parts):
+        part_where = f"{where}: tables.{name}.parts[{i}]"
+        if not isinstance(part, dict):
+            raise DatasetError(f"{part_where}: must be an object")
+        records.append(FileRecord(require_field(part, "path", str, part_where),
+                                  require_field(part, "num_rows", int, part_where),
+                                  require_field(part, "num_bytes", int, part_where),
+                                  require_field(part, "sha256", str, part_where)))
+    return TableRecord(schema_version, _recorded_count(entry, "num_rows"), _recorded_count(entry, "num_bytes"),
+                       tuple(records))
+
+
+def _read_skipped(document: dict[str, Any], where: str) -> tuple[SkippedPart, ...]:
+    if "skipped_parts" not in document:
+        return ()
+    skipped = []
+    for i, entry in enumerate(require_field(document, "skipped_parts", list, where)):
+        entry_where = f"{where}: skipped_parts[{i}]"
+        if not isinstance(entry, dict):
+            raise DatasetError(f"{entry_where}: must be an object")
+        skipped.append(SkippedPart(require_field(entry, "part", int, entry_where),
+                                   require_field(entry, "error", str, entry_where)))
+    return tuple(skipped)
+
+
+def read_manifest_file(path: Path) -> Manifest:
+    """Parse and structurally check a manifest; DatasetError / SchemaError naming the file and field."""
+    document = _read_document(path)
     where = str(path)
     format_version = require_field(document, "format_version", int, where)
     if format_version != DATASET_FORMAT_VERSION:
@@ -133,36 +227,18 @@ def read_manifest_file(path: Path) -> dict[str, Any]:
             f"{path}: dataset format version {format_version} is not supported (this tiwm reads "
             f"{DATASET_FORMAT_VERSION})"
         )
-    check_version_compatible(require_field(document, "schema_version", str, where), where)
-    require_field(document, "content_hash", str, where)
+    schema_version = require_field(document, "schema_version", str, where)
+    check_version_compatible(schema_version, where)
+    hash_hex = require_field(document, "content_hash", str, where)
     num_parts = require_field(document, "num_parts", int, where)
-    require_field(document, "num_scenarios", int, where)
-    require_field(document, "build_config", dict, where)
-    require_field(document, "source_fingerprint", dict, where)
+    num_scenarios = require_field(document, "num_scenarios", int, where)
+    build_config = require_field(document, "build_config", dict, where)
+    source_fingerprint = require_field(document, "source_fingerprint", dict, where)
     tables = require_field(document, "tables", dict, where)
-    for name in TABLE_NAMES:
-        entry = require_field(tables, name, dict, f"{where}: tables")
-        check_version_compatible(
-            require_field(entry, "schema_version", str, f"{where}: tables.{name}"), f"{where}: tables.{name}"
-        )
-        parts = require_field(entry, "parts", list, f"{where}: tables.{name}")
-        if len(parts) != num_parts:
-            raise DatasetError(f"{where}: tables.{name}.parts has {len(parts)} entries, num_parts is {num_parts}")
-        for i, part in enumerate(parts):
-            part_where = f"{where}: tables.{name}.parts[{i}]"
-            if not isinstance(part, dict):
-                raise DatasetError(f"{part_where}: must be an object")
-            require_field(part, "path", str, part_where)
-            require_field(part, "num_rows", int, part_where)
-            require_field(part, "num_bytes", int, part_where)
-            require_field(part, "sha256", str, part_where)
-    return document
-
-
-def file_record(part: dict[str, Any]) -> FileRecord:
-    """The record of one manifest part entry (extra keys ignored; `read_manifest_file` checked the types)."""
-    return FileRecord(path=part["path"], num_rows=part["num_rows"], num_bytes=part["num_bytes"],
-                      sha256=part["sha256"])
+    records = {name: _read_table(tables, name, num_parts, where) for name in TABLE_NAMES}
+    versions = document.get("written_by")
+    return Manifest(schema_version, hash_hex, num_parts, num_scenarios, build_config, source_fingerprint,
+                    versions if isinstance(versions, dict) else {}, records, _read_skipped(document, where))
 
 
 def part_path(root: Path, relative: str, expected: str, where: str) -> Path:
@@ -188,19 +264,18 @@ class ManifestProblem:
     """
 
     message: str
-    table: str | None = None
+    table: TableName | None = None
     part_index: int | None = None
 
 
-def manifest_problems(root: Path, manifest: dict[str, Any]) -> list[ManifestProblem]:
+def manifest_problems(root: Path, manifest: Manifest) -> list[ManifestProblem]:
     """Everything that opening checks without reading a part: paths, presence, sizes, totals, content hash."""
     manifest_path = root / MANIFEST_NAME
     problems: list[ManifestProblem] = []
     ordered: list[FileRecord] = []
-    for name in TABLE_NAMES:
-        records = [file_record(p) for p in manifest["tables"][name]["parts"]]
-        ordered.extend(records)
-        for index, record in enumerate(records):
+    for name, table in manifest.tables.items():
+        ordered.extend(table.parts)
+        for index, record in enumerate(table.parts):
             where = f"{manifest_path}: field tables.{name}.parts[{index}].path"
             try:
                 file = part_path(root, record.path, f"{name}/{part_file_name(index)}", where)
@@ -210,12 +285,12 @@ def manifest_problems(root: Path, manifest: dict[str, Any]) -> list[ManifestProb
             problem = size_problem(file, record, MANIFEST_NAME)
             if problem is not None:
                 problems.append(ManifestProblem(problem, name, index))
-        if sum(r.num_rows for r in records) != manifest["tables"][name].get("num_rows"):
+        if sum(r.num_rows for r in table.parts) != table.num_rows:
             problems.append(ManifestProblem(
                 f"{manifest_path}: field tables.{name}.num_rows is not the sum of its parts"))
-    if content_hash(ordered) != manifest["content_hash"]:
+    if content_hash(ordered) != manifest.content_hash:
         problems.append(ManifestProblem(f"{manifest_path}: field content_hash does not match the part checksums"))
-    num_scenarios = sum(p["num_rows"] for p in manifest["tables"]["scenarios"]["parts"])
-    if num_scenarios != manifest["num_scenarios"]:
+    num_scenarios = sum(r.num_rows for r in manifest.tables["scenarios"].parts)
+    if num_scenarios != manifest.num_scenarios:
         problems.append(ManifestProblem(f"{manifest_path}: field num_scenarios differs from the scenarios rows"))
     return problems

@@ -14,15 +14,15 @@ from tiwm_data.core.errors import DatasetError
 from tiwm_data.dataset.manifest import (
     BUILD_DIR_NAME,
     MANIFEST_NAME,
+    Manifest,
     ManifestProblem,
-    file_record,
     manifest_problems,
     read_manifest_file,
 )
 from tiwm_data.dataset.scenario import Scenario
 from tiwm_data.dataset.tables import scenarios_from_tables
 from tiwm_data.storage.integrity import read_parquet, verify_file
-from tiwm_data.storage.schema import TABLE_NAMES, arrow_schema
+from tiwm_data.storage.schema import TABLE_NAMES, TableName, arrow_schema
 from tiwm_data.storage.writer import FileRecord
 
 if TYPE_CHECKING:
@@ -42,47 +42,48 @@ class Dataset:
     """
 
     path: Path
-    manifest: dict[str, Any]
+    manifest: Manifest
 
     @property
     def schema_version(self) -> str:
-        return str(self.manifest["schema_version"])
+        return self.manifest.schema_version
 
     @property
     def content_hash(self) -> str:
-        return str(self.manifest["content_hash"])
+        return self.manifest.content_hash
 
     @property
     def build_config(self) -> dict[str, Any]:
-        return dict(self.manifest["build_config"])
+        return dict(self.manifest.build_config)
 
     @property
     def num_parts(self) -> int:
-        return int(self.manifest["num_parts"])
+        return self.manifest.num_parts
 
     @property
     def num_scenarios(self) -> int:
-        return int(self.manifest["num_scenarios"])
+        return self.manifest.num_scenarios
 
-    def part_records(self, table: str) -> list[FileRecord]:
+    def part_records(self, table: TableName) -> list[FileRecord]:
         if table not in TABLE_NAMES:
             raise DatasetError(f"{self.path}: unknown table {table!r}; tables: {', '.join(TABLE_NAMES)}")
-        return [file_record(p) for p in self.manifest["tables"][table]["parts"]]
+        return list(self.manifest.tables[table].parts)
 
-    def table_files(self, table: str) -> list[Path]:
+    def table_files(self, table: TableName) -> list[Path]:
         """Part files of one table, in part order (paths only: read them through this class, which checks them)."""
         return [self.path / r.path for r in self.part_records(table)]
 
-    def num_rows(self, table: str) -> int:
-        return int(self.manifest["tables"][table]["num_rows"])
+    def num_rows(self, table: TableName) -> int:
+        """Rows of one table (opening checked that they are the manifest's total)."""
+        return sum(record.num_rows for record in self.part_records(table))
 
-    def read_file(self, table: str, part_index: int, columns: list[str] | None = None, *,
+    def read_file(self, table: TableName, part_index: int, columns: list[str] | None = None, *,
                   recheck: bool = False) -> pa.Table:
         """One part file, checked against the manifest (see `integrity.read_parquet`)."""
         record = self.part_records(table)[part_index]
         return read_parquet(self.path / record.path, record, MANIFEST_NAME, columns, recheck=recheck)
 
-    def read_table(self, table: str, columns: list[str] | None = None) -> pa.Table:
+    def read_table(self, table: TableName, columns: list[str] | None = None) -> pa.Table:
         """The whole table as one pyarrow Table (parts concatenated in order)."""
         parts = [self.read_file(table, k, columns) for k in range(self.num_parts)]
         if not parts:
@@ -90,13 +91,13 @@ class Dataset:
             return empty.select(columns) if columns else empty
         return pa.concat_tables(parts)
 
-    def verify(self, tables: tuple[str, ...] = TABLE_NAMES) -> None:
+    def verify(self, tables: tuple[TableName, ...] = TABLE_NAMES) -> None:
         """Check the sha256 of every part of `tables` not yet checked by this process (DatasetError)."""
         for table in tables:
             for record in self.part_records(table):
                 verify_file(self.path / record.path, record, MANIFEST_NAME)
 
-    def scan(self, table: str) -> pl.LazyFrame:
+    def scan(self, table: TableName) -> pl.LazyFrame:
         """A polars LazyFrame over every part of one table (each part verified first)."""
         import polars as pl  # here only: nothing else of the dataset needs polars (a GPU box may lack it)
 
@@ -106,7 +107,7 @@ class Dataset:
             return pl.from_arrow(arrow_schema(table).empty_table()).lazy()  # type: ignore[union-attr]
         return pl.scan_parquet(files)
 
-    def read_part(self, part_index: int) -> dict[str, pa.Table]:
+    def read_part(self, part_index: int) -> dict[TableName, pa.Table]:
         """The five tables of one part."""
         if not 0 <= part_index < self.num_parts:
             raise DatasetError(f"{self.path}: part {part_index} out of range [0, {self.num_parts})")

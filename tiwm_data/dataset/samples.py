@@ -1,11 +1,7 @@
 """Samples: which frames of a scenario are anchors, and the ego-frame planning target of each.
 
-A sample is (scenario, anchor frame t). Its inputs are `history_frames` frames spaced `step_s`
-apart and ending at t (t-1.5 s ... t by default); its target is the ego rear-axle pose at the
-`future_steps` instants t+step_s ... t+future_steps*step_s (t+0.5 ... t+3.0 s), expressed in the
-ego frame at t (origin at the rear axle, x forward, y left). Anchors lie on a `stride_s` grid that
-starts at the first frame with a full history; an anchor whose future leaves the scenario is not a
-sample.
+A sample is (scenario, anchor frame t): `history_frames` input frames ending at t and the ego
+rear-axle poses at the `future_steps` instants after t in the ego frame at t (`SampleSpec`).
 """
 
 from __future__ import annotations
@@ -37,6 +33,11 @@ def _seconds_to_frames(value_s: float, frame_interval_us: int, name: str) -> int
 @dataclass(frozen=True)
 class SampleSpec:
     """How samples are cut from a scenario.
+
+    A sample's inputs are `history_frames` frames `step_s` apart ending at the anchor t (t-1.5 s ... t
+    by default); its target is the ego rear-axle pose at t+step_s ... t+future_steps*step_s (t+0.5 ...
+    t+3.0 s) in the ego frame at t. Anchors lie on a `stride_s` grid that starts at the first frame
+    with a full history; an anchor whose future leaves the scenario is not a sample.
 
     Attributes:
         history_frames: input frames per sample, the last one at the anchor t (4: t-1.5 ... t s).
@@ -204,4 +205,5 @@ def future_poses_in_ego_frame(ego: EgoTrack, anchor: int, spec: SampleSpec = Sam
     Raises:
         ScenarioError: the anchor is negative or its future leaves the track.
     """
-    return future_poses_in_ego_frame_batch(ego, np.array([anchor], dtype=np.int64), spec)[0]
+    poses: np.ndarray = future_poses_in_ego_frame_batch(ego, np.array([anchor], dtype=np.int64), spec)[0]
+    return poses

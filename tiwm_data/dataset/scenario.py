@@ -1,12 +1,8 @@
 """The in-memory scenario: one time window of a log, the same type for every source.
 
-Frames: `world` is the map frame in metres (UTM for nuPlan, an arbitrary large offset for synthetic
-cities); `body` is the vehicle frame at the rear axle, x forward, y left. Angles are radians,
-counter-clockwise from +x, wrapped to (-pi, pi].
-
-Tracks are struct-of-arrays (one numpy array per field, equal lengths). Map features are a tuple of
-small records because their geometry is ragged and their links depend on the layer. An agent that
-is not observed in a frame simply has no row in that frame: there is no sentinel value.
+Frames: `world` is the map frame in metres; `body` the vehicle frame at the rear axle, x forward, y
+left; angles in radians, counter-clockwise from +x, wrapped to (-pi, pi]. Tracks are struct-of-arrays;
+an agent not observed in a frame has no row there (no sentinel values).
 """
 
 from __future__ import annotations
@@ -26,6 +22,8 @@ from tiwm_data.core.constants import (
     STOP_LINE_TYPES,
     TRAFFIC_LIGHT_STATUSES,
     TURN_TYPES,
+    SourceName,
+    Split,
 )
 from tiwm_data.core.errors import ScenarioError
 
@@ -53,7 +51,7 @@ class ScenarioMeta:
     """
 
     scenario_id: str
-    source: str
+    source: SourceName
     log_name: str
     location: str
     map_name: str
@@ -64,7 +62,7 @@ class ScenarioMeta:
     frame_interval_us: int
     scenario_type: str
     tags: tuple[str, ...]
-    split: str
+    split: Split
     seed: int | None = None
     preset: str | None = None
 
@@ -337,7 +335,12 @@ class TrafficLights:
 
 @dataclass(frozen=True)
 class Scenario:
-    """A scenario: metadata, ego track, agents, map features and traffic lights."""
+    """A scenario: metadata, ego track, agents, map features and traffic lights.
+
+    Tracks are struct-of-arrays (one numpy array per field, equal lengths); map features are a tuple
+    of small records, because their geometry is ragged and their links depend on the layer. World
+    coordinates are UTM for nuPlan and an arbitrary large offset for synthetic cities.
+    """
 
     meta: ScenarioMeta
     ego: EgoTrack

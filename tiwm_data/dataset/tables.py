@@ -1,9 +1,7 @@
 """Scenarios <-> the five arrow tables of a dataset part, with an exact round trip.
 
-Rows follow each schema's `sort_by`: scenarios by id; ego, agents and traffic lights by scenario
-then frame (then track / connector); map features by scenario, layer name, feature id. Redundant
-columns (`timestamp_us` of agents and traffic lights) are derived from the ego track on write and
-dropped on read. Map features come back in (layer, feature_id) order.
+Rows follow each schema's `sort_by`; the columns derived from the ego track on write (`timestamp_us` of
+agents and traffic lights) are dropped on read. Map features come back in (layer, feature_id) order.
 """
 
 from __future__ import annotations
@@ -17,7 +15,7 @@ import pyarrow as pa
 
 from tiwm_data.core.errors import SchemaError
 from tiwm_data.dataset.scenario import AgentTracks, EgoTrack, MapFeature, Scenario, ScenarioMeta, TrafficLights
-from tiwm_data.storage.schema import TABLE_NAMES, arrow_schema, validate_table
+from tiwm_data.storage.schema import TABLE_NAMES, TableName, arrow_schema, validate_table
 
 _EGO_FLOATS = (
     "x_world_m", "y_world_m", "heading_world_rad", "vx_body_mps", "vy_body_mps",
@@ -38,7 +36,7 @@ _FEATURE_LINKS = (
 )
 
 
-def _table(name: str, columns: dict[str, Any]) -> pa.Table:
+def _table(name: TableName, columns: dict[str, Any]) -> pa.Table:
     schema = arrow_schema(name)
     arrays = [pa.array(columns[f.name], type=f.type) for f in schema]
     return pa.Table.from_arrays(arrays, schema=schema)
@@ -152,7 +150,7 @@ def map_features_table(scenarios: Sequence[Scenario]) -> pa.Table:
     return pa.Table.from_arrays([arrays[f.name] for f in schema], schema=schema)
 
 
-def scenarios_to_tables(scenarios: Iterable[Scenario], validate: bool = True) -> dict[str, pa.Table]:
+def scenarios_to_tables(scenarios: Iterable[Scenario], validate: bool = True) -> dict[TableName, pa.Table]:
     """Scenarios -> {table name: pa.Table}, rows sorted, each table checked against its schema.
 
     Scenarios are ordered by scenario_id; duplicate ids raise SchemaError.
@@ -161,7 +159,7 @@ def scenarios_to_tables(scenarios: Iterable[Scenario], validate: bool = True) ->
     for previous, current in pairwise(ordered):
         if previous.meta.scenario_id == current.meta.scenario_id:
             raise SchemaError(f"table scenarios: scenario_id {current.meta.scenario_id!r} appears twice")
-    tables = {
+    tables: dict[TableName, pa.Table] = {
         "scenarios": scenarios_table(ordered),
         "ego": ego_table(ordered),
         "agents": agents_table(ordered),
@@ -175,7 +173,8 @@ def scenarios_to_tables(scenarios: Iterable[Scenario], validate: bool = True) ->
 
 
 def _numpy(table: pa.Table, name: str) -> np.ndarray:
-    return table.column(name).to_numpy()
+    values: np.ndarray = table.column(name).to_numpy()
+    return values
 
 
 def _slices(table: pa.Table, name: str) -> dict[str, slice]:
@@ -191,7 +190,7 @@ def _slices(table: pa.Table, name: str) -> dict[str, slice]:
     return slices
 
 
-def scenarios_from_tables(tables: dict[str, pa.Table]) -> list[Scenario]:
+def scenarios_from_tables(tables: dict[TableName, pa.Table]) -> list[Scenario]:
     """{table name: pa.Table} (one part, or any set of whole scenarios) -> scenarios by id.
 
     Inverse of `scenarios_to_tables`; arrays are copies, not views of the tables.

@@ -2,17 +2,18 @@
 
 from __future__ import annotations
 
-from typing import Final
+from typing import Final, Literal, TypeAlias, get_args
 
 from tiwm_data.core.errors import ConfigError
 from tiwm_data.executors.base import Executor, validate_workers
 from tiwm_data.executors.local import LocalProcessExecutor
 from tiwm_data.executors.sequential import SequentialExecutor
 
-EXECUTOR_NAMES: Final[tuple[str, ...]] = ("local", "sequential", "ray")
+ExecutorName: TypeAlias = Literal["local", "sequential", "ray"]
+EXECUTOR_NAMES: Final[tuple[ExecutorName, ...]] = get_args(ExecutorName)
 
 
-def get_executor(name: str, workers: int | None = None, ray_address: str | None = None) -> Executor:
+def get_executor(name: ExecutorName, workers: int | None = None, ray_address: str | None = None) -> Executor:
     """An executor by name: "local" (process pool, default all cores), "sequential", or "ray" (a local
     Ray instance, or the cluster at `ray_address`; `tiwm_data.executors.ray`)."""
     if ray_address is not None and name != "ray":

@@ -1,21 +1,6 @@
-"""The Ray executor: the same `map_unordered` as the local pool, with tasks on a Ray cluster.
-
-    RayExecutor()                          a local Ray instance sized to this machine (or `workers`)
-    RayExecutor(address="10.0.0.1:6379")   tasks on an existing cluster (`ray start --head` on one node)
-
-Guarantees, as for the local pool: results do not depend on where a task ran (every task writes its
-own files and returns small metadata); at most `workers` tasks are in flight (on a cluster without
-`workers`: its CPUs), so a million-part build holds no million object refs; a task that raises
-re-raises the same exception here; a worker that dies (a node lost, the OOM killer) is retried
-`max_retries` times by Ray and then reported as a WorkerDiedError naming the task; leaving the
-loop (a failure) waits for the tasks in flight, and Ctrl-C kills them, so no task writes after the
-iterator is closed. Every node must see the output directory at the same path (a shared filesystem)
-and have the same tiwm installed: each task first checks that its node's tiwm_data source hashes as
-this process's does, so a node with other code fails the task, named, instead of writing other bytes
-(docs/cluster.md).
-
-Ray is an optional extra (`pip install 'tiwm[ray]'`); it is imported only when this executor is built.
-"""
+"""The Ray executor: the same `map_unordered` as the local pool, with tasks on a Ray cluster
+(docs/cluster.md). Ray is an optional extra (`pip install 'tiwm[ray]'`), imported only when this
+executor is built."""
 
 from __future__ import annotations
 
@@ -64,6 +49,17 @@ def import_ray() -> ModuleType:
 class RayExecutor:
     """Ray tasks on a local instance (no `address`) or on the cluster at `address` ("auto": the one
     `ray start` made on this node).
+
+        RayExecutor()                          a local Ray instance sized to this machine (or `workers`)
+        RayExecutor(address="10.0.0.1:6379")   tasks on an existing cluster (`ray start --head` on one node)
+
+    The local pool's guarantees (docs/cluster.md): results do not depend on where a task ran; at most
+    `workers` tasks are in flight, so a million-part build holds no million object refs; a task that
+    raises re-raises the same exception here; a worker that dies is retried `max_retries` times by Ray,
+    then reported as a WorkerDiedError naming the task; leaving the loop waits for the tasks in flight
+    and Ctrl-C kills them, so no task writes after the iterator is closed. Every node must see the
+    output directory at the same path and run the same tiwm: each task first checks that its node's
+    tiwm_data source hashes as this process's does, so a node with other code fails the task, named.
 
     Args:
         workers: at most this many tasks in flight; default: the local instance's CPUs (all usable
@@ -158,7 +154,8 @@ class RayExecutor:
                 label: Callable[[tuple[Any, ...]], str] | None) -> R:
         ray = self._ray
         try:
-            return ray.get(ref)
+            result: R = ray.get(ref)
+            return result
         except ray.exceptions.RayTaskError as exc:
             cause = exc.cause
             if isinstance(cause, BaseException):  # the task's own exception, as the local pool raises it

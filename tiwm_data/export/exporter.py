@@ -1,28 +1,6 @@
-"""`tiwm-data export-nuplan`: a tiwm dataset as nuPlan's files, for nuPlan's own tools and back.
-
-    OUT/splits/<split_dir>/<logfile>.db        one log database per scenario window (`log_writer.py`)
-    OUT/maps/<map_name>/<map_version>/map.gpkg every map the scenarios use (`map_writer.py`)
-    OUT/maps/<location>/<version>/map.gpkg     an empty map for each of nuPlan's four locations the export
-                                                does not hold: the devkit's map loader opens all four
-    OUT/maps/nuplan-maps-v1.0.json              nuPlan's map index: {map_name: {"version", "layers"}}
-    OUT/tiwm-export.json                        what nuPlan's files cannot hold: the source dataset's
-                                                content hash, each log's train/val split, each map's
-                                                frame rotation (see `synthetic.log.city_frame_rotation_rad`)
-    OUT/maps/.tiwm-nuplan-export, OUT/splits/<split_dir>/.tiwm-nuplan-export
-                                                markers: these directories were made by an export
-
-The dataset's parts are exported as tasks of an executor (`tiwm_data.executors.local`: in this process, a
-local pool or Ray): each task writes the logs of one part's scenarios and returns their index entries
-and the part's map features, deduplicated; the features of each map are merged in part order (so the
-maps do not depend on which task finished first) and every map is written as one more task, in the same
-stream, as soon as the last part that uses it is merged (a first pass over the parts' map_name columns
-says which part that is), so the driver holds only the maps still open, not every map. Every file
-is written atomically, under the exclusive lock of OUT (`tiwm_data.storage.locking`). The export refuses a
-non-empty directory unless `overwrite`, which replaces only what an export wrote: maps/ and
-splits/<split_dir>/ are deleted only when they carry the marker, so a real nuPlan root (or any other
-tree) is refused, never emptied. Every name that becomes a path (split_dir, log and map names, map
-versions, scenario ids) must be a safe file name (`tiwm_data.storage.safe_paths`) and stay inside OUT.
-"""
+"""`tiwm-data export-nuplan`: a tiwm dataset as nuPlan's files, for nuPlan's own tools and back
+(docs/nuplan.md, "Exports"): the layout of OUT, the parts and maps as tasks of an executor, and the
+rules of `--overwrite`."""
 
 from __future__ import annotations
 
@@ -42,11 +20,11 @@ from tiwm_data.dataset.reader import Dataset, open_dataset
 from tiwm_data.dataset.scenario import MapFeature, Scenario
 from tiwm_data.dataset.tables import scenarios_from_tables
 from tiwm_data.executors.base import Executor
-from tiwm_data.executors.factory import get_executor
+from tiwm_data.executors.factory import ExecutorName, get_executor
 from tiwm_data.export.log_writer import log_file_name, write_scenario_log
 from tiwm_data.export.map_writer import write_map_gpkg
 from tiwm_data.nuplan.files import EXPORT_FILE, MAPS_INDEX_FILE
-from tiwm_data.nuplan.map_layers import MAP_STORAGE_CRS
+from tiwm_data.nuplan.map_layers import MAP_STORAGE_CRS, MapStorage
 from tiwm_data.storage.locking import directory_entries, exclusive_lock
 from tiwm_data.storage.safe_paths import check_name, inside
 from tiwm_data.storage.writer import atomic_write_json
@@ -116,18 +94,37 @@ def _prepare(out: Path, overwrite: bool, split_dir: str) -> tuple[Path, Path]:
     return logs_dir, maps_dir
 
 
-def export_nuplan(data: str | Path, out_dir: str | Path, *, split_dir: str = "mini", overwrite: bool = False,
-                  map_storage: str = "utm", on_scenario: Callable[[str], None] | None = None,
-                  executor: str | Executor = "sequential", workers: int | None = None) -> dict[str, Any]:
+@dataclass(frozen=True)
+class ExportOptions:
+    """What an export writes, beyond the dataset. Frozen; validated on construction.
+
+    Attributes:
+        split_dir: the directory under OUT/splits the logs go to (nuPlan: mini, trainval, test); a safe
+            directory name.
+        map_storage: the CRS the map layers are stored in (`map_layers.MAP_STORAGE_CRS`: "utm", or "lonlat" as
+            the released nuPlan maps are said to be, which makes a round trip go through the reader's
+            reprojection).
+    """
+
+    split_dir: str = "mini"
+    map_storage: MapStorage = "utm"
+
+    def __post_init__(self) -> None:
+        check_name(self.split_dir, "--split-dir", ConfigError)
+        if self.map_storage not in MAP_STORAGE_CRS:
+            raise ConfigError(f"--map-storage: must be one of {', '.join(MAP_STORAGE_CRS)}, got {self.map_storage!r}")
+
+
+def export_nuplan(data: str | Path, out_dir: str | Path, options: ExportOptions = ExportOptions(), *,
+                  overwrite: bool = False, on_scenario: Callable[[str], None] | None = None,
+                  executor: ExecutorName | Executor = "sequential", workers: int | None = None) -> dict[str, Any]:
     """Export every scenario of the dataset at `data` to nuPlan's layout under `out_dir`.
 
     Args:
         data: a tiwm dataset directory.
         out_dir: the export root (created).
-        split_dir: the directory under OUT/splits the logs go to (nuPlan: mini, trainval, test).
+        options: the split directory and the map storage.
         overwrite: replace an earlier export in `out_dir` (one whose directories carry EXPORT_MARKER).
-        map_storage: the CRS the map layers are stored in (`map_layers.MAP_STORAGE_CRS`: "utm", or "lonlat" as the
-            released nuPlan maps are said to be, which makes a round trip go through the reader's reprojection).
         on_scenario: called with each scenario id once its log is written (progress).
         executor: where the parts and maps are written: "sequential" (this process; the default here,
             the command line's is "local"), "local", "ray", or an Executor instance.
@@ -137,24 +134,32 @@ def export_nuplan(data: str | Path, out_dir: str | Path, *, split_dir: str = "mi
         the tiwm-export.json document.
 
     Raises:
-        ConfigError: `split_dir` is not a safe directory name, or `map_storage` is unknown.
         OutputDirError: `out_dir` is not empty (and not `overwrite`), holds directories an export did not
             write, is locked by another process, or cannot be written.
         DatasetError: the dataset cannot be read, or a log name, map name, map version or scenario id in
             it is not a safe file name. SourceError / ScenarioError: a scenario or map feature nuPlan's
             format cannot hold (the message names it).
     """
-    check_name(split_dir, "--split-dir", ConfigError)
-    if map_storage not in MAP_STORAGE_CRS:
-        raise ConfigError(f"--map-storage: must be one of {', '.join(MAP_STORAGE_CRS)}, got {map_storage!r}")
     runner = get_executor(executor, workers) if isinstance(executor, str) else executor
     dataset = open_dataset(data)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise OutputDirError(f"{out}: exists and is not a directory")
     with exclusive_lock(out):
-        logs_dir, maps_dir = _prepare(out, overwrite, split_dir)
-        return _export(dataset, out, logs_dir, maps_dir, split_dir, map_storage, on_scenario, runner)
+        logs_dir, maps_dir = _prepare(out, overwrite, options.split_dir)
+        return _export(_ExportRun(dataset, out, logs_dir, maps_dir, options, on_scenario), runner)
+
+
+@dataclass(frozen=True)
+class _ExportRun:
+    """One export, once OUT is locked and prepared: what it reads, where it writes, how."""
+
+    dataset: Dataset
+    out: Path
+    logs_dir: Path
+    maps_dir: Path
+    options: ExportOptions
+    on_scenario: Callable[[str], None] | None
 
 
 def _scenario_paths(dataset: Dataset, scenario: Scenario, logs_dir: Path, maps_dir: Path) -> tuple[Path, Path]:
@@ -200,7 +205,7 @@ def export_part(dataset_path: str, part_index: int, logs_dir: str, maps_dir: str
     return PartExport(part_index, logs, maps, features, scenario_ids)
 
 
-def _write_map(path: str, features: list[MapFeature], epsg: int, storage: str) -> str:
+def _write_map(path: str, features: list[MapFeature], epsg: int, storage: MapStorage) -> str:
     """Write one map.gpkg (a task)."""
     directory = Path(path).parent
     try:
@@ -243,56 +248,70 @@ def _maps_ending_at(dataset: Dataset) -> dict[int, list[str]]:
     return ending
 
 
-def _export(dataset: Dataset, out: Path, logs_dir: Path, maps_dir: Path, split_dir: str, map_storage: str,
-            on_scenario: Callable[[str], None] | None, runner: Executor) -> dict[str, Any]:
-    config = dataset.build_config
-    synthetic = config.get("source") == "synthetic"
-    features: dict[str, dict[tuple[str, str], MapFeature]] = {}  # the maps not yet handed to a write
-    maps: dict[str, dict[str, Any]] = {}
-    map_paths: dict[str, Path] = {}
-    logs: dict[str, dict[str, str]] = {}
-    waiting: dict[int, PartExport] = {}
-    next_part = 0
-    ending = _maps_ending_at(dataset)
-    writes: deque[tuple[Any, ...]] = deque()  # ("map", path, features, epsg, storage) of complete maps
+class _MapMerger:
+    """The driver's side of the export stream: merges the parts' results in part order and queues each map's
+    write as soon as the last part that uses it is merged, so the driver holds only the maps still open."""
 
-    def tasks() -> Iterator[tuple[Any, ...]]:
+    def __init__(self, run: _ExportRun) -> None:
+        self.run = run
+        self.features: dict[str, dict[tuple[str, str], MapFeature]] = {}  # the maps not yet handed to a write
+        self.maps: dict[str, dict[str, Any]] = {}
+        self.map_paths: dict[str, Path] = {}
+        self.logs: dict[str, dict[str, str]] = {}
+        self.waiting: dict[int, PartExport] = {}
+        self.next_part = 0
+        self.ending = _maps_ending_at(run.dataset)
+        self.writes: deque[tuple[Any, ...]] = deque()  # ("map", path, features, epsg, storage) of complete maps
+
+    def tasks(self) -> Iterator[tuple[Any, ...]]:
         # The executor draws a task as a worker frees up: the writes of the maps completed by then go first.
-        for k in range(dataset.num_parts):
-            while writes:
-                yield writes.popleft()
-            yield ("part", str(dataset.path), k, str(logs_dir), str(maps_dir))
-        while writes:
-            yield writes.popleft()
+        run = self.run
+        for k in range(run.dataset.num_parts):
+            while self.writes:
+                yield self.writes.popleft()
+            yield ("part", str(run.dataset.path), k, str(run.logs_dir), str(run.maps_dir))
+        while self.writes:
+            yield self.writes.popleft()
 
-    def complete(name: str) -> None:
-        # The same call as when every map was written at the end: the features in merge order.
-        writes.append(("map", str(map_paths[name]), list(features.pop(name).values()), SYNTHETIC_EPSG, map_storage))
+    def complete(self, name: str) -> None:
+        """Queue the write of map `name`, with its features in merge order."""
+        self.writes.append(("map", str(self.map_paths[name]), list(self.features.pop(name).values()), SYNTHETIC_EPSG,
+                            self.run.options.map_storage))
 
-    for result in runner.map_unordered(_export_task, tasks(), label=_task_label):
-        if result is None:
-            continue  # a map written
-        if on_scenario is not None:
+    def add(self, result: PartExport) -> None:
+        """Take one part's result; merge every part that is now next in part order."""
+        if self.run.on_scenario is not None:
             for scenario_id in result.scenario_ids:
-                on_scenario(scenario_id)
-        waiting[result.part_index] = result
-        while next_part in waiting:  # merged in part order: the first copy of a feature is the dataset's first
-            part = waiting.pop(next_part)
-            logs.update(part.logs)
-            for name, part_features in part.features.items():
-                merged = features.setdefault(name, {})
-                for key, feature in part_features.items():
-                    merged.setdefault(key, feature)
-            for name, (entry, path) in part.maps.items():
-                maps.setdefault(name, entry)
-                map_paths.setdefault(name, Path(path))
-            for name in ending.get(next_part, ()):
-                if name in features:
-                    complete(name)
-            next_part += 1
-    for name in list(features):  # none, unless the map_name columns missed one: it decides when, not what
-        complete(name)
-    if synthetic:
+                self.run.on_scenario(scenario_id)
+        self.waiting[result.part_index] = result
+        while self.next_part in self.waiting:  # merged in part order: the first copy of a feature is the dataset's
+            self._merge(self.waiting.pop(self.next_part))
+            for name in self.ending.get(self.next_part, ()):
+                if name in self.features:
+                    self.complete(name)
+            self.next_part += 1
+
+    def _merge(self, part: PartExport) -> None:
+        self.logs.update(part.logs)
+        for name, part_features in part.features.items():
+            merged = self.features.setdefault(name, {})
+            for key, feature in part_features.items():
+                merged.setdefault(key, feature)
+        for name, (entry, path) in part.maps.items():
+            self.maps.setdefault(name, entry)
+            self.map_paths.setdefault(name, Path(path))
+
+
+def _export(run: _ExportRun, runner: Executor) -> dict[str, Any]:
+    merger = _MapMerger(run)
+    for result in runner.map_unordered(_export_task, merger.tasks(), label=_task_label):
+        if result is not None:  # None: a map written
+            merger.add(result)
+    for name in list(merger.features):  # none, unless the map_name columns missed one: it decides when, not what
+        merger.complete(name)
+    maps = merger.maps
+    config = run.dataset.build_config
+    if config.get("source") == "synthetic":
         from tiwm_data.synthetic.config import SyntheticConfig
         from tiwm_data.synthetic.log import city_frame_rotation_rad
 
@@ -302,18 +321,20 @@ def _export(dataset: Dataset, out: Path, logs_dir: Path, maps_dir: Path, split_d
     index = {name: entry["version"] for name, entry in maps.items()}
     for location, (version, epsg) in NUPLAN_LOCATIONS.items():
         if location not in index:
-            writes.append(("map", str(maps_dir / location / version / "map.gpkg"), [], epsg, map_storage))
+            merger.writes.append(("map", str(run.maps_dir / location / version / "map.gpkg"), [], epsg,
+                                  run.options.map_storage))
             index[location] = version
     # The writes the stream above had no turn left for (the maps of its last parts), and the empty maps.
-    for _ in runner.map_unordered(_export_task, writes, label=_task_label):
+    for _ in runner.map_unordered(_export_task, merger.writes, label=_task_label):
         pass
     # Vector layers only: nuPlan reads "layers" for raster layers, which an export has none of.
-    atomic_write_json(maps_dir / MAPS_INDEX_FILE,
+    atomic_write_json(run.maps_dir / MAPS_INDEX_FILE,
                       {name: {"version": version, "layers": {}} for name, version in sorted(index.items())})
     document = {
-        "format": EXPORT_FORMAT, "source_dataset": {"path": str(dataset.path), "content_hash": dataset.content_hash},
-        "split_dir": split_dir, "epsg": SYNTHETIC_EPSG, "map_storage": map_storage, "logs": dict(sorted(logs.items())),
-        "maps": dict(sorted(maps.items())),
+        "format": EXPORT_FORMAT,
+        "source_dataset": {"path": str(run.dataset.path), "content_hash": run.dataset.content_hash},
+        "split_dir": run.options.split_dir, "epsg": SYNTHETIC_EPSG, "map_storage": run.options.map_storage,
+        "logs": dict(sorted(merger.logs.items())), "maps": dict(sorted(maps.items())),
     }
-    atomic_write_json(out / EXPORT_FILE, document)
+    atomic_write_json(run.out / EXPORT_FILE, document)
     return document

@@ -1,10 +1,6 @@
-"""GeoPackage vector writer on sqlite3, struct, numpy and shapely: files that GDAL (and `tiwm_data.nuplan.gpkg`)
-read back with the same fids, attributes, geometries and CRS.
-
-A file is described by `LayerSpec`s (feature tables and attributes tables) and one `SrsSpec`, and written
-atomically and deterministically by `write_geopackage`. The format facts and the scope (2D only, INTEGER / REAL /
-TEXT columns, no spatial index) are in `tiwm_data.nuplan.gpkg_format`.
-"""
+"""GeoPackage vector writer on sqlite3, struct, numpy and shapely (`write_geopackage`): files that GDAL
+and `tiwm_data.nuplan.gpkg` read back with the same fids, attributes, geometries and CRS, written
+atomically and deterministically. The format facts and the scope are in docs/nuplan.md, "GeoPackage files"."""
 
 from __future__ import annotations
 
@@ -15,7 +11,7 @@ import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, Literal, TypeAlias, get_args
 
 import numpy as np
 import shapely
@@ -28,6 +24,7 @@ from tiwm_data.nuplan.gpkg_format import (
     GPKG_APPLICATION_ID,
     GPKG_USER_VERSION,
     MANDATORY_SRS,
+    GeometryTypeName,
     SrsSpec,
     quote_identifier,
 )
@@ -36,7 +33,8 @@ from tiwm_data.storage.writer import atomic_sqlite_file
 #: Fixed `gpkg_contents.last_change`, so that equal inputs give byte-identical files.
 LAST_CHANGE: Final[str] = "2000-01-01T00:00:00.000Z"
 #: SQL types of attribute columns the writer accepts.
-COLUMN_TYPES: Final[tuple[str, ...]] = ("INTEGER", "REAL", "TEXT")
+ColumnType: TypeAlias = Literal["INTEGER", "REAL", "TEXT"]
+COLUMN_TYPES: Final[tuple[ColumnType, ...]] = get_args(ColumnType)
 
 _PAGE_SIZE_BYTES: Final[int] = 4096
 _SHAPELY_TYPES: Final[dict[str, str]] = {
@@ -62,8 +60,8 @@ class LayerSpec:
     """
 
     name: str
-    geometry_type_name: str | None
-    columns: Mapping[str, str]
+    geometry_type_name: GeometryTypeName | None
+    columns: Mapping[str, ColumnType]
     fids: Sequence[int] | np.ndarray
     values: Mapping[str, Sequence[Any] | np.ndarray]
     geometries: Sequence[BaseGeometry | None] | None = None

@@ -1,17 +1,6 @@
 """What nuPlan's map and log files derive from lanes and connectors, for the exporter: lane boundaries,
-roadblock and roadblock-connector polygons, and an ego path's route.
-
-nuPlan's maps hold these as layers of their own (`boundaries`, `lane_groups_polygons`,
-`lane_group_connectors`) and its logs hold the route (`scene.roadblock_ids`); our `MapFeature` records
-keep only lanes, connectors and baseline paths, so an export derives them (docs/nuplan.md):
-
-- a lane's left and right boundaries are its polygon's ring cut where its baseline path starts and
-  ends, each side running in the driving direction;
-- a roadblock is the union of its lanes' polygons (one per LANE roadblock_id), a roadblock connector
-  the union of its connectors' polygons (one per LANE_CONNECTOR roadblock_id), leaving the roadblock of
-  its connectors' upstream lanes (exit_lane_id) and entering that of their downstream lanes;
-- the route is the devkit's `get_roadblock_ids_from_trajectory` on those polygons.
-"""
+roadblock and roadblock-connector polygons, and an ego path's route (docs/nuplan.md: notes (h), (k), (l)
+of "The map.gpkg layout", and "Exports the unmodified devkit loads")."""
 
 from __future__ import annotations
 

@@ -1,31 +1,12 @@
-"""Write one scenario window as a nuPlan log database (docs/nuplan.md), which `tiwm_data.nuplan.logs` reads back.
-
-Writing (the exporter's conventions, each chosen so that nuPlan's own queries work and our
-reader gets the scenario back unchanged):
-
-    one log per scenario window     a nuPlan log is one vehicle's drive; logfile = "<log_name>_<scenario_id>"
-    lidar_pc                        one per ego frame (20 Hz); the tagged frame's token is the scenario
-                                    id (16 hex digits = nuPlan's 8-byte token), the others are derived
-    ego_pose                        rear axle; yaw as the quaternion (cos h/2, 0, 0, sin h/2); body-frame
-                                    vx, vy and accelerations; angular_rate_z = yaw rate
-    lidar_box / track / category    one box per agent observation, track token = the agent's track token
-    traffic_light_status            one row per (frame, lane connector)
-    scenario_tag                    the scenario type at the first anchor (t = 1.5 s, the first frame
-                                    with a full history); the window's other types on the last frame,
-                                    which no scenario query offers (the dataset does not record where
-                                    they fire)
-    scene                           five scenes, frames [0], [1], [2, n-3], [n-2], [n-1]: nuPlan's
-                                    scenario query keeps scenes 3 … n-2 by name only, and the tagged
-                                    frame lies in the kept one; roadblock_ids = the window's route
-                                    (`lane_graph.route_roadblock_ids`), goal = the scene's last frame
-    camera / image                  empty (the devkit's sensor queries join them)
-"""
+"""Write one scenario window as a nuPlan log database, which `tiwm_data.nuplan.logs` reads back (the
+conventions an exported log follows are in docs/nuplan.md, "Exports")."""
 
 from __future__ import annotations
 
 import hashlib
 import pickle
 import sqlite3
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
 
@@ -85,25 +66,18 @@ def write_scenario_log(path: str | Path, scenario: Scenario, *, epsg: int = 3261
         OutputDirError: the file cannot be written.
     """
     path = Path(path)
-    meta, ego, agents, lights = scenario.meta, scenario.ego, scenario.agents, scenario.traffic_lights
+    meta, agents, lights = scenario.meta, scenario.agents, scenario.traffic_lights
     where = f"scenario {meta.scenario_id}"
-    n = len(ego)
+    n = len(scenario.ego)
     if n < 5:
         raise SourceError(f"{where}: {n} frames; a log needs at least 5 (five scenes)")
-    anchor = min(history_frames, n - 3)
-    lidar_pc = [_token(meta.scenario_id, "lidar_pc", i) for i in range(n)]
-    lidar_pc[anchor] = _hex_token(meta.scenario_id, f"{where}: scenario_id")  # nuPlan's scenario token
-    ego_pose = [_token(meta.scenario_id, "ego_pose", i) for i in range(n)]
-    log_token, lidar_token = _token(meta.scenario_id, "log"), _token(meta.scenario_id, "lidar")
-    scene_bounds = [(0, 0), (1, 1), (2, n - 3), (n - 2, n - 2), (n - 1, n - 1)]
-    scenes = [_token(meta.scenario_id, "scene", k) for k in range(len(scene_bounds))]
-    scene_of_frame = np.repeat(np.arange(len(scene_bounds)), [b - a + 1 for a, b in scene_bounds])
+    tokens = _LogTokens.of(scenario, min(history_frames, n - 3), where)
+    lidar_pc = tokens.lidar_pc
 
     with atomic_sqlite_file(path) as connection:
         create_tables(connection)
         connection.execute("BEGIN")
-        _insert_log(connection, scenario, log_token, lidar_token, lidar_pc, ego_pose, scenes, scene_bounds,
-                    scene_of_frame, epsg, anchor)
+        _insert_log(connection, scenario, tokens, epsg)
         _insert_agents(connection, agents, lidar_pc, meta.scenario_id, where)
         connection.executemany(
             "INSERT INTO traffic_light_status VALUES (?, ?, ?, ?)",
@@ -114,18 +88,51 @@ def write_scenario_log(path: str | Path, scenario: Scenario, *, epsg: int = 3261
     return path
 
 
-def _insert_log(connection: sqlite3.Connection, scenario: Scenario, log_token: bytes, lidar_token: bytes,
-                lidar_pc: list[bytes], ego_pose: list[bytes], scenes: list[bytes],
-                scene_bounds: list[tuple[int, int]], scene_of_frame: np.ndarray, epsg: int,
-                anchor: int) -> None:
+@dataclass(frozen=True)
+class _LogTokens:
+    """The tokens of one exported log and the five scenes its n frames fall into.
+
+    Attributes:
+        log, lidar: the log's and its one lidar's tokens.
+        lidar_pc, ego_pose: (n,) one token per frame; lidar_pc[anchor] is the scenario id's own token.
+        scenes: the five scenes' tokens; scene_bounds their (first, last) frames.
+        scene_of_frame: int (n,) the scene of each frame.
+        anchor: the frame the scenario type is tagged at.
+    """
+
+    log: bytes
+    lidar: bytes
+    lidar_pc: list[bytes]
+    ego_pose: list[bytes]
+    scenes: list[bytes]
+    scene_bounds: list[tuple[int, int]]
+    scene_of_frame: np.ndarray
+    anchor: int
+
+    @classmethod
+    def of(cls, scenario: Scenario, anchor: int, where: str) -> _LogTokens:
+        sid, n = scenario.meta.scenario_id, len(scenario.ego)
+        lidar_pc = [_token(sid, "lidar_pc", i) for i in range(n)]
+        lidar_pc[anchor] = _hex_token(sid, f"{where}: scenario_id")  # nuPlan's scenario token
+        scene_bounds = [(0, 0), (1, 1), (2, n - 3), (n - 2, n - 2), (n - 1, n - 1)]
+        return cls(
+            log=_token(sid, "log"), lidar=_token(sid, "lidar"), lidar_pc=lidar_pc,
+            ego_pose=[_token(sid, "ego_pose", i) for i in range(n)],
+            scenes=[_token(sid, "scene", k) for k in range(len(scene_bounds))], scene_bounds=scene_bounds,
+            scene_of_frame=np.repeat(np.arange(len(scene_bounds)), [b - a + 1 for a, b in scene_bounds]),
+            anchor=anchor)
+
+
+def _insert_log(connection: sqlite3.Connection, scenario: Scenario, tokens: _LogTokens, epsg: int) -> None:
     meta, ego = scenario.meta, scenario.ego
     n = len(ego)
+    log_token, lidar_pc, ego_pose = tokens.log, tokens.lidar_pc, tokens.ego_pose
     date = np.datetime64(int(meta.start_timestamp_us), "us").astype("datetime64[D]").astype(str).replace("-", ".")
     connection.execute("INSERT INTO log VALUES (?, ?, ?, ?, ?, ?, ?)",
                        (log_token, "tiwm-synthetic-ego", date, int(meta.start_timestamp_us), log_file_name(scenario),
                         meta.location, meta.map_name))
     connection.execute("INSERT INTO lidar VALUES (?, ?, ?, ?, ?, ?)",
-                       (lidar_token, log_token, LIDAR_CHANNEL, "tiwm", _LIDAR_TRANSLATION, _LIDAR_ROTATION))
+                       (tokens.lidar, log_token, LIDAR_CHANNEL, "tiwm", _LIDAR_TRANSLATION, _LIDAR_ROTATION))
     half = ego.heading_world_rad / 2.0
     connection.executemany(
         "INSERT INTO ego_pose VALUES (?, ?, ?, ?, 0.0, ?, 0.0, 0.0, ?, ?, ?, 0.0, ?, ?, 0.0, 0.0, 0.0, ?, ?, ?)",
@@ -136,16 +143,17 @@ def _insert_log(connection: sqlite3.Connection, scenario: Scenario, log_token: b
     connection.executemany(
         "INSERT INTO lidar_pc VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
         [(lidar_pc[i], lidar_pc[i + 1] if i + 1 < n else None, lidar_pc[i - 1] if i else None, ego_pose[i],
-          lidar_token, scenes[int(scene_of_frame[i])], f"{LIDAR_CHANNEL}/{i:06d}.pcd", int(ego.timestamp_us[i]))
+          tokens.lidar, tokens.scenes[int(tokens.scene_of_frame[i])], f"{LIDAR_CHANNEL}/{i:06d}.pcd",
+          int(ego.timestamp_us[i]))
          for i in range(n)])
     # the devkit reads the route from the initial lidar_pc's scene, space-separated: every scene gets the window's
     route = " ".join(route_roadblock_ids(scenario.map_features, ego.x_world_m, ego.y_world_m))
     connection.executemany(
         "INSERT INTO scene VALUES (?, ?, ?, ?, ?)",
         [(token, log_token, f"scene-{k:04d}", ego_pose[b], route)
-         for k, (token, (_, b)) in enumerate(zip(scenes, scene_bounds, strict=True))])
+         for k, (token, (_, b)) in enumerate(zip(tokens.scenes, tokens.scene_bounds, strict=True))])
     others = [t for t in meta.tags if t != meta.scenario_type]
-    tags = [(anchor, meta.scenario_type)] + [(n - 1, t) for t in others]
+    tags = [(tokens.anchor, meta.scenario_type)] + [(n - 1, t) for t in others]
     connection.executemany("INSERT INTO scenario_tag VALUES (?, ?, ?, NULL)",
                            [(_token(meta.scenario_id, "tag", i), lidar_pc[f], t) for i, (f, t) in enumerate(tags)])
 

@@ -30,6 +30,7 @@ from tiwm_data.nuplan.map_layers import (
     MAP_STORAGE_CRS,
     META_LAYER,
     STORED_FIELDS,
+    MapStorage,
     project_geometries,
 )
 
@@ -100,8 +101,8 @@ def _srs_for_epsg(epsg: int) -> SrsSpec:
 
 
 def write_map_gpkg(path: str | os.PathLike[str], features: Iterable[MapFeature], utm_epsg: int = 32611,
-                   storage: str = "utm") -> None:
-    """Write `features` as a nuPlan `map.gpkg` at `path` (atomically; see the module docstring for the layers).
+                   storage: MapStorage = "utm") -> None:
+    """Write `features` as a nuPlan `map.gpkg` at `path` (atomically; the layers are in docs/nuplan.md).
 
     `storage` (one of MAP_STORAGE_CRS) is the CRS the feature layers are stored in; meta's projectedCoordSystem is
     EPSG:`utm_epsg` either way, and features come in and are read back in that UTM zone.

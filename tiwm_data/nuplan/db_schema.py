@@ -1,9 +1,8 @@
-"""nuPlan's log database layout (docs/nuplan.md): the tables and columns a log
-`.db` has, as CREATE TABLE statements for the exporter and as a checklist for the reader.
+"""nuPlan's log database layout: the tables and columns a log `.db` has, as CREATE TABLE statements for
+the exporter and as a checklist for the reader.
 
 Types follow nuPlan's ORM and its test-database generator: tokens are 8-byte BLOBs (`HexLen8`),
-timestamps INTEGER microseconds, poses FLOAT in the map frame (UTM metres). `lidar.translation`
-/ `rotation` and the camera intrinsics are pickled BLOBs in nuPlan; nothing here reads them.
+timestamps INTEGER microseconds, poses FLOAT in the map frame (UTM metres).
 """
 
 from __future__ import annotations
@@ -16,7 +15,8 @@ from tiwm_data.core.errors import SourceError
 #: nuPlan tokens are 8 random bytes; in Python they appear as 16 hex characters.
 TOKEN_BYTES: Final[int] = 8
 
-#: (column, SQL type) per table, in nuPlan's column order.
+#: (column, SQL type) per table, in nuPlan's column order. `lidar.translation` / `rotation` and the camera
+#: intrinsics are pickled BLOBs in nuPlan; nothing here reads them.
 TABLES: Final[dict[str, tuple[tuple[str, str], ...]]] = {
     "log": (
         ("token", "BLOB NOT NULL PRIMARY KEY"), ("vehicle_name", "VARCHAR(64)"), ("date", "VARCHAR(64)"),

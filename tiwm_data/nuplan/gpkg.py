@@ -1,10 +1,6 @@
-"""GeoPackage vector reader on sqlite3, struct, numpy and shapely; no GDAL at runtime.
-
-Reads nuPlan's `map.gpkg` files (and ours, from `tiwm_data.export.gpkg_writer`) as GDAL does: the layers
-`gpkg_contents` lists, their fids, attribute columns and geometries, and the `gpkg_spatial_ref_sys` rows they
-name. The format facts both sides share, and the scope (geometry types, columns, errors), are in
-`tiwm_data.nuplan.gpkg_format`.
-"""
+"""GeoPackage vector reader on sqlite3, struct, numpy and shapely, without GDAL: nuPlan's `map.gpkg` files
+(and ours) read as GDAL reads them — the layers `gpkg_contents` lists, their fids, attribute columns and
+geometries, and the `gpkg_spatial_ref_sys` rows they name (docs/nuplan.md, "GeoPackage files")."""
 
 from __future__ import annotations
 
@@ -14,7 +10,7 @@ import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, Literal, TypeAlias
 
 import numpy as np
 import shapely
@@ -39,6 +35,10 @@ _INTEGER_DECLARED: Final[frozenset[str]] = frozenset({"INTEGER", "INT", "TINYINT
 _REAL_DECLARED: Final[frozenset[str]] = frozenset({"REAL", "FLOAT", "DOUBLE"})
 
 
+#: What a layer of `gpkg_contents` holds: features (with geometries) or attributes only.
+LayerDataType: TypeAlias = Literal["features", "attributes"]
+
+
 @dataclass(frozen=True)
 class LayerInfo:
     """One vector layer as `gpkg_contents` (and `gpkg_geometry_columns`) describe it.
@@ -53,7 +53,7 @@ class LayerInfo:
     """
 
     name: str
-    data_type: str
+    data_type: LayerDataType
     srs_id: int | None
     geometry_column: str | None
     geometry_type_name: str | None
@@ -160,25 +160,14 @@ class GeoPackage:
         fid_column = primary_keys[0] if len(primary_keys) == 1 else "rowid"
         geometry_column = info.geometry_column
         if info.data_type == "features":
-            if geometry_column is None:
-                raise SourceError(f"{where}: features layer without a gpkg_geometry_columns row")
-            if geometry_column not in declared:
-                raise SourceError(f"{where}: geometry column {geometry_column!r} is not in the table")
-            if info.geometry_type_name not in GEOMETRY_TYPE_NAMES:
-                raise SourceError(
-                    f"{where}: unsupported geometry type {info.geometry_type_name!r} in gpkg_geometry_columns "
-                    f"(supported: {', '.join(GEOMETRY_TYPE_NAMES)})"
-                )
+            _check_geometry_column(info, declared, where)
         attribute_columns = [c for c in declared if c not in (fid_column, geometry_column)]
-        if columns is None:
-            selected = attribute_columns
-        else:
-            selected = list(columns)
-            for column in selected:
-                if column not in attribute_columns:
-                    raise SourceError(
-                        f"{where}: no attribute column {column!r}; columns are: {', '.join(attribute_columns)}"
-                    )
+        selected = attribute_columns if columns is None else list(columns)
+        for column in selected:
+            if column not in attribute_columns:
+                raise SourceError(
+                    f"{where}: no attribute column {column!r}; columns are: {', '.join(attribute_columns)}"
+                )
         expressions = [quote_identifier(fid_column)]
         if geometry_column is not None:
             expressions.append(quote_identifier(geometry_column))
@@ -303,6 +292,19 @@ def _check_sqlite_header(path: Path) -> None:
         )
 
 
+def _check_geometry_column(info: LayerInfo, declared: dict[str, str], where: str) -> None:
+    """SourceError unless a features layer names a geometry column of its table, of a type we read."""
+    if info.geometry_column is None:
+        raise SourceError(f"{where}: features layer without a gpkg_geometry_columns row")
+    if info.geometry_column not in declared:
+        raise SourceError(f"{where}: geometry column {info.geometry_column!r} is not in the table")
+    if info.geometry_type_name not in GEOMETRY_TYPE_NAMES:
+        raise SourceError(
+            f"{where}: unsupported geometry type {info.geometry_type_name!r} in gpkg_geometry_columns "
+            f"(supported: {', '.join(GEOMETRY_TYPE_NAMES)})"
+        )
+
+
 def _typed(value: Any, kind: type | tuple[type, ...], where: str) -> Any:
     """`value` if it is NULL or a `kind` (a value of the GeoPackage's own tables); SourceError naming `where` else."""
     if value is None or isinstance(value, kind):
@@ -347,7 +349,12 @@ def _parse_geometries(blobs: list[Any], fids: np.ndarray, where: str) -> list[Ba
 
 
 def _wkb_from_blob(blob: bytes, where: str) -> bytes:
-    """Check a GeoPackage geometry blob's header and return its WKB part."""
+    """Check a GeoPackage geometry blob's header and return its WKB part.
+
+    The blob (spec §2.1.3): b"GP", a version byte (0 = version 1), a flags byte, srs_id int32, the envelope
+    (0/32/48/48/64 bytes for indicator 0-4), then ISO WKB. Flags: bit 0 the byte order of srs_id and the
+    envelope (1 = little endian), bits 1-3 the envelope indicator, bit 4 empty geometry, bit 5 extended type.
+    """
     if len(blob) < 8:
         raise SourceError(f"{where}: truncated geometry blob ({len(blob)} bytes)")
     if blob[:2] != b"GP":

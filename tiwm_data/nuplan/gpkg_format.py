@@ -1,30 +1,10 @@
-"""GeoPackage (OGC 1.2/1.3) facts that the reader (`gpkg`) and the writer (`export.gpkg_writer`) share.
-
-nuPlan ships each city map as `<location>/<version>/map.gpkg`: feature layers (`lanes_polygons`, `baseline_paths`,
-...) whose geometry column is `geom`, and an attributes table `meta` (key/value) whose `projectedCoordSystem` row
-names the city's UTM CRS. nuPlan reads them through GDAL (`pyogrio`); `tiwm_data.nuplan.gpkg` reads the same files
-on sqlite3, struct, numpy and shapely (no GDAL at runtime), and `tiwm_data.export.gpkg_writer` writes files
-that GDAL reads back with the same fids, attributes, geometries and CRS.
-
-Scope and choices:
-- Geometry types: Point, LineString, Polygon, MultiPoint, MultiLineString, MultiPolygon, 2D or with Z. The reader
-  keeps z (shapely 3D coordinates); the writer writes 2D only (z=0, m=0 in `gpkg_geometry_columns`) and refuses
-  3D geometries rather than drop z silently. M/ZM, curves, GeometryCollection and ExtendedGeoPackageBinary blobs
-  are refused with an error naming the file, layer and fid.
-- Attribute columns: INTEGER, REAL and TEXT, NULL allowed. SQLite has no NaN: a NaN written to REAL reads back NULL.
-- The writer makes no spatial index (the R-tree extension): GDAL reads such files and scans for spatial filters.
-- Reading errors are `SourceError`s naming the file (and layer, column or fid); a malformed `LayerSpec` / `SrsSpec`
-  is a programming error (`ValueError`); a destination that cannot be written is an `OutputDirError`.
-
-GeoPackage geometry blob (spec §2.1.3): b"GP", version byte (0 = version 1), flags byte, srs_id int32, envelope
-(0/32/48/48/64 bytes for indicator 0-4), then ISO WKB. Flags: bit 0 byte order of srs_id and envelope (1 = little
-endian), bits 1-3 envelope indicator, bit 4 empty geometry, bit 5 extended type.
-"""
+"""GeoPackage (OGC 1.2/1.3) facts that the reader (`gpkg`) and the writer (`export.gpkg_writer`) share; the
+scope both keep to and the geometry blob layout are in docs/nuplan.md, "GeoPackage files"."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Final
+from typing import Final, Literal, TypeAlias, get_args
 
 #: PRAGMA application_id of a GeoPackage: the ASCII bytes "GPKG".
 GPKG_APPLICATION_ID: Final[int] = 0x47504B47
@@ -34,9 +14,10 @@ GPKG_USER_VERSION: Final[int] = 10300
 FID_COLUMN: Final[str] = "fid"
 GEOMETRY_COLUMN: Final[str] = "geom"
 #: `gpkg_geometry_columns.geometry_type_name` values the reader and the writer handle.
-GEOMETRY_TYPE_NAMES: Final[tuple[str, ...]] = (
+GeometryTypeName: TypeAlias = Literal[
     "GEOMETRY", "POINT", "LINESTRING", "POLYGON", "MULTIPOINT", "MULTILINESTRING", "MULTIPOLYGON",
-)
+]
+GEOMETRY_TYPE_NAMES: Final[tuple[GeometryTypeName, ...]] = get_args(GeometryTypeName)
 
 
 @dataclass(frozen=True)

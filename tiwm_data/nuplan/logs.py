@@ -8,10 +8,11 @@ order) so that a scenario builder can cut windows from them; tokens come back as
 from __future__ import annotations
 
 import sqlite3
+from collections.abc import Callable
 from dataclasses import dataclass
 from itertools import pairwise
 from pathlib import Path
-from typing import Final
+from typing import Any, Final, TypeVar
 
 import numpy as np
 
@@ -25,6 +26,8 @@ from tiwm_data.storage.safe_paths import check_name
 
 #: nuPlan's merged lidar channel: its scenario queries filter lidar_pc by this sensor.
 LIDAR_CHANNEL: Final[str] = "MergedPointCloud"
+
+_Read = TypeVar("_Read")
 
 
 def quaternion_yaw_rad(qw: np.ndarray, qx: np.ndarray, qy: np.ndarray, qz: np.ndarray) -> np.ndarray:
@@ -98,7 +101,8 @@ def _connect_read_only(path: Path) -> sqlite3.Connection:
     return connection
 
 
-def _with_log(path: str | Path, read, tables: tuple[str, ...] | None = None):
+def _with_log(path: str | Path, read: Callable[[sqlite3.Connection, Path], _Read],
+              tables: tuple[str, ...] | None = None) -> _Read:
     """`read(connection, path)` on one read-only connection, after the schema and the values of `tables`
     (default: all) are checked; SQLite errors name the file."""
     path = Path(path)
@@ -149,7 +153,8 @@ def offered_frames(connection: sqlite3.Connection, scene_tokens: list[bytes | No
     return np.array([token is not None and bytes(token) in valid for token in scene_tokens], dtype=bool)
 
 
-def _merged_lidar_frames(connection: sqlite3.Connection, path: Path, columns: str, joins: str) -> list:
+def _merged_lidar_frames(connection: sqlite3.Connection, path: Path, columns: str,
+                         joins: str) -> list[tuple[Any, ...]]:
     """The merged-lidar lidar_pc rows in timestamp order; `columns` start with lp.token, lp.timestamp.
     SourceError if there are none or two share a timestamp."""
     frames = connection.execute(

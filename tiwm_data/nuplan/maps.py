@@ -1,28 +1,6 @@
-"""nuPlan `map.gpkg` files -> `MapFeature` records: read a city's map, return the features near a scenario.
-
-`MapIndex` holds a map's layers in memory (as nuPlan's lru-cached `load_vector_layer` does) and returns the
-features near an ego path, by the rule the synthetic generator uses, so that a synthetic scenario exported and read
-back has exactly its own map features. The layers and columns it reads are `tiwm_data.nuplan.map_layers`'; the writer is
-`tiwm_data.export.map_writer`.
-
-Reading a real nuPlan map: every layer is reprojected from the CRS the GeoPackage records for it
-(gpkg_geometry_columns.srs_id, resolved through gpkg_spatial_ref_sys as GDAL does) to meta's projectedCoordSystem,
-as the devkit's `load_vector_layer` does with `to_crs`; a layer whose CRS cannot be resolved is a SourceError
-naming the file and layer, and a layer already in the map's CRS (ours) is not touched. The `tiwm_` columns are
-optional. Without them turn_type, intersection_type and a stop
-line's lane_id are None, and a connector's has_traffic_light is `bool(traffic_light_stop_line_fids)`, as in the
-devkit. The nuPlan columns in `REQUIRED_COLUMNS` are required: a missing layer or column is a SourceError naming
-the file, layer and column.
-
-Selection rule (`MapIndex.features_near`, the synthetic generator's `_scenario`): the box of the ego path's
-vertices grown by `margin_m` on each side, axis-aligned in a frame rotated by `frame_rotation_rad` from the world
-frame (0 for nuPlan; a synthetic city's placement rotation reproduces its generator's box exactly, because the
-generator draws the box in the city's local frame); a feature is near when its geometry (polygon, or the baseline
-polyline; a connector by its polygon) intersects the box; then a near lane or connector brings its baseline path
-and a near baseline path its lane or connector (`scenario.with_linked_lanes`, by the lane_fid / lane_connector_fid
-links).
-Features come back sorted by (layer, feature_id), the order of `Scenario.map_features`.
-"""
+"""nuPlan `map.gpkg` files -> `MapFeature` records: read a city's map (`MapIndex.open`), return the features
+near a scenario (`MapIndex.features_near`). The layers and columns it reads are in docs/nuplan.md,
+"The map.gpkg layout"; the writer is `tiwm_data.export.map_writer`."""
 
 from __future__ import annotations
 
@@ -142,6 +120,10 @@ def _text_id(value: Any) -> str | None:
 class MapIndex:
     """A nuPlan map.gpkg in memory: every feature as a MapFeature, with an STRtree over their geometries.
 
+    It holds a map's layers as nuPlan's lru-cached `load_vector_layer` does, and returns the features near
+    an ego path by the rule the synthetic generator uses, so that a synthetic scenario exported and read
+    back has exactly its own map features.
+
     Attributes:
         path: the file.
         epsg: EPSG code of `meta.projectedCoordSystem` (the layers' coordinates are in that CRS).
@@ -159,46 +141,26 @@ class MapIndex:
 
     @classmethod
     def open(cls, path: str | os.PathLike[str], expected_epsg: int | None = None) -> MapIndex:
-        """Read the map at `path` once; SourceError naming the file (and layer, column, fid) if it is not one."""
+        """Read the map at `path` once; SourceError naming the file (and layer, column, fid) if it is not one.
+
+        Every layer is reprojected from the CRS the GeoPackage records for it to meta's projectedCoordSystem
+        (`_Reprojection`). The nuPlan columns of `REQUIRED_COLUMNS` are required; the `tiwm_` columns are
+        optional: without them turn_type, intersection_type and a stop line's lane_id are None, and a
+        connector's has_traffic_light is `bool(traffic_light_stop_line_fids)`, as in the devkit.
+        """
         path = Path(path)
         with GeoPackage.open(path) as gpkg:
-            try:
-                meta = gpkg.read_meta(META_LAYER)
-            except SourceError as exc:
-                raise SourceError(f"{exc} (nuPlan maps name their CRS in the 'meta' layer)") from None
-            if "projectedCoordSystem" not in meta:
-                raise SourceError(f"{path}: layer 'meta' has no 'projectedCoordSystem' row")
-            try:
-                epsg = parse_projected_crs(meta["projectedCoordSystem"])
-            except ValueError as exc:
-                raise SourceError(f"{path}: layer 'meta': {exc}") from None
-            if expected_epsg is not None and epsg != expected_epsg:
-                raise SourceError(f"{path}: layer 'meta': projectedCoordSystem is EPSG:{epsg}, "
-                                  f"expected EPSG:{expected_epsg}")
-            written_as = meta.get("tiwm_map_format", MAP_FORMAT_VERSION)  # absent in nuPlan's own maps
-            if written_as != MAP_FORMAT_VERSION:
-                raise SourceError(f"{path}: layer 'meta': tiwm_map_format {written_as!r} is not {MAP_FORMAT_VERSION!r} "
-                                  "(format 1 stored lane connectors reversed); export the map again")
+            epsg = _map_epsg(gpkg, expected_epsg)
             available = {info.name for info in gpkg.layers()}
             to_map_crs = _Reprojection(gpkg, epsg)
             layers: dict[str, GpkgLayer] = {}
             for name, required in REQUIRED_COLUMNS.items():
                 if name not in available:
                     raise SourceError(f"{path}: no layer {name!r} (a nuPlan map needs {', '.join(REQUIRED_COLUMNS)})")
-                layer = gpkg.read_layer(name)
-                for column in required:
-                    if column not in layer.columns:
-                        raise SourceError(f"{path}: layer {name!r} has no column {column!r} "
-                                          f"(columns: {', '.join(layer.columns) or '(none)'})")
-                if layer.geometries is None:
-                    raise SourceError(f"{path}: layer {name!r} is an attributes table, expected a feature layer")
-                layers[name] = to_map_crs(layer)
+                layers[name] = to_map_crs(_feature_layer(gpkg, name, required))
             if LANE_GROUPS not in available:
                 raise SourceError(f"{path}: no layer {LANE_GROUPS!r} (nuPlan's roadblock polygons)")
-            roadblocks = gpkg.read_layer(LANE_GROUPS)
-            if roadblocks.geometries is None:
-                raise SourceError(f"{path}: layer {LANE_GROUPS!r} is an attributes table, expected a feature layer")
-            roadblocks = to_map_crs(roadblocks)
+            roadblocks = to_map_crs(_feature_layer(gpkg, LANE_GROUPS, ()))
             assert roadblocks.geometries is not None  # a feature layer, checked above; reprojection keeps that
         built = _Builder(path, layers).build()
         built.sort(key=lambda item: (item[1].layer, item[1].feature_id))
@@ -216,9 +178,17 @@ class MapIndex:
 
     def features_near(self, x_world_m: np.ndarray, y_world_m: np.ndarray, margin_m: float = MAP_MARGIN_M,
                       frame_rotation_rad: float = 0.0) -> tuple[MapFeature, ...]:
-        """The features near an ego path by the synthetic generator's rule (module docstring), sorted by
-        (layer, feature_id). `frame_rotation_rad`: the box is axis-aligned in the frame whose x axis points at this
-        angle in the world frame (0: the world frame)."""
+        """The features near an ego path by the synthetic generator's rule, sorted by (layer, feature_id), the
+        order of `Scenario.map_features`.
+
+        The rule (the synthetic generator's `_scenario`): the box of the ego path's vertices grown by
+        `margin_m` on each side, axis-aligned in the frame whose x axis points at `frame_rotation_rad` in the
+        world frame (0 for nuPlan; a synthetic city's placement rotation reproduces its generator's box
+        exactly, because the generator draws the box in the city's local frame); a feature is near when its
+        geometry (polygon, or the baseline polyline; a connector by its polygon) intersects the box; then a
+        near lane or connector brings its baseline path and a near baseline path its lane or connector
+        (`scenario.with_linked_lanes`, by the lane_fid / lane_connector_fid links).
+        """
         x = np.asarray(x_world_m, dtype=np.float64).ravel()
         y = np.asarray(y_world_m, dtype=np.float64).ravel()
         if x.shape != y.shape or x.size == 0 or not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
@@ -227,6 +197,42 @@ class MapIndex:
         hits = self._tree.query(box, predicate="intersects")
         near = {(self.features[i].layer, self.features[i].feature_id) for i in hits.tolist()}
         return tuple(with_linked_lanes(self.features, near))
+
+
+def _map_epsg(gpkg: GeoPackage, expected_epsg: int | None) -> int:
+    """The EPSG code of the map's projectedCoordSystem (meta), checked against `expected_epsg` and the
+    map format; SourceError naming the file otherwise."""
+    path = gpkg.path
+    try:
+        meta = gpkg.read_meta(META_LAYER)
+    except SourceError as exc:
+        raise SourceError(f"{exc} (nuPlan maps name their CRS in the 'meta' layer)") from None
+    if "projectedCoordSystem" not in meta:
+        raise SourceError(f"{path}: layer 'meta' has no 'projectedCoordSystem' row")
+    try:
+        epsg = parse_projected_crs(meta["projectedCoordSystem"])
+    except ValueError as exc:
+        raise SourceError(f"{path}: layer 'meta': {exc}") from None
+    if expected_epsg is not None and epsg != expected_epsg:
+        raise SourceError(f"{path}: layer 'meta': projectedCoordSystem is EPSG:{epsg}, "
+                          f"expected EPSG:{expected_epsg}")
+    written_as = meta.get("tiwm_map_format", MAP_FORMAT_VERSION)  # absent in nuPlan's own maps
+    if written_as != MAP_FORMAT_VERSION:
+        raise SourceError(f"{path}: layer 'meta': tiwm_map_format {written_as!r} is not {MAP_FORMAT_VERSION!r} "
+                          "(format 1 stored lane connectors reversed); export the map again")
+    return epsg
+
+
+def _feature_layer(gpkg: GeoPackage, name: str, required: tuple[str, ...]) -> GpkgLayer:
+    """Layer `name`, which must be a feature layer with the `required` columns (SourceError naming them)."""
+    layer = gpkg.read_layer(name)
+    for column in required:
+        if column not in layer.columns:
+            raise SourceError(f"{gpkg.path}: layer {name!r} has no column {column!r} "
+                              f"(columns: {', '.join(layer.columns) or '(none)'})")
+    if layer.geometries is None:
+        raise SourceError(f"{gpkg.path}: layer {name!r} is an attributes table, expected a feature layer")
+    return layer
 
 
 def _query_box(x: np.ndarray, y: np.ndarray, margin_m: float, theta: float) -> BaseGeometry:
@@ -291,13 +297,24 @@ class _Builder:
         return self.column(layer, name, convert)
 
     def build(self) -> list[tuple[BaseGeometry, MapFeature]]:
-        out: list[tuple[BaseGeometry, MapFeature]] = []
+        out = [*self.lanes(), *self.connectors(), *self.baselines(), *self.intersections(), *self.stop_lines(),
+               *self.crosswalks()]
+        for _, feature in out:
+            try:
+                feature.validate(str(self.path))
+            except ScenarioError as exc:
+                raise SourceError(str(exc)) from None
+        return out
+
+    def lanes(self) -> list[tuple[BaseGeometry, MapFeature]]:
         lanes = "lanes_polygons"
         group, index, speed = (self.column(lanes, "lane_group_fid", _text_id), self.column(lanes, "lane_index", int),
                                self.column(lanes, "speed_limit_mps", float))
-        for i, fid, geom in self.rows(lanes):
-            out.append((geom, MapFeature(str(fid), "LANE", self.coords(geom), roadblock_id=group[i],
-                                         lane_index=index[i], speed_limit_mps=speed[i])))
+        return [(geom, MapFeature(str(fid), "LANE", self.coords(geom), roadblock_id=group[i], lane_index=index[i],
+                                  speed_limit_mps=speed[i]))
+                for i, fid, geom in self.rows(lanes)]
+
+    def connectors(self) -> list[tuple[BaseGeometry, MapFeature]]:
         connectors = "lane_connectors"
         polygons: dict[int, BaseGeometry] = {}
         gen_fids = self.column(GEN_CONNECTOR_POLYGONS, "lane_connector_fid", int)
@@ -315,6 +332,7 @@ class _Builder:
         turn = self.choice(connectors, "tiwm_turn_type", TURN_TYPES)
         has_tl = (self.column(connectors, "tiwm_has_traffic_light", lambda v: bool(int(v)))
                   if "tiwm_has_traffic_light" in self.layers[connectors].columns else [bool(t) for t in tl_lines])
+        out = []
         for i, fid in enumerate(self.layers[connectors].fids.tolist()):
             polygon = polygons.get(fid)
             if polygon is None:
@@ -323,35 +341,39 @@ class _Builder:
             out.append((polygon, MapFeature(str(fid), "LANE_CONNECTOR", self.coords(polygon), roadblock_id=cgroup[i],
                                             entry_lane_id=entry[i], exit_lane_id=exit_[i], intersection_id=inter[i],
                                             turn_type=turn[i], speed_limit_mps=cspeed[i], has_traffic_light=has_tl[i])))
+        return out
+
+    def baselines(self) -> list[tuple[BaseGeometry, MapFeature]]:
         baselines = "baseline_paths"
         on_lane = self.column(baselines, "lane_fid", _text_id)
         on_conn = self.column(baselines, "lane_connector_fid", _text_id)
+        out = []
         for i, fid, geom in self.rows(baselines):
             if on_lane[i] is not None and on_conn[i] is not None:
                 raise SourceError(f"{self.path}: layer {baselines!r} fid {fid}: both lane_fid and "
                                   "lane_connector_fid are set")
             out.append((geom, MapFeature(str(fid), "BASELINE_PATH", self.coords(geom), lane_id=on_lane[i],
                                          lane_connector_id=on_conn[i])))
+        return out
+
+    def intersections(self) -> list[tuple[BaseGeometry, MapFeature]]:
         intersections = "intersections"
         kind = self.choice(intersections, "tiwm_intersection_type", INTERSECTION_TYPES)
         x_tl = self.column(intersections, "tiwm_has_traffic_light", lambda v: bool(int(v)))
-        for i, fid, geom in self.rows(intersections):
-            out.append((geom, MapFeature(str(fid), "INTERSECTION", self.coords(geom), intersection_type=kind[i],
-                                         has_traffic_light=x_tl[i])))
+        return [(geom, MapFeature(str(fid), "INTERSECTION", self.coords(geom), intersection_type=kind[i],
+                                  has_traffic_light=x_tl[i]))
+                for i, fid, geom in self.rows(intersections)]
+
+    def stop_lines(self) -> list[tuple[BaseGeometry, MapFeature]]:
         stops = "stop_polygons"
         stype = self.column(stops, "stop_polygon_type_fid", lambda v: STOP_LINE_TYPES[_index(v, len(STOP_LINE_TYPES))])
         slane = self.column(stops, "tiwm_lane_fid", _text_id)
-        for i, fid, geom in self.rows(stops):
-            out.append((geom, MapFeature(str(fid), "STOP_LINE", self.coords(geom), lane_id=slane[i],
-                                         stop_line_type=stype[i])))
-        for _, fid, geom in self.rows("crosswalks"):
-            out.append((geom, MapFeature(str(fid), "CROSSWALK", self.coords(geom))))
-        for _, feature in out:
-            try:
-                feature.validate(str(self.path))
-            except ScenarioError as exc:
-                raise SourceError(str(exc)) from None
-        return out
+        return [(geom, MapFeature(str(fid), "STOP_LINE", self.coords(geom), lane_id=slane[i], stop_line_type=stype[i]))
+                for i, fid, geom in self.rows(stops)]
+
+    def crosswalks(self) -> list[tuple[BaseGeometry, MapFeature]]:
+        return [(geom, MapFeature(str(fid), "CROSSWALK", self.coords(geom)))
+                for _, fid, geom in self.rows("crosswalks")]
 
 
 def _index(value: Any, size: int) -> int:

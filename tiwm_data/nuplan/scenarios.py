@@ -1,50 +1,35 @@
-"""Scenario windows from a nuPlan log, chosen the way nuPlan's scenario builder chooses them.
-
-nuPlan enumerates scenarios from tagged lidar_pcs (`scenario_tag`, ~70 types); the tagged lidar_pc is
-the scenario's token. Two selections (`WindowSpec.selection`, docs/nuplan.md):
-
-- "nuplan" (default), as the devkit's `get_scenarios_from_db` and scenario builder:
-  - only lidar_pcs of the log's scenes ranked 3 .. count-2 by name are offered (the first two and
-    last two scenes never are);
-  - one candidate per tagged lidar_pc; with several types on it the largest by name wins
-    (`MAX(st.type)`), among `scenario_types` when those are given;
-  - the window runs from `history_s` before the tag for `duration_s` (nuPlan's scenario mapping:
-    3 s and 15 s), by timestamp, both ends inclusive, cut short at the log's ends rather than dropped;
-  - windows may overlap; `min_interval_s` is nuPlan's optional `timestamp_threshold_s` (per type, a
-    tag kept only `min_interval_s` after the last kept one of its type).
-  nuPlan's builder also offers every untagged lidar_pc as type "unknown" when no type filter is set;
-  we do not: a scenario here is always a tagged one.
-- "tiwm", the windows tiwm cut before it followed nuPlan: every tag in frame order (at one frame by
-  type name) is a candidate, the window is `history_s` (1.5 s) before it and `duration_s` (12 s) long
-  in frames, it must lie inside the log, and a window overlapping the previous kept one is dropped,
-  so windows never share frames.
-
-Frames are every lidar_pc of the log (20 Hz); the devkit's scenario iterations take every other one.
-The scenario id is the token of the tagged lidar_pc, its type the tag that made it, its tags every
-type tagged inside the window. Map features are those near the ego path
-(`tiwm_data.nuplan.maps.MapIndex.features_near`).
-"""
+"""Scenario windows from a nuPlan log, chosen the way nuPlan's scenario builder chooses them (`cut_windows`,
+docs/nuplan.md "Scenario windows"), and the `Scenario` of a window (`scenario_from_window`)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Final, Literal, TypeAlias, TypeVar
 
 import numpy as np
 
 from tiwm_data.core.checks import require_number
-from tiwm_data.core.constants import FRAME_INTERVAL_US, MAP_MARGIN_M
+from tiwm_data.core.constants import FRAME_INTERVAL_US, MAP_MARGIN_M, Split
 from tiwm_data.core.errors import ConfigError, ScenarioError, SourceError
 from tiwm_data.dataset.scenario import AgentTracks, EgoTrack, Scenario, ScenarioMeta, TrafficLights
 from tiwm_data.nuplan.logs import LogContents
 from tiwm_data.nuplan.maps import MapIndex
 
-#: Window selections and their (history_s, duration_s) defaults.
-SELECTIONS: dict[str, tuple[float, float]] = {"nuplan": (3.0, 15.0), "tiwm": (1.5, 12.0)}
+#: How windows are chosen: as nuPlan's scenario builder does, or tiwm's non-overlapping windows.
+Selection: TypeAlias = Literal["nuplan", "tiwm"]
+#: Each selection's (history_s, duration_s) defaults.
+SELECTIONS: Final[dict[Selection, tuple[float, float]]] = {"nuplan": (3.0, 15.0), "tiwm": (1.5, 12.0)}
 
 
 @dataclass(frozen=True)
 class WindowSpec:
-    """How windows are chosen (module docstring). Frozen; validated on construction.
+    """How windows are chosen (docs/nuplan.md, "Scenario windows"). Frozen; validated on construction.
+
+    "nuplan" offers the tagged lidar_pcs of the log's scenes ranked 3 .. count-2 by name, the largest type
+    by name per lidar_pc, each window `history_s` before the tag and `duration_s` long by timestamp (cut
+    short at the log's ends), overlapping allowed. "tiwm" takes every tag in frame order, a window
+    `history_s` before it and `duration_s` long in frames, inside the log, and drops a window that
+    overlaps the previous kept one.
 
     Attributes:
         selection: one of SELECTIONS.
@@ -55,7 +40,7 @@ class WindowSpec:
         map_margin_m: map features within this distance of the ego path go into the scenario.
     """
 
-    selection: str = "nuplan"
+    selection: Selection = "nuplan"
     history_s: float | None = None
     duration_s: float | None = None
     scenario_types: tuple[str, ...] | None = None
@@ -87,6 +72,9 @@ class WindowSpec:
         return SELECTIONS[self.selection][1] if self.duration_s is None else float(self.duration_s)
 
 
+_Rows = TypeVar("_Rows", AgentTracks, TrafficLights)
+
+
 @dataclass(frozen=True)
 class Window:
     """Frames [first_frame, last_frame] of a log and the tag (at `tag_frame`) that made them a scenario."""
@@ -106,7 +94,7 @@ def frame_interval_us(timestamp_us: np.ndarray) -> int:
 
 def cut_windows(timestamp_us: np.ndarray, tags: list[tuple[int, str]], offered: np.ndarray,
                 spec: WindowSpec = WindowSpec()) -> list[Window]:
-    """A log's scenario windows in tag order (see the module docstring).
+    """A log's scenario windows in tag order, by `spec.selection` (see `WindowSpec`).
 
     Args:
         timestamp_us: int64 (F,) the log's lidar_pc timestamps (`LogContents.ego.timestamp_us`).
@@ -149,10 +137,13 @@ def _tiwm_windows(timestamp_us: np.ndarray, tags: list[tuple[int, str]], spec: W
     return windows
 
 
-def scenario_from_window(log: LogContents, window: Window, map_index: MapIndex, *, split: str,
+def scenario_from_window(log: LogContents, window: Window, map_index: MapIndex, *, split: Split,
                          map_version: str, spec: WindowSpec = WindowSpec(),
                          frame_rotation_rad: float = 0.0) -> Scenario:
     """The Scenario of one window: ego, agents and lights re-indexed from the window's first frame.
+
+    Its id is the token of the tagged lidar_pc, its type the tag that made it, its tags every type tagged
+    inside the window; its map features are those near the ego path (`MapIndex.features_near`).
 
     Raises:
         SourceError: the scenario breaks an invariant of the data model (the message names the log).
@@ -189,7 +180,7 @@ def scenario_from_window(log: LogContents, window: Window, map_index: MapIndex, 
     return scenario
 
 
-def _rows_in(table: AgentTracks | TrafficLights, first: int, last: int):
+def _rows_in(table: _Rows, first: int, last: int) -> _Rows:
     """The rows of frames [first, last], frame_index shifted to start at 0."""
     keep = (table.frame_index >= first) & (table.frame_index <= last)
     columns = {name: getattr(table, name)[keep] for name in type(table).__dataclass_fields__}

@@ -1,14 +1,6 @@
-"""nuPlan logs and maps as a `ScenarioSource`: `tiwm-data build --source nuplan`.
+"""nuPlan logs and maps as a `ScenarioSource` (`NuPlanSource`): `tiwm-data build --source nuplan`.
 
     tiwm-data build --source nuplan --db-root nuplan-v1.1/splits/mini --map-root maps --out data/nuplan
-
-One part per log database (sorted by file name), so memory holds one log and one map at a time.
-Windows are cut by `tiwm_data.nuplan.scenarios` (filters: scenario types, log names, a limit on
-the number of scenarios, counted over the logs in file order: each log's windows are counted once
-per build, in the process that ships the source to the workers). Splits: a `tiwm-export.json`
-written by `tiwm-data export-nuplan` two levels above the db root gives each log's split and each
-map's frame rotation; without it a log is "val" when the first byte of sha256(logfile) is below
-256 / 10 (≈ 10 % of logs), else "train", and frame rotations are 0.
 """
 
 from __future__ import annotations
@@ -20,15 +12,16 @@ from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from tiwm_data.core.checks import is_number, require_int
+from tiwm_data.core.constants import Split
 from tiwm_data.core.errors import SourceError, TiwmError
 from tiwm_data.dataset.scenario import Scenario
 from tiwm_data.nuplan.files import EXPORT_FILE, MAPS_INDEX_FILE
 from tiwm_data.nuplan.logs import read_log, read_log_tags
 from tiwm_data.nuplan.maps import load_map_index
-from tiwm_data.nuplan.scenarios import WindowSpec, cut_windows, scenario_from_window
+from tiwm_data.nuplan.scenarios import Selection, WindowSpec, cut_windows, scenario_from_window
 from tiwm_data.storage.safe_paths import check_name, inside
 
 
@@ -50,7 +43,7 @@ class NuPlanConfig:
     scenario_types: tuple[str, ...] | None = None
     log_names: tuple[str, ...] | None = None
     limit: int | None = None
-    selection: str = "nuplan"
+    selection: Selection = "nuplan"
     history_s: float | None = None
     duration_s: float | None = None
     min_interval_s: float | None = None
@@ -66,7 +59,15 @@ class NuPlanConfig:
 
 
 class NuPlanSource:
-    """Scenarios cut from the nuPlan logs of `config.db_root`, one part per log."""
+    """Scenarios cut from the nuPlan logs of `config.db_root`, one part per log.
+
+    Parts are the log databases sorted by file name, so memory holds one log and one map at a time. With a
+    limit, the scenarios are counted over the logs in file order (each log's windows counted once per build,
+    in the process that ships the source to the workers). Splits: a `tiwm-export.json` written by
+    `tiwm-data export-nuplan` two levels above the db root gives each log's split and each map's frame
+    rotation; without it a log is "val" when the first byte of sha256(logfile) is below 26 (≈ 10 % of
+    logs), else "train", and frame rotations are 0.
+    """
 
     name = "nuplan"
 
@@ -186,7 +187,7 @@ def _map_file(map_root: Path, map_name: str, log_path: Path) -> tuple[Path, str]
     return gpkg, version
 
 
-def _export_entry(document: dict[str, Any], path: Path, section: str, name: str) -> dict[str, Any]:
+def _export_entry(document: dict[str, Any], path: Path, section: Literal["logs", "maps"], name: str) -> dict[str, Any]:
     """`document[section][name]` of tiwm-export.json, {} when absent; SourceError if it is not an object."""
     entries = document.get(section, {})
     entry = entries.get(name, {}) if isinstance(entries, dict) else None
@@ -195,7 +196,7 @@ def _export_entry(document: dict[str, Any], path: Path, section: str, name: str)
     return entry
 
 
-def _hashed_split(logfile: str) -> str:
+def _hashed_split(logfile: str) -> Split:
     return "val" if hashlib.sha256(logfile.encode()).digest()[0] < 26 else "train"
 
 

@@ -23,18 +23,17 @@ from tiwm_data.dataset.manifest import (
     MARKER_FILE_PATTERN,
     PART_FILE_PATTERN,
     RASTER_CACHE_TREE,
-    file_record,
 )
 from tiwm_data.dataset.reader import Dataset, open_dataset
 from tiwm_data.dataset.samples import SampleSpec
 from tiwm_data.dataset.tables import scenarios_from_tables
 from tiwm_data.executors.base import Executor
-from tiwm_data.executors.factory import get_executor
+from tiwm_data.executors.factory import ExecutorName, get_executor
 from tiwm_data.raster.cache_format import (
-    CACHE_FORMAT,
     CACHE_ROOT,
     CACHE_SCHEMA,
     CACHE_VERSION,
+    CacheManifest,
     RasterCache,
     cache_path,
     cached_frames,
@@ -109,13 +108,23 @@ def cache_part(dataset_root: str, config: RasterConfig, part_index: int, spec: S
 
 @dataclass(frozen=True)
 class CacheResult:
+    """Outcome of `build_raster_cache`.
+
+    Attributes:
+        path: the cache directory.
+        manifest: the written (or existing) cache.json.
+        parts_built: parts rasterized by this call.
+        parts_reused: parts kept from an interrupted run (or all of them, for a complete cache).
+    """
+
     path: Path
-    manifest: dict[str, Any]
+    manifest: CacheManifest
     parts_built: int
     parts_reused: int
 
 
-def build_raster_cache(dataset_path: str | Path, config: RasterConfig, *, executor: str | Executor = "local",
+def build_raster_cache(dataset_path: str | Path, config: RasterConfig, *,
+                       executor: ExecutorName | Executor = "local",
                        workers: int | None = None, overwrite: bool = False, progress: bool = True,
                        spec: SampleSpec = SampleSpec()) -> CacheResult:
     """Cache the rasters of every sample frame of a dataset; resumes an interrupted caching run.
@@ -144,7 +153,7 @@ def _build_locked(dataset: Dataset, config: RasterConfig, runner: Executor, over
         except DatasetError as exc:
             problem = str(exc)
         if problem is None:
-            return CacheResult(root, existing.manifest, 0, len(existing.manifest["parts"]))
+            return CacheResult(root, existing.manifest, 0, len(existing.manifest.parts))
         raise OutputDirError(f"{root}: holds a raster cache that cannot be used ({problem}); "
                              "pass --overwrite to rebuild it")
     if overwrite and root.is_dir():
@@ -175,20 +184,10 @@ def _build_locked(dataset: Dataset, config: RasterConfig, runner: Executor, over
             discard_unfinished(todo, lambda k: [root / part_file_name(k), _marker_path(root, k)],
                                lambda k: _verified_marker(root, k, made_for) is not None)
             raise
-    manifest = {
-        "format": CACHE_FORMAT,
-        "cache_version": CACHE_VERSION,
-        "raster_config": config.to_dict(),
-        "raster_config_hash": config.config_hash(),
-        "dataset_content_hash": dataset.content_hash,
-        "dataset_schema_version": dataset.schema_version,
-        "sample_spec": spec_dict(spec),
-        "encoding": encoding_for(config),
-        "frame_shape": list(config.shape),
-        "frame_dtype": str(config.dtype),
-        "parts": [records[k].to_dict() for k in range(dataset.num_parts)],
-    }
-    atomic_write_json(manifest_file, manifest)
+    manifest = CacheManifest(CACHE_VERSION, config.to_dict(), config.config_hash(), dataset.content_hash,
+                             dataset.schema_version, spec_dict(spec), encoding_for(config), config.shape,
+                             str(config.dtype), tuple(records[k] for k in range(dataset.num_parts)))
+    atomic_write_json(manifest_file, manifest.to_dict())
     shutil.rmtree(root / CACHE_MARKERS_DIR, ignore_errors=True)
     return CacheResult(root, manifest, len(todo), reused)
 
@@ -198,7 +197,7 @@ def _verified_marker(root: Path, part_index: int, made_for: dict[str, Any]) -> F
     and the part file has the recorded bytes (a resume adopts nothing else)."""
     try:
         document = json.loads(_marker_path(root, part_index).read_text(encoding="utf-8"))
-        record = file_record(document["record"])
+        record = FileRecord.from_dict(document["record"])
         if any(document[key] != value for key, value in made_for.items()):
             return None
     except (OSError, UnicodeDecodeError, ValueError, RecursionError, TypeError, KeyError):

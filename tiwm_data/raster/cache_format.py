@@ -1,45 +1,19 @@
-"""The raster cache's format and its reader: the layout, the frame encodings, cache.json, and
-`RasterCache` (a complete cache, each part checked as it is loaded). Building a cache is `cache.py`.
-
-The raster cache: every frame that a sample uses, rasterized once, stored as compressed Parquet.
-
-Layout, inside the dataset directory:
-
-    rasters/<layout>-<config hash[:12]>/
-        cache.json              format, cache version, raster config and its full hash, the
-                                dataset's content hash and schema version, the frame shape and
-                                encoding, per-part rows/size/sha256
-        part-NNNNN.parquet      one row per (scenario_id, frame_index), part k of the dataset
-        _parts/part-NNNNN.json  while a run is in progress: the record of each finished part, with
-                                the config and dataset it was made for
-
-Each row's `raster_zstd` is one frame, encoded losslessly and zstd-compressed on its own (so a
-loader can keep a whole cache compressed in memory and decode single frames):
-- encoding "packbits" (binary layers, tiwm6): `numpy.packbits` of the uint8 {0, 1} array in C order;
-- encoding "halves" (nuplan4, values {0, 0.5, 1}): the array times 2 as uint8.
-`frame_shape`, `frame_dtype` and `encoding` are in cache.json and in every part's footer. To read a
-frame without tiwm: zstd-decompress, then unpackbits (or divide by 2) and reshape.
-
-A run holds the lock of the dataset directory (a build or another raster run into it is refused).
-Parts are written atomically; a run that is interrupted resumes from the parts whose marker matches
-this config, this dataset and the part's bytes, and gives the same bytes. A cache is used only if its
-cache.json matches the whole raster config, the sample spec and the dataset's content hash, and each
-part's sha256 is checked as it is loaded. Only the frames samples read are cached (20 of the 241
-frames of a 12 s scenario).
-"""
+"""The raster cache's format and reader: layout, frame encodings, cache.json (`CacheManifest`) and
+`RasterCache`, a complete cache whose parts are checked as they are loaded (docs/raster.md, "Raster
+cache"). Building a cache is `cache.py`."""
 
 from __future__ import annotations
 
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, Literal, TypeAlias
 
 import numpy as np
 import pyarrow as pa
 
 from tiwm_data.core.errors import ConfigError, DatasetError
-from tiwm_data.dataset.manifest import CACHE_MANIFEST, RASTERS_DIR_NAME, file_record, part_path, require_field
+from tiwm_data.dataset.manifest import CACHE_MANIFEST, RASTERS_DIR_NAME, part_path, require_field
 from tiwm_data.dataset.reader import Dataset
 from tiwm_data.dataset.samples import SampleSpec, input_frame_indices, sample_anchor_frames
 from tiwm_data.raster.config import RasterConfig
@@ -47,21 +21,61 @@ from tiwm_data.storage.integrity import read_parquet, size_problem, verify_file
 from tiwm_data.storage.writer import FileRecord, part_file_name
 
 CACHE_ROOT: Final[str] = RASTERS_DIR_NAME
-
-
 CACHE_FORMAT: Final[str] = "tiwm-raster-cache"
-
-
 CACHE_VERSION: Final[str] = "1.0.0"
-
-
 REPAIR: Final[str] = "re-run `tiwm-data raster --overwrite` to rebuild the cache"
+#: Each frame's bytes are compressed on their own, so that a loader can decode single frames.
+CODEC: Final[pa.Codec] = pa.Codec("zstd", compression_level=3)
+CACHE_SCHEMA: Final[pa.Schema] = pa.schema(
+    [("scenario_id", pa.string()), ("frame_index", pa.int32()), ("raster_zstd", pa.binary())])
+#: How a frame is stored before zstd: "packbits" (`numpy.packbits` of the uint8 {0, 1} array in C
+#: order, tiwm6) or "halves" (the {0, 0.5, 1} values times 2 as uint8, nuplan4).
+Encoding: TypeAlias = Literal["packbits", "halves"]
 
 
-CODEC = pa.Codec("zstd", compression_level=3)
+@dataclass(frozen=True)
+class CacheManifest:
+    """cache.json: what a raster cache was made from and its parts (`read_cache_manifest` checks it).
 
+    Attributes:
+        cache_version: the cache format version that wrote it (same major version as CACHE_VERSION).
+        raster_config: `RasterConfig.to_dict()` of the config it was made with.
+        raster_config_hash: that config's `config_hash()`.
+        dataset_content_hash: the content hash of the dataset it was made from.
+        dataset_schema_version: that dataset's schema version (None when the file has no text there).
+        sample_spec: the sample spec whose frames it holds (`spec_dict`).
+        encoding: the frame encoding, as recorded (`RasterCache.mismatch` checks it against the config).
+        frame_shape: the shape of one frame, as recorded (checked likewise).
+        frame_dtype: the numpy dtype name of a decoded frame.
+        parts: the record of each part file, in dataset part order.
+    """
 
-CACHE_SCHEMA = pa.schema([("scenario_id", pa.string()), ("frame_index", pa.int32()), ("raster_zstd", pa.binary())])
+    cache_version: str
+    raster_config: dict[str, Any]
+    raster_config_hash: str
+    dataset_content_hash: str
+    dataset_schema_version: str | None
+    sample_spec: dict[str, Any]
+    encoding: str
+    frame_shape: tuple[int, ...]
+    frame_dtype: str
+    parts: tuple[FileRecord, ...]
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON document of cache.json."""
+        return {
+            "format": CACHE_FORMAT,
+            "cache_version": self.cache_version,
+            "raster_config": self.raster_config,
+            "raster_config_hash": self.raster_config_hash,
+            "dataset_content_hash": self.dataset_content_hash,
+            "dataset_schema_version": self.dataset_schema_version,
+            "sample_spec": self.sample_spec,
+            "encoding": self.encoding,
+            "frame_shape": list(self.frame_shape),
+            "frame_dtype": self.frame_dtype,
+            "parts": [record.to_dict() for record in self.parts],
+        }
 
 
 def cache_path(dataset_root: str | Path, config: RasterConfig) -> Path:
@@ -74,20 +88,21 @@ def cached_frames(num_frames: int, spec: SampleSpec = SampleSpec()) -> np.ndarra
     return np.unique(input_frame_indices(sample_anchor_frames(num_frames, spec), spec))
 
 
-def encoding_for(config: RasterConfig) -> str:
+def encoding_for(config: RasterConfig) -> Encoding:
     return "packbits" if config.layout == "tiwm6" else "halves"
 
 
-def encode_frame(frame: np.ndarray, encoding: str) -> bytes:
+def encode_frame(frame: np.ndarray, encoding: Encoding) -> bytes:
     """Lossless, compressed bytes of one raster frame."""
     if encoding == "packbits":
         raw = np.packbits(frame.reshape(-1)).tobytes()
     else:
         raw = np.round(frame * 2.0).astype(np.uint8).tobytes()
-    return CODEC.compress(raw, asbytes=True)
+    compressed: bytes = CODEC.compress(raw, asbytes=True)
+    return compressed
 
 
-def decode_frames(blobs: list[bytes], encoding: str, shape: tuple[int, ...]) -> np.ndarray:
+def decode_frames(blobs: list[bytes], encoding: Encoding, shape: tuple[int, ...]) -> np.ndarray:
     """Inverse of `encode_frame` for several frames at once: (len(blobs), *shape), uint8 {0, 1}
     for "packbits", float32 for "halves". One output allocation: loaders call this per sample."""
     count = int(np.prod(shape))
@@ -108,7 +123,8 @@ def packed_frames(blobs: list[bytes], shape: tuple[int, ...]) -> np.ndarray:
     if shape[-1] % 8:
         raise ValueError(f"packed frames need a width that is a multiple of 8, got shape {shape}")
     packed = b"".join(CODEC.decompress(b, decompressed_size=count // 8, asbytes=True) for b in blobs)
-    return np.frombuffer(packed, np.uint8).reshape(len(blobs), *shape[:-1], shape[-1] // 8).copy()
+    frames: np.ndarray = np.frombuffer(packed, np.uint8).reshape(len(blobs), *shape[:-1], shape[-1] // 8).copy()
+    return frames
 
 
 def spec_dict(spec: SampleSpec) -> dict[str, Any]:
@@ -125,7 +141,7 @@ def symlink_problem(root: Path) -> str | None:
     return None
 
 
-def read_cache_manifest(path: Path) -> dict[str, Any]:
+def read_cache_manifest(path: Path) -> CacheManifest:
     """Parse and check a cache.json: format, version, field types, and part paths of our layout that
     stay inside the dataset (DatasetError naming the file and field)."""
     try:
@@ -134,7 +150,8 @@ def read_cache_manifest(path: Path) -> dict[str, Any]:
         raise DatasetError(f"{path}: not a readable raster cache manifest ({type(exc).__name__}: {exc})") from None
     if not isinstance(document, dict) or document.get("format") != CACHE_FORMAT:
         raise DatasetError(f"{path}: not a tiwm raster cache manifest (format is not {CACHE_FORMAT!r})")
-    if str(document.get("cache_version", "")).split(".")[0] != CACHE_VERSION.split(".")[0]:
+    cache_version = str(document.get("cache_version", ""))
+    if cache_version.split(".")[0] != CACHE_VERSION.split(".")[0]:
         raise DatasetError(f"{path}: raster cache version {document.get('cache_version')} is incompatible "
                            f"with this tiwm (cache version {CACHE_VERSION})")
     where = str(path)
@@ -142,6 +159,7 @@ def read_cache_manifest(path: Path) -> dict[str, Any]:
                       ("sample_spec", dict), ("encoding", str), ("frame_shape", list), ("frame_dtype", str)):
         require_field(document, key, kind, where)
     dataset_root, cache_dir = path.parents[2], path.parent.name
+    records = []
     for i, part in enumerate(require_field(document, "parts", list, where)):
         part_where = f"{where}: field parts[{i}]"
         if not isinstance(part, dict):
@@ -149,7 +167,12 @@ def read_cache_manifest(path: Path) -> dict[str, Any]:
         for part_key, part_kind in (("path", str), ("num_rows", int), ("num_bytes", int), ("sha256", str)):
             require_field(part, part_key, part_kind, part_where)
         part_path(dataset_root, part["path"], f"{CACHE_ROOT}/{cache_dir}/{part_file_name(i)}", f"{part_where}.path")
-    return document
+        records.append(FileRecord.from_dict(part))
+    schema_version = document.get("dataset_schema_version")
+    return CacheManifest(
+        cache_version, document["raster_config"], document["raster_config_hash"], document["dataset_content_hash"],
+        schema_version if isinstance(schema_version, str) else None, document["sample_spec"], document["encoding"],
+        tuple(document["frame_shape"]), document["frame_dtype"], tuple(records))
 
 
 @dataclass(frozen=True)
@@ -158,18 +181,19 @@ class RasterCache:
     `read_cache_manifest`; its parts checked as they are loaded)."""
 
     path: Path
-    manifest: dict[str, Any]
+    manifest: CacheManifest
 
     @property
     def frame_shape(self) -> tuple[int, ...]:
-        return tuple(self.manifest["frame_shape"])
+        return self.manifest.frame_shape
 
     @property
-    def encoding(self) -> str:
-        return str(self.manifest["encoding"])
+    def encoding(self) -> Encoding:
+        """The frame encoding (`open_raster_cache` has compared the recorded one with the config's)."""
+        return "packbits" if self.manifest.encoding == "packbits" else "halves"
 
     def part_records(self) -> list[FileRecord]:
-        return [file_record(p) for p in self.manifest["parts"]]
+        return list(self.manifest.parts)
 
     def part_files(self) -> list[Path]:
         return [self.path.parents[1] / record.path for record in self.part_records()]
@@ -180,18 +204,19 @@ class RasterCache:
         The whole config is compared, not only the name: a cache of another config (a resolution, a
         layer value) copied or renamed under this name is never used.
         """
-        found = self.manifest
-        if found["dataset_content_hash"] != dataset.content_hash:
-            return (f"raster cache is stale (made for dataset {found['dataset_content_hash'][:12]}, this is "
+        made_for = self.manifest.dataset_content_hash
+        if made_for != dataset.content_hash:
+            return (f"raster cache is stale (made for dataset {made_for[:12]}, this is "
                     f"{dataset.content_hash[:12]})")
+        found = self.manifest.to_dict()
         expected = {"raster_config": config.to_dict(), "raster_config_hash": config.config_hash(),
                     "sample_spec": spec_dict(spec), "encoding": encoding_for(config),
                     "frame_shape": list(config.shape), "frame_dtype": str(config.dtype)}
         for key, value in expected.items():
             if found[key] != value:
                 return f"field {key} is {found[key]!r}, not {value!r} as requested"
-        if len(found["parts"]) != dataset.num_parts:
-            return f"field parts has {len(found['parts'])} entries, the dataset {dataset.num_parts} parts"
+        if len(self.manifest.parts) != dataset.num_parts:
+            return f"field parts has {len(self.manifest.parts)} entries, the dataset {dataset.num_parts} parts"
         return None
 
     def size_problem(self) -> str | None:
@@ -220,7 +245,7 @@ class RasterCache:
         """Every frame's compressed blob and an index (scenario_id, frame_index) -> position."""
         index: dict[tuple[str, int], int] = {}
         blobs: list[bytes] = []
-        for part_index in range(len(self.manifest["parts"])):
+        for part_index in range(len(self.manifest.parts)):
             table = self.read_part(part_index)
             for sid, frame, blob in zip(table["scenario_id"].to_pylist(), table["frame_index"].to_pylist(),
                                         table["raster_zstd"].to_pylist(), strict=True):
@@ -247,10 +272,10 @@ class RasterCache:
                 continue
             meta = table.schema.metadata or {}
             if table.num_rows and meta.get(b"tiwm.raster_config_hash", b"").decode(errors="replace") != \
-                    self.manifest["raster_config_hash"]:
+                    self.manifest.raster_config_hash:
                 problems.append(f"{file}: tiwm.raster_config_hash does not match {CACHE_MANIFEST}")
         try:
-            expected = cache_path(self.path.parents[1], RasterConfig.from_dict(self.manifest["raster_config"]))
+            expected = cache_path(self.path.parents[1], RasterConfig.from_dict(self.manifest.raster_config))
         except (ConfigError, TypeError) as exc:
             problems.append(f"{self.path / CACHE_MANIFEST}: field raster_config is not a raster config ({exc})")
         else:
@@ -295,7 +320,7 @@ def validate_raster_caches(dataset: Dataset) -> tuple[list[str], list[str]]:
             problems.append(str(exc))
             continue
         problems.extend(cache.validate())
-        if cache.manifest["dataset_content_hash"] != dataset.content_hash:
+        if cache.manifest.dataset_content_hash != dataset.content_hash:
             problems.append(f"{manifest_file}: field dataset_content_hash is not this dataset's "
                             "(stale cache: re-run `tiwm-data raster --overwrite`)")
     return names, problems

@@ -1,18 +1,6 @@
-"""The raster config: layout, size, resolution and layer values, frozen and validated.
-
-Two layouts exist (see docs/raster.md):
-
-- ``tiwm6``: the paper's input. 6 channels (ego, agents, LANE, INTERSECTION, STOP_LINE,
-  CROSSWALK), uint8 {0, 1}, channels first (6, H, W), every layer referenced to the ego rear axle.
-- ``nuplan4``: nuPlan's RasterFeatureBuilder output, float32, channels last (H, W, 4), channels
-  ego / agents / roadmap / baseline paths, nuPlan's quirks included.
-
-Fields that only make sense for one layout default to ``None`` and are filled with that layout's
-default in ``__post_init__``; setting one for the other layout is a ConfigError. So
-``RasterConfig(layout="nuplan4")`` is the shipped nuPlan config (224 px), ``RasterConfig()`` the
-tiwm6 one (256 px), and two configs that rasterize identically always compare (and hash) equal.
-`RasterConfig.for_layout(name, **overrides)` is the same thing spelled as a factory.
-"""
+"""The raster config (`RasterConfig`): layout, size, resolution and layer values, frozen and validated.
+The two layouts, tiwm6 (the paper's input) and nuplan4 (nuPlan's RasterFeatureBuilder), are in
+docs/raster.md."""
 
 from __future__ import annotations
 
@@ -25,11 +13,11 @@ from typing import Any, Final
 import numpy as np
 
 from tiwm_data.core.checks import is_int, is_number, require_bool, require_int
-from tiwm_data.core.constants import LAYOUTS, PACIFICA, POLYGON_LAYERS
+from tiwm_data.core.constants import LAYOUTS, PACIFICA, POLYGON_LAYERS, Layout
 from tiwm_data.core.errors import ConfigError
 
 #: Bump when a code change alters the pixels produced for an unchanged config: it is part of the
-#: hash, so raster caches written by older code are not mistaken for current ones.
+#: hash, so raster caches written by other code are not mistaken for current ones.
 RASTER_FORMAT_VERSION: Final[int] = 1
 
 #: Channel names per layout, in array order.
@@ -39,7 +27,7 @@ NUPLAN4_CHANNELS: Final[tuple[str, ...]] = ("ego", "agents", "roadmap", "baselin
 #: Map layers of the tiwm6 map channels, in channel order (channels 2..5).
 TIWM6_MAP_LAYERS: Final[tuple[str, ...]] = TIWM6_CHANNELS[2:]
 
-DEFAULT_SIZE_PX: Final[dict[str, int]] = {"tiwm6": 256, "nuplan4": 224}
+DEFAULT_SIZE_PX: Final[dict[Layout, int]] = {"tiwm6": 256, "nuplan4": 224}
 
 #: nuPlan's shipped `map_features` (raster_model.yaml since v0.2), in draw order: later layers
 #: overwrite earlier ones, so stop lines and crosswalks read 0.5 even on top of lanes.
@@ -81,7 +69,7 @@ class RasterConfig:
     `dtype`, `half_extent_m`, `ego_rear_axle_to_center_m`.
     """
 
-    layout: str = "tiwm6"
+    layout: Layout = "tiwm6"
     size_px: int | None = None
     resolution_m_per_px: float = 0.5
     roadmap_values: tuple[tuple[str, float], ...] | None = None
@@ -127,7 +115,7 @@ class RasterConfig:
             set_(self, "lane_includes_connectors", bool(flag))
 
     @classmethod
-    def for_layout(cls, layout: str, **overrides: Any) -> RasterConfig:
+    def for_layout(cls, layout: Layout, **overrides: Any) -> RasterConfig:
         """The layout's default config with some fields replaced (same as `RasterConfig(layout=..., ...)`)."""
         return cls(layout=layout, **overrides)
 
@@ -150,7 +138,7 @@ class RasterConfig:
         return (size, size, self.num_channels)
 
     @property
-    def dtype(self) -> np.dtype:
+    def dtype(self) -> np.dtype[Any]:
         return np.dtype(np.uint8) if self.layout == "tiwm6" else np.dtype(np.float32)
 
     @property

@@ -1,29 +1,20 @@
-"""PyTorch access to samples: rasters of frames t-1.5 … t and t+0.5 s, and the ego targets.
-
-    from tiwm_data.raster.loader import RasterSampleDataset
-    ds = RasterSampleDataset("data/synth", split="train")      # tiwm6 256x256, cache if present
-    x = ds[0]   # {"rasters": (5, 6, 256, 256) uint8, "target_poses": (6, 3), "history_poses": (4, 3), ...}
-
-Items come from the raster cache (`tiwm-data raster`) or are rasterized on the fly in the worker;
-both give identical arrays. The dataset is map-style with a fixed order, so it works with
-`DataLoader(num_workers > 0)` and `DistributedSampler`: files are opened lazily in each process.
-On the fly, a worker rasterizes from the scenarios of the parts it has read (kept in memory), so
-its first pass over the data is slow; prefer the cache for training.
-"""
+"""PyTorch access to samples (`RasterSampleDataset`): rasters of frames t-1.5 … t and t+0.5 s and the
+ego targets, from the raster cache or rasterized on the fly in the worker (docs/raster.md)."""
 
 from __future__ import annotations
 
 import os
 from collections import OrderedDict
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Final, Literal, TypeAlias, get_args
 
 import numpy as np
 import torch
 from torch.utils.data import Dataset as TorchDataset
 
 from tiwm_data.core.errors import ConfigError, DatasetError
-from tiwm_data.dataset.reader import open_dataset
+from tiwm_data.dataset.reader import Dataset, open_dataset
 from tiwm_data.dataset.samples import (
     SampleSpec,
     future_frame_indices,
@@ -37,12 +28,43 @@ from tiwm_data.raster.cache_format import decode_frames, open_raster_cache, pack
 from tiwm_data.raster.config import RasterConfig
 from tiwm_data.raster.rasterize import ScenarioRasterizer
 
-SOURCES = ("auto", "cache", "onthefly")
-SPLITS = ("train", "val", "all")
+#: Where rasters come from: the cache if one is built, else on the fly ("auto"), only the cache, or never.
+RasterSource: TypeAlias = Literal["auto", "cache", "onthefly"]
+SOURCES: Final[tuple[RasterSource, ...]] = get_args(RasterSource)
+#: Which scenarios' samples a loader serves: one split, or every scenario.
+SampleSplit: TypeAlias = Literal["train", "val", "all"]
+SPLITS: Final[tuple[SampleSplit, ...]] = get_args(SampleSplit)
 
 
-class RasterSampleDataset(TorchDataset):
+@dataclass
+class _ProcessState:
+    """What one process (the main one, or a DataLoader worker) opened for itself, on first use.
+
+    Attributes:
+        pid: the process that opened it.
+        index: from the cache, (scenario_id, frame_index) -> position in `blobs`.
+        blobs: from the cache, every frame's compressed bytes.
+        dataset: on the fly, the opened dataset.
+        parts: on the fly, part index -> scenario_id -> rasterizer, least recently used first.
+    """
+
+    pid: int
+    index: dict[tuple[str, int], int] = field(default_factory=dict)
+    blobs: list[bytes] = field(default_factory=list)
+    dataset: Dataset | None = None
+    parts: OrderedDict[int, dict[str, ScenarioRasterizer]] = field(default_factory=OrderedDict)
+
+
+class RasterSampleDataset(TorchDataset[dict[str, torch.Tensor]]):
     """Samples of one split of a tiwm dataset.
+
+    It is map-style with a fixed order, so it works with `DataLoader(num_workers > 0)` and
+    `DistributedSampler`: files are opened lazily in each process. On the fly, a worker rasterizes
+    from the scenarios of the parts it has read (kept in memory), so its first pass over the data is
+    slow; prefer the cache for training. Both give identical arrays.
+
+        ds = RasterSampleDataset("data/synth", split="train")      # tiwm6 256x256, cache if present
+        x = ds[0]   # {"rasters": (5, 6, 256, 256) uint8, "target_poses": (6, 3), "history_poses": (4, 3), ...}
 
     Item (dict of tensors):
         rasters: (history_frames + 1, C, H, W), frames t-1.5, t-1.0, t-0.5, t and t+0.5 s (the
@@ -56,7 +78,7 @@ class RasterSampleDataset(TorchDataset):
         target_poses: float32 (future_steps, 3), the same at t+0.5 … t+3.0 s.
         index: int64 scalar, the sample's position (see `scenario_ids`, `anchor_frames`).
 
-    Args:
+    Args (all but `path` and `split` keyword-only: callers name the one or two they set):
         path: dataset directory.
         split: "train", "val" or "all".
         config: raster config (default tiwm6, 256 px, 0.5 m/px).
@@ -68,8 +90,8 @@ class RasterSampleDataset(TorchDataset):
             (None: all it has seen, about 0.6 MB per scenario).
     """
 
-    def __init__(self, path: str | Path, split: str = "train", config: RasterConfig | None = None,
-                 source: str = "auto", spec: SampleSpec = SampleSpec(), float_rasters: bool = False,
+    def __init__(self, path: str | Path, split: SampleSplit = "train", *, config: RasterConfig | None = None,
+                 source: RasterSource = "auto", spec: SampleSpec = SampleSpec(), float_rasters: bool = False,
                  packed: bool = False, parts_in_memory: int | None = None) -> None:
         if split not in SPLITS:
             raise ConfigError(f"split: {split!r} is not one of {SPLITS}")
@@ -83,7 +105,7 @@ class RasterSampleDataset(TorchDataset):
         if source == "cache" and cache is None:
             raise DatasetError(f"{self.path}: no raster cache for layout {self.config.layout} "
                                f"(config {self.config.config_hash()[:12]}); run `tiwm-data raster {self.path}`")
-        self.source = "cache" if cache is not None else "onthefly"
+        self.source: RasterSource = "cache" if cache is not None else "onthefly"
         self._cache = cache
         # Every file a worker will read is checked here, in the main process: a corrupt part is one
         # clean error before training starts, not an exception inside a DataLoader worker (workers
@@ -98,9 +120,9 @@ class RasterSampleDataset(TorchDataset):
             raise ConfigError("packed: only for tiwm6 uint8 rasters whose width is a multiple of 8")
         self._packed = packed
         self._build_index(dataset, split)
-        self._state: dict[str, Any] | None = None
+        self._state: _ProcessState | None = None
 
-    def _build_index(self, dataset, split: str) -> None:
+    def _build_index(self, dataset: Dataset, split: SampleSplit) -> None:
         scen = dataset.read_table("scenarios", columns=["scenario_id", "num_frames", "split"]).to_pydict()
         rows_per_part = [r.num_rows for r in dataset.part_records("scenarios")]
         part_of = np.repeat(np.arange(len(rows_per_part)), rows_per_part)
@@ -147,17 +169,17 @@ class RasterSampleDataset(TorchDataset):
         rasters = self._rasterizer(state, int(self.parts[index]), sid).frames(frames)
         return np.packbits(rasters, axis=-1) if self._packed else rasters
 
-    def _cached_rasters(self, state: dict[str, Any], scenario_id: str, frames: np.ndarray) -> np.ndarray:
+    def _cached_rasters(self, state: _ProcessState, scenario_id: str, frames: np.ndarray) -> np.ndarray:
         cache = self._cache
         assert cache is not None  # source "cache"
         positions = []
         for frame in frames:
-            position = state["index"].get((scenario_id, int(frame)))
+            position = state.index.get((scenario_id, int(frame)))
             if position is None:
                 raise DatasetError(f"{cache.path}: raster cache has no frame {int(frame)} of scenario "
                                    f"{scenario_id!r}; re-run `tiwm-data raster --overwrite`")
             positions.append(position)
-        blobs = [state["blobs"][p] for p in positions]
+        blobs = [state.blobs[p] for p in positions]
         try:
             if self._packed:
                 return packed_frames(blobs, cache.frame_shape)
@@ -182,22 +204,21 @@ class RasterSampleDataset(TorchDataset):
         }
 
     # Per-process state: loaded on first use, so DataLoader workers open their own files.
-    def _process_state(self) -> dict[str, Any]:
-        if self._state is None or self._state["pid"] != os.getpid():
-            state: dict[str, Any] = {"pid": os.getpid()}
-            if self.source == "cache":
-                assert self._cache is not None
-                state["index"], state["blobs"] = self._cache.load()
+    def _process_state(self) -> _ProcessState:
+        if self._state is None or self._state.pid != os.getpid():
+            state = _ProcessState(os.getpid())
+            if self._cache is not None:
+                state.index, state.blobs = self._cache.load()
             else:
-                state["dataset"] = open_dataset(self.path)
-                state["parts"] = OrderedDict()
+                state.dataset = open_dataset(self.path)
             self._state = state
         return self._state
 
-    def _rasterizer(self, state: dict[str, Any], part: int, scenario_id: str) -> ScenarioRasterizer:
-        parts: OrderedDict = state["parts"]
+    def _rasterizer(self, state: _ProcessState, part: int, scenario_id: str) -> ScenarioRasterizer:
+        parts = state.parts
         if part not in parts:
-            scenarios = scenarios_from_tables(state["dataset"].read_part(part))
+            assert state.dataset is not None  # on the fly
+            scenarios = scenarios_from_tables(state.dataset.read_part(part))
             parts[part] = {s.meta.scenario_id: ScenarioRasterizer(s, self.config) for s in scenarios}
             while self._parts_in_memory is not None and len(parts) > self._parts_in_memory:
                 parts.popitem(last=False)

@@ -1,26 +1,5 @@
-"""BEV rasters of one scenario frame: the tiwm6 layout and nuPlan's RasterFeatureBuilder layout.
-
-Frames (all metric, right-handed):
-- `world`: the map frame of the scenario.
-- `ego`: origin at the ego rear axle of the frame being drawn, x forward, y left.
-- `pixel`: OpenCV image coordinates (col, row); pixel centres sit on integers, so pixel (r, c)
-  covers [c - 1/2, c + 1/2) x [r - 1/2, r + 1/2). Row 0 is the top of the image.
-
-Both layouts put the ego heading up (smaller row) and ego-left on image-left (smaller column).
-tiwm6 maps every layer with one transform, `pixel_from_ego(config) @ ego_from_world(...)`, whose
-origin is the rear axle at the geometric image centre ((W - 1)/2, (H - 1)/2). nuplan4 reproduces
-nuPlan's own transforms, which do not agree between layers (docs/raster.md lists the quirks).
-
-Polygons are filled by OpenCV with sub-pixel (fixed-point) vertices. OpenCV's coverage rule: on
-each pixel row it fills from the left edge rounded to the nearest pixel centre to the right edge
-rounded likewise, both included, so a pixel is set as soon as the polygon reaches into its cell
-along the row; boxes therefore read up to one pixel larger than their metric size. nuPlan has the
-same behaviour and tiwm6 keeps it, so thin features (stop lines) never vanish.
-
-Use `ScenarioRasterizer(scenario, config).frame(k)` (or `.frames(ks)`): it prepares the map and the
-agent rows once per scenario. One rasterizer is not thread-safe (it reuses scratch images); use one
-per worker.
-"""
+"""BEV rasters of one scenario frame in the tiwm6 layout and nuPlan's RasterFeatureBuilder layout
+(`ScenarioRasterizer`); the frames, pixel conventions and OpenCV's coverage rule are in docs/raster.md."""
 
 from __future__ import annotations
 
@@ -78,7 +57,8 @@ def pixel_from_ego(config: RasterConfig) -> np.ndarray:
 
 def _apply(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply an affine (3, 3) matrix to points (..., 2); returns (..., 2) float64."""
-    return points @ matrix[:2, :2].T + matrix[:2, 2]
+    applied: np.ndarray = points @ matrix[:2, :2].T + matrix[:2, 2]
+    return applied
 
 
 # -- scenario preparation ------------------------------------------------------------------------
@@ -130,6 +110,11 @@ class ScenarioRasterizer:
         nuplan4: float32 (H, W, 4), channels ego {0, 1}, agents {0, 1}, roadmap (the configured
             values, nuPlan's {0, 0.5, 1}), baseline paths {0, 1}.
     `frames(ks)` stacks several frames: (len(ks), *config.shape).
+
+    Both layouts put the ego heading up and ego-left on image-left; tiwm6 maps every layer with
+    `pixel_from_ego(config) @ ego_from_world(...)`, nuplan4 with nuPlan's own transforms, which do not
+    agree between layers (docs/raster.md). One rasterizer is not thread-safe (it reuses scratch
+    images): use one per worker.
     """
 
     def __init__(self, scenario: Scenario, config: RasterConfig | None = None) -> None:
@@ -164,7 +149,8 @@ class ScenarioRasterizer:
 
     def frame(self, frame_index: int) -> np.ndarray:
         """The raster of frame `frame_index`, shape `config.shape`, dtype `config.dtype`."""
-        return self.frames([frame_index])[0]
+        raster: np.ndarray = self.frames([frame_index])[0]
+        return raster
 
     def frames(self, frame_indices: Sequence[int] | np.ndarray) -> np.ndarray:
         """Rasters of several frames, shape (len(frame_indices), *config.shape)."""
@@ -375,7 +361,8 @@ class ScenarioRasterizer:
 
 def _fixed_round(points_px: np.ndarray) -> np.ndarray:
     """Continuous pixel coordinates (..., 2) to int32 fixed point with TIWM6_SHIFT_BITS, rounded."""
-    return np.rint(points_px * (1 << TIWM6_SHIFT_BITS)).astype(np.int32)
+    fixed: np.ndarray = np.rint(points_px * (1 << TIWM6_SHIFT_BITS)).astype(np.int32)
+    return fixed
 
 
 def _homogeneous(points: np.ndarray) -> np.ndarray:
@@ -392,7 +379,8 @@ def _nuplan_map_fixed(
     zero (`astype(int64)`, not rounding), before nuPlan's vertical flip.
     """
     raster_m = (map_from_world @ homogeneous_world.T).T[:, :2]
-    return (((raster_m + radius_m) / res) * (1 << shift_bits)).astype(np.int64).astype(np.int32)
+    fixed: np.ndarray = (((raster_m + radius_m) / res) * (1 << shift_bits)).astype(np.int64).astype(np.int32)
+    return fixed
 
 
 def rasterize_frame(scenario: Scenario, frame_index: int, config: RasterConfig | None = None) -> np.ndarray:

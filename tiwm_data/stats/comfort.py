@@ -126,9 +126,10 @@ class ComfortFilterSpec:
 
 
 def _savgol(values: np.ndarray, window: int, polyorder: int, deriv: int = 0, delta_s: float = 1.0) -> np.ndarray:
-    return savgol_filter(
+    filtered: np.ndarray = savgol_filter(
         values, window_length=min(window, len(values)), polyorder=polyorder, deriv=deriv, delta=delta_s
     )
+    return filtered
 
 
 def nuplan_comfort_quantities(

@@ -19,7 +19,8 @@ TURN_THRESHOLD_RAD: float = math.radians(30.0)
 
 def ego_speed_mps(ego: EgoTrack) -> np.ndarray:
     """Rear-axle speed, float64 (num_frames,) m/s (norm of the body-frame velocity)."""
-    return np.hypot(ego.vx_body_mps, ego.vy_body_mps)
+    speed: np.ndarray = np.hypot(ego.vx_body_mps, ego.vy_body_mps)
+    return speed
 
 
 def sample_motion_events(

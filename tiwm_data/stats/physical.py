@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
-from tiwm_data.core.boxes import DEFAULT_MIN_PENETRATION_M, box_circumradius_m, boxes_overlap
+from tiwm_data.core.boxes import DEFAULT_MIN_PENETRATION_M, Boxes, box_circumradius_m, boxes_overlap
 from tiwm_data.core.constants import PACIFICA, VehicleParameters
 from tiwm_data.dataset.scenario import EgoTrack, MapFeature, Scenario
 from tiwm_data.stats.motion import ego_speed_mps
@@ -108,8 +108,8 @@ def vehicle_overlaps(
         i, j = first[pair], second[pair]
         f = f + start
         hit = boxes_overlap(
-            padded["x"][f, i], padded["y"][f, i], padded["h"][f, i], padded["l"][f, i], padded["w"][f, i],
-            padded["x"][f, j], padded["y"][f, j], padded["h"][f, j], padded["l"][f, j], padded["w"][f, j],
+            Boxes(padded["x"][f, i], padded["y"][f, i], padded["h"][f, i], padded["l"][f, i], padded["w"][f, i]),
+            Boxes(padded["x"][f, j], padded["y"][f, j], padded["h"][f, j], padded["l"][f, j], padded["w"][f, j]),
             min_penetration_m=min_penetration_m,
         )
         pairs += np.bincount(f[hit], minlength=num_frames)
@@ -145,7 +145,8 @@ def outside_drivable_area(x_m: np.ndarray, y_m: np.ndarray, drivable_area: shape
     y = np.asarray(y_m, dtype=np.float64).reshape(-1)
     if drivable_area is None or x.size == 0:
         return np.ones(x.size, dtype=bool)
-    return ~shapely.contains_xy(drivable_area, x, y)
+    outside: np.ndarray = ~shapely.contains_xy(drivable_area, x, y)
+    return outside
 
 
 def moving_vehicles_off_drivable(

@@ -17,4 +17,5 @@ def polygons_of(features: Sequence[MapFeature]) -> np.ndarray:
     coords = np.concatenate([f.coords_world_m for f in features], axis=0)
     ring_ids = np.repeat(np.arange(len(features)), [len(f.coords_world_m) for f in features])
     # linearrings closes each ring; the data model stores rings without the repeated vertex.
-    return shapely.polygons(shapely.linearrings(coords, indices=ring_ids))
+    polygons: np.ndarray = shapely.polygons(shapely.linearrings(coords, indices=ring_ids))
+    return polygons

@@ -1,15 +1,6 @@
-"""Integrity on read: a part file is checked against the size and sha256 its manifest records.
-
-Every reader goes through `read_parquet`: the first time a process reads a file it reads the bytes
-once, hashes them and parses Parquet from the same buffer (no second read, and what is parsed is
-what was hashed); later reads of the same unchanged file (same device, inode, size and mtime) in
-that process skip the hash. So a flipped byte is an error naming the file in every command, never
-data. Parquet page checksums were the alternative; scripts/bench_integrity.py measures both
-(docs/benchmarks.md: both cost about 1.15x a plain read of the same files). sha256 was chosen: it covers
-every byte (page checksums miss the footer and page headers), it protects the polars scans too
-(polars does not check page CRCs), and it needs no change to the written bytes, so every existing
-dataset is covered.
-"""
+"""Integrity on read: a part file is checked against the size and sha256 its manifest records, hashed
+once per process from the same buffer Parquet is parsed from (`read_parquet`; why sha256 and not Parquet
+page checksums: docs/data-safety.md, "Integrity on read")."""
 
 from __future__ import annotations
 
@@ -66,7 +57,10 @@ def _verified_bytes(path: Path, record: FileRecord, listed_in: str, repair: str)
 
 def verify_file(path: Path, record: FileRecord, listed_in: str, *, recheck: bool = False,
                 repair: str = REBUILD_HINT) -> None:
-    """Check `path` against `record` unless this process already did (`recheck`: always)."""
+    """Check `path` against `record` unless this process already did (`recheck`: always).
+
+    "Already did" means: this process hashed the same unchanged file (same device, inode, size and mtime).
+    """
     key = _identity(path, _checked_stat(path, record, listed_in, repair))
     if recheck or key not in _verified:
         _verified_bytes(path, record, listed_in, repair)

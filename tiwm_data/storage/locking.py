@@ -1,11 +1,6 @@
-"""One writer per output directory: an exclusive advisory lock taken before anything is written.
-
-The lock is `flock(2)` on `<dir>/.tiwm-lock`. The kernel releases it when the holder exits, however
-it exits (a kill -9 or the OOM killer included), so a stale file never blocks a later run; the file
-only records who holds it for the error message. Code that lists, empties or validates an output
-directory ignores `LOCK_FILE`. flock works on local filesystems and on Linux NFS clients (where the
-kernel maps it to a POSIX lock), which is what a shared cluster output needs.
-"""
+"""One writer per output directory: an exclusive advisory lock (`flock(2)` on `<dir>/.tiwm-lock`) taken
+before anything is written, released by the kernel however the holder exits (docs/data-safety.md,
+"Locks"). Code that lists, empties or validates an output directory ignores `LOCK_FILE`."""
 
 from __future__ import annotations
 

@@ -10,20 +10,15 @@ import json
 from dataclasses import dataclass
 from functools import cache
 from importlib import resources
-from typing import Final
+from typing import Final, Literal, TypeAlias, get_args
 
 import pyarrow as pa
 
 from tiwm_data.core.errors import SchemaError
 
 #: Tables of a dataset, in the order they are written and listed.
-TABLE_NAMES: Final[tuple[str, ...]] = (
-    "scenarios",
-    "ego",
-    "agents",
-    "map_features",
-    "traffic_lights",
-)
+TableName: TypeAlias = Literal["scenarios", "ego", "agents", "map_features", "traffic_lights"]
+TABLE_NAMES: Final[tuple[TableName, ...]] = get_args(TableName)
 
 #: Version every schema file carries; datasets with another major version are refused.
 SCHEMA_VERSION: Final[str] = "2.0.0"
@@ -176,7 +171,7 @@ def _parse_schema(label: str, text: str, table: str) -> TableSchema:
 
 
 @cache
-def load_schema(table: str) -> TableSchema:
+def load_schema(table: TableName) -> TableSchema:
     """The schema of one table, read from its JSON file (cached)."""
     if table not in TABLE_NAMES:
         raise SchemaError(f"unknown table {table!r}; tables: {', '.join(TABLE_NAMES)}")
@@ -189,12 +184,12 @@ def load_schema(table: str) -> TableSchema:
     return schema
 
 
-def arrow_schema(table: str) -> pa.Schema:
+def arrow_schema(table: TableName) -> pa.Schema:
     """The pyarrow schema of one table."""
     return load_schema(table).arrow_schema()
 
 
-def validate_arrow_schema(table: str, schema: pa.Schema, where: str) -> None:
+def validate_arrow_schema(table: TableName, schema: pa.Schema, where: str) -> None:
     """Check column names, order and types of `schema` against the table's schema."""
     expected = load_schema(table)
     names = tuple(schema.names)
@@ -216,7 +211,7 @@ def validate_arrow_schema(table: str, schema: pa.Schema, where: str) -> None:
             )
 
 
-def validate_table(table: str, data: pa.Table, where: str | None = None) -> None:
+def validate_table(table: TableName, data: pa.Table, where: str | None = None) -> None:
     """Check an arrow table against its schema: names, order, types, and no nulls where forbidden."""
     where = where or f"table {table}"
     validate_arrow_schema(table, data.schema, where)

@@ -24,7 +24,7 @@ import pyarrow.parquet as pq
 
 from tiwm_data.core.errors import OutputDirError
 from tiwm_data.storage.locking import LOCK_FILE
-from tiwm_data.storage.schema import SCHEMA_VERSION, validate_table
+from tiwm_data.storage.schema import SCHEMA_VERSION, TableName, validate_table
 
 #: Temp files are `.<final name>.tmp-<pid>`; a resumed build deletes leftovers.
 TEMP_MARKER: Final[str] = ".tmp-"
@@ -52,6 +52,12 @@ class FileRecord:
 
     def to_dict(self) -> dict[str, Any]:
         return {"path": self.path, "num_rows": self.num_rows, "num_bytes": self.num_bytes, "sha256": self.sha256}
+
+    @classmethod
+    def from_dict(cls, document: dict[str, Any]) -> FileRecord:
+        """The record of a `to_dict` document (extra keys ignored; the caller has checked the types)."""
+        return cls(path=document["path"], num_rows=document["num_rows"], num_bytes=document["num_bytes"],
+                   sha256=document["sha256"])
 
 
 def is_temp_name(name: str) -> bool:
@@ -215,7 +221,7 @@ def sha256_file(path: Path, chunk_bytes: int = 1 << 20) -> str:
     return digest.hexdigest()
 
 
-def parquet_bytes(table_name: str, table: pa.Table) -> bytes:
+def parquet_bytes(table_name: TableName, table: pa.Table) -> bytes:
     """Serialise one part of a table: schema-checked, zstd, table name and schema version in the footer."""
     validate_table(table_name, table)
     table = table.replace_schema_metadata(
@@ -223,10 +229,11 @@ def parquet_bytes(table_name: str, table: pa.Table) -> bytes:
     )
     sink = pa.BufferOutputStream()
     pq.write_table(table, sink, compression=PARQUET_COMPRESSION, row_group_size=1 << 20)
-    return sink.getvalue().to_pybytes()
+    data: bytes = sink.getvalue().to_pybytes()
+    return data
 
 
-def write_parquet_part(root: Path, table_name: str, part_index: int, table: pa.Table) -> FileRecord:
+def write_parquet_part(root: Path, table_name: TableName, part_index: int, table: pa.Table) -> FileRecord:
     """Write `root/<table>/part-NNNNN.parquet` atomically and return its record."""
     relative = f"{table_name}/{part_file_name(part_index)}"
     data = parquet_bytes(table_name, table)

@@ -1,19 +1,13 @@
-"""Frozen, validated configuration of the synthetic city source, with its two presets.
-
-A dataset is `num_scenarios` scenarios cut from `ceil(num_scenarios / scenarios_per_log)`
-independent logs. Each log is one procedurally generated city simulated at 20 Hz; its scenarios are
-windows of several ego vehicles. Logs are grouped into parts (the unit of work and of output files).
-Every log is seeded from `SeedSequence(seed, spawn_key=(log_index,))`, so a log does not depend on
-how many logs the dataset has or on which worker builds it.
-"""
+"""Frozen, validated configuration of the synthetic city source, with its two presets."""
 
 from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
-from typing import Any, Final
+from typing import Any, Final, Literal, TypeAlias
 
 from tiwm_data.core.checks import require_int_in
+from tiwm_data.core.constants import Split
 from tiwm_data.core.errors import ConfigError
 
 #: Bumped whenever a change to the generator changes its output for the same config.
@@ -21,6 +15,11 @@ GENERATOR_VERSION: Final[str] = "1.0.0"
 
 MAX_SCENARIOS: Final[int] = 10_000_000
 MAX_SEED: Final[int] = 2**63 - 1
+
+#: The generator presets (`PRESETS`).
+Preset: TypeAlias = Literal["nuplan-like", "eventful"]
+#: Where a log's windows go: at random times, or around decision events.
+WindowAnchor: TypeAlias = Literal["uniform", "event"]
 
 
 @dataclass(frozen=True)
@@ -42,10 +41,10 @@ class BehaviourParams:
     lane_change_threshold_mps2: float
     brake_event_rate_per_s: float
     pedestrian_rate_per_s: float
-    window_anchor: str
+    window_anchor: WindowAnchor
 
 
-PRESETS: Final[dict[str, BehaviourParams]] = {
+PRESETS: Final[dict[Preset, BehaviourParams]] = {
     "nuplan-like": BehaviourParams(
         turn_probability=0.15,
         lane_change_threshold_mps2=0.3,
@@ -67,6 +66,10 @@ PRESETS: Final[dict[str, BehaviourParams]] = {
 class SyntheticConfig:
     """Configuration of a synthetic build.
 
+    A dataset is `num_scenarios` scenarios cut from `num_logs` independent logs. Each log is one
+    procedurally generated city simulated at 20 Hz; its scenarios are windows of several ego
+    vehicles. Logs are grouped into parts, the unit of work and of output files.
+
     Attributes:
         num_scenarios: scenarios in the dataset (default 720, as the paper).
         seed: master seed; same seed and config give byte-identical shards.
@@ -81,7 +84,7 @@ class SyntheticConfig:
 
     num_scenarios: int = 720
     seed: int = 0
-    preset: str = "nuplan-like"
+    preset: Preset = "nuplan-like"
     scenario_duration_s: float = 12.0
     scenarios_per_log: int = 8
     logs_per_part: int = 4
@@ -134,7 +137,7 @@ class SyntheticConfig:
         start = part_index * self.logs_per_part
         return range(start, min(start + self.logs_per_part, self.num_logs))
 
-    def split_of_log(self, log_index: int) -> str:
+    def split_of_log(self, log_index: int) -> Split:
         return "val" if log_index % self.val_every_n_logs == self.val_every_n_logs - 1 else "train"
 
     def to_dict(self) -> dict[str, Any]:

@@ -3,12 +3,25 @@ its leader on that path, and the deceleration that curves ahead ask for."""
 
 from __future__ import annotations
 
+from typing import Final
+
 import numpy as np
 
 from tiwm_data.synthetic.road_tables import RoadTables
 from tiwm_data.synthetic.vehicles import Vehicles
 
-LOOKAHEAD_M = 90.0
+#: How far ahead a vehicle looks for leaders, stop obstacles and crosswalks.
+LOOKAHEAD_M: Final = 90.0
+#: Segments on the path ahead, of which the first CURVE_LOOKAHEAD_SEGMENTS are checked for curves.
+PATH_SEGMENTS: Final = 4
+CURVE_LOOKAHEAD_SEGMENTS: Final = 3
+#: Segments curving less than this (1/m, a 10 km radius) are straight.
+STRAIGHT_CURVATURE_1PM: Final = 1e-4
+#: On a curve already too fast for, slow down over this long.
+CURVE_SLOWDOWN_S: Final = 1.0
+#: Plan to reach a curve's speed at least this far before it, and never brake harder for curves.
+MIN_CURVE_DISTANCE_M: Final = 2.0
+MAX_CURVE_DECEL_MPS2: Final = 3.5
 
 #: segment -> (rear-axle arc length on it, slot) of the vehicles on it, by arc length
 Occupancy = dict[int, list[tuple[float, int]]]
@@ -42,7 +55,7 @@ def path_ahead(vehicles: Vehicles, roads: RoadTables, k: int, seg: int, s: float
     dist = roads.seg_len[seg] - s
     cur = seg
     nxt = vehicles.next_conn.get(k, -1) if segments[seg].kind == "lane" else segments[seg].to_lane
-    while nxt >= 0 and dist < LOOKAHEAD_M and len(path) < 4:
+    while nxt >= 0 and dist < LOOKAHEAD_M and len(path) < PATH_SEGMENTS:
         path.append((nxt, dist))
         dist += roads.seg_len[nxt]
         cur = nxt
@@ -71,15 +84,15 @@ def leader(vehicles: Vehicles, roads: RoadTables, k: int, path: list[tuple[int, 
 def curve_limit(vehicles: Vehicles, roads: RoadTables, k: int, path: list[tuple[int, float]], v: float) -> float:
     """Acceleration cap that brings vehicle k down to the comfortable speed of the curves ahead."""
     limit = np.inf
-    for seg, start in path[:3]:
+    for seg, start in path[:CURVE_LOOKAHEAD_SEGMENTS]:
         kappa = roads.seg_kappa[seg]
-        if kappa < 1e-4:
+        if kappa < STRAIGHT_CURVATURE_1PM:
             continue
         cap = np.sqrt(vehicles.alat[k] / kappa)
         if v <= cap:
             continue
         if start <= 0:
-            limit = min(limit, -(v - cap) / 1.0)
+            limit = min(limit, -(v - cap) / CURVE_SLOWDOWN_S)
         else:
-            limit = min(limit, (cap * cap - v * v) / (2.0 * max(start, 2.0)))
-    return max(limit, -3.5)
+            limit = min(limit, (cap * cap - v * v) / (2.0 * max(start, MIN_CURVE_DISTANCE_M)))
+    return max(limit, -MAX_CURVE_DECEL_MPS2)

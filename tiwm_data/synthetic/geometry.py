@@ -6,6 +6,7 @@ import numpy as np
 
 
 def unit(heading_rad: float) -> np.ndarray:
+    """The unit vector (2,) of a heading."""
     return np.array([np.cos(heading_rad), np.sin(heading_rad)])
 
 
@@ -14,7 +15,8 @@ def cubic_bezier(p0: np.ndarray, p1: np.ndarray, p2: np.ndarray, p3: np.ndarray,
     """Dense samples of a cubic Bézier curve, (num, 2)."""
     t = np.linspace(0.0, 1.0, num)[:, None]
     u = 1.0 - t
-    return u**3 * p0 + 3 * u**2 * t * p1 + 3 * u * t**2 * p2 + t**3 * p3
+    curve: np.ndarray = u**3 * p0 + 3 * u**2 * t * p1 + 3 * u * t**2 * p2 + t**3 * p3
+    return curve
 
 
 def hermite(p0: np.ndarray, heading0_rad: float, p1: np.ndarray, heading1_rad: float,
@@ -39,20 +41,23 @@ def resample(xy: np.ndarray, spacing_m: float) -> np.ndarray:
 def tangent_headings(xy: np.ndarray) -> np.ndarray:
     """Heading of the tangent at each vertex (central differences), (n,)."""
     d = np.gradient(xy, axis=0)
-    return np.arctan2(d[:, 1], d[:, 0])
+    headings: np.ndarray = np.arctan2(d[:, 1], d[:, 0])
+    return headings
 
 
 def offset(xy: np.ndarray, distance_m: float) -> np.ndarray:
     """Parallel polyline `distance_m` to the left (negative: right) of the driving direction."""
     h = tangent_headings(xy)
-    return xy + distance_m * np.column_stack([-np.sin(h), np.cos(h)])
+    shifted: np.ndarray = xy + distance_m * np.column_stack([-np.sin(h), np.cos(h)])
+    return shifted
 
 
 def curvature(xy: np.ndarray) -> np.ndarray:
     """Signed curvature (1/m, left positive) at each vertex, (n,)."""
     h = np.unwrap(tangent_headings(xy))
     s = arc_lengths(xy)
-    return np.gradient(h, s)
+    kappa: np.ndarray = np.gradient(h, s)
+    return kappa
 
 
 def slice_by_arc(xy: np.ndarray, start_m: float, end_m: float) -> np.ndarray:

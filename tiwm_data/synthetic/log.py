@@ -1,14 +1,14 @@
 """One synthetic log: build a city, simulate it, mine ego windows, and emit them as Scenarios.
 
-Seeding: `SeedSequence(seed, spawn_key=(log_index,))` spawns independent streams for the map, the
-traffic, the window mining and the world placement, so a log depends only on (seed, preset,
-log_index), never on the dataset size or the worker that builds it.
+A log depends only on (seed, preset, log_index), never on the dataset size or the worker that
+builds it (`_streams`).
 """
 
 from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, fields
+from typing import Final
 
 import numpy as np
 import shapely
@@ -25,7 +25,7 @@ from tiwm_data.dataset.scenario import (
     TrafficLights,
     with_linked_lanes,
 )
-from tiwm_data.synthetic.config import SyntheticConfig
+from tiwm_data.synthetic.config import SyntheticConfig, WindowAnchor
 from tiwm_data.synthetic.network import Network
 from tiwm_data.synthetic.network_builder import build_network
 from tiwm_data.synthetic.recording import Recording
@@ -34,10 +34,34 @@ from tiwm_data.synthetic.sim import Simulation
 from tiwm_data.synthetic.tagging import EgoSignals, decision_events, scenario_type_and_tags, tag_frames
 from tiwm_data.synthetic.vehicles import DT_S
 
-WARMUP_S = 12.0
-RECORD_S = 26.0  # two 12 s windows per ego that stays in the city
-AGENT_RADIUS_M = 80.0  # agents farther than this from the ego are not "detected"
-LOG_EPOCH_US = 1_625_097_600_000_000  # 2021-07-01T00:00:00Z, when nuPlan's logs were recorded
+#: Simulated before recording starts, so the city fills with traffic and the signals desynchronise.
+WARMUP_S: Final = 12.0
+#: Recorded per log: two 12 s windows per ego that stays in the city.
+RECORD_S: Final = 26.0
+#: Agents farther than this from the ego are not "detected".
+AGENT_RADIUS_M: Final = 80.0
+#: 2021-07-01T00:00:00Z, when nuPlan's logs were recorded.
+LOG_EPOCH_US: Final = 1_625_097_600_000_000
+#: Log k starts k hours after LOG_EPOCH_US, so no two logs overlap in time.
+LOG_SPACING_US: Final = 3_600_000_000
+#: World-frame offset of a city, like UTM coordinates, so absolute positions carry no information.
+WORLD_OFFSET_X_M: Final = (3.0e5, 7.0e5)
+WORLD_OFFSET_Y_M: Final = (3.9e6, 4.6e6)
+#: Decimals kept of world coordinates (1 µm), box sizes and velocities, so shards do not depend
+#: on the last bits of trigonometry.
+WORLD_DECIMALS: Final = 6
+#: `eventful` windows start this many frames (3–9 s, upper bound exclusive) before their event,
+#: so the event falls inside several samples' futures.
+EVENT_LEAD_FRAMES: Final = (60, 181)
+#: Start spacing (frames, 3 s) of the overlapping windows used when the egos yield too few.
+EXTRA_WINDOW_STRIDE: Final = 60
+#: Radius of the taggers' "near" counts (nuPlan's near_multiple_vehicles), and the speed above
+#: which a near vehicle counts as moving.
+NEAR_M: Final = 8.0
+NEAR_MOVING_MPS: Final = 0.5
+#: Object ids of pedestrians and parked cars start here, above every vehicle id.
+PEDESTRIAN_ID_BASE: Final = 1 << 28
+PARKED_CAR_ID_BASE: Final = 1 << 29
 
 
 def dataset_prefix(config: SyntheticConfig) -> str:
@@ -46,6 +70,11 @@ def dataset_prefix(config: SyntheticConfig) -> str:
 
 
 def _streams(config: SyntheticConfig, log_index: int) -> list[np.random.Generator]:
+    """The independent generators of log `log_index`: map, traffic, window mining, world placement.
+
+    They are spawned from `SeedSequence(seed, spawn_key=(log_index,))`, so a log does not depend on
+    how many logs the dataset has.
+    """
     ss = np.random.SeedSequence(config.seed, spawn_key=(log_index,))
     return [np.random.Generator(np.random.PCG64(s)) for s in ss.spawn(4)]
 
@@ -67,13 +96,10 @@ def generate_log(config: SyntheticConfig, log_index: int) -> list[Scenario]:
         raise RuntimeError(f"synthetic log {log_index} (seed {config.seed}): only {len(windows)} of "
                            f"{per_log} ego windows; the traffic model lost its egos")
     place = _Placement(rng_place)
-    features = _map_features(network, sim, place)
-    scenarios = []
+    log = _Log(config, log_index, network, rec, table, _map_features(network, sim, place), place, warmup, window)
     first_index = log_index * per_log
-    for k, (vid, f0) in enumerate(windows[: config.scenarios_in_log(log_index)]):
-        scenarios.append(_scenario(config, log_index, first_index + k, vid, f0, window, table, rec,
-                                   network, features, place, warmup))
-    return scenarios
+    return [_scenario(log, first_index + k, vid, f0)
+            for k, (vid, f0) in enumerate(windows[: config.scenarios_in_log(log_index)])]
 
 
 def map_name_of_log(config: SyntheticConfig, log_index: int) -> str:
@@ -82,7 +108,7 @@ def map_name_of_log(config: SyntheticConfig, log_index: int) -> str:
 
 
 def city_frame_rotation_rad(config: SyntheticConfig, map_name: str) -> float:
-    """The angle by which the city of `map_name` was rotated into the world frame.
+    """The angle that rotates the city of `map_name` into the world frame.
 
     A scenario's map features were chosen with a box aligned with the city's own axes, so a reader
     that re-selects them from a map file (the nuPlan round trip) needs this angle.
@@ -103,14 +129,13 @@ class _Placement:
 
     def __init__(self, rng: np.random.Generator) -> None:
         self.theta = float(rng.uniform(-np.pi, np.pi))
-        self.offset = np.array([rng.uniform(3.0e5, 7.0e5), rng.uniform(3.9e6, 4.6e6)])
+        self.offset = np.array([rng.uniform(*WORLD_OFFSET_X_M), rng.uniform(*WORLD_OFFSET_Y_M)])
         c, s = np.cos(self.theta), np.sin(self.theta)
         self.rot = np.array([[c, -s], [s, c]])
 
     def xy(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         p = np.stack([x, y], -1) @ self.rot.T + self.offset
-        # round to 1e-6 m so the shards do not depend on the last bits of trigonometry
-        return np.round(p[..., 0], 6), np.round(p[..., 1], 6)
+        return np.round(p[..., 0], WORLD_DECIMALS), np.round(p[..., 1], WORLD_DECIMALS)
 
     def heading(self, h: np.ndarray) -> np.ndarray:
         return np.asarray(wrap_angle_rad(np.asarray(h) + self.theta))
@@ -153,12 +178,33 @@ class _Table:
         return np.flatnonzero((self.step >= lo) & (self.step < hi))
 
 
+@dataclass(frozen=True)
+class _Log:
+    """What the scenarios cut from one log share.
+
+    Attributes:
+        features: every map feature of the city in the world frame, with its local geometry.
+        warmup: steps simulated before the first recorded one.
+        window: frames per scenario.
+    """
+
+    config: SyntheticConfig
+    log_index: int
+    network: Network
+    rec: Recording
+    table: _Table
+    features: list[tuple[shapely.Geometry, MapFeature]]
+    place: _Placement
+    warmup: int
+    window: int
+
+
 def _ego_rows(table: _Table, vid: int) -> np.ndarray:
     return np.flatnonzero(table.vid == vid)
 
 
-def _choose_windows(table: _Table, rec: Recording, network: Network, count: int, window: int, anchor: str,
-                    rng: np.random.Generator) -> list[tuple[int, int]]:
+def _choose_windows(table: _Table, rec: Recording, network: Network, count: int, window: int,
+                    anchor: WindowAnchor, rng: np.random.Generator) -> list[tuple[int, int]]:
     """(ego vid, first recorded step) of `count` windows, round-robin over egos."""
     per_ego: list[list[int]] = []
     for vid in rec.ego_vids:
@@ -170,7 +216,7 @@ def _choose_windows(table: _Table, rec: Recording, network: Network, count: int,
         if anchor == "event":
             sig = _signals(table, rec, network, vid, int(steps[0]), int(steps[-1]) + 1)
             for e in rng.permutation(decision_events(sig) + int(steps[0])):
-                start = int(e) - int(rng.integers(60, 181))  # the event falls 3-9 s into the window
+                start = int(e) - int(rng.integers(*EVENT_LEAD_FRAMES))
                 if lo <= start <= hi and all(abs(start - s) >= window for s in primary):
                     primary.append(start)
         else:
@@ -179,7 +225,8 @@ def _choose_windows(table: _Table, rec: Recording, network: Network, count: int,
                 primary.append(start)
                 start += window
         # windows overlapping by up to 9 s, used only when the egos did not yield enough
-        extra = [s for s in range(lo, hi + 1, 60) if all(abs(s - p) >= 60 for p in primary)]
+        extra = [s for s in range(lo, hi + 1, EXTRA_WINDOW_STRIDE)
+                 if all(abs(s - p) >= EXTRA_WINDOW_STRIDE for p in primary)]
         per_ego.append([vid, *primary, *extra])
     chosen: list[tuple[int, int]] = []
     depth = 1
@@ -220,11 +267,12 @@ def _signals(table: _Table, rec: Recording, network: Network, vid: int, lo: int,
             if hit.size:
                 lead_speed[t], lead_len[t] = frame.speed_mps[hit[0]], frame.length_m[hit[0]]
         d = np.hypot(frame.x_m - table.x_m[r], frame.y_m - table.y_m[r])
-        close = (d < 8.0) & (frame.vid != vid)
+        close = (d < NEAR_M) & (frame.vid != vid)
         near[t] = int(close.sum())
-        near_moving[t] = int((close & (frame.speed_mps > 0.5)).sum())
+        near_moving[t] = int((close & (frame.speed_mps > NEAR_MOVING_MPS)).sum())
         if len(frame.peds):
-            ped_near[t] = bool(np.any(np.hypot(frame.peds[:, 1] - table.x_m[r], frame.peds[:, 2] - table.y_m[r]) < 8.0))
+            ped_d = np.hypot(frame.peds[:, 1] - table.x_m[r], frame.peds[:, 2] - table.y_m[r])
+            ped_near[t] = bool(np.any(ped_d < NEAR_M))
     return EgoSignals(v, table.accel_mps2[rows], v * yaw_rate, yaw_rate, on_conn, conn_start, turn, control,
                       lead_gap, lead_speed, lead_len, obstacle, lc_start, near, near_moving, ped_near)
 
@@ -271,36 +319,36 @@ def _map_features(network: Network, sim: Simulation, place: _Placement) -> list[
     return out
 
 
-def _scenario(config: SyntheticConfig, log_index: int, index: int, vid: int, f0: int, window: int, table: _Table,
-              rec: Recording, network: Network, features: list[tuple[shapely.Geometry, MapFeature]],
-              place: _Placement, warmup: int) -> Scenario:
+def _scenario(log: _Log, index: int, vid: int, f0: int) -> Scenario:
+    """Scenario `index` of the dataset: ego `vid`'s window starting at recorded step f0."""
+    config, log_index, table, place, window = log.config, log.log_index, log.table, log.place, log.window
     rows = _ego_rows(table, vid)
     rows = rows[(table.step[rows] >= f0) & (table.step[rows] < f0 + window)]
     ex, ey, eh = table.x_m[rows], table.y_m[rows], table.heading_rad[rows]
     v, a = table.speed_mps[rows], table.accel_mps2[rows]
     yaw_rate = np.gradient(np.unwrap(eh), DT_S)
-    log_start_us = LOG_EPOCH_US + log_index * 3_600_000_000
-    timestamps = log_start_us + (warmup + f0 + np.arange(window, dtype=np.int64)) * FRAME_INTERVAL_US
+    log_start_us = LOG_EPOCH_US + log_index * LOG_SPACING_US
+    timestamps = log_start_us + (log.warmup + f0 + np.arange(window, dtype=np.int64)) * FRAME_INTERVAL_US
     wx, wy = place.xy(ex, ey)
     ego = EgoTrack(timestamps.astype(np.int64), wx, wy, place.heading(eh),
                    # rear-axle states as nuPlan's ego_pose: velocity along the heading, lateral
                    # acceleration from speed and yaw rate
                    v.copy(), np.zeros(window), a.copy(), v * yaw_rate, yaw_rate)
-    agents = _agents(table, rec, network, vid, f0, window, ex, ey, place, dataset_prefix(config), log_index)
-    sig = _signals(table, rec, network, vid, f0, f0 + window)
+    agents = _agents(log, vid, f0, ex, ey)
+    sig = _signals(table, log.rec, log.network, vid, f0, f0 + window)
     scenario_type, tags = scenario_type_and_tags(tag_frames(sig))
     # map features near the ego path
     box = shapely.box(ex.min() - MAP_MARGIN_M, ey.min() - MAP_MARGIN_M,
                       ex.max() + MAP_MARGIN_M, ey.max() + MAP_MARGIN_M)
-    near = {(f.layer, f.feature_id) for geom, f in features if geom.intersects(box)}
+    near = {(f.layer, f.feature_id) for geom, f in log.features if geom.intersects(box)}
     # a lane and its baseline path travel together, as in nuPlan's map (one may reach the box alone)
-    chosen = with_linked_lanes([f for _, f in features], near)
+    chosen = with_linked_lanes([f for _, f in log.features], near)
     chosen.sort(key=lambda f: (f.layer, f.feature_id))
     conns = sorted({f.feature_id for f in chosen if f.layer == "LANE_CONNECTOR" and f.has_traffic_light}, key=int)
-    by_id = {s.feature_id: s.index for s in network.segments if s.kind == "connector"}
+    by_id = {s.feature_id: s.index for s in log.network.segments if s.kind == "connector"}
     tl_frame, tl_conn, tl_status = [], [], []
     for fid in conns:
-        status = rec.signal_status[by_id[fid]][f0:f0 + window]
+        status = log.rec.signal_status[by_id[fid]][f0:f0 + window]
         tl_frame.append(np.arange(window, dtype=np.int32))
         tl_conn.append(np.full(window, fid, object))
         tl_status.append(np.array(STATUS_NAMES, object)[status])
@@ -321,10 +369,12 @@ def _scenario(config: SyntheticConfig, log_index: int, index: int, vid: int, f0:
     return Scenario(meta, ego, agents, tuple(chosen), lights)
 
 
-def _agents(table: _Table, rec: Recording, network: Network, ego_vid: int, f0: int, window: int,
-            ex: np.ndarray, ey: np.ndarray, place: _Placement, prefix: str, log_index: int) -> AgentTracks:
-    """Vehicles, pedestrians and parked cars within AGENT_RADIUS_M of the ego, per frame."""
-    token_base = int(hashlib.sha256(f"{prefix}:{log_index}".encode()).hexdigest()[:8], 16) << 32
+def _agents(log: _Log, ego_vid: int, f0: int, ex: np.ndarray, ey: np.ndarray) -> AgentTracks:
+    """Vehicles, pedestrians and parked cars within AGENT_RADIUS_M of the ego, per frame of the
+    window starting at recorded step f0; `ex`, `ey` (window,) are the ego's rear-axle positions."""
+    table, window = log.table, log.window
+    prefix = dataset_prefix(log.config)
+    token_base = int(hashlib.sha256(f"{prefix}:{log.log_index}".encode()).hexdigest()[:8], 16) << 32
     parts = []
     rows = table.rows(f0, f0 + window)
     rows = rows[table.vid[rows] != ego_vid]
@@ -336,15 +386,16 @@ def _agents(table: _Table, rec: Recording, network: Network, ego_vid: int, f0: i
                   table.speed_mps[rows]))
     ped = table.ped[(table.ped[:, 0] >= f0) & (table.ped[:, 0] < f0 + window)]
     if len(ped):
-        parts.append((ped[:, 0].astype(np.int64) - f0, ped[:, 1].astype(np.int64) + (1 << 28), np.ones(len(ped), int),
+        parts.append((ped[:, 0].astype(np.int64) - f0, ped[:, 1].astype(np.int64) + PEDESTRIAN_ID_BASE,
+                      np.ones(len(ped), int),
                       ped[:, 2], ped[:, 3], ped[:, 4], ped[:, 6], ped[:, 6], ped[:, 5]))
-    cars = network.parked_cars
+    cars = log.network.parked_cars
     if cars:
         n = len(cars)
         frames = np.repeat(np.arange(window), n)
         idx = np.tile(np.arange(n), window)
         arr = np.array([[p.x_m, p.y_m, p.heading_rad, p.length_m, p.width_m] for p in cars])
-        parts.append((frames, idx + (1 << 29), np.zeros(len(idx), int), arr[idx, 0], arr[idx, 1], arr[idx, 2],
+        parts.append((frames, idx + PARKED_CAR_ID_BASE, np.zeros(len(idx), int), arr[idx, 0], arr[idx, 1], arr[idx, 2],
                       arr[idx, 3], arr[idx, 4], np.zeros(len(idx))))
     frame, oid, cat, x, y, h, length, width, speed = (np.concatenate(col) for col in zip(*parts, strict=True))
     near = np.hypot(x - ex[frame], y - ey[frame]) <= AGENT_RADIUS_M
@@ -352,10 +403,10 @@ def _agents(table: _Table, rec: Recording, network: Network, ego_vid: int, f0: i
         col[near] for col in (frame, oid, cat, x, y, h, length, width, speed))
     tokens = np.array([f"{token_base + int(o):016x}" for o in oid], object)
     order = np.lexsort((tokens.astype(str), frame))
-    wx, wy = place.xy(x[order], y[order])
-    wh = place.heading(h[order])
+    wx, wy = log.place.xy(x[order], y[order])
+    wh = log.place.heading(h[order])
     speed = speed[order]
     categories = np.array(["vehicle", "pedestrian"], object)[cat[order]]
     return AgentTracks(frame[order].astype(np.int32), tokens[order], categories, wx, wy, wh,
-                       np.round(length[order], 6), np.round(width[order], 6),
-                       np.round(speed * np.cos(wh), 6), np.round(speed * np.sin(wh), 6))
+                       np.round(length[order], WORLD_DECIMALS), np.round(width[order], WORLD_DECIMALS),
+                       np.round(speed * np.cos(wh), WORLD_DECIMALS), np.round(speed * np.sin(wh), WORLD_DECIMALS))

@@ -1,17 +1,30 @@
-"""The road network of a synthetic city, as data: lanes and lane connectors (`Segment`),
-roadblocks, junctions, crosswalks, stop lines and parked cars, in nuPlan's map semantics.
-`network_builder.build_network` draws one; the simulation drives on it and the log writes it as
-map features. Right-hand traffic; lane index 0 is the leftmost lane of a roadblock.
+"""The road network of a synthetic city as data, in nuPlan's map semantics: lanes and lane
+connectors (`Segment`), roadblocks, junctions, crosswalks, stop lines and parked cars.
+Right-hand traffic; lane index 0 is the leftmost lane of a roadblock.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal, TypeAlias
 
 import numpy as np
 from shapely.geometry import Polygon
 
 from tiwm_data.synthetic.geometry import arc_lengths, curvature, tangent_headings
+
+#: A segment is a LANE or a LANE_CONNECTOR.
+SegmentKind: TypeAlias = Literal["lane", "connector"]
+#: What a lane's end obeys: a signal, an all-way stop, a minor-road stop, the major road's right
+#: of way, or nothing (the lane leaves the map).
+LaneControl: TypeAlias = Literal["signal", "all_way_stop", "stop", "priority", "exit"]
+#: How a junction is controlled.
+JunctionControlKind: TypeAlias = Literal["signal", "all_way_stop", "two_way_stop"]
+#: The turn of a connector (nuPlan's turn types); lanes have none, "UNKNOWN".
+Turn: TypeAlias = Literal["STRAIGHT", "LEFT", "RIGHT"]
+TurnType: TypeAlias = Literal[Turn, "UNKNOWN"]
+#: The nuPlan stop-line types the city draws.
+StopType: TypeAlias = Literal["TRAFFIC_LIGHT", "STOP_SIGN", "PED_CROSSING"]
 
 
 @dataclass
@@ -20,7 +33,7 @@ class Segment:
 
     index: int
     feature_id: str
-    kind: str  # "lane" or "connector"
+    kind: SegmentKind
     xy: np.ndarray  # (n, 2) world frame, driving direction
     width_m: float
     speed_limit_mps: float
@@ -31,10 +44,10 @@ class Segment:
     right: int = -1
     successors: list[int] = field(default_factory=list)
     junction: int = -1  # lane: junction at its end (-1: map exit); connector: its junction
-    turn_type: str = "UNKNOWN"
+    turn_type: TurnType = "UNKNOWN"
     from_lane: int = -1
     to_lane: int = -1
-    control: str = "exit"  # lane end: "signal", "all_way_stop", "stop", "priority" or "exit"
+    control: LaneControl = "exit"  # lanes only
     stop_s_m: float = 0.0  # lane: where the front bumper waits when it may not enter the junction
     stop_line: int = -1  # index into Network.stop_lines
     crossings: list[tuple[int, float, float]] = field(default_factory=list)  # crosswalk, s range
@@ -62,6 +75,8 @@ class Segment:
 
 @dataclass
 class Roadblock:
+    """The lanes of one road in one direction."""
+
     index: int
     feature_id: str
     lanes: list[int]  # segment indices, left to right
@@ -71,10 +86,12 @@ class Roadblock:
 
 @dataclass
 class Junction:
+    """A junction: its centre (2,), control, connectors (segment indices) and INTERSECTION box."""
+
     index: int
     feature_id: str
     xy: np.ndarray
-    control: str  # "signal", "all_way_stop" or "two_way_stop"
+    control: JunctionControlKind
     connectors: list[int] = field(default_factory=list)
     polygon: Polygon | None = None
     has_crosswalks: bool = False
@@ -82,6 +99,8 @@ class Junction:
 
 @dataclass
 class Crosswalk:
+    """A CROSSWALK polygon with its walking axis from curb to curb."""
+
     index: int
     feature_id: str
     polygon: Polygon
@@ -93,14 +112,18 @@ class Crosswalk:
 
 @dataclass
 class StopLine:
+    """A STOP_LINE polygon across lane `lane` (a segment index)."""
+
     feature_id: str
     polygon: Polygon
     lane: int
-    stop_type: str
+    stop_type: StopType
 
 
 @dataclass
 class ParkedCar:
+    """A parked car's box: centre, heading of its length axis and full size, city frame."""
+
     x_m: float
     y_m: float
     heading_rad: float
@@ -110,6 +133,8 @@ class ParkedCar:
 
 @dataclass
 class Network:
+    """One city's road network; every list is indexed by its features' `index`."""
+
     segments: list[Segment]
     roadblocks: list[Roadblock]
     junctions: list[Junction]

@@ -4,6 +4,7 @@ vehicles that yield to them."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Final
 
 import numpy as np
 
@@ -11,6 +12,24 @@ from tiwm_data.synthetic.following import LOOKAHEAD_M
 from tiwm_data.synthetic.junctions import JunctionControl
 from tiwm_data.synthetic.network import Network
 from tiwm_data.synthetic.vehicles import DT_S
+
+#: A pedestrian's walking speed, body size and offset from the crosswalk's axis (left positive).
+WALK_SPEED_MPS: Final = (1.1, 1.6)
+PEDESTRIAN_SIZE_M: Final = (0.5, 0.8)
+CROSSWALK_OFFSET_M: Final = (-1.0, 1.0)
+#: At most this many pedestrians wait at one crosswalk end; an arrival beyond them does not appear.
+MAX_WAITING: Final = 4
+#: Nobody starts crossing while a vehicle is closer than its braking distance at this deceleration
+#: plus UNSAFE_MARGIN_M.
+UNSAFE_DECEL_MPS2: Final = 3.0
+UNSAFE_MARGIN_M: Final = 4.0
+#: A vehicle stops for a busy crosswalk unless braking at this deceleration would end past it
+#: (less a small allowance); it then keeps going rather than stopping on it.
+CROSSWALK_STOP_DECEL_MPS2: Final = 4.5
+CROSSWALK_STOP_ALLOWANCE_M: Final = 0.5
+#: The stop obstacle sits this much less than IDM's standstill gap past the crosswalk's near edge,
+#: so the bumper stops about 1.5 m before it.
+CROSSWALK_STOP_SHIFT_M: Final = 1.5
 
 
 @dataclass
@@ -64,16 +83,16 @@ class Pedestrians:
                 d_front = start + s0 - front_m
                 if start + s1 + rear_m < 0 or d_front > LOOKAHEAD_M:
                     continue
-                if d_front < v * v / (2 * 3.0) + 4.0:
+                if d_front < v * v / (2 * UNSAFE_DECEL_MPS2) + UNSAFE_MARGIN_M:
                     unsafe[cw] = True
-                if self.busy[cw] and d_front > v * v / (2 * 4.5) - 0.5:
-                    obs_gap = max(d_front + s0_m - 1.5, 0.0)
+                if self.busy[cw] and d_front > v * v / (2 * CROSSWALK_STOP_DECEL_MPS2) - CROSSWALK_STOP_ALLOWANCE_M:
+                    obs_gap = max(d_front + s0_m - CROSSWALK_STOP_SHIFT_M, 0.0)
                     if obs_gap < gap:
                         gap = stop = obs_gap
         return stop
 
     def update(self, time_s: float, unsafe: np.ndarray, junctions: JunctionControl) -> None:
-        """Arrivals up to `time_s`, and who starts crossing, now that `unsafe` is known."""
+        """Arrivals up to `time_s`, and who starts crossing, given `unsafe`."""
         self.unsafe = unsafe
         net = self.net
         for (cw, end), t in list(self.next_arrival_s.items()):
@@ -81,10 +100,11 @@ class Pedestrians:
                 c = net.crosswalks[cw]
                 a, b = (c.end_a, c.end_b) if end == 0 else (c.end_b, c.end_a)
                 waiting = sum(1 for p in self.peds if p.crosswalk == cw and not p.crossing)
-                if waiting < 4:
+                if waiting < MAX_WAITING:
                     self.peds.append(Pedestrian(self.next_pid, cw, a.copy(), b.copy(),
-                                                float(self.rng.uniform(1.1, 1.6)), float(self.rng.uniform(0.5, 0.8)),
-                                                float(self.rng.uniform(-1.0, 1.0))))
+                                                float(self.rng.uniform(*WALK_SPEED_MPS)),
+                                                float(self.rng.uniform(*PEDESTRIAN_SIZE_M)),
+                                                float(self.rng.uniform(*CROSSWALK_OFFSET_M))))
                     self.next_pid += 1
                 self.next_arrival_s[(cw, end)] = t + float(self.rng.exponential(1.0 / self.rate_per_s))
         busy = np.zeros(len(net.crosswalks), bool)

@@ -3,10 +3,20 @@ curvature), the routes between lanes, and the centreline lookup that places vehi
 
 from __future__ import annotations
 
+from typing import Final
+
 import numpy as np
 
 from tiwm_data.synthetic.network import Network, Segment
-from tiwm_data.synthetic.vehicles import Vehicles
+from tiwm_data.synthetic.vehicles import LONG_VEHICLE_M, Vehicles
+
+#: Connectors of one fork stop interacting once they are this far apart (wider than any vehicle),
+#: measured at this arc-length step.
+FORK_CLEARANCE_M: Final = 3.2
+FORK_STEP_M: Final = 0.25
+#: Gap between consecutive segments in the concatenated centreline table, so no lookup on one
+#: segment lands on the next.
+CENTRELINE_GAP_M: Final = 10.0
 
 
 class RoadTables:
@@ -22,7 +32,7 @@ class RoadTables:
         self.straight_corridors = self._straight_corridors()
         self.fork_s = self._fork_lengths()
         # Concatenated centrelines for vectorised pose lookup: global arc = seg offset + s.
-        self._seg_offset = np.concatenate([[0.0], np.cumsum(self.seg_len + 10.0)])[:-1]
+        self._seg_offset = np.concatenate([[0.0], np.cumsum(self.seg_len + CENTRELINE_GAP_M)])[:-1]
         self._pts_start = np.concatenate([[0], np.cumsum([len(s.xy) for s in segs])])[:-1]
         self._pts_count = np.array([len(s.xy) for s in segs])
         self._gs = np.concatenate([s.s_m + off for s, off in zip(segs, self._seg_offset, strict=True)])
@@ -30,9 +40,9 @@ class RoadTables:
         self._py = np.concatenate([s.xy[:, 1] for s in segs])
         self._ph = np.concatenate([s.heading_rad for s in segs])
 
-    def _fork_lengths(self, clearance_m: float = 3.2) -> dict[tuple[int, int], float]:
+    def _fork_lengths(self, clearance_m: float = FORK_CLEARANCE_M) -> dict[tuple[int, int], float]:
         """For connectors leaving the same lane: the arc length after which they are more than
-        `clearance_m` apart (wider than any vehicle), so vehicles on them no longer interact."""
+        `clearance_m` apart (wider than any vehicle), so vehicles on them do not interact beyond it."""
         out: dict[tuple[int, int], float] = {}
         for lane in self.net.lanes:
             for a in lane.successors:
@@ -40,7 +50,7 @@ class RoadTables:
                     if a == b:
                         continue
                     sa, sb = self.net.segments[a], self.net.segments[b]
-                    s = np.arange(0.0, min(sa.length_m, sb.length_m), 0.25)
+                    s = np.arange(0.0, min(sa.length_m, sb.length_m), FORK_STEP_M)
                     pa = np.column_stack([np.interp(s, sa.s_m, sa.xy[:, 0]), np.interp(s, sa.s_m, sa.xy[:, 1])])
                     pb = np.column_stack([np.interp(s, sb.s_m, sb.xy[:, 0]), np.interp(s, sb.s_m, sb.xy[:, 1])])
                     apart = np.flatnonzero(np.hypot(*(pa - pb).T) > clearance_m)
@@ -81,7 +91,7 @@ class RoadTables:
         if is_ego:  # egos stay in the city while they can
             inside = [c for c in choices if self.net.roadblocks[c[0]].to_junction >= 0]
             choices = inside or choices
-        if length_m > 8.0:  # long vehicles only live on straight corridors (see _straight_corridors)
+        if length_m > LONG_VEHICLE_M:  # long vehicles only live on straight corridors (see _straight_corridors)
             choices = [c for c in choices if c[1] == "STRAIGHT"]
         return choices
 

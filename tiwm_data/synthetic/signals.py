@@ -1,35 +1,48 @@
-"""Fixed-time signal programs (CommonRoad-style cycles with a random offset per junction).
-
-Most junctions run two phases, one per pair of opposing approaches, with permissive left turns:
-a left-turner must find a gap in the opposing traffic (the simulator enforces it). The others
-run protected phases: four-way junctions a four-phase program (lefts of one opposing pair, then
-their straights and rights, then the same for the other pair), three-way junctions split phasing
-(one approach at a time); there no two movements that are green together cross or merge.
-Some junctions with crosswalks end the cycle with an exclusive pedestrian phase: a walk interval
-during which pedestrians may start, then a clearance interval, all vehicles red throughout.
-Yellow follows the ITE rule Y = t + v / (2a) with t = 1 s, a = 3.05 m/s², at least 3 s.
-"""
+"""Fixed-time signal programs (CommonRoad-style cycles with a random offset per junction)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Final, Literal, TypeAlias, get_args
 
 import numpy as np
 
 from tiwm_data.core.geometry import wrap_angle_rad
 from tiwm_data.synthetic.network import Junction, Network
 
+#: A connector's signal status, as stored in the programs' state tables; STATUS_NAMES[status] is its name.
 GREEN, YELLOW, RED = 0, 1, 2
-STATUS_NAMES = ("green", "yellow", "red")
-ALL_RED_S = 1.0
-WALK_S = 5.0
-PED_CLEARANCE_S = 10.0
-PED_PHASE_PROBABILITY = 0.3
+StatusName: TypeAlias = Literal["green", "yellow", "red"]
+STATUS_NAMES: Final[tuple[StatusName, ...]] = get_args(StatusName)
+#: Share of signalised junctions with two phases and permissive lefts (the others are protected).
+PERMISSIVE_PROBABILITY: Final = 0.65
+#: Green times: a protected left phase, the main phase (the widest road) and the others.
+LEFT_GREEN_S: Final = (5.0, 8.0)
+MAIN_GREEN_S: Final = (20.0, 34.0)
+MINOR_GREEN_S: Final = (8.0, 16.0)
+#: ITE yellow Y = t + v / (2a) with t = 1 s and a = 3.05 m/s², at least 3 s.
+YELLOW_REACTION_S: Final = 1.0
+YELLOW_DECEL_MPS2: Final = 3.05
+MIN_YELLOW_S: Final = 3.0
+#: All-red clearance after each phase.
+ALL_RED_S: Final = 1.0
+#: The exclusive pedestrian phase: walk, then clearance, all vehicles red; drawn for this share
+#: of the signalised junctions with crosswalks.
+WALK_S: Final = 5.0
+PED_CLEARANCE_S: Final = 10.0
+PED_PHASE_PROBABILITY: Final = 0.3
 
 
 @dataclass(frozen=True)
 class SignalProgram:
     """One junction's cycle. Interval k starts at `starts_s[k]` (cycle time) and shows `states[k]`.
+
+    Most junctions run two phases, one per pair of opposing approaches, with permissive left
+    turns: a left-turner must find a gap in the opposing traffic (the simulator enforces it). The
+    others run protected phases: four-way junctions a four-phase program (lefts of one opposing
+    pair, then their straights and rights, then the same for the other pair), three-way junctions
+    split phasing (one approach at a time); there no two movements that are green together cross
+    or merge. Some junctions with crosswalks end the cycle with an exclusive pedestrian phase.
 
     Attributes:
         connectors: connector segment indices this program controls, (C,).
@@ -83,7 +96,8 @@ def _phases(junction: Junction, network: Network, permissive: bool) -> list[list
 
 
 def build_program(junction: Junction, network: Network, rng: np.random.Generator) -> SignalProgram:
-    permissive = bool(rng.random() < 0.65)
+    """Draw the signal program of a signalised junction."""
+    permissive = bool(rng.random() < PERMISSIVE_PROBABILITY)
     phases = _phases(junction, network, permissive)
     conns = np.array(sorted(junction.connectors), dtype=np.int64)
     column = {int(c): k for k, c in enumerate(conns)}
@@ -95,11 +109,11 @@ def build_program(junction: Junction, network: Network, rng: np.random.Generator
     for i, phase in enumerate(phases):
         is_left = all(network.segments[c].turn_type == "LEFT" for c in phase)
         if is_left:
-            green = float(rng.uniform(5.0, 8.0))
+            green = float(rng.uniform(*LEFT_GREEN_S))
         else:
-            green = float(rng.uniform(20.0, 34.0) if i == main else rng.uniform(8.0, 16.0))
+            green = float(rng.uniform(*MAIN_GREEN_S) if i == main else rng.uniform(*MINOR_GREEN_S))
         speed = max(network.segments[c].speed_limit_mps for c in phase)
-        yellow = max(3.0, 1.0 + speed / (2 * 3.05))
+        yellow = max(MIN_YELLOW_S, YELLOW_REACTION_S + speed / (2 * YELLOW_DECEL_MPS2))
         for state, duration in ((GREEN, green), (YELLOW, yellow), (RED, ALL_RED_S)):
             row = np.full(len(conns), RED, np.int8)
             row[[column[c] for c in phase]] = state

@@ -1,16 +1,9 @@
 """Traffic simulation of one city at 20 Hz: IDM car following, MOBIL lane changes, junction control,
-pedestrians on crosswalks, parked cars.
-
-`Simulation` steps the world and owns the traffic demand (initial vehicles, arrivals at the map
-edge) and the routes; the parts it steps live in their own modules: the vehicles and their
-longitudinal model (vehicles.py), car following (following.py), right of way at junctions
-(junctions.py), lane changes (lane_changes.py) and pedestrians (pedestrians.py). Decisions
-(leaders, stop obstacles, junction permission, lane changes, routes) run at 10 Hz in Python; the
-longitudinal dynamics and the poses are vectorised and run at 20 Hz. All draws come from the one
-generator the simulation is given, in the order of the steps.
-"""
+pedestrians on crosswalks, parked cars."""
 
 from __future__ import annotations
+
+from typing import Final, Literal, TypeAlias, get_args
 
 import numpy as np
 
@@ -24,15 +17,54 @@ from tiwm_data.synthetic.recording import OBS_CROSSWALK, OBS_NONE, OBS_VEHICLE, 
 from tiwm_data.synthetic.road_tables import RoadTables
 from tiwm_data.synthetic.vehicles import DECISION_EVERY, DT_S, Vehicles, longitudinal_step
 
-DENSITIES = {  # extra spacing between initial vehicles (m), entry-lane arrival rate (1/s)
+#: How much traffic a city has; one is drawn per city.
+Density: TypeAlias = Literal["free", "moderate", "dense"]
+DENSITY_NAMES: Final[tuple[Density, ...]] = get_args(Density)
+DENSITY_PROBABILITIES: Final = (0.25, 0.5, 0.25)
+#: Per density: the range of extra spacing between initial vehicles (m) and the arrival rate on
+#: each entry lane (1/s).
+DENSITIES: Final[dict[Density, tuple[tuple[float, float], float]]] = {
     "free": ((40.0, 100.0), 0.02),
     "moderate": ((20.0, 60.0), 0.04),
     "dense": ((5.0, 25.0), 0.07),
 }
+#: Vehicle slots allocated up front (the table grows by doubling).
+INITIAL_CAPACITY: Final = 256
+#: Initial vehicles: the first one on a lane stands this far along it, none within
+#: POPULATE_END_MARGIN_M of its stop position, each at a fraction of the speed limit.
+FIRST_VEHICLE_S_M: Final = (2.0, 15.0)
+POPULATE_END_MARGIN_M: Final = 8.0
+INITIAL_SPEED_FRACTION: Final = (0.5, 0.9)
+#: Arrivals enter this far along their entry lane, at most at this fraction of its speed limit.
+ARRIVAL_S_M: Final = 1.0
+ARRIVAL_SPEED_FRACTION: Final = 0.8
+#: An arrival waits until the entry lane is free for the longest vehicle, its 1.8 s headway and a
+#: margin; it looks again ARRIVAL_RETRY_S later.
+LONGEST_VEHICLE_M: Final = 12.0
+ARRIVAL_HEADWAY_S: Final = 1.8
+ARRIVAL_MARGIN_M: Final = 6.0
+ARRIVAL_RETRY_S: Final = 1.0
+#: A vehicle that has no connector this close to its stop position takes any its lane allows.
+FALLBACK_CONNECTOR_M: Final = 20.0
+#: Brake events: only above this speed; they last 2-5 s and brake down to 0-40 % of the speed at
+#: their start, at BRAKE_EVENT_DECEL_MPS2.
+BRAKE_EVENT_MIN_SPEED_MPS: Final = 3.0
+BRAKE_EVENT_DURATION_S: Final = (2.0, 5.0)
+BRAKE_EVENT_TARGET_FRACTION: Final = (0.0, 0.4)
+BRAKE_EVENT_DECEL_MPS2: Final = 2.5
+#: A vehicle considers a lane change every this many decisions (1 s), staggered by slot.
+LANE_CHANGE_EVERY: Final = 10
 
 
 class Simulation:
-    """One city's traffic. `run(steps, record_from)` returns a Recording of every step from then on."""
+    """One city's traffic. `run(steps, record_from)` returns a Recording of every step from then on.
+
+    The simulation steps the world and owns the traffic demand (initial vehicles, arrivals at the
+    map edge) and the routes. Decisions (leaders, stop obstacles, junction permission, lane
+    changes, routes) run at 10 Hz in Python; the longitudinal dynamics and the poses are vectorised
+    and run at 20 Hz. All draws come from the one generator the simulation is given, in the order
+    of the steps.
+    """
 
     def __init__(self, network: Network, behaviour: BehaviourParams, rng: np.random.Generator,
                  num_egos: int) -> None:
@@ -42,10 +74,10 @@ class Simulation:
         self.num_egos = num_egos
         self.step_index = 0
         # the draws, in this order: density, signal programs, arrival clocks, pedestrian clocks, vehicles
-        self.density = str(rng.choice(list(DENSITIES), p=[0.25, 0.5, 0.25]))
+        self.density = DENSITY_NAMES[int(rng.choice(len(DENSITY_NAMES), p=DENSITY_PROBABILITIES))]
         self.junctions = JunctionControl(network, rng)
         self.roads = RoadTables(network)
-        self.vehicles = Vehicles(256)
+        self.vehicles = Vehicles(INITIAL_CAPACITY)
         self.entry_lanes = [s.index for s in network.segments if s.kind == "lane" and s.is_entry]
         self.next_spawn = {lane: float(rng.exponential(1.0 / DENSITIES[self.density][1])) for lane in self.entry_lanes}
         self.pedestrians = Pedestrians(network, rng, behaviour.pedestrian_rate_per_s)
@@ -66,11 +98,11 @@ class Simulation:
         internal = [s.index for s in lanes if not s.is_entry and s.junction >= 0]
         ego_lanes = set(self.rng.choice(internal, size=min(self.num_egos, len(internal)), replace=False).tolist())
         for lane in lanes:
-            end = (lane.stop_s_m if lane.junction >= 0 else lane.length_m) - 8.0
-            s = float(self.rng.uniform(2.0, 15.0))
+            end = (lane.stop_s_m if lane.junction >= 0 else lane.length_m) - POPULATE_END_MARGIN_M
+            s = float(self.rng.uniform(*FIRST_VEHICLE_S_M))
             make_ego = lane.index in ego_lanes
             while s < end:
-                v = float(self.rng.uniform(0.5, 0.9) * lane.speed_limit_mps)
+                v = float(self.rng.uniform(*INITIAL_SPEED_FRACTION) * lane.speed_limit_mps)
                 k = self._spawn(lane.index, s, v, make_ego)
                 make_ego = False
                 s += veh.L[k] + veh.s0[k] + v * veh.T[k] + float(self.rng.uniform(*extra))
@@ -84,14 +116,14 @@ class Simulation:
             on_lane = np.flatnonzero(veh.alive & (veh.seg == lane))
             first_rear = np.min(veh.s[on_lane] - veh.rear[on_lane]) if on_lane.size else np.inf
             first_v = float(veh.v[on_lane[np.argmin(veh.s[on_lane])]]) if on_lane.size else np.inf
-            v = min(first_v, 0.8 * self.roads.seg_speed[lane])
-            if first_rear > 12.0 + v * 1.8 + 6.0:
+            v = min(first_v, ARRIVAL_SPEED_FRACTION * self.roads.seg_speed[lane])
+            if first_rear > LONGEST_VEHICLE_M + v * ARRIVAL_HEADWAY_S + ARRIVAL_MARGIN_M:
                 ego = self.egos_to_spawn > 0
-                self._spawn(lane, 1.0, v, ego)
+                self._spawn(lane, ARRIVAL_S_M, v, ego)
                 self.egos_to_spawn -= int(ego)
                 self.next_spawn[lane] = time_s + float(self.rng.exponential(1.0 / rate))
             else:
-                self.next_spawn[lane] = time_s + 1.0
+                self.next_spawn[lane] = time_s + ARRIVAL_RETRY_S
 
     def _despawn(self, k: int) -> None:
         veh = self.vehicles
@@ -157,7 +189,7 @@ class Simulation:
             if seg.kind == "lane" and seg.junction >= 0:
                 conn = veh.next_conn.get(k, -1)
                 dist_to_stop = seg.stop_s_m - (veh.s[k] + front)
-                if conn < 0 and dist_to_stop < 20.0:
+                if conn < 0 and dist_to_stop < FALLBACK_CONNECTOR_M:
                     conn = self._fallback_connector(k, seg)
                 stop = self.junctions.approach(veh, k, seg, conn, dist_to_stop, v, time_s)
                 if stop is not None and stop[0] < gap:
@@ -169,14 +201,15 @@ class Simulation:
             veh.lead[k], veh.gap[k], veh.obstacle[k] = lead, gap, obstacle
             veh.a_cap[k] = curve_limit(veh, roads, k, path, v)
             # brake events: sudden hesitation of background vehicles on lanes
-            may_brake = not veh.ego[k] and seg.kind == "lane" and v > 3.0 and veh.brake_until[k] < time_s
+            may_brake = (not veh.ego[k] and seg.kind == "lane" and v > BRAKE_EVENT_MIN_SPEED_MPS
+                         and veh.brake_until[k] < time_s)
             # the draw happens only for a vehicle that may brake: the generator's order depends on it
             if may_brake and self.rng.random() < self.behaviour.brake_event_rate_per_s * DT_S * DECISION_EVERY:
-                veh.brake_until[k] = time_s + float(self.rng.uniform(2.0, 5.0))
-                veh.brake_target[k] = float(self.rng.uniform(0.0, 0.4)) * v
+                veh.brake_until[k] = time_s + float(self.rng.uniform(*BRAKE_EVENT_DURATION_S))
+                veh.brake_target[k] = float(self.rng.uniform(*BRAKE_EVENT_TARGET_FRACTION)) * v
             if veh.brake_until[k] >= time_s:
-                veh.a_cap[k] = min(veh.a_cap[k], -2.5 if v > veh.brake_target[k] else 0.0)
-            started = (k + tick) % 10 == 0 and consider_lane_change(
+                veh.a_cap[k] = min(veh.a_cap[k], -BRAKE_EVENT_DECEL_MPS2 if v > veh.brake_target[k] else 0.0)
+            started = (k + tick) % LANE_CHANGE_EVERY == 0 and consider_lane_change(
                 veh, roads, self.rng, self.behaviour.lane_change_threshold_mps2, k, seg, occ)
             if veh.ego[k]:
                 self.ego_info[int(veh.vid[k])] = EgoInfo(seg_i, int(veh.vid[lead]) if lead >= 0 else -1,

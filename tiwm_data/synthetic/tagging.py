@@ -8,13 +8,14 @@ which it holds; a scenario's type is the highest-priority tag in its window.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Final, Literal, TypeAlias, get_args
 
 import numpy as np
 
 from tiwm_data.synthetic.recording import OBS_CROSSWALK, OBS_SIGNAL, OBS_STOP_SIGN, OBS_VEHICLE
 
-#: Scenario-type priority: rarer, decision-bearing types first.
-PRIORITY: tuple[str, ...] = (
+#: The nuPlan scenario types tagged here, in priority order: rarer, decision-bearing types first.
+ScenarioType: TypeAlias = Literal[
     "waiting_for_pedestrian_to_cross",
     "changing_lane",
     "starting_left_turn",
@@ -38,9 +39,11 @@ PRIORITY: tuple[str, ...] = (
     "following_lane_without_lead",
     "medium_magnitude_speed",
     "stationary",
-)
+]
+PRIORITY: Final[tuple[ScenarioType, ...]] = get_args(ScenarioType)
 
-START_FRAMES = 40  # a "starting_*" tag holds for the first 2 s of the manoeuvre
+#: A "starting_*" tag holds for the first 2 s of the manoeuvre.
+START_FRAMES: Final = 40
 
 
 @dataclass(frozen=True)
@@ -99,7 +102,7 @@ def _comes_to_stop(speed: np.ndarray, within_frames: int = 60) -> np.ndarray:
     return out
 
 
-def tag_frames(sig: EgoSignals) -> dict[str, np.ndarray]:
+def tag_frames(sig: EgoSignals) -> dict[ScenarioType, np.ndarray]:
     """Boolean (num_frames,) mask per scenario type."""
     v, a = sig.speed_mps, sig.accel_mps2
     lead = np.isfinite(sig.lead_gap_m)
@@ -110,7 +113,7 @@ def tag_frames(sig: EgoSignals) -> dict[str, np.ndarray]:
     at_light = sig.control == "signal"
     at_stop_sign = np.isin(sig.control, ("stop", "all_way_stop"))
     queued = lead & (sig.lead_gap_m < 10.0)
-    tags = {
+    tags: dict[ScenarioType, np.ndarray] = {
         "starting_left_turn": _hold(moving_in & (sig.turn_type == "LEFT"), START_FRAMES),
         "starting_right_turn": _hold(moving_in & (sig.turn_type == "RIGHT"), START_FRAMES),
         "starting_straight_traffic_light_intersection_traversal":
@@ -142,7 +145,9 @@ def tag_frames(sig: EgoSignals) -> dict[str, np.ndarray]:
     return tags
 
 
-def scenario_type_and_tags(tags: dict[str, np.ndarray]) -> tuple[str, tuple[str, ...]]:
+def scenario_type_and_tags(tags: dict[ScenarioType, np.ndarray]) -> tuple[str, tuple[str, ...]]:
+    """A window's scenario type (the highest-priority tag that fires, "unknown" if none) and every
+    type that fires, sorted."""
     present = {name for name, mask in tags.items() if mask.any()}
     scenario_type = next((name for name in PRIORITY if name in present), "unknown")
     return scenario_type, tuple(sorted(present))

@@ -1,6 +1,6 @@
 """Where a TIWM run loses the ego's speed: in its tokens, or between its tokens and its plan.
 
-    python scripts/speed_readout.py RUN --data data/synth [--train-samples 3000] [--json OUT.json]
+    python scripts/investigations/speed_readout.py RUN --data data/synth [--train-samples 3000] [--json OUT.json]
 
 RUN is one training run (a directory with run.json and last.pt). For every validation sample the
 script runs the model once and compares, per band of ego speed at t (as the report's speed table):
@@ -15,8 +15,8 @@ script runs the model once and compares, per band of ego speed at t (as the repo
 
 A probe that reads speed well while the top-1 plan is slower than the best-of-K one says the mode
 weights lose it; a probe that under-reads says the tokens never had it. With --by-view the samples at
->= 6 m/s are also split as in scripts/split_fast_samples.py (compare scripts/raster_odometry.py, which
-says where the rasters show the speed at all).
+>= 6 m/s are also split as in scripts/investigations/split_fast_samples.py (compare
+scripts/investigations/raster_odometry.py, which says where the rasters show the speed at all).
 """
 
 from __future__ import annotations
@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 from collections import defaultdict
 from itertools import pairwise
 from pathlib import Path
@@ -34,6 +33,7 @@ import torch
 from torch.utils.data import DataLoader, Subset
 
 from tiwm_bench.evaluation.run import load_tiwm_model
+from tiwm_bench.investigations.junction_view import view_group
 from tiwm_bench.metrics.open_loop import per_mode_l2_m
 from tiwm_bench.model.inference import LoaderPredictions, predict_loader
 from tiwm_bench.report.breakdowns import SPEED_BAND_EDGES_MPS
@@ -41,9 +41,6 @@ from tiwm_bench.training.data import strided_indices
 from tiwm_bench.training.diagnostics import ego_speed_mps, ridge_fit
 from tiwm_data.dataset.reader import open_dataset
 from tiwm_data.raster.loader import RasterSampleDataset
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from split_fast_samples import view_group  # noqa: E402  (a sibling script, not a package)
 
 HORIZON_S = 3.0
 

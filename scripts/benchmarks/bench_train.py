@@ -4,18 +4,18 @@ Each measurement is one `train_variant` epoch over N training samples of the dat
 cache, forward + backward + AdamW, the intent target pass where the variant has one), so the
 figure is what `tiwm-bench run` achieves, data loading included. The validation pass is not
 counted (`samples_per_s` covers the training steps only). Every profile and variant is measured
-with shuffled single samples (anchors_per_group 1, as before grouped batches existed) and with
-grouped batches of consecutive anchors (`--groups`, default 1 and 8), side by side in one run,
-so the ratio is what the grouping buys on this machine. `--models` adds model-config variants
-measured the same way (e.g. the settings before a throughput change, beside the current ones), and
-`--perf` variants of the profile's `PerformanceConfig` (precision, channels_last, packed_transfer,
-compile; the profile's own settings apply on CUDA only, a field `--perf` sets on any device, as
-`tiwm-bench run --channels-last` does).
+with shuffled single samples (anchors_per_group 1) and with grouped batches of consecutive anchors
+(`--groups`, default 1 and 8), side by side in one run, so the ratio is what the grouping buys on
+this machine. `--models` adds model-config variants measured the same way (e.g. other settings
+beside the profile's own), and `--perf` variants of the profile's `PerformanceConfig` (precision,
+channels_last, packed_transfer, compile; the profile's own settings apply on CUDA only, a field
+`--perf` sets on any device, as `tiwm-bench run --channels-last` does).
 
-    python scripts/bench_train.py                                    # data/synth, smoke + cpu + paper
-    python scripts/bench_train.py --profiles cpu --groups 8 --models profile "before:input_crop_px=None,dropout=0.1"
-    python scripts/bench_train.py --device cuda --profiles paper     # the paper profile on a GPU
-    python scripts/bench_train.py --device cuda --profiles paper --groups 1 \
+    python scripts/benchmarks/bench_train.py                                # data/synth, smoke + cpu + paper
+    python scripts/benchmarks/bench_train.py --profiles cpu --groups 8 \
+        --models profile "pooled:input_crop_px=None,dropout=0.1"
+    python scripts/benchmarks/bench_train.py --device cuda --profiles paper # the paper profile on a GPU
+    python scripts/benchmarks/bench_train.py --device cuda --profiles paper --groups 1 \
         --perf profile "fp32:precision='fp32',channels_last=False,packed_transfer=False" "compiled:compile=True"
 
 Every record has samples/s, the share of the training time spent waiting for the next batch
@@ -46,7 +46,7 @@ import torch
 from tiwm_bench.core.run_dir import read_metrics
 from tiwm_bench.model.inference import DeviceSettings
 from tiwm_bench.model.profiles import PROFILE_NAMES, get_profile
-from tiwm_bench.training.train import train_variant
+from tiwm_bench.training.train import TrainOptions, train_variant
 from tiwm_data.core.errors import ConfigError
 
 #: Training samples per measurement, per device: enough steps to amortise the first batch's warm-up
@@ -92,9 +92,9 @@ def measure(data: Path, profile: str, variant: str, num_samples: int, workers: i
     settings = DeviceSettings.resolve(replace(prof.performance, **perf), torch.device(device), explicit=perf)
     with tempfile.TemporaryDirectory(prefix="bench-train-") as out:
         started = time.perf_counter()
-        result = train_variant(data, variant, prof, Path(out) / "run", epochs=epochs, progress=False, device=device,
-                               num_workers=workers, max_train_samples=num_samples, max_val_samples=32,
-                               performance=perf)
+        options = TrainOptions(epochs=epochs, progress=False, device=device, num_workers=workers,
+                               max_train_samples=num_samples, max_val_samples=32, performance=perf)
+        result = train_variant(data, variant, prof, Path(out) / "run", options)
         wall_s = time.perf_counter() - started
         lines = read_metrics(Path(out) / "run")
     last = result.final
@@ -104,11 +104,11 @@ def measure(data: Path, profile: str, variant: str, num_samples: int, workers: i
         "perf_overrides": {k: repr(v) for k, v in perf.items()},
         "settings": {"precision": settings.precision, "channels_last": settings.channels_last,
                      "packed_transfer": settings.packed, "compile": settings.compile},
-        "train_samples": last["train_samples"], "epochs": epochs,
-        "batch_size": prof.train.batch_size, "samples_per_s": last["samples_per_s"],
+        "train_samples": last.train_samples, "epochs": epochs,
+        "batch_size": prof.train.batch_size, "samples_per_s": last.samples_per_s,
         "epoch_samples_per_s": [line["samples_per_s"] for line in lines],
-        "train_wall_s": last["train_wall_s"], "data_wait_s": last["data_wait_s"],
-        "data_wait_share": last["data_wait_s"] / last["train_wall_s"] if last["train_wall_s"] > 0 else None,
+        "train_wall_s": last.train_wall_s, "data_wait_s": last.data_wait_s,
+        "data_wait_share": last.data_wait_s / last.train_wall_s if last.train_wall_s > 0 else None,
         "wall_s_with_setup_and_val": wall_s,
         "num_parameters": result.num_parameters, "workers": workers,
     }

@@ -1,6 +1,7 @@
 """ADE of the fast validation samples split by what the encoder's crop shows of a junction.
 
-    python scripts/split_fast_samples.py runs/abl-cpu-v2 --data data/synth [--min-speed 6] [--half-extent 32]
+    python scripts/investigations/split_fast_samples.py runs/abl-cpu-v2 --data data/synth \
+        [--min-speed 6] [--half-extent 32]
 
 For every validation sample whose ego speed at t is at least --min-speed (m/s), it looks at the four
 history frames (t - 1.5 s … t): does an INTERSECTION, STOP_LINE or CROSSWALK polygon meet the ego-aligned
@@ -18,14 +19,10 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
-import shapely
 
 from tiwm_bench.evaluation.scoring import read_samples
+from tiwm_bench.investigations.junction_view import view_group
 from tiwm_data.dataset.reader import open_dataset
-from tiwm_data.dataset.scenario import Scenario
-
-HISTORY_OFFSETS_FRAMES = (-30, -20, -10, 0)
-JUNCTION_LAYERS = ("INTERSECTION", "STOP_LINE", "CROSSWALK")
 
 
 def seed_averaged(run: Path) -> dict[str, dict[tuple[str, int], tuple[float, float]]]:
@@ -44,29 +41,6 @@ def seed_averaged(run: Path) -> dict[str, dict[tuple[str, int], tuple[float, flo
                 values[(str(sid), int(anchor))].append((float(ade), float(speed)))
         out[planner] = {k: (float(np.mean([a for a, _ in v])), v[0][1]) for k, v in values.items()}
     return out
-
-
-def ego_square(scenario: Scenario, frame: int, half_extent_m: float) -> shapely.Polygon:
-    x, y, h = (float(v[frame]) for v in (scenario.ego.x_world_m, scenario.ego.y_world_m,
-                                         scenario.ego.heading_world_rad))
-    c, s = np.cos(h), np.sin(h)
-    u = np.array([1.0, 1.0, -1.0, -1.0]) * half_extent_m
-    v = np.array([1.0, -1.0, -1.0, 1.0]) * half_extent_m
-    return shapely.Polygon(np.column_stack([x + c * u - s * v, y + s * u + c * v]))
-
-
-def view_group(scenario: Scenario, anchor: int, half_extent_m: float) -> str:
-    polygons = [(f, shapely.Polygon(f.coords_world_m)) for f in scenario.map_features if f.layer in JUNCTION_LAYERS]
-    seen, signalised = [], False
-    for offset in HISTORY_OFFSETS_FRAMES:
-        square = ego_square(scenario, anchor + offset, half_extent_m)
-        hits = [f for f, polygon in polygons if polygon.intersects(square)]
-        seen.append(bool(hits))
-        signalised |= any(f.layer == "INTERSECTION" and bool(f.has_traffic_light) for f in hits)
-    if not any(seen):
-        return "open road"
-    return ("junction in every frame" if all(seen) else "junction in some frames") + (
-        ", signalised" if signalised else ", unsignalised")
 
 
 def main() -> None:

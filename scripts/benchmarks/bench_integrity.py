@@ -3,7 +3,7 @@
 Reads every part file of a dataset (all five tables, and the raster cache parts if there are any)
 in four ways, several passes each, with the files in the page cache (the first pass warms it):
 
-- plain:           `pq.read_table(path)`, no check (what tiwm did before);
+- plain:           `pq.read_table(path)`, no check;
 - sha256:          read the bytes once, sha256 them, parse Parquet from the same buffer (tiwm's
                    first read of a file in a process; later reads are plain);
 - page checksums:  a copy of each part written with `write_page_checksum=True`, read with
@@ -15,8 +15,8 @@ It also flips one byte at several places of one part (a copy) and counts which c
 because page checksums do not cover the footer or the page headers. Compare ratios within one
 run: this machine is noisy.
 
-    python scripts/bench_integrity.py                                  # builds a 72-scenario dataset
-    python scripts/bench_integrity.py --data data/synth --passes 5 --out bench-results/integrity.json
+    python scripts/benchmarks/bench_integrity.py                                  # builds a 72-scenario dataset
+    python scripts/benchmarks/bench_integrity.py --data data/synth --passes 5 --out bench-results/integrity.json
 """
 
 from __future__ import annotations
@@ -27,7 +27,6 @@ import json
 import os
 import platform
 import statistics
-import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -36,14 +35,12 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from tiwm_data.build.builder import build_dataset  # noqa: E402
-from tiwm_data.dataset.reader import open_dataset  # noqa: E402
-from tiwm_data.raster.cache_format import validate_raster_caches  # noqa: E402
-from tiwm_data.storage.schema import TABLE_NAMES  # noqa: E402
-from tiwm_data.synthetic.config import SyntheticConfig  # noqa: E402
-from tiwm_data.synthetic.source import SyntheticSource  # noqa: E402
+from tiwm_data.build.builder import build_dataset
+from tiwm_data.dataset.reader import open_dataset
+from tiwm_data.raster.cache_format import validate_raster_caches
+from tiwm_data.storage.schema import TABLE_NAMES
+from tiwm_data.synthetic.config import SyntheticConfig
+from tiwm_data.synthetic.source import SyntheticSource
 
 
 def part_files(data: Path) -> list[Path]:

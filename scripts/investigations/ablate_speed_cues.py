@@ -12,10 +12,10 @@ speed-probe R² of T_t of each run:
                       t - 0.5 s and t and their difference (`ModelConfig.motion_token`)
 
 All three stay raster-only at inference. The runs are kept under --runs (one directory per change),
-so `scripts/speed_readout.py` can read them afterwards. Accuracy only (throughput is
-scripts/bench_train.py's job), so it may run beside other work.
+so `scripts/investigations/speed_readout.py` can read them afterwards. Accuracy only (throughput is
+scripts/benchmarks/bench_train.py's job), so it may run beside other work.
 
-    python scripts/ablate_speed_cues.py --data data/synth --profile cpu --seed 0 --runs runs/speed-cues
+    python scripts/investigations/ablate_speed_cues.py --data data/synth --profile cpu --seed 0 --runs runs/speed-cues
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from tiwm_bench.model.profiles import PROFILE_NAMES, Profile, get_profile
-from tiwm_bench.training.train import train_variant
+from tiwm_bench.training.train import TrainOptions, train_variant
 
 CUES = ("recipe", "ego-motion-head", "stride-16", "motion-token")
 
@@ -62,10 +62,10 @@ def main() -> None:
     rows = []
     for cue in args.cues:
         result = train_variant(args.data, args.variant, with_cue(base, cue, args.motion_weight), args.runs / cue,
-                               epochs=args.epochs, seed=args.seed, resume=True, progress=False)
+                               TrainOptions(epochs=args.epochs, seed=args.seed, resume=True, progress=False))
         final = result.final
-        row = {"cue": cue, "run": str(args.runs / cue), "val_ade_m": final["val_ade_m"],
-               "val_mode_accuracy": final["val_mode_accuracy"], "speed_probe_r2": final["speed_probe_r2"],
+        row = {"cue": cue, "run": str(args.runs / cue), "val_ade_m": final.val_ade_m,
+               "val_mode_accuracy": final.val_mode_accuracy, "speed_probe_r2": final.speed_probe_r2,
                "parameters": result.num_parameters}
         rows.append(row)
         print(f"{cue:>16}: val ADE {row['val_ade_m']:.3f} m, mode accuracy {100 * row['val_mode_accuracy']:.1f} %, "

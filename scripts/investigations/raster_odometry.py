@@ -1,6 +1,6 @@
 """How much of the ego's speed the rasters themselves show: classical registration of two history frames.
 
-    python scripts/raster_odometry.py --data data/synth [--crop-px 128] [--json OUT.json]
+    python scripts/investigations/raster_odometry.py --data data/synth [--crop-px 128] [--json OUT.json]
 
 Frames are ego-centred, so the ego's travel between t - 0.5 s and t exists in the rasters only as the
 shift of the static map (LANE, INTERSECTION, STOP_LINE, CROSSWALK) between the two frames. For every
@@ -17,7 +17,7 @@ i.e. 2 m/s ("ambiguous": e.g. a straight road of filled lane polygons looks the 
 travel), and on the other samples (where the map pins the speed down) the estimate's mean absolute
 error and the MAX ADE of constant velocity against "raster constant velocity", the same straight line
 driven at the estimated speed: what the raster's speed is worth to a planner that extrapolates it.
-With --by-view the samples at >= 6 m/s are split as in scripts/split_fast_samples.py.
+With --by-view the samples at >= 6 m/s are split as in scripts/investigations/split_fast_samples.py.
 """
 
 from __future__ import annotations
@@ -25,21 +25,18 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 from collections import defaultdict
 from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
 
+from tiwm_bench.investigations.junction_view import view_group
 from tiwm_bench.metrics.open_loop import l2_at_horizons_m, per_step_l2_m
 from tiwm_bench.report.breakdowns import SPEED_BAND_EDGES_MPS
 from tiwm_bench.training.diagnostics import TRAVEL_GRID_M, ego_speed_mps, map_registration_costs
 from tiwm_data.raster.loader import RasterSampleDataset
 from tiwm_data.raster.rasterize import pixel_from_ego
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from split_fast_samples import view_group  # noqa: E402  (a sibling script, not a package)
 
 MAP_CHANNELS = slice(2, 6)  # LANE, INTERSECTION, STOP_LINE, CROSSWALK
 TOLERANCE_SHARE = 0.01

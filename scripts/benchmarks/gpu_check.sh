@@ -3,20 +3,22 @@
 # machine whose python3 already has PyTorch with CUDA, numpy, pyarrow, scipy, opencv, matplotlib,
 # tqdm and pytest, with nothing to download there.
 #
-#   scripts/gpu_check.sh wheels      here, once per checkout: what that machine lacks (shapely), as
-#                                    wheels for its Python in .whl/ (ignored by git, carried)
-#   scripts/gpu_check.sh run         there: the default synthetic dataset and its raster cache, then
-#                                    bench_train.py for the paper profile (bf16 + channels-last +
-#                                    packed, and fp32 beside it), then the CUDA tests
+#   scripts/benchmarks/gpu_check.sh wheels   here, once per checkout: what that machine lacks (shapely),
+#                                            as wheels for its Python in .whl/ (ignored by git, carried)
+#   scripts/benchmarks/gpu_check.sh run      there: the default synthetic dataset and its raster cache,
+#                                            then bench_train.py for the paper profile (bf16 +
+#                                            channels-last + packed, and fp32 beside it), then the CUDA
+#                                            tests
 #
 # `run` writes into $OUT (else /tmp/gpu-check): gpu_check.log, bench_train.json (rewritten after
 # every measurement, so a run cut short keeps what it measured) and cuda-tests.xml. Each step has
 # its own time limit, so one that hangs does not eat the others' time; the whole run is sized for
 # about 8 minutes on one H100 with 16 cores. PYTHON names the interpreter (default python3);
 # GPU_CHECK_DEVICE=cpu runs the same steps on the CPU, smaller (a dry run of the script itself:
-# `PYTHON=.venv/bin/python GPU_CHECK_DEVICE=cpu scripts/gpu_check.sh run`, minutes on two cores).
+# `PYTHON=.venv/bin/python GPU_CHECK_DEVICE=cpu scripts/benchmarks/gpu_check.sh run`, minutes on two
+# cores). `--help` prints this.
 set -uo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 
 wheels() {
     local python_version=${WHEEL_PYTHON_VERSION:-3.12}  # the GPU image's python3 (docs/cluster.md)
@@ -59,7 +61,7 @@ torch.cuda.is_available() and torch.cuda.get_device_name())"
     step build 120 "$python" -m tiwm_data.cli build --source synthetic --scenarios "$scenarios" --out "$work/synth" \
         --workers "$cpus" --no-progress
     step raster 60 "$python" -m tiwm_data.cli raster "$work/synth" --workers "$cpus" --no-progress
-    step bench 300 "$python" scripts/bench_train.py --device "$device" --data "$work/synth" --profiles paper \
+    step bench 300 "$python" scripts/benchmarks/bench_train.py --device "$device" --data "$work/synth" --profiles paper \
         --variants future-intent --groups 8 --samples "paper=$samples" --epochs "$epochs" \
         --workers "$((cpus > 8 ? 8 : cpus))" --out "$out/bench_train.json" \
         --perf profile "fp32:precision='fp32',channels_last=False,packed_transfer=False"
@@ -68,8 +70,13 @@ torch.cuda.is_available() and torch.cuda.get_device_name())"
     echo "== done after $SECONDS s"
 }
 
+usage() {  # the header comment above, without its leading '# '
+    sed -n '2,/^set -uo pipefail/p' "$0" | sed '$d' | sed 's/^# \{0,1\}//'
+}
+
 case "${1:-}" in
     wheels) wheels ;;
     run) run ;;
+    -h|--help) echo "usage: $0 wheels|run"; usage ;;
     *) echo "usage: $0 wheels|run" >&2; exit 2 ;;
 esac

@@ -5,8 +5,8 @@ Frames are drawn the way a loader draws them: one `ScenarioRasterizer` per scena
 time is counted), then `frame(k)` for sampled frames k in random order. The process is pinned to
 one CPU and OpenCV/BLAS to one thread. Reading the scenarios from Parquet is not counted.
 
-    python scripts/bench_raster.py                                   # data/synth, 2,000 frames
-    python scripts/bench_raster.py --frames 4000 --scenarios 20 --out bench-results/bench_raster.json
+    python scripts/benchmarks/bench_raster.py                                   # data/synth, 2,000 frames
+    python scripts/benchmarks/bench_raster.py --frames 4000 --scenarios 20 --out bench-results/bench_raster.json
 
 The JSON has one entry per benchmark family under "results": "caching", "dataset", "raster".
 Caching and the Dataset run first, with all cores; the rasterizer then runs pinned to one core.
@@ -111,8 +111,8 @@ def bench_caching(data: Path, config: RasterConfig, workers: int) -> dict:
         start = time.perf_counter()
         result = build_raster_cache(data, config, workers=workers, progress=False)
         wall_s = time.perf_counter() - start
-        frames = sum(p["num_rows"] for p in result.manifest["parts"])
-        size = sum(p["num_bytes"] for p in result.manifest["parts"])
+        frames = sum(p.num_rows for p in result.manifest.parts)
+        size = sum(p.num_bytes for p in result.manifest.parts)
     finally:
         if backup.exists():
             shutil.rmtree(root, ignore_errors=True)

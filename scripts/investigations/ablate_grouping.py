@@ -4,10 +4,10 @@ Trains one variant with a profile's recipe twice per seed, once with shuffled si
 (anchors_per_group 1) and once with grouped batches (anchors_per_group G), on all training samples,
 so both runs take the same optimizer steps over the same samples and differ only in how batches
 are composed. Prints the final validation ADE (MAX protocol, top-1) of each run and the paired
-difference per seed, and writes JSON. Throughput is `scripts/bench_train.py`'s job; this script
+difference per seed, and writes JSON. Throughput is `scripts/benchmarks/bench_train.py`'s job; this script
 only compares accuracy, so it may run beside other work.
 
-    python scripts/ablate_grouping.py --data data/synth --profile cpu --epochs 1 --seeds 0 1
+    python scripts/investigations/ablate_grouping.py --data data/synth --profile cpu --epochs 1 --seeds 0 1
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from tiwm_bench.model.profiles import PROFILE_NAMES, get_profile
-from tiwm_bench.training.train import train_variant
+from tiwm_bench.training.train import TrainOptions, train_variant
 
 
 def main() -> None:
@@ -42,9 +42,9 @@ def main() -> None:
             for label, groups in (("shuffled", 1), ("grouped", args.groups)):
                 prof = replace(base, train=replace(base.train, anchors_per_group=groups))
                 result = train_variant(args.data, args.variant, prof, Path(tmp) / f"{label}-{seed}",
-                                       epochs=args.epochs, seed=seed, progress=False)
-                row[f"{label}_val_ade_m"] = result.final["val_ade_m"]
-                row[f"{label}_steps"] = result.final["steps"]
+                                       TrainOptions(epochs=args.epochs, seed=seed, progress=False))
+                row[f"{label}_val_ade_m"] = result.final.val_ade_m
+                row[f"{label}_steps"] = result.final.steps
             row["grouped_minus_shuffled_m"] = row["grouped_val_ade_m"] - row["shuffled_val_ade_m"]
             print(f"seed {seed}: shuffled {row['shuffled_val_ade_m']:.3f} m, grouped (G={args.groups}) "
                   f"{row['grouped_val_ade_m']:.3f} m, difference {row['grouped_minus_shuffled_m']:+.3f} m "

@@ -1,12 +1,13 @@
 """Load a `tiwm-data export-nuplan` directory with the unmodified nuplan-devkit and say what works.
 
-    python scripts/devkit_check.py EXPORT_DIR --devkit PATH/TO/nuplan-devkit [--logs 5] [--json out.json]
+    python scripts/tools/devkit_check.py EXPORT_DIR --devkit PATH/TO/nuplan-devkit [--logs 5] [--json out.json]
 
 Run it in a virtual environment of its own that has the devkit's requirements (nuplan-devkit is not
 on the package index: put a checkout of github.com/motional/nuplan-devkit on --devkit; docs/nuplan.md
 lists the versions last checked). Nothing in tiwm imports this script or the devkit. Each check prints
-PASS or FAIL with the exception; the exit status is 1 if any failed. The maps are copied to a
-temporary directory first: the devkit's map loader writes lock files into its map root.
+PASS or FAIL with the exception; the exit status is 1 if any failed, 2 (one line) if --devkit holds
+no nuplan package or it does not import. The maps are copied to a temporary directory first: the
+devkit's map loader writes lock files into its map root.
 
 Checks: GPKGMapsDB on the map index; NuPlanMap with every vector layer on every map a log uses; each
 lane connector starts where its incoming lane ends and ends where its outgoing lane starts (the
@@ -29,6 +30,7 @@ import traceback
 import warnings
 from collections.abc import Callable
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 MAP_VERSION = "nuplan-maps-v1.0"
@@ -65,78 +67,112 @@ def _query(db: Path, sql: str) -> list[tuple[Any, ...]]:
         connection.close()
 
 
-def main() -> int:
+def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("export", type=Path, help="an export-nuplan output directory")
     parser.add_argument("--devkit", type=Path, required=True, help="a nuplan-devkit checkout (the nuplan package)")
     parser.add_argument("--logs", type=int, default=5, help="logs to build a NuPlanScenario from (default 5)")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = parser.parse_args()
-    sys.path.insert(0, str(args.devkit.resolve()))
+    if not (args.devkit / "nuplan" / "__init__.py").is_file():
+        parser.error(f"--devkit {args.devkit}: no nuplan package there (a nuplan-devkit checkout holds nuplan/)")
+    return args
+
+
+def import_devkit(checkout: Path) -> SimpleNamespace:
+    """The devkit names the checks use, imported from the checkout (a one-line error and exit 2 if it does not
+    import, e.g. without the devkit's requirements)."""
+    sys.path.insert(0, str(checkout.resolve()))  # the checkout named by --devkit: it is not an installed package
+    try:
+        from nuplan.common.actor_state.state_representation import Point2D
+        from nuplan.common.actor_state.vehicle_parameters import get_pacifica_parameters
+        from nuplan.common.maps.maps_datatypes import SemanticMapLayer
+        from nuplan.common.maps.nuplan_map.map_factory import get_maps_api
+        from nuplan.database.maps_db.gpkg_mapsdb import GPKGMapsDB
+        from nuplan.database.nuplan_db.nuplan_scenario_queries import get_scenarios_from_db
+        from nuplan.planning.scenario_builder.nuplan_db.nuplan_scenario import NuPlanScenario
+        from nuplan.planning.scenario_builder.nuplan_db.nuplan_scenario_utils import ScenarioExtractionInfo
+    except ImportError as exc:
+        print(f"devkit_check.py: error: the nuplan-devkit in {checkout} does not import ({type(exc).__name__}: {exc}); "
+              "install its requirements", file=sys.stderr)
+        raise SystemExit(2) from None
+    return SimpleNamespace(Point2D=Point2D, get_pacifica_parameters=get_pacifica_parameters,
+                           SemanticMapLayer=SemanticMapLayer, get_maps_api=get_maps_api, GPKGMapsDB=GPKGMapsDB,
+                           get_scenarios_from_db=get_scenarios_from_db, NuPlanScenario=NuPlanScenario,
+                           ScenarioExtractionInfo=ScenarioExtractionInfo)
+
+
+def check_maps(checks: Checks, nuplan: SimpleNamespace, map_root: str, names: list[str]) -> dict[str, Any]:
+    """The map index, then every map with every layer and its lane graph; the maps APIs that loaded, by name."""
+    checks.run(f"GPKGMapsDB({MAP_VERSION})", lambda: (
+        f"{len(nuplan.GPKGMapsDB(map_version=MAP_VERSION, map_root=map_root).get_locations())} locations"))
+    apis = {}
+    for name in names:
+        api = checks.run(f"{name}: get_maps_api + initialize_all_layers",
+                         lambda name=name: _initialised(nuplan.get_maps_api(map_root, MAP_VERSION, name)))
+        if api is not None:
+            apis[name] = api
+            checks.run(f"{name}: lane graph direction", lambda api=api: _direction(api, nuplan.SemanticMapLayer))
+    return apis
+
+
+def check_logs(checks: Checks, nuplan: SimpleNamespace, map_root: str, map_of: dict[Path, str],
+               apis: dict[str, Any], num_logs: int) -> None:
+    """The first ego poses on the drivable area, the scenario query on every log, then a NuPlanScenario and its
+    queries for up to `num_logs` logs with a tagged lidar_pc."""
+    dbs = sorted(map_of)
+
+    def drivable() -> str:
+        inside = 0
+        for db in dbs:
+            x, y = _query(db, "SELECT ep.x, ep.y FROM lidar_pc lp JOIN ego_pose ep ON ep.token = lp.ego_pose_token "
+                              "ORDER BY lp.timestamp LIMIT 1")[0]
+            inside += bool(apis[map_of[db]].is_in_layer(nuplan.Point2D(x, y), nuplan.SemanticMapLayer.DRIVABLE_AREA))
+        if inside != len(dbs):
+            raise AssertionError(f"{len(dbs) - inside} of {len(dbs)} first ego poses outside DRIVABLE_AREA")
+        return f"{inside} of {len(dbs)} first ego poses in DRIVABLE_AREA"
+
+    if len(apis) == len(set(map_of.values())):
+        checks.run("drivable area", drivable)
+    tagged: dict[Path, Any] = {}
+
+    def scenario_rows() -> str:
+        count = 0
+        for db in dbs:
+            for row in nuplan.get_scenarios_from_db(str(db), None, None, None, True):
+                count += 1
+                if row["scenario_type"] not in (None, "unknown"):
+                    tagged.setdefault(db, row)
+        return f"{count} lidar_pcs offered by {len(dbs)} logs, {len(tagged)} logs with a tagged one"
+
+    checks.run("get_scenarios_from_db on every log", scenario_rows)
+    for db, row in list(tagged.items())[:num_logs]:
+        info = nuplan.ScenarioExtractionInfo(scenario_name=row["scenario_type"], scenario_duration=15.0,
+                                             extraction_offset=-3.0, subsample_ratio=0.5)
+        scenario = checks.run(f"{db.name}: NuPlanScenario", lambda db=db, row=row, info=info: nuplan.NuPlanScenario(
+            data_root=str(db.parent), log_file_load_path=str(db), initial_lidar_token=row["token"].hex(),
+            initial_lidar_timestamp=row["timestamp"], scenario_type=row["scenario_type"], map_root=map_root,
+            map_version=MAP_VERSION, map_name=map_of[db], scenario_extraction_info=info,
+            ego_vehicle_parameters=nuplan.get_pacifica_parameters(), sensor_root=None))
+        if scenario is not None:
+            checks.run(f"{db.name}: scenario queries", lambda scenario=scenario, db=db: _scenario(
+                scenario, apis.get(map_of[db]), nuplan.SemanticMapLayer))
+
+
+def main() -> int:
+    args = parse_args()
+    nuplan = import_devkit(args.devkit)
     # the devkit casts the NULL half of baseline_paths.lane_fid / lane_connector_fid to int on every lane lookup
     # (as on the released maps): thousands of identical warnings
     warnings.filterwarnings("ignore", message="invalid value encountered in cast", category=RuntimeWarning)
-
-    from nuplan.common.actor_state.state_representation import Point2D
-    from nuplan.common.actor_state.vehicle_parameters import get_pacifica_parameters
-    from nuplan.common.maps.maps_datatypes import SemanticMapLayer
-    from nuplan.common.maps.nuplan_map.map_factory import get_maps_api
-    from nuplan.database.maps_db.gpkg_mapsdb import GPKGMapsDB
-    from nuplan.database.nuplan_db.nuplan_scenario_queries import get_scenarios_from_db
-    from nuplan.planning.scenario_builder.nuplan_db.nuplan_scenario import NuPlanScenario
-    from nuplan.planning.scenario_builder.nuplan_db.nuplan_scenario_utils import ScenarioExtractionInfo
-
     checks = Checks()
     dbs = sorted((args.export / "splits").glob("*/*.db"))
     map_of = {db: _query(db, "SELECT map_version FROM log")[0][0] for db in dbs}
     with tempfile.TemporaryDirectory() as scratch:
         map_root = str(Path(scratch) / "maps")
         shutil.copytree(args.export / "maps", map_root)
-        checks.run("GPKGMapsDB(nuplan-maps-v1.0)",
-                   lambda: f"{len(GPKGMapsDB(map_version=MAP_VERSION, map_root=map_root).get_locations())} locations")
-        apis = {}
-        for name in sorted(set(map_of.values())):
-            api = checks.run(f"{name}: get_maps_api + initialize_all_layers",
-                             lambda name=name: _initialised(get_maps_api(map_root, MAP_VERSION, name)))
-            if api is not None:
-                apis[name] = api
-                checks.run(f"{name}: lane graph direction", lambda api=api: _direction(api, SemanticMapLayer))
-
-        def drivable() -> str:
-            inside = 0
-            for db in dbs:
-                x, y = _query(db, "SELECT ep.x, ep.y FROM lidar_pc lp JOIN ego_pose ep ON ep.token = lp.ego_pose_token "
-                                  "ORDER BY lp.timestamp LIMIT 1")[0]
-                inside += bool(apis[map_of[db]].is_in_layer(Point2D(x, y), SemanticMapLayer.DRIVABLE_AREA))
-            if inside != len(dbs):
-                raise AssertionError(f"{len(dbs) - inside} of {len(dbs)} first ego poses outside DRIVABLE_AREA")
-            return f"{inside} of {len(dbs)} first ego poses in DRIVABLE_AREA"
-
-        if len(apis) == len(set(map_of.values())):
-            checks.run("drivable area", drivable)
-        tagged: dict[Path, Any] = {}
-
-        def scenario_rows() -> str:
-            count = 0
-            for db in dbs:
-                for row in get_scenarios_from_db(str(db), None, None, None, True):
-                    count += 1
-                    if row["scenario_type"] not in (None, "unknown"):
-                        tagged.setdefault(db, row)
-            return f"{count} lidar_pcs offered by {len(dbs)} logs, {len(tagged)} logs with a tagged one"
-
-        checks.run("get_scenarios_from_db on every log", scenario_rows)
-        for db, row in list(tagged.items())[:args.logs]:
-            info = ScenarioExtractionInfo(scenario_name=row["scenario_type"], scenario_duration=15.0,
-                                          extraction_offset=-3.0, subsample_ratio=0.5)
-            scenario = checks.run(f"{db.name}: NuPlanScenario", lambda db=db, row=row, info=info: NuPlanScenario(
-                data_root=str(db.parent), log_file_load_path=str(db), initial_lidar_token=row["token"].hex(),
-                initial_lidar_timestamp=row["timestamp"], scenario_type=row["scenario_type"], map_root=map_root,
-                map_version=MAP_VERSION, map_name=map_of[db], scenario_extraction_info=info,
-                ego_vehicle_parameters=get_pacifica_parameters(), sensor_root=None))
-            if scenario is not None:
-                checks.run(f"{db.name}: scenario queries",
-                           lambda scenario=scenario, db=db: _scenario(scenario, apis.get(map_of[db]), SemanticMapLayer))
+        apis = check_maps(checks, nuplan, map_root, sorted(set(map_of.values())))
+        check_logs(checks, nuplan, map_root, map_of, apis, args.logs)
     failed = [r for r in checks.results if not r["ok"]]
     print(f"{len(checks.results) - len(failed)} passed, {len(failed)} failed")
     if args.json is not None:

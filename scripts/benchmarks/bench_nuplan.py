@@ -1,11 +1,12 @@
 """Benchmark the nuPlan source: export a dataset to nuPlan's files, convert them back, and report
 lidar_pc frames/s and peak memory of each step (the conversion streams: one log per worker).
 
-    python scripts/bench_nuplan.py                                   # data/synth, 2 workers
-    python scripts/bench_nuplan.py --data data/synth --work /tmp/bench-nuplan --out bench-results/bench_nuplan.json
+    python scripts/benchmarks/bench_nuplan.py                                   # data/synth, 2 workers
+    python scripts/benchmarks/bench_nuplan.py --data data/synth --work /tmp/bench-nuplan \
+        --out bench-results/bench_nuplan.json
 
 Each step runs as its own `tiwm-data` process (the peak RSS of its whole process tree sampled by
-`benchlib.run_measured`), so the figures are what a user's command costs.
+`tiwm_bench.benchmarks.process_tree.run_measured`), so the figures are what a user's command costs.
 """
 
 from __future__ import annotations
@@ -18,8 +19,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from benchlib import run_measured
-
+from tiwm_bench.benchmarks.process_tree import run_measured
 from tiwm_data.dataset.reader import open_dataset
 
 

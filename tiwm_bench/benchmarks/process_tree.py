@@ -1,23 +1,6 @@
-"""What the benchmark scripts share: run a command and sample the memory and CPU time of its process tree.
-
-The tree is the command's process and every descendant (found through /proc/PID/task/TID/children,
-Linux), sampled every `poll_s` seconds. A local Ray instance (`ray.init` without an address) is part
-of it: its gcs_server, raylet, agents and workers all descend from the driver.
-
-Memory, three ways (each the largest value over the samples):
-- RSS: the sum of every process's resident set (/proc/PID/status VmRSS). Pages shared between
-  processes (libraries, copy-on-write pages of a fork, shared memory such as Ray's object store once
-  mapped) count once per process that maps them, so this overstates what the tree holds. The part
-  of it that is shared memory (RssShmem: /dev/shm files such as Ray's object store, shared anonymous
-  maps) is also reported on its own, summed the same way.
-- PSS: the sum of every process's proportional set size (/proc/PID/smaps_rollup): a page shared
-  by k processes counts 1/k in each, so the sum counts it once — what the tree costs the machine.
-  Reading it costs milliseconds per process, so it is sampled every second and at each new RSS
-  peak: a peak shorter than that may be missed (RSS is the upper bound).
-- /dev/shm: how far the used bytes of /dev/shm rose above their value at the start (machine-wide:
-  meaningful on a quiet machine). Shared memory that no process maps (an object store's unmapped
-  pages) is in no RSS or PSS; pages that are mapped are also in PSS, so PSS + shm may count them twice.
-"""
+"""Run a command and sample the memory and CPU time of its process tree (Linux /proc): the command's
+process and every descendant, a local Ray instance's daemons and workers included. `Measured` says how
+each memory figure is counted."""
 
 from __future__ import annotations
 
@@ -44,11 +27,6 @@ def tree_pids(pid: int) -> list[int]:
             continue
         pids.append(p)
     return pids
-
-
-def tree_rss_bytes(pid: int) -> int:
-    """Total resident memory of a process and all its descendants (Linux /proc); 0 where unreadable."""
-    return sum(s.rss_bytes for s in map(sample_process, tree_pids(pid)) if s is not None)
 
 
 @dataclass(frozen=True)
@@ -108,7 +86,22 @@ def shm_used_bytes() -> int:
 @dataclass(frozen=True)
 class Measured:
     """A finished command: wall seconds, peak RSS of its process tree (bytes), output, exit status, and
-    the other figures of the module docstring.
+    the figures below. The tree is found through /proc/PID/task/TID/children and sampled every `poll_s`
+    seconds. Memory is counted three ways, each the largest value over the samples:
+
+    - RSS: the sum of every process's resident set (/proc/PID/status VmRSS). Pages shared between
+      processes (libraries, copy-on-write pages of a fork, shared memory such as Ray's object store once
+      mapped) count once per process that maps them, so this overstates what the tree holds. The part
+      of it that is shared memory (RssShmem: /dev/shm files such as Ray's object store, shared anonymous
+      maps) is also reported on its own, summed the same way.
+    - PSS: the sum of every process's proportional set size (/proc/PID/smaps_rollup): a page shared
+      by k processes counts 1/k in each, so the sum counts it once — what the tree costs the machine.
+      Reading it costs milliseconds per process, so it is sampled every second and at each new RSS
+      peak: a peak shorter than that may be missed (RSS is the upper bound).
+    - /dev/shm: how far the used bytes of /dev/shm rose above their value at the start (machine-wide:
+      meaningful on a quiet machine). Shared memory that no process maps (an object store's unmapped
+      pages) is in no RSS or PSS; pages that are mapped are also in PSS, so PSS + shm may count them
+      twice.
 
     peak_pss_bytes: largest sum of PSS over the tree. peak_process_rss_bytes, peak_process_name: the
     largest RSS of one process (what one worker or the parent needs) and that process's name.

@@ -10,20 +10,20 @@ One run prints, and writes to one JSON file, side by side:
     at one executor and worker count (default local, 2): wall s, s and CPU s per scenario, peak memory,
     output bytes (and per scenario), and the largest / smallest size ratio of each.
 
-Every step is its own `tiwm-data` process, measured by `benchlib.run_measured`: the peak RSS and PSS
-of its whole process tree (a local Ray instance's gcs_server, raylet, agents and workers included),
-the shared-memory part of that RSS (Ray's object store), and its CPU seconds, sampled every 0.1 s
-(PSS every second and at each new RSS peak); benchlib's docstring says how each is counted. The
-ratios come from one run: compare within a run, and run it on a quiet machine.
+Every step is its own `tiwm-data` process, measured by `tiwm_bench.benchmarks.process_tree.run_measured`:
+the peak RSS and PSS of its whole process tree (a local Ray instance's gcs_server, raylet, agents and
+workers included), the shared-memory part of that RSS (Ray's object store), and its CPU seconds, sampled
+every 0.1 s (PSS every second and at each new RSS peak); `process_tree.Measured` says how each is
+counted. The ratios come from one run: compare within a run, and run it on a quiet machine.
 
 Ray runs start their own local instance (the executor asks for a new one even where `ray start` left a
 cluster running). The default sizes need about 11 GB free under --work (the 7,200-scenario build, its
 nuPlan export and the conversion at once).
 
-    python scripts/bench_build.py                                  # (a) at 720, (b) at 720 and 7200
-    python scripts/bench_build.py --parts compare --compare-size 720 --compare-stages build
-    python scripts/bench_build.py --parts stages --sizes 720 7200 --stages build raster --workers 2
-    python scripts/bench_build.py --compare-size 40 --sizes 40 80   # a smoke run (~2 min, not a benchmark)
+    python scripts/benchmarks/bench_build.py                                  # (a) at 720, (b) at 720 and 7200
+    python scripts/benchmarks/bench_build.py --parts compare --compare-size 720 --compare-stages build
+    python scripts/benchmarks/bench_build.py --parts stages --sizes 720 7200 --stages build raster --workers 2
+    python scripts/benchmarks/bench_build.py --compare-size 40 --sizes 40 80   # a smoke run (~2 min, not a benchmark)
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from benchlib import run_measured
+from tiwm_bench.benchmarks.process_tree import run_measured
 
 #: The stages in the order they run, and the stage whose output each one reads.
 STAGES = ("build", "raster", "export", "convert")
