@@ -73,9 +73,12 @@ def test_eval_cli_matches_the_run_and_writes_per_epoch_files(ablation: tuple[Pat
     assert code == 0, err
     assert json.loads((run_dir / "eval.json").read_text()) == before  # scoring is deterministic
     assert "top-1 by weight of 6 modes" in stdout and "collision@3s  MAX" in stdout
-    # The last epoch's validation in metrics.jsonl scored the same samples with the same weights.
+    # The last epoch's validation in metrics.jsonl scored the same samples with the same weights. It
+    # compares with the loader's float32 targets, eval with the scenarios' float64 poses: rounding a
+    # 10-30 m target to float32 moves it by up to 1e-6 m, so the two means agree to about 1e-8
+    # (measured 7e-9 on the 2.0.0 city, 6e-10 on 1.0.0's); other weights or samples differ by far more.
     last = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()][-1]
-    assert before["metrics"]["ade_m"]["mean"] == pytest.approx(last["val_ade_m"], rel=1e-9)
+    assert before["metrics"]["ade_m"]["mean"] == pytest.approx(last["val_ade_m"], rel=1e-7)
 
     code, _, err = _run_main("eval", str(run_dir), "--data", str(small_synth), "--checkpoint", "1")
     assert code == 0, err

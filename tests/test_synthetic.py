@@ -9,7 +9,10 @@ import pytest
 import shapely
 
 from tiwm_data.core.errors import ConfigError
+from tiwm_data.core.geometry import wrap_angle_rad
+from tiwm_data.dataset.scenario import Scenario
 from tiwm_data.stats.accumulator import compute_statistics
+from tiwm_data.stats.kinematics import WALKING_PACE_MPS, is_slipping, rear_axle_slip
 from tiwm_data.synthetic.config import SyntheticConfig
 from tiwm_data.synthetic.log import generate_log
 from tiwm_data.synthetic.network_builder import build_network
@@ -80,6 +83,58 @@ def test_ego_has_pacifica_motion_within_comfort_and_no_overlaps(log0: list) -> N
     stats = compute_statistics(log0)
     assert stats["physical"]["vehicle_overlap_frames"] == 0
     assert stats["comfort"]["share_frames_within_all"] >= 0.95
+
+
+@pytest.fixture(scope="module")
+def turning_logs(log0: list[Scenario]) -> list[Scenario]:
+    """log0 and an eventful log (windows around turns, lane changes and stops)."""
+    return [*log0, *generate_log(SyntheticConfig(num_scenarios=16, seed=5, preset="eventful"), 0)]
+
+
+def _step_slip(x_m: np.ndarray, y_m: np.ndarray, heading_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(direction of each 20 Hz step minus the mean of its two headings, the step's speed m/s), (n - 1,)."""
+    dx, dy = np.diff(x_m), np.diff(y_m)
+    mean_heading = heading_rad[:-1] + np.asarray(wrap_angle_rad(np.diff(heading_rad))) / 2
+    return np.asarray(wrap_angle_rad(np.arctan2(dy, dx) - mean_heading)), np.hypot(dx, dy) / 0.05
+
+
+def test_the_ego_rear_axle_moves_along_its_heading_in_turns_too(turning_logs: list[Scenario]) -> None:
+    turning = 0
+    for scenario in turning_logs:
+        ego = scenario.ego
+        slip, speed = _step_slip(ego.x_world_m, ego.y_world_m, ego.heading_world_rad)
+        moving = speed > WALKING_PACE_MPS
+        assert np.all(np.abs(slip[moving]) < np.radians(0.01)), scenario.meta.scenario_id
+        # no slip, so no lateral body velocity: logged 0, and the motion implies none
+        assert np.all(ego.vy_body_mps == 0.0) and np.all(np.abs(speed * np.sin(slip))[moving] < 0.005)
+        assert not is_slipping(rear_axle_slip(ego))
+        # yaw rate: the heading's derivative (each step turns by the mean of its ends' rates, to the
+        # jump of a path's curvature where a lane meets a connector); lateral acceleration: speed · yaw rate
+        turned = np.diff(np.unwrap(ego.heading_world_rad)) / 0.05
+        np.testing.assert_allclose(turned, (ego.yaw_rate_radps[1:] + ego.yaw_rate_radps[:-1]) / 2, atol=0.01)
+        np.testing.assert_allclose(ego.ay_body_mps2, ego.vx_body_mps * ego.yaw_rate_radps)
+        turning += int(np.count_nonzero(moving & (np.abs(ego.yaw_rate_radps[1:]) > 0.15)))
+    assert turning > 50  # the check covers turns, where the generator used to slip
+
+
+def test_agent_velocities_follow_their_box_centres(turning_logs: list[Scenario]) -> None:
+    # agents are logged at the box centre, whose velocity carries the slip a turning car's centre has
+    slipping_in_turns = 0
+    for scenario in turning_logs:
+        agents = scenario.agents
+        order = np.lexsort((agents.frame_index, agents.track_token))
+        token, frame = agents.track_token[order], agents.frame_index[order]
+        x, y, heading = agents.x_world_m[order], agents.y_world_m[order], agents.heading_world_rad[order]
+        vx, vy = agents.vx_world_mps[order], agents.vy_world_mps[order]
+        step = (token[1:] == token[:-1]) & (frame[1:] == frame[:-1] + 1) & (agents.category[order][1:] == "vehicle")
+        dx, dy = np.diff(x), np.diff(y)
+        moving = step & (np.hypot(dx, dy) / 0.05 > WALKING_PACE_MPS)
+        mean_vx, mean_vy = (vx[1:] + vx[:-1]) / 2, (vy[1:] + vy[:-1]) / 2
+        off = np.asarray(wrap_angle_rad(np.arctan2(dy, dx) - np.arctan2(mean_vy, mean_vx)))
+        assert np.all(np.abs(off[moving]) < np.radians(0.5)), scenario.meta.scenario_id
+        slip = np.asarray(wrap_angle_rad(np.arctan2(mean_vy, mean_vx) - heading[1:]))
+        slipping_in_turns += int(np.count_nonzero(moving & (np.abs(slip) > np.radians(2.0))))
+    assert slipping_in_turns > 0
 
 
 def test_network_invariants() -> None:

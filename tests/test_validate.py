@@ -12,8 +12,9 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
-from factories import FakeSource
+from factories import FakeSource, run_cli
 
+from tiwm_data import cli
 from tiwm_data.build.builder import build_dataset
 from tiwm_data.commands.validate import validate_dataset
 from tiwm_data.core.errors import DatasetError
@@ -137,3 +138,26 @@ def test_missing_part_is_a_problem_and_no_manifest_raises(copy: Path) -> None:
     (copy / "manifest.json").unlink()
     with pytest.raises(DatasetError, match="not a tiwm dataset"):
         validate_dataset(copy)
+
+
+def test_a_rear_axle_moving_sideways_is_a_warning_not_a_problem(tmp_path: Path,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    # 40 frames at 10 m/s along +x: one scenario's heading turned by 0.2 rad (11.5°) says the car points
+    # one way while its rear axle moves another, which a car cannot do
+    out = tmp_path / "ds"
+    build_dataset(FakeSource(num_parts=1, num_frames=40), out, executor="sequential", progress=False)
+    assert validate_dataset(out).warnings == []
+
+    def crab(table: pa.Table) -> pa.Table:
+        first = pc.equal(table.column("scenario_id"), table.column("scenario_id")[0])
+        heading = pc.if_else(first, pa.scalar(0.2), table.column("heading_world_rad"))
+        return table.set_column(table.column_names.index("heading_world_rad"), "heading_world_rad", heading)
+
+    _rewrite(out, "ego", 0, crab)
+    report = validate_dataset(out)
+    assert report.ok, report.problems
+    [warning] = report.warnings
+    assert "ego/part-00000.parquet: field heading_world_rad: in 1 scenario the ego's rear axle moves" in warning
+    assert "p99 11.5°" in warning and "vy_body_mps off that motion by 1.99 m/s" in warning  # 10 m/s · sin(0.2)
+    code, stdout, stderr = run_cli(cli.main, capsys, "validate", str(out))
+    assert code == 0 and ": OK (" in stdout and stderr == f"warning: {warning}\n"

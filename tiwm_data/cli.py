@@ -136,6 +136,8 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     from tiwm_data.commands.validate import validate_dataset  # polars: ≈ 0.9 s to import, only this command needs it
 
     report = validate_dataset(args.dir)
+    for warning in report.warnings:
+        print(f"warning: {warning}", file=sys.stderr)
     if report.ok:
         rows = ", ".join(f"{name} {n}" for name, n in report.num_rows.items())
         caches = f"; raster caches {', '.join(report.raster_caches)}" if report.raster_caches else ""

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
+import numpy as np
 import polars as pl
 import pyarrow as pa
 
@@ -28,6 +29,7 @@ from tiwm_data.core.constants import (
 from tiwm_data.core.errors import DatasetError, SchemaError
 from tiwm_data.dataset.manifest import MANIFEST_NAME
 from tiwm_data.dataset.reader import Dataset, load_dataset
+from tiwm_data.stats.kinematics import SLIP_LIMIT_RAD, SLIP_SPAN_S, SLIPPING_SHARE, is_slipping, rear_axle_slip_of
 from tiwm_data.storage.locking import directory_entries
 from tiwm_data.storage.schema import SCHEMA_VERSION, TABLE_NAMES, TableName, load_schema, validate_table
 from tiwm_data.storage.writer import META_TABLE_KEY, META_VERSION_KEY
@@ -55,6 +57,8 @@ class ValidationReport:
         content_hash: the manifest's content hash (recomputed and compared).
         suppressed: problems found beyond MAX_PROBLEMS.
         raster_caches: names of the raster caches checked (`rasters/<layout>-<hash>`).
+        warnings: what a reader may want to know but does not make the dataset invalid, one line each
+            (e.g. an ego track whose rear axle slips sideways).
     """
 
     path: Path
@@ -64,6 +68,7 @@ class ValidationReport:
     content_hash: str = ""
     suppressed: int = 0
     raster_caches: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -81,6 +86,7 @@ class ValidationReport:
             "ok": self.ok,
             "problems": list(self.problems),
             "suppressed": self.suppressed,
+            "warnings": list(self.warnings),
             "num_files": self.num_files,
             "num_rows": dict(self.num_rows),
             "content_hash": self.content_hash,
@@ -104,6 +110,8 @@ class _PartChecker:
     def __init__(self, report: ValidationReport) -> None:
         self.report = report
         self.last_keys: dict[str, tuple[Any, ...]] = {}
+        #: (ego file, scenario_id, p99 slip in degrees, p99 lateral-velocity error in m/s) per slipping track
+        self.slipping: list[tuple[str, str, float, float]] = []
 
     def flag(self, frame: pl.DataFrame, ok: pl.Expr, file: str, column: str, what: str) -> None:
         """Add a problem if any row fails `ok`, naming the first such row."""
@@ -160,6 +168,31 @@ class _PartChecker:
                   "not start_timestamp_us + frame_index * frame_interval_us")
         return known
 
+    def rear_axle(self, ego: pl.DataFrame, file: str) -> None:
+        """Note the ego tracks whose rear axle moves sideways (`tiwm_data.stats.kinematics`); `slip_warning`
+        reports them once for the dataset."""
+        for (scenario_id, *_), track in ego.sort("scenario_id", "frame_index").group_by("scenario_id",
+                                                                                        maintain_order=True):
+            slip = rear_axle_slip_of(track["timestamp_us"].to_numpy(), track["x_world_m"].to_numpy(),
+                                     track["y_world_m"].to_numpy(), track["heading_world_rad"].to_numpy(),
+                                     track["vx_body_mps"].to_numpy(), track["vy_body_mps"].to_numpy())
+            if is_slipping(slip):
+                p99_deg = float(np.degrees(np.percentile(np.abs(slip.slip_rad), 99)))
+                vy_error = float(np.percentile(np.abs(slip.implied_vy_mps - slip.logged_vy_mps), 99))
+                self.slipping.append((file, str(scenario_id), p99_deg, vy_error))
+
+    def slip_warning(self) -> str | None:
+        """One line for every slipping ego track found, naming the worst; None if there is none."""
+        if not self.slipping:
+            return None
+        file, scenario_id, p99_deg, vy_error = max(self.slipping, key=lambda row: row[2])
+        count = f"{len(self.slipping)} scenario{'s' if len(self.slipping) != 1 else ''}"
+        limit = f"{math.degrees(SLIP_LIMIT_RAD):g}° off the heading in more than {100 * SLIPPING_SHARE:g} %"
+        worst = f"worst {scenario_id!r}: p99 {p99_deg:.1f}°, vy_body_mps off that motion by {vy_error:.2f} m/s at p99"
+        return (f"{file}: field heading_world_rad: in {count} the ego's rear axle moves sideways, over {limit} of "
+                f"its {SLIP_SPAN_S:g} s spans ({worst}); a rear axle does not slip, so the pose may not be the "
+                "rear axle's or the heading not the vehicle's")
+
     def check_part(self, files: dict[str, str], tables: dict[str, pa.Table]) -> None:
         frames = {name: _frame(table).with_row_index("_row") for name, table in tables.items()}
         scen, ego, agents = frames["scenarios"], frames["ego"], frames["agents"]
@@ -197,6 +230,7 @@ class _PartChecker:
         )
         self.flag(coverage, exact, files["ego"], "frame_index",
                   "ego rows of the scenario are not exactly frames 0..num_frames-1")
+        self.rear_axle(ego, files["ego"])
 
         file = files["agents"]
         self.timed("agents", agents, scen, file)
@@ -298,6 +332,9 @@ def validate_dataset(path: str | Path) -> ValidationReport:
                 tables[name] = table
         if len(tables) == len(TABLE_NAMES):
             checker.check_part(files, tables)
+    warning = checker.slip_warning()
+    if warning is not None:
+        report.warnings.append(warning)
     _check_raster_caches(report, dataset)
     return report
 

@@ -24,6 +24,7 @@ from tiwm_data.stats.comfort import (
     nuplan_comfort_quantities,
 )
 from tiwm_data.stats.histograms import IntegerCounter, StreamingHistogram
+from tiwm_data.stats.kinematics import SLIP_LIMIT_RAD, SLIP_SPAN_S, is_slipping, rear_axle_slip
 from tiwm_data.stats.lanes import build_lane_lookup, lane_change_flags
 from tiwm_data.stats.motion import STOPPED_SPEED_MPS, ego_speed_mps, sample_motion_events
 from tiwm_data.stats.physical import (
@@ -50,6 +51,7 @@ HISTOGRAM_BINS: dict[str, tuple[float, float, float]] = {
     "yaw_rate_radps": (-5.0, 5.0, 0.001),
     "yaw_accel_radps2": (-50.0, 50.0, 0.01),
     "jerk_mps3": (-200.0, 200.0, 0.01),
+    "slip_deg": (0.0, 180.0, 0.005),
 }
 _COMFORT_BINS = {
     "lon_accel_mps2": "accel_mps2",
@@ -117,6 +119,9 @@ class StatisticsAccumulator:
         self.scenarios_with_overlap = 0
         self.off_drivable = Counter({"ego_moving": 0, "ego_off": 0, "agents_moving": 0, "agents_off": 0})
         self.scenarios_with_off_drivable = 0
+        self.slip = _histogram("slip_deg")
+        self.slip_spans_over = 0
+        self.scenarios_slipping = 0
 
     def add(self, scenario: Scenario) -> None:
         """Fold one scenario in. Raises ScenarioError if its frame rate differs from the spec's."""
@@ -178,6 +183,11 @@ class StatisticsAccumulator:
         self.off_drivable.update(off)
         self.scenarios_with_off_drivable += int(off["ego_off"] + off["agents_off"] > 0)
 
+        slip = rear_axle_slip(ego)
+        self.slip.add(np.degrees(np.abs(slip.slip_rad)))
+        self.slip_spans_over += int(np.count_nonzero(np.abs(slip.slip_rad) > SLIP_LIMIT_RAD))
+        self.scenarios_slipping += int(is_slipping(slip))
+
     def merge(self, other: StatisticsAccumulator) -> None:
         """Add another accumulator's scenarios (e.g. from a worker process) into this one."""
         if (other.spec, other.vehicle, other.bounds, other.filters) != (
@@ -187,10 +197,11 @@ class StatisticsAccumulator:
         for name in ("num_scenarios", "num_frames", "comfort_frames", "comfort_scenarios",
                      "comfort_scenarios_within", "comfort_scenarios_too_short", "num_samples",
                      "overlap_pairs", "overlap_frames", "ego_overlap_frames", "scenarios_with_overlap",
-                     "scenarios_with_off_drivable"):
+                     "scenarios_with_off_drivable", "slip_spans_over", "scenarios_slipping"):
             setattr(self, name, getattr(self, name) + getattr(other, name))
         for mine, theirs in ((self.speed, other.speed), (self.lon_accel, other.lon_accel),
-                             (self.lat_accel, other.lat_accel), (self.yaw_rate, other.yaw_rate)):
+                             (self.lat_accel, other.lat_accel), (self.yaw_rate, other.yaw_rate),
+                             (self.slip, other.slip)):
             mine.merge(theirs)
         for name in COMFORT_QUANTITIES:
             self.comfort[name].merge(other.comfort[name])
@@ -297,6 +308,17 @@ class StatisticsAccumulator:
                 "ego_off_drivable_frames": self.off_drivable["ego_off"],
                 "scenarios_with_off_drivable": self.scenarios_with_off_drivable,
                 "drivable_tolerance_m": DRIVABLE_AREA_TOLERANCE_M,
+            },
+            "kinematics": {
+                "span_s": SLIP_SPAN_S,
+                "spans": self.slip.count,
+                "ego_rear_axle_slip_deg": {
+                    **_percentiles(self.slip, (50.0, 99.0)),
+                    "max": _round(self.slip.maximum) if self.slip.count else None,
+                },
+                "slip_limit_deg": _round(math.degrees(SLIP_LIMIT_RAD)),
+                "share_spans_over_limit": _round(_share(self.slip_spans_over, self.slip.count), 6),
+                "scenarios_slipping": self.scenarios_slipping,
             },
         }
 

@@ -92,4 +92,12 @@ def format_statistics(stats: dict[str, Any]) -> list[str]:
         f" {_num(physical['moving_vehicle_observations'])}; ego {_num(physical['ego_off_drivable_frames'])}"
         f" frames) in {_num(physical['scenarios_with_off_drivable'])} scenarios"
     )
+    kinematics = stats["kinematics"]
+    slip = kinematics["ego_rear_axle_slip_deg"]
+    lines.append(
+        f"ego rear axle's motion vs its heading over {kinematics['span_s']:g} s: p50 {_num(slip['p50'], 2)}°,"
+        f" p99 {_num(slip['p99'], 2)}°, max {_num(slip['max'], 2)}°; over {kinematics['slip_limit_deg']:g}°:"
+        f" {_pct(kinematics['share_spans_over_limit'])} of {_num(kinematics['spans'])} spans;"
+        f" {_num(kinematics['scenarios_slipping'])} scenarios slip"
+    )
     return lines

@@ -11,7 +11,7 @@ from tiwm_data.core.constants import Split
 from tiwm_data.core.errors import ConfigError
 
 #: Bumped whenever a change to the generator changes its output for the same config.
-GENERATOR_VERSION: Final[str] = "1.0.0"
+GENERATOR_VERSION: Final[str] = "2.0.0"
 
 MAX_SCENARIOS: Final[int] = 10_000_000
 MAX_SEED: Final[int] = 2**63 - 1

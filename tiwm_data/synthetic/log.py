@@ -157,6 +157,7 @@ class _Table:
     y_m: np.ndarray
     heading_rad: np.ndarray
     speed_mps: np.ndarray
+    yaw_rate_rps: np.ndarray
     accel_mps2: np.ndarray
     length_m: np.ndarray
     width_m: np.ndarray
@@ -325,15 +326,14 @@ def _scenario(log: _Log, index: int, vid: int, f0: int) -> Scenario:
     rows = _ego_rows(table, vid)
     rows = rows[(table.step[rows] >= f0) & (table.step[rows] < f0 + window)]
     ex, ey, eh = table.x_m[rows], table.y_m[rows], table.heading_rad[rows]
-    v, a = table.speed_mps[rows], table.accel_mps2[rows]
-    yaw_rate = np.gradient(np.unwrap(eh), DT_S)
+    v, a, yaw_rate = table.speed_mps[rows], table.accel_mps2[rows], table.yaw_rate_rps[rows]
     log_start_us = LOG_EPOCH_US + log_index * LOG_SPACING_US
     timestamps = log_start_us + (log.warmup + f0 + np.arange(window, dtype=np.int64)) * FRAME_INTERVAL_US
     wx, wy = place.xy(ex, ey)
     ego = EgoTrack(timestamps.astype(np.int64), wx, wy, place.heading(eh),
-                   # rear-axle states as nuPlan's ego_pose: velocity along the heading, lateral
-                   # acceleration from speed and yaw rate
-                   v.copy(), np.zeros(window), a.copy(), v * yaw_rate, yaw_rate)
+                   # rear-axle states as nuPlan's ego_pose: a rear axle does not slip, so its velocity lies
+                   # along the heading and its lateral acceleration is speed times yaw rate
+                   v.copy(), np.zeros(window), a.copy(), v * yaw_rate, yaw_rate.copy())
     agents = _agents(log, vid, f0, ex, ey)
     sig = _signals(table, log.rec, log.network, vid, f0, f0 + window)
     scenario_type, tags = scenario_type_and_tags(tag_frames(sig))
@@ -381,14 +381,15 @@ def _agents(log: _Log, ego_vid: int, f0: int, ex: np.ndarray, ey: np.ndarray) ->
     frame = table.step[rows] - f0
     c = table.length_m[rows] / 2 - table.rear_m[rows]
     h = table.heading_rad[rows]
+    # a vehicle is logged at its box centre, whose velocity is the rear axle's plus the body's rotation
     parts.append((frame, table.vid[rows], np.zeros(len(rows), int), table.x_m[rows] + c * np.cos(h),
                   table.y_m[rows] + c * np.sin(h), h, table.length_m[rows], table.width_m[rows],
-                  table.speed_mps[rows]))
+                  table.speed_mps[rows], table.yaw_rate_rps[rows] * c))
     ped = table.ped[(table.ped[:, 0] >= f0) & (table.ped[:, 0] < f0 + window)]
     if len(ped):
         parts.append((ped[:, 0].astype(np.int64) - f0, ped[:, 1].astype(np.int64) + PEDESTRIAN_ID_BASE,
                       np.ones(len(ped), int),
-                      ped[:, 2], ped[:, 3], ped[:, 4], ped[:, 6], ped[:, 6], ped[:, 5]))
+                      ped[:, 2], ped[:, 3], ped[:, 4], ped[:, 6], ped[:, 6], ped[:, 5], np.zeros(len(ped))))
     cars = log.network.parked_cars
     if cars:
         n = len(cars)
@@ -396,17 +397,19 @@ def _agents(log: _Log, ego_vid: int, f0: int, ex: np.ndarray, ey: np.ndarray) ->
         idx = np.tile(np.arange(n), window)
         arr = np.array([[p.x_m, p.y_m, p.heading_rad, p.length_m, p.width_m] for p in cars])
         parts.append((frames, idx + PARKED_CAR_ID_BASE, np.zeros(len(idx), int), arr[idx, 0], arr[idx, 1], arr[idx, 2],
-                      arr[idx, 3], arr[idx, 4], np.zeros(len(idx))))
-    frame, oid, cat, x, y, h, length, width, speed = (np.concatenate(col) for col in zip(*parts, strict=True))
+                      arr[idx, 3], arr[idx, 4], np.zeros(len(idx)), np.zeros(len(idx))))
+    frame, oid, cat, x, y, h, length, width, v_long, v_lat = (
+        np.concatenate(col) for col in zip(*parts, strict=True))
     near = np.hypot(x - ex[frame], y - ey[frame]) <= AGENT_RADIUS_M
-    frame, oid, cat, x, y, h, length, width, speed = (
-        col[near] for col in (frame, oid, cat, x, y, h, length, width, speed))
+    frame, oid, cat, x, y, h, length, width, v_long, v_lat = (
+        col[near] for col in (frame, oid, cat, x, y, h, length, width, v_long, v_lat))
     tokens = np.array([f"{token_base + int(o):016x}" for o in oid], object)
     order = np.lexsort((tokens.astype(str), frame))
     wx, wy = log.place.xy(x[order], y[order])
     wh = log.place.heading(h[order])
-    speed = speed[order]
+    v_long, v_lat = v_long[order], v_lat[order]
+    vx, vy = v_long * np.cos(wh) - v_lat * np.sin(wh), v_long * np.sin(wh) + v_lat * np.cos(wh)
     categories = np.array(["vehicle", "pedestrian"], object)[cat[order]]
     return AgentTracks(frame[order].astype(np.int32), tokens[order], categories, wx, wy, wh,
                        np.round(length[order], WORLD_DECIMALS), np.round(width[order], WORLD_DECIMALS),
-                       np.round(speed * np.cos(wh), WORLD_DECIMALS), np.round(speed * np.sin(wh), WORLD_DECIMALS))
+                       np.round(vx, WORLD_DECIMALS), np.round(vy, WORLD_DECIMALS))

@@ -15,7 +15,8 @@ OBS_NONE, OBS_VEHICLE, OBS_SIGNAL, OBS_STOP_SIGN, OBS_CROSSWALK, OBS_YIELD = ran
 class Frame:
     """Everything recorded at one step, in the city's local frame.
 
-    Vehicles: (V,) arrays; rear-axle pose, speed, acceleration, size, instance id, ego flag.
+    Vehicles: (V,) arrays; rear-axle pose, rear-axle speed, yaw rate, acceleration, size, instance id,
+    ego flag.
     """
 
     vid: np.ndarray
@@ -23,6 +24,7 @@ class Frame:
     y_m: np.ndarray
     heading_rad: np.ndarray
     speed_mps: np.ndarray
+    yaw_rate_rps: np.ndarray
     accel_mps2: np.ndarray
     length_m: np.ndarray
     width_m: np.ndarray

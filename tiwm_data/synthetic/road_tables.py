@@ -6,7 +6,9 @@ from __future__ import annotations
 from typing import Final
 
 import numpy as np
+from scipy.interpolate import CubicSpline
 
+from tiwm_data.synthetic.bicycle import tracked_offset_m
 from tiwm_data.synthetic.network import Network, Segment
 from tiwm_data.synthetic.vehicles import LONG_VEHICLE_M, Vehicles
 
@@ -17,6 +19,23 @@ FORK_STEP_M: Final = 0.25
 #: Gap between consecutive segments in the concatenated centreline table, so no lookup on one
 #: segment lands on the next.
 CENTRELINE_GAP_M: Final = 10.0
+#: Sampling of the smoothed centrelines vehicles follow: a vertex every 5 cm turns a path by 0.3° on a
+#: 10 m radius, which a wheelbase-long body smooths to well below a degree per second of yaw rate.
+SMOOTH_SPACING_M: Final = 0.05
+
+
+def _smooth_centreline(s_m: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(s, x, y, heading) every SMOOTH_SPACING_M along the cubic spline through a polyline's vertices,
+    parametrised by the polyline's arc length `s_m` (its ends and length stay the polyline's)."""
+    count = max(2, int(np.ceil(s_m[-1] / SMOOTH_SPACING_M)) + 1)
+    s = np.linspace(0.0, float(s_m[-1]), count)
+    if len(s_m) < 3:  # a straight piece: the spline is the line
+        x, y = np.interp(s, s_m, xy[:, 0]), np.interp(s, s_m, xy[:, 1])
+        heading = np.full(count, float(np.arctan2(xy[-1, 1] - xy[0, 1], xy[-1, 0] - xy[0, 0])))
+        return s, x, y, heading
+    spline = CubicSpline(s_m, xy, axis=0)
+    points, tangent = spline(s), spline(s, 1)
+    return s, points[:, 0], points[:, 1], np.unwrap(np.arctan2(tangent[:, 1], tangent[:, 0]))
 
 
 class RoadTables:
@@ -31,14 +50,17 @@ class RoadTables:
         self.is_exit_lane = np.array([s.kind == "lane" and s.junction < 0 for s in segs])
         self.straight_corridors = self._straight_corridors()
         self.fork_s = self._fork_lengths()
-        # Concatenated centrelines for vectorised pose lookup: global arc = seg offset + s.
+        # Concatenated centrelines for vectorised pose lookup: global arc = seg offset + s. Each is the
+        # cubic spline through its polyline's vertices, sampled finely, so that a vehicle following it
+        # turns smoothly instead of at every vertex.
+        fine = [_smooth_centreline(s.s_m, s.xy) for s in segs]
         self._seg_offset = np.concatenate([[0.0], np.cumsum(self.seg_len + CENTRELINE_GAP_M)])[:-1]
-        self._pts_start = np.concatenate([[0], np.cumsum([len(s.xy) for s in segs])])[:-1]
-        self._pts_count = np.array([len(s.xy) for s in segs])
-        self._gs = np.concatenate([s.s_m + off for s, off in zip(segs, self._seg_offset, strict=True)])
-        self._px = np.concatenate([s.xy[:, 0] for s in segs])
-        self._py = np.concatenate([s.xy[:, 1] for s in segs])
-        self._ph = np.concatenate([s.heading_rad for s in segs])
+        self._pts_start = np.concatenate([[0], np.cumsum([len(f[0]) for f in fine])])[:-1]
+        self._pts_count = np.array([len(f[0]) for f in fine])
+        self._gs = np.concatenate([f[0] + off for f, off in zip(fine, self._seg_offset, strict=True)])
+        self._px = np.concatenate([f[1] for f in fine])
+        self._py = np.concatenate([f[2] for f in fine])
+        self._ph = np.concatenate([f[3] for f in fine])
 
     def _fork_lengths(self, clearance_m: float = FORK_CLEARANCE_M) -> dict[tuple[int, int], float]:
         """For connectors leaving the same lane: the arc length after which they are more than
@@ -112,34 +134,34 @@ class RoadTables:
         return float(vehicles.s[k] * self.seg_len[target] / self.seg_len[vehicles.seg[k]])
 
     # ----------------------------------------------------------------------------- poses
-    def _centreline(self, seg: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Centreline points at arc length s on segments seg, clipped to the segment, (n,) each."""
+    def _locate(self, seg: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(vertex index, fraction to the next vertex) of arc length s on segments seg, clipped to the segment."""
         s = np.clip(s, 0.0, self.seg_len[seg])
         gs = self._seg_offset[seg] + s
         i = np.searchsorted(self._gs, gs, side="right") - 1
         i = np.clip(i, self._pts_start[seg], self._pts_start[seg] + self._pts_count[seg] - 2)
-        frac = (gs - self._gs[i]) / np.maximum(self._gs[i + 1] - self._gs[i], 1e-9)
+        frac: np.ndarray = (gs - self._gs[i]) / np.maximum(self._gs[i + 1] - self._gs[i], 1e-9)
+        return i, frac
+
+    def _centreline(self, seg: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Centreline x, y and direction at arc length s on segments seg, clipped to the segment, (n,) each."""
+        i, frac = self._locate(seg, s)
         return (self._px[i] + frac * (self._px[i + 1] - self._px[i]),
-                self._py[i] + frac * (self._py[i + 1] - self._py[i]))
+                self._py[i] + frac * (self._py[i + 1] - self._py[i]),
+                self._ph[i] + frac * (self._ph[i + 1] - self._ph[i]))
 
-    def poses(self, vehicles: Vehicles, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Rear-axle x, y, heading of the vehicles in slots `idx` (local frame).
-
-        Both axles ride on the path (the rear axle at s, the front axle one wheelbase further
-        along), as a kinematic bicycle tracking its path does, so long vehicles do not swing their
-        body across neighbouring lanes in tight turns.
-        """
+    def tracked_points(self, vehicles: Vehicles, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """x, y and path direction (local frame) of the point of each vehicle in slots `idx` that follows
+        its path: `bicycle.tracked_offset_m` ahead of the rear axle's arc length, beyond the segment's end
+        on the next one, offset sideways by the lane-change offset `d`, (n,) each."""
         seg, s = vehicles.seg[idx], vehicles.s[idx]
-        xr, yr = self._centreline(seg, s)
-        s_front = s + vehicles.wb[idx]
+        s_point = s + tracked_offset_m(vehicles.wb[idx])
         nxt = vehicles.next_seg[idx]
-        over = (s_front > self.seg_len[seg]) & (nxt >= 0)
-        seg_f = np.where(over, nxt, seg)
-        s_f = np.where(over, s_front - self.seg_len[seg], s_front)
-        xf, yf = self._centreline(seg_f, s_f)
-        beyond = np.maximum(s_f - self.seg_len[seg_f], 0.0)  # path ends: extend along its last tangent
-        end_h = self._ph[self._pts_start[seg_f] + self._pts_count[seg_f] - 1]
-        xf, yf = xf + beyond * np.cos(end_h), yf + beyond * np.sin(end_h)
-        h = np.arctan2(yf - yr, xf - xr)
-        d, dd = vehicles.d[idx], vehicles.dd[idx]
-        return xr - d * np.sin(h), yr + d * np.cos(h), h + np.arctan(dd)
+        over = (s_point > self.seg_len[seg]) & (nxt >= 0)
+        seg_p = np.where(over, nxt, seg)
+        s_p = np.where(over, s_point - self.seg_len[seg], s_point)
+        x, y, tangent = self._centreline(seg_p, s_p)  # at a path's end: its last point and direction
+        beyond = np.maximum(s_p - self.seg_len[seg_p], 0.0)  # past the end: along its last direction
+        x, y = x + beyond * np.cos(tangent), y + beyond * np.sin(tangent)
+        d = vehicles.d[idx]
+        return x - d * np.sin(tangent), y + d * np.cos(tangent), tangent + np.arctan(vehicles.dd[idx])

@@ -7,6 +7,7 @@ from typing import Final, Literal, TypeAlias, get_args
 
 import numpy as np
 
+from tiwm_data.synthetic.bicycle import advance_heading, rear_axle_motion, tracked_offset_m
 from tiwm_data.synthetic.config import BehaviourParams
 from tiwm_data.synthetic.following import curve_limit, leader, occupancy, path_ahead
 from tiwm_data.synthetic.junctions import JunctionControl
@@ -229,6 +230,20 @@ class Simulation:
             veh.s[idx] + veh.L[idx] - veh.rear[idx] >= roads.seg_len[seg])
         for k in idx[leaving & veh.alive[idx]]:
             self._despawn(int(k))
+        self._move_bodies()
+
+    def _move_bodies(self) -> None:
+        """Every live body follows its tracked point as a kinematic bicycle (`bicycle`); a body placed for
+        the first time is aligned with its path."""
+        veh = self.vehicles
+        idx = np.flatnonzero(veh.alive)
+        px, py, tangent = self.roads.tracked_points(veh, idx)
+        c = tracked_offset_m(veh.wb[idx])
+        placed = ~np.isnan(veh.h[idx])
+        dx, dy = np.where(placed, px - veh.px[idx], 0.0), np.where(placed, py - veh.py[idx], 0.0)
+        h = advance_heading(np.where(placed, veh.h[idx], tangent), dx, dy, c)
+        veh.vr[idx], veh.yaw[idx] = rear_axle_motion(h, tangent, veh.v[idx], c)
+        veh.h[idx], veh.px[idx], veh.py[idx] = h, px, py
 
     def _advance_segment(self, k: int) -> None:
         veh, roads = self.vehicles, self.roads
@@ -255,14 +270,17 @@ class Simulation:
     # ----------------------------------------------------------------------------- recording
     def poses(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Rear-axle x, y, heading of the vehicles in slots `idx` (local frame)."""
-        return self.roads.poses(self.vehicles, idx)
+        veh = self.vehicles
+        c, h = tracked_offset_m(veh.wb[idx]), veh.h[idx]
+        return veh.px[idx] - c * np.cos(h), veh.py[idx] - c * np.sin(h), h.copy()
 
     def _record(self, rec: Recording) -> None:
         veh = self.vehicles
         idx = np.flatnonzero(veh.alive)
         x, y, h = self.poses(idx)
         peds = self.pedestrians.table()
-        rec.frames.append(Frame(veh.vid[idx].copy(), x, y, h, veh.v[idx].copy(), veh.a[idx].copy(),
+        rec.frames.append(Frame(veh.vid[idx].copy(), x, y, h, veh.vr[idx].copy(), veh.yaw[idx].copy(),
+                                veh.a[idx].copy(),
                                 veh.L[idx].copy(), veh.W[idx].copy(), veh.rear[idx].copy(), veh.seg[idx].copy(),
                                 veh.ego[idx].copy(), peds))
         rec.ego.append({vid: EgoInfo(i.seg, i.lead_vid, i.lead_gap_m, i.obstacle, i.lc_started)

@@ -69,7 +69,7 @@ BACKGROUND_DRIVER: Final = DriverRanges((0.8, 1.15), (1.0, 2.0), (1.5, 3.0), (1.
 
 _FLOAT_COLUMNS = ("s", "v", "a", "L", "W", "rear", "wb", "v0f", "T", "s0", "amax", "bcomf", "alat", "gap",
                   "a_cap", "lc_dist", "lc_prog", "lc_width", "lc_hold", "brake_until", "brake_target",
-                  "stop_time", "d", "dd")
+                  "stop_time", "d", "dd", "h", "px", "py", "vr", "yaw")
 _INT_COLUMNS = ("seg", "next_seg", "lead", "lc_target", "vid", "obstacle", "yellow")
 _BOOL_COLUMNS = ("alive", "ego", "lc", "stopped_ok")
 
@@ -77,11 +77,12 @@ _BOOL_COLUMNS = ("alive", "ego", "lc", "stopped_ok")
 class Vehicles:
     """Every vehicle's state, one slot per vehicle (a free slot has `alive` False); grows by doubling.
 
-    Lengths in m, speeds in m/s, accelerations in m/s², times in s (simulation time). Each
-    vehicle's rear axle moves along a path of segments (lanes and lane connectors) at arc length
-    `s`. Between decisions the bumper gap to the leader is integrated exactly from both vehicles'
-    progress, since they move along the same path; a vehicle never passes its leader or a stop
-    obstacle (a hard clamp on the step), so no two boxes on one path overlap.
+    Lengths in m, speeds in m/s, accelerations in m/s², times in s (simulation time). Each vehicle
+    progresses along a path of segments (lanes and lane connectors) at arc length `s` (its rear axle's,
+    where the longitudinal model counts gaps), and its body follows as a kinematic bicycle (`bicycle`,
+    `Simulation._move_bodies`). Between decisions the bumper gap to the leader is integrated exactly from
+    both vehicles' progress, since they move along the same path; a vehicle never passes its leader or a
+    stop obstacle (a hard clamp on the step), so no two boxes on one path overlap.
     """
 
     # float columns
@@ -109,6 +110,11 @@ class Vehicles:
     stop_time: np.ndarray  # time stood still, counted at a stop sign
     d: np.ndarray  # lateral offset from the path (left positive)
     dd: np.ndarray  # its derivative in arc length
+    h: np.ndarray  # body heading (NaN until the first step places the body)
+    px: np.ndarray  # x of the point that follows the path (bicycle.tracked_offset_m ahead of the rear axle)
+    py: np.ndarray  # its y
+    vr: np.ndarray  # rear-axle speed
+    yaw: np.ndarray  # yaw rate (rad/s)
     # int columns (-1: none)
     seg: np.ndarray  # segment the rear axle is on
     next_seg: np.ndarray  # the segment after it
@@ -180,6 +186,7 @@ class Vehicles:
             self._draw_driver(rng, k, BACKGROUND_DRIVER)
         self.gap[k], self.lead[k], self.a_cap[k] = np.inf, -1, np.inf
         self.lc[k], self.lc_hold[k], self.d[k], self.dd[k] = False, 0.0, 0.0, 0.0
+        self.h[k], self.vr[k], self.yaw[k] = np.nan, v, 0.0
         self.brake_until[k], self.stop_time[k], self.stopped_ok[k], self.yellow[k] = -1.0, 0.0, False, -1
         self.obstacle[k] = OBS_NONE
         self.vid[k] = self.next_vid
