@@ -62,6 +62,7 @@ def test_all_ablations_writes_every_run_and_the_report(ablation: tuple[Path, str
              {row["planner"] for row in rows}}
     assert set(table) == {row["planner"] for row in rows}
     assert "vs constant-velocity" in stdout and "+0.0 %" in table["constant-velocity"]
+    assert "TIWM history frames: own (each around its own ego pose)" in stdout
     assert "report.md" in stdout
 
 

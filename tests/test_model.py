@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from tiwm_bench.model.config import ModelConfig
-from tiwm_bench.model.inference import DeviceSettings, channels_last_frames
+from tiwm_bench.model.inference import DeviceSettings, channels_last_frames, predict_loader
 from tiwm_bench.model.inputs import history_features, position_encoding_2d, prepare_rasters
 from tiwm_bench.model.losses import (
     INTENT_REDUCTIONS,
@@ -628,3 +628,31 @@ def test_raster_motion_token_reads_the_map_of_the_last_two_frames_only() -> None
     assert TIWM(SMOKE).motion is None
     with pytest.raises(ConfigError, match="in_channels 6"):
         ModelConfig(in_channels=4, motion_token=True)
+
+
+@pytest.mark.parametrize("variant", ["current-no-intent", "future-intent"])
+def test_the_frame_after_t_never_reaches_the_model_at_evaluation(variant: str) -> None:
+    # a sample's last raster is the intent loss's target (t + 0.5 s: under "anchor" history it is also
+    # the only one that shows where the ego will be); predictions must not change whatever it holds
+    profile = get_profile("smoke")
+    torch.manual_seed(0)
+    model = build_model(profile.model, variant)
+    generator = torch.Generator().manual_seed(1)
+    rasters = (torch.rand(3, 5, 6, 256, 256, generator=generator) < 0.1).to(torch.uint8)
+    history = torch.randn(3, 4, 3, generator=generator)
+
+    def batches(future: torch.Tensor) -> list[dict[str, torch.Tensor]]:
+        changed = rasters.clone()
+        changed[:, -1] = future
+        return [{"rasters": changed, "history_poses": history, "target_poses": torch.zeros(3, 6, 3),
+                 "index": torch.arange(3)}]
+
+    device = torch.device("cpu")
+    empty = predict_loader(model, batches(torch.zeros(3, 6, 256, 256, dtype=torch.uint8)), profile.input_size_px,
+                           device, with_tokens=True)
+    full = predict_loader(model, batches(torch.ones(3, 6, 256, 256, dtype=torch.uint8)), profile.input_size_px,
+                          device, with_tokens=True)
+    np.testing.assert_array_equal(empty.modes_xy_m, full.modes_xy_m)
+    np.testing.assert_array_equal(empty.mode_weights, full.mode_weights)
+    assert empty.belief_tokens is not None and full.belief_tokens is not None
+    np.testing.assert_array_equal(empty.belief_tokens, full.belief_tokens)

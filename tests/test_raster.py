@@ -561,3 +561,71 @@ def reference_nuplan_raster(scenario: Scenario, k: int, config: RasterConfig = N
         ref_get_baseline_paths_raster(center, features, radius, shape, res, config.baseline_thickness_px),
     ]
     return np.dstack(layers).astype(np.float32)
+
+
+# -- history frames in the anchor's ego frame -------------------------------------------------------
+
+
+def straight_scene(num_frames: int = 41, speed_mps: float = 10.0) -> Scenario:
+    """The ego at `speed_mps` along +x (heading 0) past a static lane rectangle, with a parked box
+    beside it and a box driving ahead of it at half its speed."""
+    t_s = np.arange(num_frames) * FRAME_INTERVAL_US / 1e6
+    x = speed_mps * t_s
+    zeros = np.zeros(num_frames)
+    ego = EgoTrack(
+        timestamp_us=1_000_000 + np.arange(num_frames, dtype=np.int64) * FRAME_INTERVAL_US,
+        x_world_m=x, y_world_m=zeros.copy(), heading_world_rad=zeros.copy(), vx_body_mps=zeros + speed_mps,
+        vy_body_mps=zeros.copy(), ax_body_mps2=zeros.copy(), ay_body_mps2=zeros.copy(), yaw_rate_radps=zeros.copy(),
+    )
+    frames = np.repeat(np.arange(num_frames, dtype=np.int32), 2)
+    agents = AgentTracks(
+        frame_index=frames, track_token=np.array(["a-parked", "b-ahead"] * num_frames, dtype=object),
+        category=np.array(["vehicle", "vehicle"] * num_frames, dtype=object),
+        x_world_m=np.stack([np.full(num_frames, 12.0), 20.0 + speed_mps / 2 * t_s], axis=1).reshape(-1),
+        y_world_m=np.tile([4.0, 0.0], num_frames), heading_world_rad=np.zeros(2 * num_frames),
+        length_m=np.full(2 * num_frames, 4.5), width_m=np.full(2 * num_frames, 1.8),
+        vx_world_mps=np.tile([0.0, speed_mps / 2], num_frames), vy_world_mps=np.zeros(2 * num_frames),
+    )
+    meta = ScenarioMeta(
+        scenario_id="straight", source="synthetic", log_name="log", location="synthetic", map_name="m",
+        map_version="0", start_timestamp_us=1_000_000,
+        end_timestamp_us=1_000_000 + (num_frames - 1) * FRAME_INTERVAL_US, num_frames=num_frames,
+        frame_interval_us=FRAME_INTERVAL_US, scenario_type="unknown", tags=(), split="train",
+    )
+    scenario = Scenario(meta, ego, agents, (rect("lane", "LANE", -40.0, -2.0, 80.0, 2.0),
+                                            rect("cross", "CROSSWALK", 30.0, -3.0, 33.0, 3.0)))
+    scenario.validate()
+    return scenario
+
+
+def test_anchor_history_moves_the_ego_box_back_by_the_distance_driven() -> None:
+    # at 10 m/s a history frame 0.5 s before t is 5 m behind: 10 px at 0.5 m/px, rows downwards
+    rasterizer = ScenarioRasterizer(straight_scene(), RasterConfig(history_frame="anchor"))
+    anchor, history = 30, np.array([0, 10, 20, 30])
+    frames = rasterizer.frames(history, np.full(4, anchor))
+    current = rasterizer.frame(anchor)
+    for raster, k in zip(frames, history, strict=True):
+        shift_px = round(10.0 * (anchor - k) * 0.05 / 0.5)
+        np.testing.assert_array_equal(raster[EGO], np.roll(current[EGO], shift_px, axis=0), err_msg=f"frame {k}")
+        np.testing.assert_array_equal(raster[LANE:], current[LANE:], err_msg=f"map, frame {k}")  # it stands still
+    # agents keep their world motion: the parked box (y = 4 m: columns 117-121) stands still, the box
+    # ahead (y = 0: columns 125-130) drives at 5 m/s, 2.5 m per 0.5 s: 5 px further up each frame
+    parked = [set_pixels(raster[AGENTS][:, 112:124]) for raster in frames]
+    assert parked[0][4] > 0 and all(p == parked[0] for p in parked)
+    ahead = [set_pixels(raster[AGENTS][:, 124:134])[0] for raster in frames]
+    assert np.diff(ahead).tolist() == [-5, -5, -5]
+
+
+def test_own_history_is_the_frames_own_raster_and_nuplan4_has_no_anchor() -> None:
+    scene = straight_scene()
+    own = ScenarioRasterizer(scene, TIWM6)
+    np.testing.assert_array_equal(own.frames([0, 10, 20, 30]), own.frames([0, 10, 20, 30], [0, 10, 20, 30]))
+    with pytest.raises(ConfigError, match="history_frame: 'anchor' is a tiwm6 option"):
+        RasterConfig(layout="nuplan4", history_frame="anchor")
+    with pytest.raises(ValueError, match="nuplan4 draws every frame around its own ego pose"):
+        ScenarioRasterizer(scene, NUPLAN4).frames([0], [30])
+    with pytest.raises(ConfigError, match="history_frame: 'ahead' is not one of"):
+        RasterConfig(history_frame="ahead")  # type: ignore[arg-type]
+    assert RasterConfig().config_hash() == RasterConfig(history_frame="own").config_hash()
+    assert "history_frame" not in RasterConfig().to_dict()
+    assert RasterConfig.from_dict(RasterConfig(history_frame="anchor").to_dict()).history_frame == "anchor"

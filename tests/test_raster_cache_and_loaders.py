@@ -15,8 +15,9 @@ from tiwm_data.build.builder import build_dataset
 from tiwm_data.commands.validate import validate_dataset
 from tiwm_data.core.errors import ConfigError, DatasetError, OutputDirError
 from tiwm_data.dataset.reader import open_dataset
+from tiwm_data.dataset.samples import SampleSpec
 from tiwm_data.raster.cache import build_raster_cache
-from tiwm_data.raster.cache_format import cache_path, cached_frames, decode_frames, encode_frame, open_raster_cache
+from tiwm_data.raster.cache_format import cache_path, cached_views, decode_frames, encode_frame, open_raster_cache
 from tiwm_data.raster.config import RasterConfig
 from tiwm_data.raster.loader import RasterSampleDataset
 from tiwm_data.synthetic.config import SyntheticConfig
@@ -37,9 +38,20 @@ def dataset_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_cached_frames_cover_every_sample_frame() -> None:
-    frames = cached_frames(241)
+    frames, views = cached_views(241, SampleSpec(), TIWM6)
     assert frames.tolist() == list(range(0, 200, 10))  # frames t-1.5 ... t and t+0.5 of anchors 30 ... 180
-    assert cached_frames(20).size == 0  # too short for any sample
+    assert views.tolist() == frames.tolist()  # each in its own ego frame
+    assert cached_views(20, SampleSpec(), TIWM6)[0].size == 0  # too short for any sample
+
+
+def test_anchor_caches_add_each_history_frame_in_each_anchors_frame() -> None:
+    frames, views = cached_views(241, SampleSpec(), RasterConfig(history_frame="anchor"))
+    pairs = set(zip(frames.tolist(), views.tolist(), strict=True))
+    # in their own frame: each anchor t (30 ... 180) and the frame at t + 0.5 s (up to 190); every
+    # anchor's history frames t-1.5, t-1.0, t-0.5 only in the anchor's frame: 16 x 3 more
+    own = {(f, f) for f in range(30, 200, 10)}
+    assert {pair for pair in pairs if pair[0] == pair[1]} == own and len(pairs - own) == 16 * 3
+    assert all(view - frame in (10, 20, 30) and view in range(30, 190, 10) for frame, view in pairs - own)
 
 
 @pytest.mark.parametrize("config", [TIWM6, SMALL4], ids=["tiwm6", "nuplan4"])
@@ -119,6 +131,35 @@ def test_cache_and_on_the_fly_give_identical_arrays(dataset_dir: Path) -> None:
     for index in (0, 17, 100, len(cached) - 1):
         assert torch.equal(cached[index]["rasters"], fly[index]["rasters"])
         assert torch.equal(cached[index]["target_poses"], fly[index]["target_poses"])
+
+
+def test_anchor_history_from_its_cache_and_on_the_fly(dataset_dir: Path, tmp_path: Path) -> None:
+    import shutil
+
+    copy = tmp_path / "synth"
+    shutil.copytree(dataset_dir, copy)
+    anchor_config = RasterConfig(history_frame="anchor")
+    built = build_raster_cache(copy, anchor_config, executor="sequential", progress=False)
+    assert built.path.name == f"tiwm6-{anchor_config.config_hash()[:12]}" != cache_path(copy, TIWM6).name
+    cached = RasterSampleDataset(copy, split="all", config=anchor_config, source="cache")
+    fly = RasterSampleDataset(copy, split="all", config=anchor_config, source="onthefly")
+    own = RasterSampleDataset(copy, split="all", source="cache")
+    assert cached.input_views(0).tolist() == [30, 30, 30, 30, 40] and own.input_views(0).tolist() == [0, 10, 20, 30, 40]
+    moved = 0
+    for index in (0, 17, 100, len(cached) - 1):
+        rasters = cached[index]["rasters"]
+        assert torch.equal(rasters, fly[index]["rasters"])
+        # the frame at t and the intent target at t + 0.5 s are the own frames; the history is other
+        # than its own frames where the ego moved, with the map standing still
+        assert torch.equal(rasters[3:], own[index]["rasters"][3:])
+        if float(cached[index]["history_poses"][0, :2].norm()) > 1.0:
+            assert not torch.equal(rasters[0], own[index]["rasters"][0])
+            moved += 1
+        np.testing.assert_array_equal(rasters[:3, 2:], rasters[3:4, 2:].expand(3, -1, -1, -1))
+    assert moved >= 2
+    with pytest.raises(DatasetError, match="field sample_spec"):
+        open_raster_cache(open_dataset(copy), anchor_config, SampleSpec(history_frames=3))
+    assert validate_dataset(copy).ok
 
 
 def test_on_the_fly_nuplan4_is_channels_first(dataset_dir: Path) -> None:

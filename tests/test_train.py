@@ -30,6 +30,8 @@ from tiwm_bench.training import train
 from tiwm_bench.training.epoch import EPOCH_FIELDS, TrainingError
 from tiwm_bench.training.train import WALL_CLOCK_FIELDS, TrainOptions, train_variant
 from tiwm_data.core.errors import ConfigError, OutputDirError
+from tiwm_data.raster.cache import build_raster_cache
+from tiwm_data.raster.config import RasterConfig
 from tiwm_data.storage.locking import LOCK_FILE
 
 # Small enough for seconds per run: 2 steps of 32 per epoch, 16 validation samples.
@@ -171,6 +173,35 @@ def test_grouped_batches_are_deterministic_resumable_and_share_frames(small_synt
     initial = build_model(grouped.model, VARIANT).state_dict()
     name = "projection.weight"
     assert not torch.equal(ema[name], online[name]) and not torch.equal(ema[name], initial[name])
+
+
+def test_anchor_history_trains_records_itself_and_encodes_each_anchors_history(
+        small_synth: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    data = tmp_path / "synth"
+    shutil.copytree(small_synth, data)
+    build_raster_cache(data, RasterConfig(history_frame="anchor"), executor="sequential", progress=False)
+    smoke = get_profile("smoke")
+    grouped = dataclasses.replace(smoke, train=dataclasses.replace(smoke.train, anchors_per_group=4))
+    encoded: list[int] = []
+    real_batch_frames = train_epoch.batch_frames
+
+    def counting(*args: Any, **kwargs: Any) -> Any:
+        frames, index = real_batch_frames(*args, **kwargs)
+        encoded.append(len(frames))
+        return frames, index
+
+    monkeypatch.setattr(train_epoch, "batch_frames", counting)
+    # every validation sample, so that eval scores the same ones
+    result = train_variant(data, VARIANT, grouped, tmp_path / "run", TrainOptions(
+        epochs=1, seed=0, history_frame="anchor", **{**LIMITS, "max_val_samples": None}))
+    # a group of 4 consecutive anchors shares its frames t and t + 0.5 s (4 + 1), but each anchor's
+    # 3 earlier frames are drawn in its own frame: 8 groups * (4 * 3 + 5) = 136 rasters, not 64
+    assert max(encoded) == 8 * (4 * 3 + 5)
+    identity = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert identity["train_config"]["history_frame"] == "anchor"
+    document = evaluate_run(tmp_path / "run", data, EvalOptions())
+    assert document["raster_source"] == "cache"  # the anchor cache, not the own one
+    assert document["metrics"]["ade_m"]["mean"] == pytest.approx(result.final.val_ade_m, rel=1e-6)
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(small_synth: Path, tmp_path: Path,

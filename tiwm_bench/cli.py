@@ -18,6 +18,7 @@ from tiwm_bench.planners.baselines import BASELINE_NAMES
 from tiwm_bench.training.mlp_baseline import PLANNER as MLP_BASELINE
 from tiwm_data.commands.console import OneLineParser, report_error
 from tiwm_data.core.errors import OutputDirError, TiwmError
+from tiwm_data.raster.config import HISTORY_FRAMES, HistoryFrame, RasterConfig
 from tiwm_data.raster.loader import SPLITS
 from tiwm_data.storage.writer import atomic_write_json
 
@@ -54,34 +55,36 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _note_raster_source(data: Path) -> None:
+def _note_raster_source(data: Path, history_frame: HistoryFrame = "own") -> None:
     """Say so when training or scoring will rasterize on the fly (slower) for want of a cache."""
     from tiwm_data.dataset.reader import open_dataset
     from tiwm_data.raster.cache_format import open_raster_cache
-    from tiwm_data.raster.config import RasterConfig
 
-    if open_raster_cache(open_dataset(data), RasterConfig()) is None:
-        print(f"{PROG}: note: {data} has no tiwm6 raster cache; rasterizing on the fly (slower). "
-              f"`tiwm-data raster {data}` builds it once.", file=sys.stderr)
+    if open_raster_cache(open_dataset(data), RasterConfig(history_frame=history_frame)) is None:
+        option = "" if history_frame == "own" else f" --history-frame {history_frame}"
+        print(f"{PROG}: note: {data} has no tiwm6 raster cache{option and ' for' + option}; rasterizing on the "
+              f"fly (slower). `tiwm-data raster {data}{option}` builds it once.", file=sys.stderr)
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
     if args.variant == MLP_BASELINE:
         return _run_mlp(args)
-    _note_raster_source(args.data)
+    from tiwm_bench.model.profiles import get_profile
+
+    history_frame = args.history_frame or get_profile(args.profile).train.history_frame
+    _note_raster_source(args.data, history_frame)
     if args.variant == ALL_ABLATIONS:
         from tiwm_bench.experiments.ablations import AblationOptions, run_all_ablations
 
         result = run_all_ablations(args.data, args.profile, args.out, AblationOptions(
             seeds=args.seeds, seed=args.seed, epochs=args.epochs, resume=args.resume, overwrite=args.overwrite,
             progress=not args.no_progress, num_workers=args.workers, device=args.device,
-            performance=_performance(args)))
+            performance=_performance(args), history_frame=args.history_frame))
         print((result.report_dir / "summary.txt").read_text(encoding="utf-8"), end="")
         print("MAX protocol on the validation split, highest-weight mode; ± over seeds where there are several.")
         print(f"report    {result.report_dir / 'report.md'}  ({result.wall_s:.0f} s)")
         return 0
     from tiwm_bench.core.run_dir import seed_run_dir
-    from tiwm_bench.model.profiles import get_profile
     from tiwm_bench.training.train import TrainOptions, train_variant
 
     first = args.seed if args.seed is not None else get_profile(args.profile).train.seed
@@ -90,7 +93,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         run_dir = seed_run_dir(args.out, seed, args.seeds)
         options = TrainOptions(epochs=args.epochs, seed=seed, resume=args.resume, overwrite=args.overwrite,
                                progress=not args.no_progress, num_workers=args.workers, device=args.device,
-                               performance=_performance(args))
+                               performance=_performance(args), history_frame=args.history_frame)
         trained = train_variant(args.data, args.variant, args.profile, run_dir, options)
         final = trained.final
         if final.val_ade_m is None:  # a non-zero rank under torchrun: rank 0 reports
@@ -200,6 +203,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=_non_negative_int, default=None, help="override the profile's seed")
     run.add_argument("--seeds", type=_positive_int, default=1,
                      help="train each variant with this many seeds (seed, seed+1, ...; runs in OUT/.../seed-S)")
+    run.add_argument("--history-frame", choices=HISTORY_FRAMES, default=None,
+                     help="history rasters around their own ego poses (own) or all in the ego frame at t (anchor); "
+                          "default: the profile's (needs `tiwm-data raster --history-frame anchor` for a cache)")
     existing = run.add_mutually_exclusive_group()
     existing.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     existing.add_argument("--overwrite", action="store_true", help="replace the run in --out")

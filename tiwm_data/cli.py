@@ -26,7 +26,7 @@ from tiwm_data.executors.factory import EXECUTOR_NAMES, get_executor
 from tiwm_data.nuplan.map_layers import MAP_STORAGE_CRS
 from tiwm_data.nuplan.scenarios import SELECTIONS
 from tiwm_data.raster.cache import build_raster_cache
-from tiwm_data.raster.config import RasterConfig
+from tiwm_data.raster.config import HISTORY_FRAMES, RasterConfig
 from tiwm_data.synthetic.config import PRESETS, SyntheticConfig
 from tiwm_data.synthetic.source import SyntheticSource
 
@@ -100,7 +100,8 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
 
 def _raster_config(args: argparse.Namespace) -> RasterConfig:
-    return RasterConfig(layout=args.layout, size_px=args.size, resolution_m_per_px=args.resolution)
+    return RasterConfig(layout=args.layout, size_px=args.size, resolution_m_per_px=args.resolution,
+                        history_frame=args.history_frame)
 
 
 def _cmd_raster(args: argparse.Namespace) -> int:
@@ -111,8 +112,9 @@ def _cmd_raster(args: argparse.Namespace) -> int:
     size_mb = sum(record.num_bytes for record in result.manifest.parts) / 1e6
     done = "already complete" if result.parts_built == 0 else f"cached {frames} frames"
     resumed = f" ({result.parts_reused} parts reused)" if result.parts_built and result.parts_reused else ""
+    history = "" if config.history_frame == "own" else ", history in the anchor's frame"
     print(f"{result.path}: {done}{resumed}; {config.layout} {config.size_px}px @ "
-          f"{config.resolution_m_per_px} m/px, {size_mb:.1f} MB")
+          f"{config.resolution_m_per_px} m/px{history}, {size_mb:.1f} MB")
     return 0
 
 
@@ -192,6 +194,9 @@ def build_parser() -> argparse.ArgumentParser:
                          help="tiwm6 (paper input, 6 channels) or nuplan4 (nuPlan's RasterFeatureBuilder)")
         sub.add_argument("--size", type=int, default=None, help="pixels per side (default 256 tiwm6, 224 nuplan4)")
         sub.add_argument("--resolution", type=float, default=0.5, help="metres per pixel (default 0.5)")
+        sub.add_argument("--history-frame", choices=HISTORY_FRAMES, default="own",
+                         help="draw a sample's history frames around their own ego poses (own, as nuPlan) or "
+                              "all in the ego frame at the anchor t (anchor, tiwm6 only); default own")
 
     raster = commands.add_parser("raster", help="cache the rasters of every sample frame (resumable)")
     raster.add_argument("dir", type=Path, help="dataset directory")

@@ -7,14 +7,16 @@ counted (`samples_per_s` covers the training steps only). Every profile and vari
 with shuffled single samples (anchors_per_group 1) and with grouped batches of consecutive anchors
 (`--groups`, default 1 and 8), side by side in one run, so the ratio is what the grouping buys on
 this machine. `--models` adds model-config variants measured the same way (e.g. other settings
-beside the profile's own), and `--perf` variants of the profile's `PerformanceConfig` (precision,
+beside the profile's own), `--perf` variants of the profile's `PerformanceConfig` (precision,
 channels_last, packed_transfer, compile; the profile's own settings apply on CUDA only, a field
-`--perf` sets on any device, as `tiwm-bench run --channels-last` does).
+`--perf` sets on any device, as `tiwm-bench run --channels-last` does), and `--history-frames` the
+frame the history rasters are drawn in (own, anchor: each needs its raster cache).
 
     python scripts/benchmarks/bench_train.py                                # data/synth, smoke + cpu + paper
     python scripts/benchmarks/bench_train.py --profiles cpu --groups 8 \
         --models profile "pooled:input_crop_px=None,dropout=0.1"
     python scripts/benchmarks/bench_train.py --device cuda --profiles paper # the paper profile on a GPU
+    python scripts/benchmarks/bench_train.py --profiles cpu --history-frames own anchor
     python scripts/benchmarks/bench_train.py --device cuda --profiles paper --groups 1 \
         --perf profile "fp32:precision='fp32',channels_last=False,packed_transfer=False" "compiled:compile=True"
 
@@ -48,6 +50,7 @@ from tiwm_bench.model.inference import DeviceSettings
 from tiwm_bench.model.profiles import PROFILE_NAMES, get_profile
 from tiwm_bench.training.train import TrainOptions, train_variant
 from tiwm_data.core.errors import ConfigError
+from tiwm_data.raster.config import HISTORY_FRAMES, HistoryFrame
 
 #: Training samples per measurement, per device: enough steps to amortise the first batch's warm-up
 #: on CPU; on CUDA 256 steps of 32 per epoch (the default synthetic dataset has 10,368).
@@ -83,7 +86,8 @@ def parse_model(item: str, option: str = "--models") -> tuple[str, dict[str, Any
 
 
 def measure(data: Path, profile: str, variant: str, num_samples: int, workers: int, anchors_per_group: int,
-            model: dict[str, Any], perf: dict[str, Any], device: str, epochs: int) -> dict:
+            model: dict[str, Any], perf: dict[str, Any], device: str, epochs: int,
+            history_frame: HistoryFrame = "own") -> dict:
     if device == "cuda":
         torch.cuda.reset_peak_memory_stats()
     prof = get_profile(profile)
@@ -93,13 +97,15 @@ def measure(data: Path, profile: str, variant: str, num_samples: int, workers: i
     with tempfile.TemporaryDirectory(prefix="bench-train-") as out:
         started = time.perf_counter()
         options = TrainOptions(epochs=epochs, progress=False, device=device, num_workers=workers,
-                               max_train_samples=num_samples, max_val_samples=32, performance=perf)
+                               max_train_samples=num_samples, max_val_samples=32, performance=perf,
+                               history_frame=history_frame)
         result = train_variant(data, variant, prof, Path(out) / "run", options)
         wall_s = time.perf_counter() - started
         lines = read_metrics(Path(out) / "run")
     last = result.final
     record = {
         "profile": profile, "variant": variant, "device": device, "anchors_per_group": anchors_per_group,
+        "history_frame": history_frame,
         "model_overrides": {k: repr(v) for k, v in model.items()},
         "perf_overrides": {k: repr(v) for k, v in perf.items()},
         "settings": {"precision": settings.precision, "channels_last": settings.channels_last,
@@ -137,6 +143,8 @@ def main() -> None:
                         help="model-config variants to measure side by side (default: the profile's own)")
     parser.add_argument("--perf", nargs="+", default=["profile"], metavar="LABEL[:FIELD=VALUE,...]",
                         help="PerformanceConfig variants to measure side by side (default: the profile's own)")
+    parser.add_argument("--history-frames", nargs="+", choices=HISTORY_FRAMES, default=["own"],
+                        help="frames the history rasters are drawn in, each measured (default own)")
     parser.add_argument("--out", type=Path, default=Path("bench-results/bench_train.json"))
     args = parser.parse_args()
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -169,16 +177,17 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     for profile in args.profiles:
         for variant in args.variants:
-            for (label, model), (perf_label, perf), group in itertools.product(models, perfs, args.groups):
+            for (label, model), (perf_label, perf), group, frame in itertools.product(
+                    models, perfs, args.groups, args.history_frames):
                 record = measure(args.data, profile, variant, samples[profile], workers, group, model, perf,
-                                 args.device, epochs)
+                                 args.device, epochs, frame)
                 record["model"], record["perf"] = label, perf_label
                 results.append(record)
                 memory = f", peak GPU memory {record['peak_gpu_memory_gib']:.2f} GiB" \
                     if "peak_gpu_memory_gib" in record else ""
                 wait = record["data_wait_share"]
                 settings = record["settings"]
-                print(f"{profile:<6} {variant:<18} {label:<8} {perf_label:<8} G={group:<3} "
+                print(f"{profile:<6} {variant:<18} {label:<8} {perf_label:<8} G={group:<3} {frame:<6} "
                       f"{record['samples_per_s']:8.1f} samples/s on {record['device']} "
                       f"({record['train_samples']} samples, batch {record['batch_size']}, epoch {epochs} of {epochs}, "
                       f"{record['num_parameters'] / 1e6:.2f} M parameters, "

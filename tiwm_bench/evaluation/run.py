@@ -43,6 +43,7 @@ from tiwm_data.core.errors import OutputDirError, one_line
 from tiwm_data.dataset.reader import Dataset, open_dataset
 from tiwm_data.dataset.samples import SampleSpec, history_poses_in_ego_frame_batch
 from tiwm_data.dataset.scenario import Scenario
+from tiwm_data.raster.config import HISTORY_FRAMES, RasterConfig
 from tiwm_data.raster.loader import RasterSampleDataset, RasterSource, SampleSplit
 from tiwm_data.storage.writer import atomic_write_json
 
@@ -186,7 +187,11 @@ def _tiwm_planner(run_dir: Path, identity: dict[str, Any], data: Path, options: 
                   device: torch.device) -> tuple[Planner, PlannerStamp]:
     model, state = load_tiwm_model(run_dir, options.checkpoint, device, identity)
     config = model.config
-    dataset = RasterSampleDataset(data, split=options.split)
+    history_frame = identity["train_config"].get("history_frame", "own")
+    if history_frame not in HISTORY_FRAMES:
+        raise OutputDirError(f"{run_dir / RUN_FILE}: field train_config.history_frame: unknown {history_frame!r}; "
+                             f"known: {HISTORY_FRAMES}")
+    dataset = RasterSampleDataset(data, split=options.split, config=RasterConfig(history_frame=history_frame))
     loader = DataLoader(dataset, batch_size=options.batch_size, shuffle=False, num_workers=options.num_workers)
     # The run's own precision (bf16 runs validated under autocast while training), on any device.
     settings = DeviceSettings(device, precision=identity.get("precision", "fp32"))

@@ -21,6 +21,7 @@ from tiwm_bench.training.mlp_baseline import MLPBaselineConfig, train_mlp_baseli
 from tiwm_bench.training.train import TrainOptions, train_variant
 from tiwm_data.core.checks import require_int
 from tiwm_data.dataset.reader import open_dataset
+from tiwm_data.raster.config import HistoryFrame
 
 #: Reference planners scored beside the variants, floor first (mean-trajectory is fitted on the
 #: training split, the others need no training).
@@ -47,8 +48,8 @@ class AblationOptions:
         seed: the first seed (None: the profile's).
         epochs: override the profile's epochs.
         variants: which TIWM variants (default all, Table I order).
-        resume, overwrite, progress, num_workers, device, performance: passed to every training run
-            (`TrainOptions`); `device` and `num_workers` also score the runs.
+        resume, overwrite, progress, num_workers, device, performance, history_frame: passed to every
+            training run (`TrainOptions`); `device` and `num_workers` also score the runs.
         log: where the progress lines go (default stderr).
     """
 
@@ -62,6 +63,7 @@ class AblationOptions:
     num_workers: int = 0
     device: str | None = None
     performance: Mapping[str, Any] | None = None
+    history_frame: HistoryFrame | None = None
     log: Callable[[str], None] = _say
 
     def __post_init__(self) -> None:
@@ -71,7 +73,7 @@ class AblationOptions:
         """The options of one training run with `seed`."""
         return TrainOptions(epochs=self.epochs, seed=seed, resume=self.resume, overwrite=self.overwrite,
                             device=self.device, progress=self.progress, num_workers=self.num_workers,
-                            performance=self.performance)
+                            performance=self.performance, history_frame=self.history_frame)
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,7 @@ from tiwm_bench.model.config import ModelConfig
 from tiwm_bench.model.losses import INTENT_REDUCTIONS, IntentReduction, TrajectoryLossConfig
 from tiwm_data.core.checks import require_bool, require_choice, require_fraction, require_int, require_number
 from tiwm_data.core.errors import ConfigError
+from tiwm_data.raster.config import HISTORY_FRAMES, HistoryFrame
 
 #: Learning-rate schedules a `TrainConfig` may name. "cosine" decays from `learning_rate` to
 #: `min_learning_rate` over the optimizer steps after the warmup (paper: "cosine decay").
@@ -63,6 +64,8 @@ class TrainConfig:
             every optimizer step.
         grad_clip_norm: clip the global gradient norm to this (None: no clipping, as the paper).
         seed: seed of weights, shuffling and dropout.
+        history_frame: the frame the history rasters are drawn in (`tiwm_data.raster.config.HistoryFrame`):
+            "own" (each around its own ego pose) or "anchor" (all in the ego frame at t).
     """
 
     epochs: int = 100
@@ -85,6 +88,7 @@ class TrainConfig:
     intent_ema_decay: float = 0.99
     grad_clip_norm: float | None = None
     seed: int = 0
+    history_frame: HistoryFrame = "own"
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "anchors_per_group"):
@@ -112,6 +116,7 @@ class TrainConfig:
         require_choice("TrainConfig.intent_loss_reduction", self.intent_loss_reduction, INTENT_REDUCTIONS)
         require_choice("TrainConfig.intent_target", self.intent_target, INTENT_TARGETS)
         require_int("TrainConfig.seed", self.seed, 0)
+        require_choice("TrainConfig.history_frame", self.history_frame, HISTORY_FRAMES)
 
     @property
     def trajectory_loss(self) -> TrajectoryLossConfig:

@@ -273,9 +273,10 @@ def md_bytes(lines: Sequence[str]) -> bytes:
 
 
 def summary_lines(rows: Sequence[Table1Row], reference: str = "constant-velocity",
-                  floor: str = "mean-trajectory") -> list[str]:
+                  floor: str = "mean-trajectory", stamp: Stamp | None = None) -> list[str]:
     """A short terminal table of Table I's rows: planner, seeds, MAX ADE and FDE, and ADE relative to
-    `reference` (negative = better), in Table I order; then how many TIWM variants are below `floor`."""
+    `reference` (negative = better), in Table I order; then how many TIWM variants are below `floor`
+    and, with the `stamp`, which frame the TIWM runs drew their history rasters in."""
     ref = next((r.metrics["ade_m"] for r in rows if r.planner == reference and r.metrics["ade_m"]), None)
     width = max([len(r.planner) for r in rows] + [len("planner")])
     lines = [f"{'planner':<{width}}  {'seeds':>5}  {'ADE (m)':>15}  {'FDE (m)':>15}  {'vs ' + reference:>22}"]
@@ -292,7 +293,17 @@ def summary_lines(rows: Sequence[Table1Row], reference: str = "constant-velocity
         relative = f"{100.0 * (ade['mean'] / ref['mean'] - 1.0):+.1f} %" if ade and ref and ref["mean"] else DASH
         lines.append(f"{row.planner:<{width}}  {len(row.seeds) or DASH:>5}  {cell(ade):>15}  {cell(fde):>15}  "
                      f"{relative:>22}")
-    return lines + _floor_line(rows, floor)
+    return lines + _floor_line(rows, floor) + _history_line(rows, stamp)
+
+
+def _history_line(rows: Sequence[Table1Row], stamp: Stamp | None) -> list[str]:
+    """Which frame the TIWM runs drew their history rasters in; [] without a TIWM run."""
+    if stamp is None:
+        return []
+    configs = [stamp.planners[row.planner].train_config for row in rows if row.kind == "tiwm"]
+    frames = sorted({str(config.get("history_frame") or "own") for config in configs if config is not None})
+    drawn = {"own": "each around its own ego pose", "anchor": "all in the ego frame at t"}
+    return [f"TIWM history frames: {frame} ({drawn.get(frame, frame)})" for frame in frames]
 
 
 def _floor_line(rows: Sequence[Table1Row], floor: str) -> list[str]:

@@ -25,7 +25,7 @@ from tiwm_data.core.checks import is_int
 from tiwm_data.core.errors import ConfigError
 
 #: The training settings the stamp shows per planner.
-TRAIN_CONFIG_KEYS: Final[tuple[str, ...]] = ("epochs", "learning_rate", "batch_size", "weight_decay")
+TRAIN_CONFIG_KEYS: Final[tuple[str, ...]] = ("epochs", "learning_rate", "batch_size", "weight_decay", "history_frame")
 #: At most this many epochs (columns) in `default_table2_epochs`.
 TABLE2_MAX_COLUMNS: Final[int] = 8
 

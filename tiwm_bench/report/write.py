@@ -99,5 +99,5 @@ def write_report(root: str | Path, out_dir: str | Path | None = None, long_run: 
               "## Fig. 3", "", f"Long run: {fig3_what}. Stamp: {figure_footer(fig3_records)}.", "",
               "![Fig. 3: training dynamics of the long run](fig3.png)"]
     atomic_write_bytes(out / "report.md", md_bytes(report))
-    atomic_write_bytes(out / "summary.txt", md_bytes(summary_lines(t1.rows)))
+    atomic_write_bytes(out / "summary.txt", md_bytes(summary_lines(t1.rows, stamp=t1.stamp)))
     return out

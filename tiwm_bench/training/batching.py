@@ -10,13 +10,16 @@ import numpy as np
 from torch.utils.data import Sampler
 
 
-def sample_frame_keys(scenario_ids: list[str], input_frames: np.ndarray) -> np.ndarray:
-    """One int64 key per (scenario, frame) of every sample: (S, F + 1) from the samples'
-    scenario ids (S,) and input frame indices (S, F + 1). Equal keys = the same raster."""
+def sample_frame_keys(scenario_ids: list[str], input_frames: np.ndarray, view_frames: np.ndarray | None = None
+                      ) -> np.ndarray:
+    """One int64 key per raster of every sample: (S, F + 1) from the samples' scenario ids (S,), input
+    frame indices (S, F + 1) and the frames they are drawn in (`view_frames`, same shape; None: each
+    its own). Equal keys = the same raster: a frame drawn in another sample's anchor frame is another."""
     _, scenario_code = np.unique(np.asarray(scenario_ids), return_inverse=True)
     frames = np.asarray(input_frames, dtype=np.int64)
-    span = int(frames.max()) + 1 if frames.size else 1
-    return scenario_code.astype(np.int64)[:, None] * span + frames
+    views = frames if view_frames is None else np.asarray(view_frames, dtype=np.int64)
+    span = int(max(frames.max(), views.max())) + 1 if frames.size else 1
+    return (scenario_code.astype(np.int64)[:, None] * span + views) * span + frames
 
 
 def scenario_groups(scenario_ids: list[str], anchors_per_group: int) -> list[np.ndarray]:

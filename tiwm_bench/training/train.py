@@ -49,6 +49,7 @@ from tiwm_data.core.checks import require_int
 from tiwm_data.core.errors import ConfigError, OutputDirError, TiwmError, one_line
 from tiwm_data.dataset.reader import open_dataset
 from tiwm_data.dataset.samples import input_frame_indices
+from tiwm_data.raster.config import HistoryFrame, RasterConfig, view_frame_indices
 from tiwm_data.raster.loader import RasterSampleDataset
 from tiwm_data.storage.writer import atomic_write_bytes
 
@@ -77,6 +78,7 @@ class TrainOptions:
         performance: `PerformanceConfig` fields to set on top of the profile's ({"precision":
             "bf16"}, {"compile": True}); unlike the profile's own settings these apply on every
             device, CPU included.
+        history_frame: override the profile's `TrainConfig.history_frame`.
     """
 
     epochs: int | None = None
@@ -89,6 +91,7 @@ class TrainOptions:
     max_train_samples: int | None = None
     max_val_samples: int | None = None
     performance: Mapping[str, Any] | None = None
+    history_frame: HistoryFrame | None = None
 
     def __post_init__(self) -> None:
         if self.resume and self.overwrite:
@@ -235,6 +238,8 @@ def train_variant(data: str | Path, variant: str | VariantSpec, profile: str | P
         overrides["epochs"] = options.epochs
     if options.seed is not None:
         overrides["seed"] = options.seed
+    if options.history_frame is not None:
+        overrides["history_frame"] = options.history_frame
     train = TrainConfig(**{**asdict(prof.train), **overrides}) if overrides else prof.train
     prof = replace(prof, model=variant_model_config(prof.model, spec))  # the model this variant builds
     max_train_samples = prof.max_train_samples if options.max_train_samples is None else options.max_train_samples
@@ -250,9 +255,11 @@ def train_variant(data: str | Path, variant: str | VariantSpec, profile: str | P
     planned = resolve_settings(prof, requested if requested is not None else torch.device(
         "cuda" if torch.cuda.is_available() else "cpu"), explicit)
     dataset = open_dataset(data)
-    train_set = limit_samples(RasterSampleDataset(data, split="train", packed=planned.packed), max_train_samples,
-                              train.anchors_per_group)
-    val_set = limit_samples(RasterSampleDataset(data, split="val", packed=planned.packed), max_val_samples)
+    raster = RasterConfig(history_frame=train.history_frame)
+    train_set = limit_samples(RasterSampleDataset(data, split="train", config=raster, packed=planned.packed),
+                              max_train_samples, train.anchors_per_group)
+    val_set = limit_samples(RasterSampleDataset(data, split="val", config=raster, packed=planned.packed),
+                            max_val_samples)
     normalization = training_statistics(train_set) if prof.model.target_normalization or prof.model.ego_status \
         or prof.model.ego_motion_head else None
     definition = RunDefinition(spec, prof, train, dataset.path, dataset.content_hash, max_train_samples,
@@ -295,7 +302,8 @@ def _epoch_context(run: _PlannedRun, ctx: DistContext, settings: DeviceSettings)
     num_workers = run.options.num_workers
     train_loader, sampler, generator = epoch_loader(run.train_set, train, ctx, True, num_workers, device)
     base, _ = base_and_indices(run.train_set)
-    frame_keys = sample_frame_keys(base.scenario_ids, input_frame_indices(base.anchor_frames, base.spec))
+    frame_keys = sample_frame_keys(base.scenario_ids, input_frame_indices(base.anchor_frames, base.spec),
+                                   view_frame_indices(base.anchor_frames, base.spec, base.config.history_frame))
     val_loader, _, _ = epoch_loader(run.val_set, train, ctx, False, num_workers, device)
 
     seed_everything(train.seed)

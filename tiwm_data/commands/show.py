@@ -20,7 +20,7 @@ from tiwm_data.dataset.reader import Dataset  # noqa: E402
 from tiwm_data.dataset.samples import SampleSpec, input_frame_indices, poses_in_anchor_frame  # noqa: E402
 from tiwm_data.dataset.scenario import Scenario  # noqa: E402
 from tiwm_data.dataset.tables import scenarios_from_tables  # noqa: E402
-from tiwm_data.raster.config import RasterConfig  # noqa: E402
+from tiwm_data.raster.config import RasterConfig, view_frame_indices  # noqa: E402
 from tiwm_data.raster.rasterize import ScenarioRasterizer, pixel_from_ego  # noqa: E402
 from tiwm_data.storage.writer import atomic_write_bytes  # noqa: E402
 
@@ -127,11 +127,13 @@ def render_frame(scenario: Scenario, frame: int, config: RasterConfig, spec: Sam
 
 def render_sample_strip(scenario: Scenario, anchor: int, config: RasterConfig,
                         spec: SampleSpec = SampleSpec()) -> Figure:
-    """The five frames of the sample at `anchor`: t-1.5, t-1.0, t-0.5, t (inputs) and t+0.5 s (intent target)."""
+    """The five frames of the sample at `anchor`: t-1.5, t-1.0, t-0.5, t (inputs) and t+0.5 s (intent target),
+    each in the ego frame the config's `history_frame` draws it in."""
     step = spec.step_frames
     frames = input_frame_indices(anchor, spec)
     _check_frames(scenario, np.concatenate([frames, [anchor + spec.future_span_frames]]))
-    rasters = ScenarioRasterizer(scenario, config).frames(frames)
+    views = view_frame_indices(anchor, spec, config.history_frame)
+    rasters = ScenarioRasterizer(scenario, config).frames(frames, views)
     fig, axes = plt.subplots(1, len(frames), figsize=(3.0 * len(frames) + 1.6, 3.4), dpi=120)
     for ax, raster, f in zip(axes, rasters, frames, strict=True):
         ax.imshow(colour_image(raster, config), interpolation="nearest")
@@ -141,7 +143,9 @@ def render_sample_strip(scenario: Scenario, anchor: int, config: RasterConfig,
         ax.set_yticks([])
     future = _trajectory_px(scenario, anchor, anchor + np.arange(0, spec.future_steps + 1) * step, config)
     axes[spec.history_frames - 1].plot(future[:, 0], future[:, 1], "o-", color=_FUTURE_COLOUR, ms=3, lw=1.2)
-    fig.suptitle(f"{scenario.meta.scenario_id}  sample at frame {anchor}  ·  {scenario.meta.scenario_type}", fontsize=9)
+    drawn = "history in the ego frame at t" if config.history_frame == "anchor" else "each frame in its own ego frame"
+    fig.suptitle(f"{scenario.meta.scenario_id}  sample at frame {anchor}  ·  {scenario.meta.scenario_type}  ·  {drawn}",
+                 fontsize=9)
     axes[-1].legend(handles=_legend_handles(config), loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=7,
                     frameon=False)
     fig.tight_layout()

@@ -31,12 +31,12 @@ from tiwm_data.executors.base import Executor
 from tiwm_data.executors.factory import ExecutorName, get_executor
 from tiwm_data.raster.cache_format import (
     CACHE_ROOT,
-    CACHE_SCHEMA,
     CACHE_VERSION,
     CacheManifest,
     RasterCache,
     cache_path,
-    cached_frames,
+    cache_schema,
+    cached_views,
     encode_frame,
     encoding_for,
     read_cache_manifest,
@@ -79,19 +79,22 @@ def cache_part(dataset_root: str, config: RasterConfig, part_index: int, spec: S
     dataset = open_dataset(dataset_root)
     root = cache_path(dataset_root, config)
     target = root / part_file_name(part_index)
-    ids, frames, blobs = [], [], []
+    ids, frames, views, blobs = [], [], [], []
     encoding = encoding_for(config)
     frame_shape, frame_dtype = None, None
     for scenario in scenarios_from_tables(dataset.read_part(part_index)):
-        wanted = cached_frames(scenario.meta.num_frames, spec)
-        rasters = ScenarioRasterizer(scenario, config).frames(wanted)
+        wanted, seen_from = cached_views(scenario.meta.num_frames, spec, config)
+        rasters = ScenarioRasterizer(scenario, config).frames(wanted, seen_from)
         frame_shape, frame_dtype = tuple(rasters.shape[1:]), str(rasters.dtype)
-        for frame, raster in zip(wanted, rasters, strict=True):
+        for frame, view, raster in zip(wanted, seen_from, rasters, strict=True):
             ids.append(scenario.meta.scenario_id)
             frames.append(int(frame))
+            views.append(int(view))
             blobs.append(encode_frame(raster, encoding))
-    table = pa.table([pa.array(ids, pa.string()), pa.array(frames, pa.int32()), pa.array(blobs, pa.binary())],
-                     schema=CACHE_SCHEMA)
+    columns = [pa.array(ids, pa.string()), pa.array(frames, pa.int32())]
+    if config.history_frame != "own":
+        columns.append(pa.array(views, pa.int32()))
+    table = pa.table([*columns, pa.array(blobs, pa.binary())], schema=cache_schema(config))
     if frame_shape is not None:
         assert frame_dtype is not None  # set with frame_shape
         table = table.replace_schema_metadata(_part_metadata(config, frame_shape, frame_dtype))

@@ -16,7 +16,7 @@ from tiwm_data.core.errors import ConfigError, DatasetError
 from tiwm_data.dataset.manifest import CACHE_MANIFEST, RASTERS_DIR_NAME, part_path, require_field
 from tiwm_data.dataset.reader import Dataset
 from tiwm_data.dataset.samples import SampleSpec, input_frame_indices, sample_anchor_frames
-from tiwm_data.raster.config import RasterConfig
+from tiwm_data.raster.config import RasterConfig, view_frame_indices
 from tiwm_data.storage.integrity import read_parquet, size_problem, verify_file
 from tiwm_data.storage.writer import FileRecord, part_file_name
 
@@ -28,6 +28,11 @@ REPAIR: Final[str] = "re-run `tiwm-data raster --overwrite` to rebuild the cache
 CODEC: Final[pa.Codec] = pa.Codec("zstd", compression_level=3)
 CACHE_SCHEMA: Final[pa.Schema] = pa.schema(
     [("scenario_id", pa.string()), ("frame_index", pa.int32()), ("raster_zstd", pa.binary())])
+#: A cache of history frames drawn in the anchor's ego frame (`RasterConfig.history_frame` "anchor")
+#: also names the frame each raster is drawn in; a frame drawn in its own has view_frame_index = frame_index.
+VIEW_CACHE_SCHEMA: Final[pa.Schema] = pa.schema(
+    [("scenario_id", pa.string()), ("frame_index", pa.int32()), ("view_frame_index", pa.int32()),
+     ("raster_zstd", pa.binary())])
 #: How a frame is stored before zstd: "packbits" (`numpy.packbits` of the uint8 {0, 1} array in C
 #: order, tiwm6) or "halves" (the {0, 0.5, 1} values times 2 as uint8, nuplan4).
 Encoding: TypeAlias = Literal["packbits", "halves"]
@@ -83,9 +88,22 @@ def cache_path(dataset_root: str | Path, config: RasterConfig) -> Path:
     return Path(dataset_root) / CACHE_ROOT / f"{config.layout}-{config.config_hash()[:12]}"
 
 
-def cached_frames(num_frames: int, spec: SampleSpec = SampleSpec()) -> np.ndarray:
-    """Frames any sample of a scenario reads: its 4 history frames and the frame at t + step."""
-    return np.unique(input_frame_indices(sample_anchor_frames(num_frames, spec), spec))
+def cached_views(num_frames: int, spec: SampleSpec, config: RasterConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(frame, view frame) of every raster the samples of a scenario read, int64 (n,) each, sorted by
+    frame then view: each frame a sample reads (its 4 history frames and the frame at t + step) in its
+    own ego frame, and under "anchor" history also every history frame in the ego frame of each anchor
+    that reads it."""
+    anchors = sample_anchor_frames(num_frames, spec)
+    frames = input_frame_indices(anchors, spec).reshape(-1)
+    views = view_frame_indices(anchors, spec, config.history_frame).reshape(-1)
+    pairs: np.ndarray = np.unique(np.stack([frames, views], axis=1), axis=0) if frames.size \
+        else np.zeros((0, 2), np.int64)
+    return pairs[:, 0], pairs[:, 1]
+
+
+def cache_schema(config: RasterConfig) -> pa.Schema:
+    """The columns of a cache part of `config`."""
+    return CACHE_SCHEMA if config.history_frame == "own" else VIEW_CACHE_SCHEMA
 
 
 def encoding_for(config: RasterConfig) -> Encoding:
@@ -231,9 +249,10 @@ class RasterCache:
         """One part, checked against cache.json (size, sha256, rows) and the cache schema."""
         record, file = self.part_records()[part_index], self.part_files()[part_index]
         table = read_parquet(file, record, CACHE_MANIFEST, recheck=recheck, repair=REPAIR)
-        if not table.schema.equals(CACHE_SCHEMA, check_metadata=False):
-            raise DatasetError(f"{file}: columns {table.schema.names} are not a raster cache part's "
-                               f"{CACHE_SCHEMA.names}")
+        own = self.manifest.raster_config.get("history_frame", "own") == "own"
+        schema = CACHE_SCHEMA if own else VIEW_CACHE_SCHEMA
+        if not table.schema.equals(schema, check_metadata=False):
+            raise DatasetError(f"{file}: columns {table.schema.names} are not a raster cache part's {schema.names}")
         return table
 
     def verify(self) -> None:
@@ -241,15 +260,18 @@ class RasterCache:
         for record, file in zip(self.part_records(), self.part_files(), strict=True):
             verify_file(file, record, CACHE_MANIFEST, repair=REPAIR)
 
-    def load(self) -> tuple[dict[tuple[str, int], int], list[bytes]]:
-        """Every frame's compressed blob and an index (scenario_id, frame_index) -> position."""
-        index: dict[tuple[str, int], int] = {}
+    def load(self) -> tuple[dict[tuple[str, int, int], int], list[bytes]]:
+        """Every raster's compressed blob and an index (scenario_id, frame_index, view_frame_index) ->
+        position (a raster drawn in its own frame has view_frame_index = frame_index)."""
+        index: dict[tuple[str, int, int], int] = {}
         blobs: list[bytes] = []
         for part_index in range(len(self.manifest.parts)):
             table = self.read_part(part_index)
-            for sid, frame, blob in zip(table["scenario_id"].to_pylist(), table["frame_index"].to_pylist(),
-                                        table["raster_zstd"].to_pylist(), strict=True):
-                index[(sid, frame)] = len(blobs)
+            frames = table["frame_index"].to_pylist()
+            views = table["view_frame_index"].to_pylist() if "view_frame_index" in table.column_names else frames
+            for sid, frame, view, blob in zip(table["scenario_id"].to_pylist(), frames, views,
+                                              table["raster_zstd"].to_pylist(), strict=True):
+                index[(sid, frame, view)] = len(blobs)
                 blobs.append(blob)
         return index, blobs
 

@@ -8,13 +8,14 @@ import hashlib
 import json
 import math
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Final
+from typing import Any, Final, Literal, TypeAlias, get_args
 
 import numpy as np
 
 from tiwm_data.core.checks import is_int, is_number, require_bool, require_int
 from tiwm_data.core.constants import LAYOUTS, PACIFICA, POLYGON_LAYERS, Layout
 from tiwm_data.core.errors import ConfigError
+from tiwm_data.dataset.samples import SampleSpec, input_frame_indices
 
 #: Bump when a code change alters the pixels produced for an unchanged config: it is part of the
 #: hash, so raster caches written by other code are not mistaken for current ones.
@@ -23,6 +24,13 @@ RASTER_FORMAT_VERSION: Final[int] = 1
 #: Channel names per layout, in array order.
 TIWM6_CHANNELS: Final[tuple[str, ...]] = ("ego", "agents", "LANE", "INTERSECTION", "STOP_LINE", "CROSSWALK")
 NUPLAN4_CHANNELS: Final[tuple[str, ...]] = ("ego", "agents", "roadmap", "baseline_paths")
+
+#: The frame a sample's history frames are drawn in: each around its own ego pose, as nuPlan's
+#: RasterFeatureBuilder draws every iteration ("own"), or all in the ego frame at the sample's anchor
+#: t, so the map stands still and the ego box moves back through the history by the distance driven
+#: ("anchor", the ego-motion compensation of temporal BEV methods).
+HistoryFrame: TypeAlias = Literal["own", "anchor"]
+HISTORY_FRAMES: Final[tuple[HistoryFrame, ...]] = get_args(HistoryFrame)
 
 #: Map layers of the tiwm6 map channels, in channel order (channels 2..5).
 TIWM6_MAP_LAYERS: Final[tuple[str, ...]] = TIWM6_CHANNELS[2:]
@@ -64,6 +72,8 @@ class RasterConfig:
             which have their own channel).
         ego_width_m, ego_rear_axle_to_front_m, ego_rear_axle_to_rear_m: the ego box (nuPlan's
             Pacifica by default); nuplan4 truncates them to whole pixels as nuPlan does.
+        history_frame: tiwm6 only: "own" (default) or "anchor" (`HistoryFrame`; `view_frame_indices`).
+            A config with "own" hashes as one without the field.
 
     Derived: `channels`, `num_channels`, `shape` ((C, H, W) for tiwm6, (H, W, C) for nuplan4),
     `dtype`, `half_extent_m`, `ego_rear_axle_to_center_m`.
@@ -78,10 +88,16 @@ class RasterConfig:
     ego_width_m: float = PACIFICA.width_m
     ego_rear_axle_to_front_m: float = PACIFICA.rear_axle_to_front_m
     ego_rear_axle_to_rear_m: float = PACIFICA.rear_axle_to_rear_m
+    history_frame: HistoryFrame = "own"
 
     def __post_init__(self) -> None:
         if self.layout not in LAYOUTS:
             raise ConfigError(f"RasterConfig.layout: unknown layout {self.layout!r}; known layouts are {LAYOUTS}")
+        if self.history_frame not in HISTORY_FRAMES:
+            raise ConfigError(f"RasterConfig.history_frame: {self.history_frame!r} is not one of {HISTORY_FRAMES}")
+        if self.history_frame == "anchor" and self.layout != "tiwm6":
+            raise ConfigError("RasterConfig.history_frame: 'anchor' is a tiwm6 option; nuplan4 draws every frame "
+                              "around its own ego pose, as nuPlan does")
         set_ = object.__setattr__  # frozen: defaults are resolved once, here
         size = DEFAULT_SIZE_PX[self.layout] if self.size_px is None else self.size_px
         require_int("RasterConfig.size_px", size, numpy=True)
@@ -154,8 +170,11 @@ class RasterConfig:
     # -- serialisation ---------------------------------------------------------------------------
 
     def to_dict(self) -> dict[str, Any]:
-        """Every field (defaults resolved) plus `channels` and `format_version`; JSON-ready."""
+        """Every field (defaults resolved) plus `channels` and `format_version`; JSON-ready. The
+        `history_frame` "own" is left out, so configs and caches from before the field keep their hash."""
         document = asdict(self)
+        if document["history_frame"] == "own":
+            del document["history_frame"]
         if document["roadmap_values"] is not None:
             document["roadmap_values"] = [[layer, value] for layer, value in document["roadmap_values"]]
         document["channels"] = list(self.channels)
@@ -195,6 +214,19 @@ class RasterConfig:
         """
         canonical = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"), allow_nan=False)
         return hashlib.sha256(canonical.encode("utf-8")).hexdigest()
+
+
+def view_frame_indices(anchor: int | np.ndarray, spec: SampleSpec, history_frame: HistoryFrame) -> np.ndarray:
+    """The frame in whose ego frame each of a sample's rasters (`input_frame_indices`) is drawn, shaped
+    like them. "own": each frame's own. "anchor": the history frames' is the anchor t; the frame at
+    t + step (the intent loss's target, never an input) keeps its own, so that it is exactly the
+    current frame of the next sample, the representation the intent predicts."""
+    frames: np.ndarray = input_frame_indices(anchor, spec)
+    if history_frame == "own":
+        return frames
+    views: np.ndarray = frames.copy()
+    views[..., :-1] = np.asarray(anchor, dtype=np.int64)[..., None]
+    return views
 
 
 def _positive_float(value: Any, name: str) -> float:

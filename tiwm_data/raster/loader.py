@@ -25,7 +25,7 @@ from tiwm_data.dataset.samples import (
 )
 from tiwm_data.dataset.tables import scenarios_from_tables
 from tiwm_data.raster.cache_format import decode_frames, open_raster_cache, packed_frames
-from tiwm_data.raster.config import RasterConfig
+from tiwm_data.raster.config import RasterConfig, view_frame_indices
 from tiwm_data.raster.rasterize import ScenarioRasterizer
 
 #: Where rasters come from: the cache if one is built, else on the fly ("auto"), only the cache, or never.
@@ -42,14 +42,14 @@ class _ProcessState:
 
     Attributes:
         pid: the process that opened it.
-        index: from the cache, (scenario_id, frame_index) -> position in `blobs`.
+        index: from the cache, (scenario_id, frame_index, view_frame_index) -> position in `blobs`.
         blobs: from the cache, every frame's compressed bytes.
         dataset: on the fly, the opened dataset.
         parts: on the fly, part index -> scenario_id -> rasterizer, least recently used first.
     """
 
     pid: int
-    index: dict[tuple[str, int], int] = field(default_factory=dict)
+    index: dict[tuple[str, int, int], int] = field(default_factory=dict)
     blobs: list[bytes] = field(default_factory=list)
     dataset: Dataset | None = None
     parts: OrderedDict[int, dict[str, ScenarioRasterizer]] = field(default_factory=OrderedDict)
@@ -68,7 +68,8 @@ class RasterSampleDataset(TorchDataset[dict[str, torch.Tensor]]):
 
     Item (dict of tensors):
         rasters: (history_frames + 1, C, H, W), frames t-1.5, t-1.0, t-0.5, t and t+0.5 s (the
-            last is the target of the intent loss), channels first for both layouts. tiwm6 is
+            last is the target of the intent loss), each drawn in the ego frame `input_views` names
+            (the config's `history_frame`), channels first for both layouts. tiwm6 is
             uint8 {0, 1} (4x less to copy between workers than float: call `.float()` on the
             device), nuplan4 float32 as nuPlan makes it; `float_rasters=True` gives float32 always,
             `packed=True` (tiwm6) gives the bits packed along W, uint8 (…, W // 8), 8x less again:
@@ -159,24 +160,30 @@ class RasterSampleDataset(TorchDataset[dict[str, torch.Tensor]]):
         """Frame indices of the sample's rasters, (history_frames + 1,)."""
         return input_frame_indices(int(self.anchor_frames[index]), self.spec)
 
+    def input_views(self, index: int) -> np.ndarray:
+        """The frame in whose ego frame each of the sample's rasters is drawn, (history_frames + 1,)."""
+        return view_frame_indices(int(self.anchor_frames[index]), self.spec, self.config.history_frame)
+
     def rasters(self, index: int) -> np.ndarray:
         """The sample's frames as the rasterizer makes them: (history_frames + 1, *frame shape)."""
         state = self._process_state()
-        frames = self.input_frames(index)
+        frames, views = self.input_frames(index), self.input_views(index)
         sid = self.scenario_ids[index]
         if self.source == "cache":
-            return self._cached_rasters(state, sid, frames)
-        rasters = self._rasterizer(state, int(self.parts[index]), sid).frames(frames)
+            return self._cached_rasters(state, sid, frames, views)
+        rasters = self._rasterizer(state, int(self.parts[index]), sid).frames(frames, views)
         return np.packbits(rasters, axis=-1) if self._packed else rasters
 
-    def _cached_rasters(self, state: _ProcessState, scenario_id: str, frames: np.ndarray) -> np.ndarray:
+    def _cached_rasters(self, state: _ProcessState, scenario_id: str, frames: np.ndarray,
+                        views: np.ndarray) -> np.ndarray:
         cache = self._cache
         assert cache is not None  # source "cache"
         positions = []
-        for frame in frames:
-            position = state.index.get((scenario_id, int(frame)))
+        for frame, view in zip(frames, views, strict=True):
+            position = state.index.get((scenario_id, int(frame), int(view)))
             if position is None:
-                raise DatasetError(f"{cache.path}: raster cache has no frame {int(frame)} of scenario "
+                seen_from = "" if view == frame else f" seen from frame {int(view)}"
+                raise DatasetError(f"{cache.path}: raster cache has no frame {int(frame)}{seen_from} of scenario "
                                    f"{scenario_id!r}; re-run `tiwm-data raster --overwrite`")
             positions.append(position)
         blobs = [state.blobs[p] for p in positions]

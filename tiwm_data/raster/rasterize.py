@@ -152,16 +152,27 @@ class ScenarioRasterizer:
         raster: np.ndarray = self.frames([frame_index])[0]
         return raster
 
-    def frames(self, frame_indices: Sequence[int] | np.ndarray) -> np.ndarray:
-        """Rasters of several frames, shape (len(frame_indices), *config.shape)."""
+    def frames(self, frame_indices: Sequence[int] | np.ndarray,
+               view_indices: Sequence[int] | np.ndarray | None = None) -> np.ndarray:
+        """Rasters of several frames, shape (len(frame_indices), *config.shape). Frame k is drawn in the
+        ego frame of frame `view_indices[k]` (default: its own; another is a tiwm6 option, see
+        `config.view_frame_indices`): the map and agents around that pose, the ego box at frame k's."""
         indices = np.asarray(frame_indices, dtype=np.int64).reshape(-1)
-        bad = indices[(indices < 0) | (indices >= self.num_frames)]
+        views = indices if view_indices is None else np.asarray(view_indices, dtype=np.int64).reshape(-1)
+        if views.shape != indices.shape:
+            raise ValueError(f"view_indices: {views.size} views for {indices.size} frames")
+        both = np.concatenate([indices, views])
+        bad = both[(both < 0) | (both >= self.num_frames)]
         if bad.size:
             raise IndexError(f"frame index {int(bad[0])} is outside [0, {self.num_frames}) of this scenario")
+        if self.config.layout != "tiwm6" and np.any(views != indices):
+            raise ValueError("ScenarioRasterizer: nuplan4 draws every frame around its own ego pose")
         out = np.zeros((len(indices), *self.config.shape), dtype=self.config.dtype)
-        draw = self._draw_tiwm6 if self.config.layout == "tiwm6" else self._draw_nuplan4
-        for slot, k in enumerate(indices):
-            draw(int(k), out[slot])
+        for slot, (k, view) in enumerate(zip(indices, views, strict=True)):
+            if self.config.layout == "tiwm6":
+                self._draw_tiwm6(int(k), out[slot], int(view))
+            else:
+                self._draw_nuplan4(int(k), out[slot])
         return out
 
     # -- tiwm6 -----------------------------------------------------------------------------------
@@ -184,14 +195,14 @@ class ScenarioRasterizer:
         self._pixel_from_ego = pixel_from_ego(config)
         # The ego box is the same in every frame: drawn once with the transform of every other
         # layer (so it agrees with them to the sub-pixel).
-        ego_corners_m = np.array(
+        self._ego_corners_m = np.array(
             [[config.ego_rear_axle_to_front_m, config.ego_width_m / 2],
              [-config.ego_rear_axle_to_rear_m, config.ego_width_m / 2],
              [-config.ego_rear_axle_to_rear_m, -config.ego_width_m / 2],
              [config.ego_rear_axle_to_front_m, -config.ego_width_m / 2]]
         )
         self._ego_image = np.zeros((size, size), np.uint8)
-        cv2.fillPoly(self._ego_image, [_fixed_round(_apply(self._pixel_from_ego, ego_corners_m))], 1,
+        cv2.fillPoly(self._ego_image, [_fixed_round(_apply(self._pixel_from_ego, self._ego_corners_m))], 1,
                      cv2.LINE_8, TIWM6_SHIFT_BITS)
         # Pixel-space cull window: OpenCV can set pixels up to half a pixel outside a polygon, so a
         # ring is kept if its bbox reaches within one pixel of the image.
@@ -201,12 +212,19 @@ class ScenarioRasterizer:
         half_diag_px = size / np.sqrt(2.0) + 2.0
         self._view_radius_m = half_diag_px * config.resolution_m_per_px
 
-    def _draw_tiwm6(self, k: int, out: np.ndarray) -> None:
-        """Draw frame k into `out`, a zeroed uint8 (6, H, W) array."""
+    def _draw_tiwm6(self, k: int, out: np.ndarray, view: int) -> None:
+        """Draw frame k in the ego frame of frame `view` into `out`, a zeroed uint8 (6, H, W) array."""
         scale = float(1 << TIWM6_SHIFT_BITS)
-        pixel_from_world = self._pixel_from_ego @ ego_from_world(self._ego_x[k], self._ego_y[k], self._ego_heading[k])
+        pixel_from_world = self._pixel_from_ego @ ego_from_world(self._ego_x[view], self._ego_y[view],
+                                                                 self._ego_heading[view])
         fixed_from_world = pixel_from_world[:2] * scale  # (2, 3) straight to fixed-point units
-        out[0] = self._ego_image
+        if view == k:
+            out[0] = self._ego_image
+        else:  # the ego box at frame k's pose, in the view frame
+            corners_world_m = _apply(world_from_body(self._ego_x[k], self._ego_y[k], self._ego_heading[k]),
+                                     self._ego_corners_m)
+            points = np.rint(corners_world_m @ fixed_from_world[:, :2].T + fixed_from_world[:, 2]).astype(np.int32)
+            cv2.fillPoly(out[0], [points], 1, cv2.LINE_8, TIWM6_SHIFT_BITS)
 
         # Map: cull by world bbox against a square around the rear axle that contains the rotated
         # image, transform only the surviving rings, fill each ring on its own (one fillPoly call
@@ -214,7 +232,7 @@ class ScenarioRasterizer:
         polygons = self._map
         if len(polygons):
             r = self._view_radius_m
-            x, y = self._ego_x[k], self._ego_y[k]
+            x, y = self._ego_x[view], self._ego_y[view]
             for index in polygons.in_bbox(np.array([x - r, y - r, x + r, y + r])):
                 ring = polygons.vertices_world_m[polygons.starts[index]:polygons.starts[index + 1]]
                 points = np.rint(ring @ fixed_from_world[:, :2].T + fixed_from_world[:, 2]).astype(np.int32)
